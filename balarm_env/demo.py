@@ -1,0 +1,88 @@
+"""``make demo``: the paper's scenario with the compensating arm held still and the valves closed.
+
+Prints MODEL.md's check values and writes a PNG of pitch, bounce deviation and error torque.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+
+import numpy as np
+
+from .physics import Params, Simulator, arm_moments, paper_scenario
+from .physics import kernel as K
+
+
+def held_arm_episode(params: Params | None = None, kp: float = 400.0, kd: float = 40.0):
+    """Run the paper's 10 s scenario holding q3 at its start by PD + gravity feed-forward; return arrays."""
+    sc = paper_scenario()
+    sim = Simulator(params)
+    eq = sim.reset(sc.plan, q3=sc.q3_start, fluid_mass=sc.fluid_start)
+    n = round(sc.duration / sim.dt)
+    rows = []
+    for _ in range(n):
+        x = sim.state
+        tau = float(np.clip(eq.tau3 - kp * (x[K.X_Q3] - sc.q3_start) - kd * x[K.X_Q3D],
+                            -sim.params.tau_max, sim.params.tau_max))
+        s = sim.step(tau, 0.0)
+        x = sim.state
+        rows.append((sim.t, x[K.X_TH], x[K.X_Y] - eq.y, s.t_arms, s.t_main, s.t_comp))
+    return eq, np.array(rows)
+
+
+def check_values(params: Params | None = None) -> dict:
+    params = params or Params()
+    sc = paper_scenario()
+    q1, q2 = sc.plan.starts
+    t_main, t_comp, _ = arm_moments([0.0, 0.0, q1, q2, sc.q3_start], fluid_mass=sc.fluid_start, params=params)
+    from .physics import static_equilibrium
+    eq = static_equilibrium(q1, q2, sc.q3_start, sc.fluid_start, params)
+    return {"main_arm_moment_Nm": t_main, "comp_arm_moment_Nm": t_comp, "net_moment_Nm": t_main + t_comp,
+            "static_bounce_mm": 1e3 * eq.y, "static_pitch_rad": eq.theta,
+            "initial_error_torque_at_equilibrium_Nm": eq.t_main + eq.t_comp}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="results", help="output directory for the PNG")
+    args = ap.parse_args(argv)
+    cv = check_values()
+    ref = {"main_arm_moment_Nm": -23.5, "comp_arm_moment_Nm": 17.8, "net_moment_Nm": -5.7,
+           "static_bounce_mm": -3.62}
+    print("MODEL.md check values (base level, at the start configuration)")
+    print(f"{'quantity':<28}{'model':>12}{'MODEL.md':>12}")
+    for k, v in ref.items():
+        print(f"{k:<28}{cv[k]:>12.3f}{v:>12.2f}")
+    print(f"static pitch {cv['static_pitch_rad']:.5f} rad; error torque at the pitched equilibrium "
+          f"{cv['initial_error_torque_at_equilibrium_Nm']:.2f} N m")
+    eq, r = held_arm_episode()
+    os.makedirs(args.out, exist_ok=True)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    ax[0].plot(r[:, 0], r[:, 1])
+    ax[0].set_ylabel("pitch θ [rad]")
+    ax[1].plot(r[:, 0], 1e3 * r[:, 2])
+    ax[1].set_ylabel("bounce − static [mm]")
+    ax[2].plot(r[:, 0], r[:, 3], label="T_arms (error torque)")
+    ax[2].plot(r[:, 0], r[:, 4], "--", label="T_main")
+    ax[2].plot(r[:, 0], r[:, 5], ":", label="T_comp")
+    ax[2].set_ylabel("moment on base [N·m]")
+    ax[2].set_xlabel("time [s]")
+    ax[2].legend(loc="best", fontsize=8)
+    fig.suptitle("Paper's scenario, compensating arm held still, valves closed")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    path = os.path.join(args.out, "held_arm.png")
+    fig.savefig(path, dpi=110)
+    print(f"max |pitch| {np.abs(r[:, 1]).max():.5f} rad, max |bounce dev| {1e3 * np.abs(r[:, 2]).max():.4f} mm, "
+          f"final error torque {r[-1, 3]:.2f} N m")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,531 @@
+"""The one compiled physics kernel of BalArm.
+
+Everything that simulates the system calls into this module: the public model API
+(:mod:`balarm_env.physics.model`), the single environment, the vector environment and the baselines.
+Nothing else writes the equations of motion.
+
+Layouts (all float64, C-contiguous):
+
+* parameter array ``p`` of length :data:`NP`, built by :meth:`Params.to_array`; indices ``P_*`` below.
+* generalised coordinates ``q = [y, theta, q1, q2, q3]`` (MODEL.md's order).
+* simulation state ``x`` of length :data:`NX`:
+  ``[y, theta, q3, ydot, thetadot, q3dot, fluid_mass, valve_opening]``.
+  The sump holds ``fluid_inventory - fluid_mass``: one number stores the fluid, so sump + bellows equals
+  the inventory by construction.
+* main-arm plan ``plan`` of shape ``(2, K, 5)``: for each main joint (q1, q2), K segments
+  ``[t_start, t_end, q_from, q_to, shape]`` in time order (shape 0 = cycloidal, 1 = quintic). Before the
+  first segment the joint holds ``q_from`` of segment 0, between and after segments it holds the last
+  ``q_to``. Unused rows have ``t_start = inf``.
+* sensor row of length :data:`NS`, indices ``S_*`` below.
+
+Model (MODEL.md): Lagrange's equations ``M(q, m_f) q'' + b(q, q', m_f) = Q`` for the base (bounce y,
+pitch theta), the main arm driven along its plan by ideal servos, and the compensating joint driven by
+the torque tau3. ``b`` collects Coriolis, centrifugal and gravity terms; ``Q`` holds the suspension, the
+joint torques and the compensating joint's end stops. The fluid moves with the body that holds it and
+its flow momentum is neglected, so a change of m_f changes ``M`` and ``b`` but adds no thrust term.
+
+``M`` and ``b`` are assembled body by body from point-mass Jacobians (Kane's form of Lagrange's
+equations): each body's COM is ``r = (0, y) + sum_k c_k e(alpha_k)`` with the five chain angles
+``alpha = [th+phi0, th+phi0+q1, th+phi0+q1+q2, th+beta1, th+beta1+q3]``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# ---- parameter array layout ----
+P_G = 0
+P_MB = 1
+P_IB = 2
+P_M1 = 3
+P_L1 = 4
+P_LC1 = 5
+P_I1 = 6
+P_M2 = 7
+P_L2 = 8
+P_LC2 = 9
+P_I2 = 10
+P_MP = 11
+P_M3 = 12
+P_L3 = 13
+P_LC3 = 14
+P_I3 = 15
+P_MTIP = 16
+P_R0 = 17
+P_PHI0 = 18
+P_RS1 = 19
+P_BETA1 = 20
+P_K1 = 21
+P_K2 = 22
+P_C1 = 23
+P_C2 = 24
+P_H1 = 25
+P_H2 = 26
+P_TAUMAX = 27
+P_Q3MIN = 28
+P_Q3MAX = 29
+P_KSTOP = 30
+P_CSTOP = 31
+P_INV = 32
+P_MFMAX = 33
+P_QMAX = 34
+P_TAUV = 35
+P_BANG = 36
+P_BANGTH = 37
+NP = 38
+
+# ---- state layout ----
+X_Y = 0
+X_TH = 1
+X_Q3 = 2
+X_YD = 3
+X_THD = 4
+X_Q3D = 5
+X_MF = 6
+X_OPEN = 7
+NX = 8
+
+# ---- sensor layout ----
+S_TARMS = 0   # moment of both arms on the base about its COM, I_b theta'' - (suspension moment) [N m]
+S_TMAIN = 1   # main arm's share [N m]
+S_TCOMP = 2   # compensating arm's share [N m]
+S_FARM = 3    # vertical force of both arms on the base [N]
+S_TAU1 = 4    # main-arm servo torque at joint 1 [N m]
+S_TAU2 = 5    # main-arm servo torque at joint 2 [N m]
+S_TSTOP = 6   # end-stop torque on the compensating joint [N m]
+S_YDD = 7     # base vertical acceleration [m/s^2]
+S_THDD = 8    # base pitch acceleration [rad/s^2]
+S_Q3DD = 9    # compensating joint acceleration [rad/s^2]
+S_FLOW = 10   # fluid mass flow into the bellows [kg/s]
+S_TAU3 = 11   # compensating joint torque actually applied (after saturation) [N m]
+NS = 12
+
+NB = 5   # bodies with mass on the arms: link1, link2, payload, comp link, tip
+NA = 5   # chain angles
+NQ = 5   # generalised coordinates
+
+# ---- workspace layout (one float64 buffer per kernel call, reused for every system and substep) ----
+_W_C = 0                       # body coefficients c[b, k]          NB*NA
+_W_M = _W_C + NB * NA          # mass matrix                        NQ*NQ
+_W_B = _W_M + NQ * NQ          # bias forces                        NQ
+_W_JX = _W_B + NQ              # Jacobians, x rows                  NB*NQ
+_W_JY = _W_JX + NB * NQ        # Jacobians, y rows                  NB*NQ
+_W_AX = _W_JY + NB * NQ        # velocity-product accelerations     NB
+_W_AY = _W_AX + NB
+_W_RX = _W_AY + NB             # COM positions relative to base COM NB
+_W_RY = _W_RX + NB
+_W_Q = _W_RY + NB              # q, qdot, qddot                     3*NQ
+_W_K = _W_Q + 3 * NQ           # RK4 stages and scratch state       6*NX
+_W_OUT = _W_K + 6 * NX         # per-evaluation outputs             NS
+_W_MASS = _W_OUT + NS          # body masses                        NB
+_W_INER = _W_MASS + NB         # body rotational inertias           NB
+_W_R = _W_INER + NB            # free-block right-hand side, solution 6
+NW = _W_R + 6
+
+
+@njit(cache=True)
+def new_workspace():
+    return np.zeros(NW)
+
+
+@njit(cache=True)
+def plan_eval(plan, j, t):
+    """Position, velocity and acceleration of main joint ``j`` at time ``t`` (one function for all three)."""
+    q = plan[j, 0, 2]
+    for k in range(plan.shape[1]):
+        t0 = plan[j, k, 0]
+        if t <= t0:  # not started yet (unused rows have t0 = inf)
+            break
+        t1 = plan[j, k, 1]
+        q0 = plan[j, k, 2]
+        dq = plan[j, k, 3] - q0
+        if t >= t1:
+            q = q0 + dq
+            continue
+        T = t1 - t0
+        s = (t - t0) / T
+        if plan[j, k, 4] == 0.0:  # cycloidal
+            w = 2.0 * math.pi
+            f = s - math.sin(w * s) / w
+            f1 = 1.0 - math.cos(w * s)
+            f2 = w * math.sin(w * s)
+        else:  # quintic (minimum-jerk)
+            s2 = s * s
+            s3 = s2 * s
+            f = s3 * (10.0 - 15.0 * s + 6.0 * s2)
+            f1 = 30.0 * s2 * (1.0 - 2.0 * s + s2)
+            f2 = 60.0 * s * (1.0 - 3.0 * s + 2.0 * s2)
+        return q0 + dq * f, dq * f1 / T, dq * f2 / (T * T)
+    return q, 0.0, 0.0
+
+
+@njit(cache=True)
+def _body_coefficients(p, mf, W):
+    """Fill the body coefficients c[b, k], masses and link inertias into the workspace."""
+    for i in range(NB * NA):
+        W[_W_C + i] = 0.0
+    r0 = p[P_R0]
+    L1 = p[P_L1]
+    rs1 = p[P_RS1]
+    # link 1 COM
+    W[_W_C + 0 * NA + 0] = r0
+    W[_W_C + 0 * NA + 1] = p[P_LC1]
+    # link 2 COM
+    W[_W_C + 1 * NA + 0] = r0
+    W[_W_C + 1 * NA + 1] = L1
+    W[_W_C + 1 * NA + 2] = p[P_LC2]
+    # payload
+    W[_W_C + 2 * NA + 0] = r0
+    W[_W_C + 2 * NA + 1] = L1
+    W[_W_C + 2 * NA + 2] = p[P_L2]
+    # compensating link COM
+    W[_W_C + 3 * NA + 3] = rs1
+    W[_W_C + 3 * NA + 4] = p[P_LC3]
+    # tip (bellows)
+    W[_W_C + 4 * NA + 3] = rs1
+    W[_W_C + 4 * NA + 4] = p[P_L3]
+    W[_W_MASS + 0] = p[P_M1]
+    W[_W_MASS + 1] = p[P_M2]
+    W[_W_MASS + 2] = p[P_MP]
+    W[_W_MASS + 3] = p[P_M3]
+    W[_W_MASS + 4] = p[P_MTIP] + mf
+    W[_W_INER + 0] = p[P_I1]
+    W[_W_INER + 1] = p[P_I2]
+    W[_W_INER + 2] = 0.0
+    W[_W_INER + 3] = p[P_I3]
+    W[_W_INER + 4] = 0.0
+
+
+@njit(cache=True)
+def _angle_dependence(k, j):
+    """1 if chain angle k contains coordinate j (j = 0..4 for y, theta, q1, q2, q3), else 0."""
+    if j == 0:
+        return 0.0
+    if j == 1:
+        return 1.0
+    if j == 2:
+        return 1.0 if (k == 1 or k == 2) else 0.0
+    if j == 3:
+        return 1.0 if k == 2 else 0.0
+    return 1.0 if k == 4 else 0.0
+
+
+@njit(cache=True)
+def _link_angle_index(b):
+    """Chain angle giving body b's orientation (-1: point mass)."""
+    if b == 0:
+        return 1
+    if b == 1:
+        return 2
+    if b == 3:
+        return 4
+    return -1
+
+
+@njit(cache=True)
+def mass_bias(q, qd, mf, p, W):
+    """Assemble M (into W[_W_M:]) and b (into W[_W_B:]); also body positions, Jacobians, accelerations."""
+    _body_coefficients(p, mf, W)
+    g = p[P_G]
+    th = q[1]
+    a0 = th + p[P_PHI0]
+    a1 = a0 + q[2]
+    a2 = a1 + q[3]
+    a3 = th + p[P_BETA1]
+    a4 = a3 + q[4]
+    w0 = qd[1]
+    w1 = w0 + qd[2]
+    w2 = w1 + qd[3]
+    w4 = w0 + qd[4]
+    cs = (math.cos(a0), math.cos(a1), math.cos(a2), math.cos(a3), math.cos(a4))
+    sn = (math.sin(a0), math.sin(a1), math.sin(a2), math.sin(a3), math.sin(a4))
+    ww = (w0 * w0, w1 * w1, w2 * w2, w0 * w0, w4 * w4)
+    for b in range(NB):
+        rx = 0.0
+        ry = 0.0
+        ax = 0.0
+        ay = 0.0
+        for j in range(NQ):
+            W[_W_JX + b * NQ + j] = 0.0
+            W[_W_JY + b * NQ + j] = 1.0 if j == 0 else 0.0
+        for k in range(NA):
+            c = W[_W_C + b * NA + k]
+            if c == 0.0:
+                continue
+            ck = c * cs[k]
+            sk = c * sn[k]
+            rx += ck
+            ry += sk
+            ax -= ck * ww[k]
+            ay -= sk * ww[k]
+            for j in range(1, NQ):
+                if _angle_dependence(k, j) != 0.0:
+                    W[_W_JX + b * NQ + j] -= sk
+                    W[_W_JY + b * NQ + j] += ck
+        W[_W_RX + b] = rx
+        W[_W_RY + b] = ry
+        W[_W_AX + b] = ax
+        W[_W_AY + b] = ay
+    # base: translational mass (dry + sump fluid) on y, rotational inertia on theta
+    m_base = p[P_MB] + (p[P_INV] - mf)
+    for i in range(NQ):
+        bi = 0.0
+        for j in range(i, NQ):
+            mij = 0.0
+            for b in range(NB):
+                m = W[_W_MASS + b]
+                mij += m * (W[_W_JX + b * NQ + i] * W[_W_JX + b * NQ + j]
+                            + W[_W_JY + b * NQ + i] * W[_W_JY + b * NQ + j])
+                kb = _link_angle_index(b)
+                if kb >= 0:
+                    mij += W[_W_INER + b] * _angle_dependence(kb, i) * _angle_dependence(kb, j)
+            W[_W_M + i * NQ + j] = mij
+            W[_W_M + j * NQ + i] = mij
+        for b in range(NB):
+            bi += W[_W_MASS + b] * (W[_W_JX + b * NQ + i] * W[_W_AX + b]
+                               + W[_W_JY + b * NQ + i] * (W[_W_AY + b] + g))
+        W[_W_B + i] = bi
+    W[_W_M + 0] += m_base
+    W[_W_M + 1 * NQ + 1] += p[P_IB]
+    W[_W_B + 0] += m_base * g
+
+
+@njit(cache=True)
+def _stop_torque(q3, q3d, p):
+    pen_hi = q3 - p[P_Q3MAX]
+    if pen_hi > 0.0:
+        return min(0.0, -p[P_KSTOP] * pen_hi - p[P_CSTOP] * q3d)
+    pen_lo = p[P_Q3MIN] - q3
+    if pen_lo > 0.0:
+        return max(0.0, p[P_KSTOP] * pen_lo - p[P_CSTOP] * q3d)
+    return 0.0
+
+
+@njit(cache=True)
+def valve_target(u, p):
+    """The valve command as the valves see it: proportional, or thresholded to {-1, 0, +1}."""
+    if p[P_BANG] != 0.0:
+        th = p[P_BANGTH]
+        if u > th:
+            return 1.0
+        if u < -th:
+            return -1.0
+        return 0.0
+    return u
+
+
+@njit(cache=True)
+def _suspension(x, p):
+    y = x[X_Y]
+    th = x[X_TH]
+    yd = x[X_YD]
+    thd = x[X_THD]
+    h1 = p[P_H1]
+    h2 = p[P_H2]
+    f1 = p[P_K1] * (y + h1 * th) + p[P_C1] * (yd + h1 * thd)
+    f2 = p[P_K2] * (y - h2 * th) + p[P_C2] * (yd - h2 * thd)
+    return -(f1 + f2), -(h1 * f1 - h2 * f2)
+
+
+@njit(cache=True)
+def _solve3(W, r0, r1, r2, out):
+    """Solve the free-coordinate block M_ff a = r (indices y=0, theta=1, q3=4) by Cholesky."""
+    a00 = W[_W_M + 0]
+    a01 = W[_W_M + 1]
+    a02 = W[_W_M + 4]
+    a11 = W[_W_M + 1 * NQ + 1]
+    a12 = W[_W_M + 1 * NQ + 4]
+    a22 = W[_W_M + 4 * NQ + 4]
+    l00 = math.sqrt(a00)
+    l10 = a01 / l00
+    l20 = a02 / l00
+    l11 = math.sqrt(a11 - l10 * l10)
+    l21 = (a12 - l20 * l10) / l11
+    l22 = math.sqrt(a22 - l20 * l20 - l21 * l21)
+    z0 = r0 / l00
+    z1 = (r1 - l10 * z0) / l11
+    z2 = (r2 - l20 * z0 - l21 * z1) / l22
+    out[2] = z2 / l22
+    out[1] = (z1 - l21 * out[2]) / l11
+    out[0] = (z0 - l10 * out[1] - l20 * out[2]) / l00
+
+
+@njit(cache=True)
+def derivative(t, x, tau3, u, plan, p, W, dx):
+    """dx/dt of the simulation state at time t under joint torque tau3 [N m] and valve command u.
+
+    Leaves q, q', q'' (all five coordinates) in the workspace, and the end-stop torque, the flow and the
+    applied torque in the workspace's output slots, for the sensors.
+    """
+    q = W[_W_Q:_W_Q + NQ]
+    qd = W[_W_Q + NQ:_W_Q + 2 * NQ]
+    qdd = W[_W_Q + 2 * NQ:_W_Q + 3 * NQ]
+    q1, q1d, q1dd = plan_eval(plan, 0, t)
+    q2, q2d, q2dd = plan_eval(plan, 1, t)
+    q[0] = x[X_Y]
+    q[1] = x[X_TH]
+    q[2] = q1
+    q[3] = q2
+    q[4] = x[X_Q3]
+    qd[0] = x[X_YD]
+    qd[1] = x[X_THD]
+    qd[2] = q1d
+    qd[3] = q2d
+    qd[4] = x[X_Q3D]
+    qdd[2] = q1dd
+    qdd[3] = q2dd
+    mf = x[X_MF]
+    mass_bias(q, qd, mf, p, W)
+    Qy, Qth = _suspension(x, p)
+    tmax = p[P_TAUMAX]
+    tau = min(max(tau3, -tmax), tmax)
+    tstop = _stop_torque(x[X_Q3], x[X_Q3D], p)
+    r = W[_W_R:_W_R + 3]
+    acc = W[_W_R + 3:_W_R + 6]
+    idx = (0, 1, 4)
+    Qf = (Qy, Qth, tau + tstop)
+    for a in range(3):
+        i = idx[a]
+        r[a] = Qf[a] - W[_W_B + i] - W[_W_M + i * NQ + 2] * q1dd - W[_W_M + i * NQ + 3] * q2dd
+    _solve3(W, r[0], r[1], r[2], acc)
+    qdd[0] = acc[0]
+    qdd[1] = acc[1]
+    qdd[4] = acc[2]
+    # hydraulics: first-order valve lag, flow stops at the bellows and sump limits
+    target = valve_target(u, p)
+    opening = x[X_OPEN]
+    tv = p[P_TAUV]
+    dopen = (target - opening) / tv if tv > 0.0 else 0.0
+    flow = opening * p[P_QMAX]
+    if (flow > 0.0 and mf >= p[P_MFMAX]) or (flow < 0.0 and mf <= 0.0):
+        flow = 0.0
+    dx[X_Y] = x[X_YD]
+    dx[X_TH] = x[X_THD]
+    dx[X_Q3] = x[X_Q3D]
+    dx[X_YD] = acc[0]
+    dx[X_THD] = acc[1]
+    dx[X_Q3D] = acc[2]
+    dx[X_MF] = flow
+    dx[X_OPEN] = dopen
+    W[_W_OUT + S_TSTOP] = tstop
+    W[_W_OUT + S_FLOW] = flow
+    W[_W_OUT + S_TAU3] = tau
+
+
+@njit(cache=True)
+def _clamp_fluid(x, p):
+    if x[X_MF] < 0.0:
+        x[X_MF] = 0.0
+    elif x[X_MF] > p[P_MFMAX]:
+        x[X_MF] = p[P_MFMAX]
+
+
+@njit(cache=True)
+def rk4_substep(t, x, h, tau3, u, plan, p, W):
+    """Advance x in place by one RK4 substep of length h."""
+    k1 = W[_W_K:_W_K + NX]
+    k2 = W[_W_K + NX:_W_K + 2 * NX]
+    k3 = W[_W_K + 2 * NX:_W_K + 3 * NX]
+    k4 = W[_W_K + 3 * NX:_W_K + 4 * NX]
+    xs = W[_W_K + 4 * NX:_W_K + 5 * NX]
+    derivative(t, x, tau3, u, plan, p, W, k1)
+    for i in range(NX):
+        xs[i] = x[i] + 0.5 * h * k1[i]
+    derivative(t + 0.5 * h, xs, tau3, u, plan, p, W, k2)
+    for i in range(NX):
+        xs[i] = x[i] + 0.5 * h * k2[i]
+    derivative(t + 0.5 * h, xs, tau3, u, plan, p, W, k3)
+    for i in range(NX):
+        xs[i] = x[i] + h * k3[i]
+    derivative(t + h, xs, tau3, u, plan, p, W, k4)
+    for i in range(NX):
+        x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    _clamp_fluid(x, p)
+
+
+@njit(cache=True)
+def arm_loads(qdd, p, W):
+    """Moments of the main and compensating arms on the base about its COM, and their vertical force.
+
+    Newton-Euler for every arm body: the base must supply r x m (a + g) + I alpha to each, so the arms
+    exert the opposite. Uses the body data left in the workspace by :func:`mass_bias` and the full
+    acceleration vector qdd. Returns (T_main, T_comp, F_arm_y).
+    """
+    g = p[P_G]
+    t_main = 0.0
+    t_comp = 0.0
+    f_arm = 0.0
+    for b in range(NB):
+        axb = W[_W_AX + b]
+        ayb = W[_W_AY + b]
+        for j in range(NQ):
+            axb += W[_W_JX + b * NQ + j] * qdd[j]
+            ayb += W[_W_JY + b * NQ + j] * qdd[j]
+        mom = W[_W_MASS + b] * (W[_W_RX + b] * (ayb + g) - W[_W_RY + b] * axb)
+        kb = _link_angle_index(b)
+        if kb >= 0:
+            alpha = 0.0
+            for j in range(NQ):
+                alpha += _angle_dependence(kb, j) * qdd[j]
+            mom += W[_W_INER + b] * alpha
+        if b < 3:
+            t_main -= mom
+        else:
+            t_comp -= mom
+        f_arm -= W[_W_MASS + b] * (ayb + g)
+    return t_main, t_comp, f_arm
+
+
+@njit(cache=True)
+def sensors(t, x, tau3, u, plan, p, W, out):
+    """Sensor readings at state x (time t) under the held commands; writes the row ``out`` (layout S_*)."""
+    dx = W[_W_K + 5 * NX:_W_K + 6 * NX]
+    derivative(t, x, tau3, u, plan, p, W, dx)
+    qdd = W[_W_Q + 2 * NQ:_W_Q + 3 * NQ]
+    t_main, t_comp, f_arm = arm_loads(qdd, p, W)
+    Qy, Qth = _suspension(x, p)
+    for k in range(NS):
+        out[k] = W[_W_OUT + k]
+    out[S_TARMS] = p[P_IB] * qdd[1] - Qth
+    out[S_TMAIN] = t_main
+    out[S_TCOMP] = t_comp
+    out[S_FARM] = f_arm
+    for a in range(2):
+        i = 2 + a
+        s = W[_W_B + i]
+        for j in range(NQ):
+            s += W[_W_M + i * NQ + j] * qdd[j]
+        out[S_TAU1 + a] = s
+    out[S_YDD] = qdd[0]
+    out[S_THDD] = qdd[1]
+    out[S_Q3DD] = qdd[4]
+
+
+@njit(cache=True)
+def step_batch(X, T, tau3, u, plans, P, dt, n_sub, S):
+    """Advance N independent systems by one control step of length dt (n_sub RK4 substeps each).
+
+    X: (N, NX) states, updated in place; T: (N,) times, advanced by dt; tau3, u: (N,) commands held over
+    the step; plans: (N, 2, K, 5); P: (N, NP) or (1, NP) parameters (shared if one row); S: (N, NS)
+    sensor rows written at the end of the step. A system whose state turns non-finite stops integrating
+    for the rest of the step; the caller checks ``np.isfinite``.
+    """
+    W = new_workspace()
+    h = dt / n_sub
+    shared = P.shape[0] == 1
+    for i in range(X.shape[0]):
+        p = P[0] if shared else P[i]
+        x = X[i]
+        plan = plans[i]
+        t = T[i]
+        if p[P_TAUV] == 0.0:   # instantaneous valves: the opening is the command
+            x[X_OPEN] = valve_target(u[i], p)
+        for s in range(n_sub):
+            rk4_substep(t + s * h, x, h, tau3[i], u[i], plan, p, W)
+            if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
+                    and math.isfinite(x[3]) and math.isfinite(x[4]) and math.isfinite(x[5])):
+                break
+        T[i] = t + dt
+        sensors(T[i], x, tau3[i], u[i], plan, p, W, S[i])

@@ -1,0 +1,347 @@
+"""Public model API: mass matrix, bias forces, energy, sensors, static equilibrium and the simulator.
+
+Every function here is a thin, validating wrapper around the compiled kernel
+(:mod:`balarm_env.physics.kernel`); none of them re-derives the physics.
+
+Coordinates are MODEL.md's ``q = [y, theta, q1, q2, q3]``: base bounce from the springs' unstretched
+position [m], base pitch [rad], the main arm's two joint angles and the compensating joint angle [rad].
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from . import kernel as K
+from .motion import MotionPlan, paper_motion
+from .params import Params
+
+__all__ = [
+    "mass_matrix", "bias_forces", "arm_moments", "mechanical_energy", "body_points", "static_equilibrium",
+    "Equilibrium", "Sensors", "Simulator", "as_vector", "DEFAULT_DT", "DEFAULT_SUBSTEP",
+]
+
+DEFAULT_DT = 0.01         # control period [s] (100 Hz)
+DEFAULT_SUBSTEP = 0.0025  # RK4 substep [s]; chosen by measurement, see tests/test_integration_accuracy.py
+
+
+def _check_params(params) -> np.ndarray:
+    if params is None:
+        params = Params()
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be a balarm_env.physics.Params, got {type(params).__name__}")
+    return params.to_array()
+
+
+def as_vector(name: str, value, size: int) -> np.ndarray:
+    """``value`` as a finite float64 vector of length ``size``, or a ValueError that says what is wrong."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be a numeric array of shape ({size},): {e}") from None
+    if a.shape != (size,):
+        raise ValueError(f"{name} must have shape ({size},), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinite entries: {a.tolist()}")
+    return np.ascontiguousarray(a)
+
+
+def _as_scalar(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v!r}")
+    return v
+
+
+def _fluid(fluid_mass, params_array) -> float:
+    mf = _as_scalar("fluid_mass", fluid_mass)
+    if not 0.0 <= mf <= params_array[K.P_MFMAX]:
+        raise ValueError(f"fluid_mass must lie in [0, {params_array[K.P_MFMAX]}] kg (bellows capacity and "
+                         f"inventory), got {mf}")
+    return mf
+
+
+def _assemble(q, qdot, fluid_mass, params):
+    p = _check_params(params)
+    q = as_vector("q", q, 5)
+    qd = np.zeros(5) if qdot is None else as_vector("qdot", qdot, 5)
+    mf = _fluid(fluid_mass, p)
+    W = K.new_workspace()
+    K.mass_bias(q, qd, mf, p, W)
+    return W, p, q, qd, mf
+
+
+def mass_matrix(q, fluid_mass: float, params: Params | None = None) -> np.ndarray:
+    """The 5x5 mass matrix M(q, m_f) for q = [y, theta, q1, q2, q3] with fluid_mass in the bellows."""
+    W, *_ = _assemble(q, None, fluid_mass, params)
+    return W[K._W_M:K._W_M + 25].reshape(5, 5).copy()
+
+
+def bias_forces(q, qdot, fluid_mass: float, params: Params | None = None) -> np.ndarray:
+    """Coriolis, centrifugal and gravity forces b(q, q', m_f), so that M q'' + b = Q."""
+    W, *_ = _assemble(q, qdot, fluid_mass, params)
+    return W[K._W_B:K._W_B + 5].copy()
+
+
+def body_points(q, params: Params | None = None) -> dict[str, np.ndarray]:
+    """World (x, y) positions of the base COM, both pivots, the elbow, the payload and the bellows tip."""
+    p = _check_params(params)
+    q = as_vector("q", q, 5)
+    y, th, q1, q2, q3 = q
+    base = np.array([0.0, y])
+    e = lambda a: np.array([math.cos(a), math.sin(a)])  # noqa: E731
+    main_pivot = base + p[K.P_R0] * e(th + p[K.P_PHI0])
+    elbow = main_pivot + p[K.P_L1] * e(th + p[K.P_PHI0] + q1)
+    payload = elbow + p[K.P_L2] * e(th + p[K.P_PHI0] + q1 + q2)
+    comp_pivot = base + p[K.P_RS1] * e(th + p[K.P_BETA1])
+    tip = comp_pivot + p[K.P_L3] * e(th + p[K.P_BETA1] + q3)
+    return {"base": base, "main_pivot": main_pivot, "elbow": elbow, "payload": payload,
+            "comp_pivot": comp_pivot, "tip": tip}
+
+
+def arm_moments(q, qdot=None, qddot=None, fluid_mass: float = 5.0,
+                params: Params | None = None) -> tuple[float, float, float]:
+    """(T_main, T_comp, F_arm_y): the arms' moments on the base about its COM and their vertical force.
+
+    With ``qdot`` and ``qddot`` omitted (zero) these are the static gravity loads of the configuration q.
+    """
+    W, p, q, qd, mf = _assemble(q, qdot, fluid_mass, params)
+    qdd = np.zeros(5) if qddot is None else as_vector("qddot", qddot, 5)
+    t_main, t_comp, f_arm = K.arm_loads(qdd, p, W)
+    return float(t_main), float(t_comp), float(f_arm)
+
+
+def mechanical_energy(q, qdot, fluid_mass: float, params: Params | None = None) -> float:
+    """Kinetic + gravitational + suspension-spring + end-stop-spring energy [J]."""
+    W, p, q, qd, mf = _assemble(q, qdot, fluid_mass, params)
+    M = W[K._W_M:K._W_M + 25].reshape(5, 5)
+    kinetic = 0.5 * qd @ M @ qd
+    g = p[K.P_G]
+    y, th = q[0], q[1]
+    grav = (p[K.P_MB] + p[K.P_INV] - mf) * g * y
+    for b in range(K.NB):
+        grav += W[K._W_MASS + b] * g * (y + W[K._W_RY + b])
+    d1 = y + p[K.P_H1] * th
+    d2 = y - p[K.P_H2] * th
+    springs = 0.5 * p[K.P_K1] * d1 * d1 + 0.5 * p[K.P_K2] * d2 * d2
+    pen = max(q[4] - p[K.P_Q3MAX], p[K.P_Q3MIN] - q[4], 0.0)
+    stops = 0.5 * p[K.P_KSTOP] * pen * pen
+    return float(kinetic + grav + springs + stops)
+
+
+class Equilibrium(NamedTuple):
+    """Static equilibrium of a configuration: base bounce and pitch, and the torques that hold it."""
+
+    y: float          # base bounce from the springs' unstretched position [m]
+    theta: float      # base pitch [rad]
+    tau3: float       # compensating-joint holding torque [N m]
+    tau1: float       # main-arm servo torque, joint 1 [N m]
+    tau2: float       # main-arm servo torque, joint 2 [N m]
+    t_main: float     # main arm's moment on the base about its COM [N m]
+    t_comp: float     # compensating arm's moment on the base about its COM [N m]
+
+
+def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
+                       params: Params | None = None) -> Equilibrium:
+    """Rest position of the base on its springs for fixed joint angles, and the torques that hold it.
+
+    Solves the y and theta rows of ``b_gravity(q) = Q_springs(q)`` by Newton's method to machine precision.
+    """
+    p = _check_params(params)
+    q1, q2, q3 = (_as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
+    mf = _fluid(fluid_mass, p)
+    W = K.new_workspace()
+    zero = np.zeros(5)
+
+    def residual(y, th):
+        K.mass_bias(np.array([y, th, q1, q2, q3]), zero, mf, p, W)
+        h1, h2 = p[K.P_H1], p[K.P_H2]
+        f1 = p[K.P_K1] * (y + h1 * th)
+        f2 = p[K.P_K2] * (y - h2 * th)
+        return np.array([-(f1 + f2) - W[K._W_B + 0], -(h1 * f1 - h2 * f2) - W[K._W_B + 1]])
+
+    x = np.zeros(2)
+    for _ in range(50):
+        r = residual(*x)
+        J = np.empty((2, 2))
+        for j in range(2):
+            d = np.zeros(2)
+            d[j] = 1e-6
+            J[:, j] = (residual(*(x + d)) - residual(*(x - d))) / 2e-6
+        dx = np.linalg.solve(J, -r)
+        x = x + dx
+        if np.max(np.abs(dx)) < 1e-15:
+            break
+    else:  # pragma: no cover - the residual is nearly linear; this would be a modelling error
+        raise RuntimeError("static_equilibrium did not converge")
+    xs = np.array([x[0], x[1], q3, 0.0, 0.0, 0.0, mf, 0.0])
+    plan = MotionPlan(q1, q2).array
+    S = np.empty(K.NS)
+    # Holding torque: the compensating-joint row of b (end stops included if q3 is outside its travel).
+    K.mass_bias(np.array([x[0], x[1], q1, q2, q3]), zero, mf, p, W)
+    tstop = K._stop_torque(q3, 0.0, p)
+    tau3 = W[K._W_B + 4] - tstop
+    K.sensors(0.0, xs, tau3, 0.0, plan, p, W, S)
+    return Equilibrium(float(x[0]), float(x[1]), float(tau3), float(S[K.S_TAU1]), float(S[K.S_TAU2]),
+                       float(S[K.S_TMAIN]), float(S[K.S_TCOMP]))
+
+
+class Sensors(NamedTuple):
+    """What the rig's sensors read after a step (see the kernel's S_* layout)."""
+
+    t_arms: float       # moment of both arms on the base about its COM (the paper's error torque) [N m]
+    t_main: float       # main arm's share [N m]
+    t_comp: float       # compensating arm's share [N m]
+    f_arm: float        # vertical force of both arms on the base [N]
+    tau1: float         # main-arm servo torque, joint 1 [N m]
+    tau2: float         # main-arm servo torque, joint 2 [N m]
+    tau_stop: float     # end-stop torque on the compensating joint [N m]
+    ydd: float          # base vertical acceleration [m/s²]
+    thetadd: float      # base pitch acceleration [rad/s²]
+    q3dd: float         # compensating joint acceleration [rad/s²]
+    flow: float         # fluid flow into the bellows [kg/s]
+    tau3: float         # compensating joint torque applied [N m]
+
+    @classmethod
+    def from_row(cls, row: np.ndarray) -> "Sensors":
+        return cls(*(float(v) for v in row))
+
+
+@dataclass
+class _Batch:
+    X: np.ndarray
+    T: np.ndarray
+    tau3: np.ndarray
+    u: np.ndarray
+    plans: np.ndarray
+    P: np.ndarray
+    S: np.ndarray
+
+
+class Simulator:
+    """One BalArm system, advanced by control steps of ``dt`` with fixed-step RK4 substeps.
+
+    The free coordinates [y, theta, q3], the valve opening and the bellows fluid are integrated; the main
+    arm follows its :class:`MotionPlan` exactly. Internally this is a batch of one for the compiled
+    :func:`kernel.step_batch`, exactly as the vector environment's batch of N.
+    """
+
+    def __init__(self, params: Params | None = None, dt: float = DEFAULT_DT,
+                 substep: float = DEFAULT_SUBSTEP) -> None:
+        self.params = Params() if params is None else params
+        p = _check_params(self.params)
+        dt = _as_scalar("dt", dt)
+        substep = _as_scalar("substep", substep)
+        if dt <= 0 or substep <= 0:
+            raise ValueError(f"dt and substep must be > 0, got dt={dt}, substep={substep}")
+        n = round(dt / substep)
+        if n < 1 or abs(n * substep - dt) > 1e-9 * dt:
+            raise ValueError(f"dt={dt} must be an integer multiple of substep={substep}")
+        self.dt = dt
+        self.n_substeps = int(n)
+        self.plan = paper_motion()
+        self._b = _Batch(X=np.zeros((1, K.NX)), T=np.zeros(1), tau3=np.zeros(1), u=np.zeros(1),
+                         plans=self.plan.array[None].copy(), P=p[None].copy(), S=np.zeros((1, K.NS)))
+
+    # ---- state accessors ----
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of [y, theta, q3, y', theta', q3', fluid_mass, valve_opening]."""
+        return self._b.X[0].copy()
+
+    @property
+    def t(self) -> float:
+        return float(self._b.T[0])
+
+    @property
+    def q(self) -> np.ndarray:
+        """Generalised coordinates [y, theta, q1, q2, q3] now."""
+        x = self._b.X[0]
+        qm, _, _ = self.plan.evaluate(self.t)
+        return np.array([x[K.X_Y], x[K.X_TH], qm[0], qm[1], x[K.X_Q3]])
+
+    @property
+    def qdot(self) -> np.ndarray:
+        x = self._b.X[0]
+        _, qmd, _ = self.plan.evaluate(self.t)
+        return np.array([x[K.X_YD], x[K.X_THD], qmd[0], qmd[1], x[K.X_Q3D]])
+
+    @property
+    def fluid_mass(self) -> float:
+        return float(self._b.X[0, K.X_MF])
+
+    @property
+    def sump_mass(self) -> float:
+        return float(self.params.fluid_inventory - self._b.X[0, K.X_MF])
+
+    @property
+    def valve_opening(self) -> float:
+        return float(self._b.X[0, K.X_OPEN])
+
+    @property
+    def sensors(self) -> Sensors:
+        return Sensors.from_row(self._b.S[0])
+
+    def energy(self) -> float:
+        return mechanical_energy(self.q, self.qdot, self.fluid_mass, self.params)
+
+    # ---- simulation ----
+    def reset(self, plan: MotionPlan | None = None, q3: float = 0.0, fluid_mass: float = 5.0,
+              valve_opening: float = 0.0, t: float = 0.0) -> Equilibrium:
+        """Base at rest at the static equilibrium of the plan's start; returns that equilibrium."""
+        if plan is not None:
+            if not isinstance(plan, MotionPlan):
+                raise TypeError(f"plan must be a MotionPlan, got {type(plan).__name__}")
+            self.plan = plan
+        valve_opening = _as_scalar("valve_opening", valve_opening)
+        if abs(valve_opening) > 1.0:
+            raise ValueError(f"valve_opening must lie in [-1, 1], got {valve_opening}")
+        t = _as_scalar("t", t)
+        qm, _, _ = self.plan.evaluate(t)
+        eq = static_equilibrium(qm[0], qm[1], q3, fluid_mass, self.params)
+        self._b.plans = self.plan.array[None].copy()
+        self._b.X[0] = (eq.y, eq.theta, float(q3), 0.0, 0.0, 0.0, float(fluid_mass), valve_opening)
+        self._b.T[0] = t
+        self._b.tau3[0] = eq.tau3
+        self._b.u[0] = 0.0
+        p = self._b.P[0]
+        K.sensors(t, self._b.X[0], eq.tau3, 0.0, self._b.plans[0], p, K.new_workspace(), self._b.S[0])
+        return eq
+
+    def set_state(self, x, t: float | None = None) -> None:
+        """Overwrite the state vector (layout of :attr:`state`)."""
+        x = as_vector("state", x, K.NX)
+        if not 0.0 <= x[K.X_MF] <= self.params.fluid_max:
+            raise ValueError(f"state fluid_mass must lie in [0, {self.params.fluid_max}], got {x[K.X_MF]}")
+        if abs(x[K.X_OPEN]) > 1.0:
+            raise ValueError(f"state valve_opening must lie in [-1, 1], got {x[K.X_OPEN]}")
+        self._b.X[0] = x
+        if t is not None:
+            self._b.T[0] = _as_scalar("t", t)
+
+    def step(self, tau3: float, valve: float = 0.0) -> Sensors:
+        """Advance one control step holding joint torque ``tau3`` [N m] and valve command ``valve``."""
+        tau3 = _as_scalar("tau3", tau3)
+        valve = _as_scalar("valve", valve)
+        if abs(tau3) > self.params.tau_max:
+            raise ValueError(f"tau3={tau3} N m exceeds tau_max={self.params.tau_max} N m; "
+                             "saturate the command before stepping")
+        if abs(valve) > 1.0:
+            raise ValueError(f"valve command must lie in [-1, 1], got {valve}")
+        b = self._b
+        b.tau3[0] = tau3
+        b.u[0] = valve
+        K.step_batch(b.X, b.T, b.tau3, b.u, b.plans, b.P, self.dt, self.n_substeps, b.S)
+        return Sensors.from_row(b.S[0])
+
+    def derivative(self, t: float, x, tau3: float, valve: float = 0.0) -> np.ndarray:
+        """dx/dt of a state vector: the kernel's own right-hand side (for reference integrators)."""
+        dx = np.empty(K.NX)
+        K.derivative(float(t), as_vector("state", x, K.NX), float(tau3), float(valve), self._b.plans[0],
+                     self._b.P[0], K.new_workspace(), dx)
+        return dx
