@@ -479,6 +479,22 @@ def arm_loads(qdd, p, W):
 
 
 @njit(cache=True)
+def static_loads(Q, mf, p, out):
+    """Static gravity loads of many configurations (rows of Q, the base at rest): out[i] =
+    (T_main, T_comp, holding torque of the compensating joint, servo torque 1, servo torque 2)."""
+    W = new_workspace()
+    zero = np.zeros(NQ)
+    for i in range(Q.shape[0]):
+        mass_bias(Q[i], zero, mf, p, W)
+        t_main, t_comp, _ = arm_loads(zero, p, W)
+        out[i, 0] = t_main
+        out[i, 1] = t_comp
+        out[i, 2] = W[_W_B + 4]
+        out[i, 3] = W[_W_B + 2]
+        out[i, 4] = W[_W_B + 3]
+
+
+@njit(cache=True)
 def sensors(t, x, tau3, u, plan, p, W, out):
     """Sensor readings at state x (time t) under the held commands; writes the row ``out`` (layout S_*)."""
     dx = W[_W_K + 5 * NX:_W_K + 6 * NX]

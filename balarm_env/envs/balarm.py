@@ -1,0 +1,304 @@
+"""The BalArm Gymnasium environments: BalArm-v0, BalArmFixedMass-v0 and BalArmRandom-v0.
+
+:class:`BalArmBaseEnv` holds the plumbing (action checks, the batched engine, info, rendering); each
+task class only says which task it resets to and which action it takes.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..physics import Params
+from .core import OBS_HIGH, OBS_LOW, BatchEngine, EnvConfig, Task
+from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
+
+__all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "check_action"]
+
+
+def check_action(action, shape: tuple) -> np.ndarray:
+    """The action as float64 of the given shape, clipped to [-1, 1]; ValueError for a wrong shape or NaN."""
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"action must be a numeric array of shape {shape}, got {action!r}") from None
+    if a.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action contains NaN or infinite values: {a.tolist()}; "
+                         "actions must be finite (values outside [-1, 1] are clipped)")
+    return np.clip(a, -1.0, 1.0)
+
+
+class BalArmBaseEnv(gym.Env):
+    """Shared machinery of the BalArm environments (not registered itself)."""
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    hydraulics = True
+
+    def __init__(self, render_mode: str | None = None, *, params: Params | dict | None = None,
+                 valve_mode: str = "proportional", pitch_weight: float = 1.0, bounce_weight: float = 0.1,
+                 torque_weight: float = 0.01, valve_weight: float = 0.01, pitch_scale: float = 2e-3,
+                 bounce_scale: float = 2e-5, pitch_limit: float = 0.05, failure_penalty: float = 100.0,
+                 substep: float = 0.0025) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                             f"got {render_mode!r}")
+        self.render_mode = render_mode
+        self.config = EnvConfig(
+            params=Params() if params is None else params, valve_mode=valve_mode, pitch_weight=pitch_weight,
+            bounce_weight=bounce_weight, torque_weight=torque_weight, valve_weight=valve_weight,
+            pitch_scale=pitch_scale, bounce_scale=bounce_scale, pitch_limit=pitch_limit,
+            failure_penalty=failure_penalty, substep=substep)
+        self.config = self.config.replace(params=self._adapt_params(self.config.params))
+        n_act = 2 if self.hydraulics else 1
+        self.action_space = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
+        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        self._engine = BatchEngine(1, self.config)
+        self._renderer = None
+        self.task: Task | None = None
+
+    # ---- what a task class provides ----
+    def _adapt_params(self, params: Params) -> Params:
+        return params
+
+    def _make_task(self, options: dict) -> Task:
+        raise NotImplementedError
+
+    # ---- Gymnasium API ----
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.task = self._make_task(options)
+        e = self._engine
+        e.reset_row(0, self.task)
+        info = e.info_row(0)
+        if self.render_mode == "human":
+            self.render()
+        return e.obs[0].astype(np.float32), info
+
+    def step(self, action):
+        if self.task is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        a = check_action(action, self.action_space.shape)
+        e = self._engine
+        e.act[0, 0] = a[0]
+        e.act[0, 1] = a[1] if self.hydraulics else 0.0
+        e.step()
+        terms = e.terms[0]
+        reward = float(terms[0] + terms[1] + terms[2] + terms[3] + terms[4])
+        terminated = bool(e.status[0] != 0)
+        info = e.info_row(0)
+        if self.render_mode == "human":
+            self.render()
+        return e.obs[0].astype(np.float32), reward, terminated, False, info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._renderer is None:
+            from .rendering import Renderer
+            self._renderer = Renderer(self.render_mode, self.metadata["render_fps"])
+        e = self._engine
+        return self._renderer.draw(self.task, e.X[0], e.S[0], e.T[0], e.act[0])
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
+
+class BalArmEnv(BalArmBaseEnv):
+    """
+    ## Description
+    The paper's arrangement: a base on two spring-damper pairs (bounce and pitch), a two-link main arm with
+    a 10 kg payload, and a one-link compensating arm whose tip mass is a hydraulic bellows. The main arm
+    follows the paper's mission (the SRM turns +50° in 3 s from t = 0.5 s, cycloidal). The agent drives the
+    compensating joint and the bellows' valves to keep the base level and still. Physics: MODEL.md, one
+    compiled kernel (`balarm_env.physics`); 100 Hz control, RK4 with 2.5 ms substeps.
+
+    ## Action Space
+    `Box(-1, 1, (2,), float32)`. Finite actions outside [-1, 1] are clipped, as in Gymnasium's continuous
+    environments; NaN or infinite actions raise `ValueError`.
+
+    | Num | Action | Min | Max | Unit after scaling |
+    |-----|--------|-----|-----|--------------------|
+    | 0 | compensating joint torque τ3 / τ_max (τ_max = 80 N·m) | -1 | 1 | N·m |
+    | 1 | valve command u (u > 0 charges the bellows); bang-bang mode thresholds it to {-1, 0, +1} at ±1/3 | -1 | 1 | - |
+
+    ## Observation Space
+    `Box(low, high, (24,), float32)`: each entry is a sensor reading divided by its scale, kept inside
+    [Min, Max] (a safety net: the pitch limit terminates at 5).
+
+    | Num | Observation | Scale | Min | Max |
+    |-----|-------------|-------|-----|-----|
+    | 0 | base bounce deviation from static equilibrium y − y_s | 1e-4 m | -100 | 100 |
+    | 1 | base pitch θ | 0.01 rad | -10 | 10 |
+    | 2 | bounce rate ẏ | 0.01 m/s | -100 | 100 |
+    | 3 | pitch rate θ̇ | 0.1 rad/s | -100 | 100 |
+    | 4 | main joint 1 angle q1 | π rad | -2 | 2 |
+    | 5 | main joint 2 angle q2 | π rad | -2 | 2 |
+    | 6 | q̇1 | 1 rad/s | -10 | 10 |
+    | 7 | q̇2 | 1 rad/s | -10 | 10 |
+    | 8 | compensating joint angle q3 | 1 rad | -2 | 2 |
+    | 9 | q̇3 | 5 rad/s | -20 | 20 |
+    | 10 | bellows fluid mass m_f | fluid_max (6 kg) | 0 | 1 |
+    | 11 | valve opening | 1 | -1 | 1 |
+    | 12 | error torque T_arms (the arms' moment on the base) | 10 N·m | -50 | 50 |
+    | 13 | vertical arm force on the base | 250 N | -10 | 10 |
+    | 14-18 | planned q1(t + h) − q1(t), h = 0.1 … 0.5 s | 0.5 rad | -10 | 10 |
+    | 19-23 | planned q2(t + h) − q2(t), h = 0.1 … 0.5 s | 0.5 rad | -10 | 10 |
+
+    ## Rewards
+    `r = −(w_pitch·(θ/θ_scale)² + w_bounce·(Δy/y_scale)² + w_torque·(τ3/τ_max)² + w_valve·u²) − failure`,
+    with `failure = failure_penalty` on the step that ends the episode by failure, else 0. `info` carries
+    each part: `reward_pitch`, `reward_bounce`, `reward_torque`, `reward_valve`, `reward_failure`; they
+    sum to the reward. With the defaults, the passive arm on the paper's scenario costs about 0.9 per step
+    (its static pitch is about −1.9 mrad).
+
+    ## Starting State
+    The paper's start: q1 = +20° (link 1 vertical), q2 = −90°, q3 = 0, 5 kg in the bellows, valves
+    closed, the base at rest at the static equilibrium of that configuration (y ≈ −3.62 mm,
+    θ ≈ −1.90 mrad). This task is deterministic; `reset(options=...)` can change it (keys: `plan`,
+    `q3_start`, `fluid_start`, `payload_mass`, `stiffness_scale`).
+
+    ## Episode End
+    - Termination: |θ| > `pitch_limit`, or a non-finite simulation state (`info["failure"]` is
+      `"pitch_limit"` or `"non_finite"`, else `""`). A non-finite state never reaches the observation
+      (the last finite one is returned) or the reward.
+    - Truncation: 1000 steps (10 s), by the `TimeLimit` wrapper of the registration.
+
+    ## Arguments
+    | Parameter | Type | Default | Description |
+    |-----------|------|---------|-------------|
+    | `render_mode` | str or None | None | `"rgb_array"` or `"human"` (pygame; extra `[render]`) |
+    | `params` | Params or dict | `Params()` | physics parameters (a dict is applied to the defaults) |
+    | `valve_mode` | str | `"proportional"` | or `"bang_bang"` (the paper's direction control valves) |
+    | `pitch_weight` | float | 1.0 | w_pitch |
+    | `bounce_weight` | float | 0.1 | w_bounce |
+    | `torque_weight` | float | 0.01 | w_torque |
+    | `valve_weight` | float | 0.01 | w_valve |
+    | `pitch_scale` | float | 2e-3 | θ_scale [rad] |
+    | `bounce_scale` | float | 2e-5 | y_scale [m] |
+    | `pitch_limit` | float | 0.05 | termination threshold on |θ| [rad] |
+    | `failure_penalty` | float | 100.0 | reward subtracted on a failure |
+    | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
+
+    Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
+
+    ## Version History
+    - v0: initial version.
+    """
+
+    def _make_task(self, options: dict | None) -> Task:
+        return paper_task(self.config.params, check_options(options))
+
+
+class BalArmFixedMassEnv(BalArmBaseEnv):
+    """
+    ## Description
+    `BalArm-v0` with the hydraulics removed: the bellows holds a fixed 5 kg (the paper's "tip mass
+    fixed" case), and the agent drives only the compensating joint. Everything else — task, observation,
+    reward, episode end, arguments — is as in `BalArm-v0`; the observation keeps the same 24 entries (the
+    fluid mass reads 5/6 and the valve opening 0 throughout), so controllers transfer between the two.
+
+    ## Action Space
+    `Box(-1, 1, (1,), float32)`: [τ3 / τ_max]. Clipping and errors as in `BalArm-v0`.
+
+    ## Observation Space
+    As `BalArm-v0` (24 entries).
+
+    ## Rewards
+    As `BalArm-v0`; `reward_valve` is always 0.
+
+    ## Starting State
+    As `BalArm-v0`, with 5 kg in the bellows. `reset(options=...)` takes `plan`, `q3_start`,
+    `payload_mass`, `stiffness_scale`.
+
+    ## Episode End
+    As `BalArm-v0`.
+
+    ## Arguments
+    As `BalArm-v0` (`valve_mode` has no effect: `params.max_flow` is set to 0).
+
+    ## Version History
+    - v0: initial version.
+    """
+
+    hydraulics = False
+
+    def _adapt_params(self, params: Params) -> Params:
+        return params.replace(max_flow=0.0)
+
+    def _make_task(self, options: dict | None) -> Task:
+        options = check_options(options, ("plan", "q3_start", "payload_mass", "stiffness_scale"))
+        return paper_task(self.config.params, {**options, "fluid_start": 5.0})
+
+
+class BalArmRandomEnv(BalArmBaseEnv):
+    """
+    ## Description
+    `BalArm-v0` on randomised tasks and parameters, for policies that generalise. Each reset draws:
+
+    | quantity | distribution |
+    |----------|--------------|
+    | payload mass | U(0, 15) kg |
+    | spring stiffness k1, k2 | each U(0.8, 1.2) × 40 kN/m, independently |
+    | initial bellows fluid | U(2, 6) kg |
+    | main-arm plan | start q1 ~ U(−30°, 50°), q2 ~ U(−150°, 30°); 1–3 moves of both joints, first from U(0.2, 1.5) s, pauses U(0, 1) s, each U(1, 5) s long (quintic), each joint turning to a uniform target within ±60° and its range; moves end by 10 s |
+    | compensating joint start | q3 = 0 |
+
+    A draw is accepted only if the compensating arm could statically balance the main arm along the
+    whole plan (some q3 in its travel and some fill in [0, 6] kg give T_comp = −T_main with the holding
+    torque within τ_max), and the start's static pitch is at most half the pitch limit; otherwise it is
+    drawn again. `reset(options=...)` fixes any of `plan` (a `MotionPlan` or waypoints
+    `{"times", "q1", "q2"}` in s and rad), `q3_start`, `fluid_start`, `payload_mass`, `stiffness_scale`
+    (one factor or a pair), so an evaluation can name its tasks exactly.
+
+    ## Action Space
+    As `BalArm-v0`.
+
+    ## Observation Space
+    As `BalArm-v0`.
+
+    ## Rewards
+    As `BalArm-v0`.
+
+    ## Starting State
+    The drawn task's start, the base at rest at its static equilibrium.
+
+    ## Episode End
+    As `BalArm-v0`.
+
+    ## Arguments
+    As `BalArm-v0`, plus:
+
+    | Parameter | Type | Default | Description |
+    |-----------|------|---------|-------------|
+    | `task_ranges` | RandomTaskRanges or dict | `RandomTaskRanges()` | the distribution above |
+
+    ## Version History
+    - v0: initial version.
+    """
+
+    def __init__(self, render_mode: str | None = None, *, task_ranges: RandomTaskRanges | dict | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(render_mode, **kwargs)
+        if task_ranges is None:
+            task_ranges = RandomTaskRanges()
+        elif isinstance(task_ranges, dict):
+            task_ranges = RandomTaskRanges(**task_ranges)
+        elif not isinstance(task_ranges, RandomTaskRanges):
+            raise TypeError(f"task_ranges must be a RandomTaskRanges or a dict, got {type(task_ranges).__name__}")
+        self.task_ranges = task_ranges
+
+    def _make_task(self, options: dict | None) -> Task:
+        return draw_random_task(self.np_random, self.config.params, self.task_ranges, check_options(options),
+                                self.config.pitch_limit)

@@ -1,0 +1,231 @@
+"""Environment tests over every registered id (Gymnasium's and SB3's checkers, determinism, pickling...)."""
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import balarm_env
+from balarm_env.envs.tasks import balance_margin
+from balarm_env.physics import MotionPlan
+
+IDS = balarm_env.ENV_IDS
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_check_env_no_warnings(env_id):
+    from gymnasium.utils.env_checker import check_env
+    env = gym.make(env_id).unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_sb3_check_env_no_warnings(env_id):
+    from stable_baselines3.common.env_checker import check_env
+    env = gym.make(env_id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, warn=True)
+
+
+def _rollout(env_id, seed, n=1000):
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for _ in range(n):
+        a = 0.1 * env.action_space.sample()
+        obs, r, te, tr, info = env.step(a)
+        out.append(np.concatenate([obs, [r, te, tr, info["t_arms"], info["fluid_mass"]]]))
+        if te or tr:
+            obs, _ = env.reset()
+            out.append(obs)
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_seeded_rollout_reproduced_bit_for_bit(env_id):
+    a = _rollout(env_id, 123)
+    b = _rollout(env_id, 123)
+    assert a.tobytes() == b.tobytes()
+
+
+def test_random_env_seeds_change_the_task():
+    env = gym.make("BalArmRandom-v0")
+    o1, _ = env.reset(seed=1)
+    o2, _ = env.reset(seed=2)
+    assert not np.array_equal(o1, o2)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_pickle_round_trip(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=3)
+    for _ in range(20):
+        env.step(0.05 * np.ones(env.action_space.shape, np.float32))
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(50):
+        a = 0.1 * np.ones(env.action_space.shape, np.float32)
+        r1 = env.step(a)
+        r2 = clone.step(a)
+        assert np.array_equal(r1[0], r2[0]) and r1[1] == r2[1] and r1[2] == r2[2]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_random_steps_stay_finite_and_inside_space(env_id):
+    env = gym.make(env_id)
+    space = env.observation_space
+    for seed in range(50):
+        env.action_space.seed(seed)
+        obs, _ = env.reset(seed=seed)
+        assert space.contains(obs)
+        for _ in range(1000):
+            obs, r, te, tr, _ = env.step(env.action_space.sample())
+            assert np.isfinite(obs).all() and np.isfinite(r)
+            assert space.contains(obs), obs
+            if te or tr:
+                obs, _ = env.reset()
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_reward_is_sum_of_parts(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    parts = balarm_env.envs.REWARD_PARTS
+    saw_failure = False
+    for k in range(300):
+        a = np.full(env.action_space.shape, 0.3 if k < 150 else 1.0, np.float32)
+        _, r, te, tr, info = env.step(a)
+        assert r == sum(info[p] for p in parts)
+        assert all(info[p] <= 0 for p in parts)
+        if te:
+            saw_failure = True
+            assert info["failure"] == "pitch_limit"
+            assert info["reward_failure"] == -env.unwrapped.config.failure_penalty
+            break
+    assert saw_failure
+
+
+def test_passive_penalty_is_order_one():
+    env = gym.make("BalArm-v0")
+    _, info = env.reset(seed=0)
+    hold = env.unwrapped._engine.act[0, 0]
+    _, r, *_ = env.step(np.array([hold, 0.0], np.float32))
+    assert 0.3 < -r < 3.0
+
+
+def test_non_finite_state_never_reaches_observation_or_reward():
+    env = gym.make("BalArm-v0")
+    obs0, _ = env.reset(seed=0)
+    env.unwrapped._engine.X[0, 1] = np.nan
+    obs, r, te, tr, info = env.step(np.zeros(2, np.float32))
+    assert te and info["failure"] == "non_finite"
+    assert np.isfinite(obs).all() and np.array_equal(obs, obs0)
+    assert r == -env.unwrapped.config.failure_penalty
+
+
+def test_info_carries_physical_quantities():
+    env = gym.make("BalArm-v0")
+    _, info = env.reset(seed=0)
+    for key in ("pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening", "tau3",
+                "tau1", "tau2"):
+        assert key in info
+    assert info["t_arms"] == pytest.approx(info["t_main"] + info["t_comp"])
+    assert info["fluid_mass"] == 5.0 and info["bounce"] == 0.0
+    _, _, _, _, info = env.step(np.array([0.5, 1.0], np.float32))
+    assert info["tau3"] == pytest.approx(40.0)
+    assert info["valve_opening"] > 0
+
+
+def test_bang_bang_valve_mode():
+    env = gym.make("BalArm-v0", valve_mode="bang_bang", params={"valve_tau": 0.0})
+    env.reset(seed=0)
+    hold = env.unwrapped._engine.act[0, 0]
+    _, _, _, _, info = env.step(np.array([hold, 0.2], np.float32))
+    assert info["valve_opening"] == 0.0
+    _, _, _, _, info = env.step(np.array([hold, 0.5], np.float32))
+    assert info["valve_opening"] == 1.0 and info["reward_valve"] == -0.01
+
+
+def test_fixed_mass_env_keeps_tip_mass():
+    env = gym.make("BalArmFixedMass-v0")
+    env.reset(seed=0)
+    for _ in range(200):
+        _, _, te, _, info = env.step(np.array([-0.2], np.float32))
+        assert info["fluid_mass"] == 5.0 and info["reward_valve"] == 0.0
+        if te:
+            break
+
+
+def test_random_tasks_are_balanceable_and_options_fix_them():
+    env = gym.make("BalArmRandom-v0")
+    for seed in range(30):
+        env.reset(seed=seed)
+        task = env.unwrapped.task
+        assert 0 <= task.params.payload_mass <= 15
+        assert 2 <= task.fluid_start <= 6
+        assert 0.8 * 40e3 <= task.params.spring_k1 <= 1.2 * 40e3
+        assert balance_margin(task.params, task.plan) >= 0
+    plan = {"times": [0, 1, 3], "q1": [0.2, 0.2, 0.4], "q2": [-1.0, -1.2, -1.2]}
+    env.reset(seed=0, options={"payload_mass": 4.0, "fluid_start": 3.0, "stiffness_scale": 1.1, "plan": plan})
+    task = env.unwrapped.task
+    assert task.params.payload_mass == 4.0 and task.fluid_start == 3.0
+    assert task.params.spring_k1 == pytest.approx(44e3)
+    assert task.plan == MotionPlan.from_waypoints(plan["times"], plan["q1"], plan["q2"])
+
+
+def test_action_clipping():
+    e1, e2 = gym.make("BalArm-v0"), gym.make("BalArm-v0")
+    e1.reset(seed=0)
+    e2.reset(seed=0)
+    o1 = e1.step(np.array([5.0, -3.0], np.float32))[0]
+    o2 = e2.step(np.array([1.0, -1.0], np.float32))[0]
+    assert np.array_equal(o1, o2)
+
+
+def test_bad_input_errors():
+    env = gym.make("BalArm-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3, np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan, 0.0], np.float32))
+    with pytest.raises(ValueError, match="infinite"):
+        env.step(np.array([0.0, np.inf], np.float32))
+    with pytest.raises(TypeError):
+        gym.make("BalArm-v0", pitch_weigth=1.0)
+    with pytest.raises(TypeError):
+        gym.make("BalArmRandom-v0", task_ranges={"payload": (0, 1)})
+    with pytest.raises(ValueError, match="pitch_limit"):
+        gym.make("BalArm-v0", pitch_limit=-1.0)
+    with pytest.raises(ValueError, match="link1_mass"):
+        gym.make("BalArm-v0", params={"link1_mass": -2.0})
+    with pytest.raises(ValueError, match="valve_mode"):
+        gym.make("BalArm-v0", valve_mode="open")
+    with pytest.raises(ValueError, match="render_mode"):
+        balarm_env.envs.BalArmEnv(render_mode="ascii")
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"payload": 3})
+    with pytest.raises(ValueError, match="fluid_start"):
+        env.reset(options={"fluid_start": 9.0})
+    with pytest.raises(ValueError, match="unknown reset option"):
+        gym.make("BalArmFixedMass-v0").reset(options={"fluid_start": 3.0})
+
+
+def test_render_rgb_array_headless(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    env = gym.make("BalArm-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    f0 = env.render()
+    for _ in range(30):
+        env.step(np.array([-0.5, -1.0], np.float32))
+    f1 = env.render()
+    assert f0.dtype == np.uint8 and f0.shape == (480, 640, 3)
+    assert len(np.unique(f0.reshape(-1, 3), axis=0)) > 10     # a drawing, not a blank frame
+    assert not np.array_equal(f0, f1)                         # the compensating arm moved
+    env.close()
