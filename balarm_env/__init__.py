@@ -8,14 +8,45 @@ Importing the package registers the environments with Gymnasium:
 | ``BalArmFixedMass-v0`` | the same with the hydraulics removed (5 kg tip) | ``Box(-1, 1, (1,))`` |
 | ``BalArmRandom-v0`` | randomised tasks and parameters | ``Box(-1, 1, (2,))`` |
 """
+import hashlib
+import os
+from pathlib import Path
+
 from gymnasium.envs.registration import register, registry
+
+
+def _use_source_keyed_numba_cache() -> None:
+    """Keep numba's on-disk cache in a directory named by a hash of this package's sources.
+
+    numba invalidates a cached function when its own file changes, but not when a function it calls (in
+    another module) does: an edited physics kernel could otherwise run inside a stale compiled env step.
+    A new hash for any source change gives a fresh cache. ``NUMBA_CACHE_DIR`` set by the user wins.
+    """
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    h = hashlib.sha1()
+    for f in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "balarm_env" / f"numba-{h.hexdigest()[:16]}"
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return
+    import numba
+    numba.config.CACHE_DIR = str(cache)
+
+
+_use_source_keyed_numba_cache()
 
 __version__ = "0.1.0"
 
 ENV_IDS = ("BalArm-v0", "BalArmFixedMass-v0", "BalArmRandom-v0")
-_ENTRY = {"BalArm-v0": "BalArmEnv", "BalArmFixedMass-v0": "BalArmFixedMassEnv",
-          "BalArmRandom-v0": "BalArmRandomEnv"}
+_ENTRY = {"BalArm-v0": ("BalArmEnv", "make_balarm_vec"),
+          "BalArmFixedMass-v0": ("BalArmFixedMassEnv", "make_fixed_mass_vec"),
+          "BalArmRandom-v0": ("BalArmRandomEnv", "make_random_vec")}
 
 for _id in ENV_IDS:
     if _id not in registry:
-        register(id=_id, entry_point=f"balarm_env.envs.balarm:{_ENTRY[_id]}", max_episode_steps=1000)
+        register(id=_id, entry_point=f"balarm_env.envs.balarm:{_ENTRY[_id][0]}",
+                 vector_entry_point=f"balarm_env.envs.vector:{_ENTRY[_id][1]}", max_episode_steps=1000)

@@ -64,13 +64,14 @@ class BalArmBaseEnv(gym.Env):
     def _adapt_params(self, params: Params) -> Params:
         return params
 
-    def _make_task(self, options: dict) -> Task:
+    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
+        """The task of the next episode; every random draw comes from ``rng``."""
         raise NotImplementedError
 
     # ---- Gymnasium API ----
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.task = self._make_task(options)
+        self.task = self._make_task(options, self.np_random)
         e = self._engine
         e.reset_row(0, self.task)
         info = e.info_row(0)
@@ -197,7 +198,7 @@ class BalArmEnv(BalArmBaseEnv):
     - v0: initial version.
     """
 
-    def _make_task(self, options: dict | None) -> Task:
+    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
         return paper_task(self.config.params, check_options(options))
 
 
@@ -237,7 +238,7 @@ class BalArmFixedMassEnv(BalArmBaseEnv):
     def _adapt_params(self, params: Params) -> Params:
         return params.replace(max_flow=0.0)
 
-    def _make_task(self, options: dict | None) -> Task:
+    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
         options = check_options(options, ("plan", "q3_start", "payload_mass", "stiffness_scale"))
         return paper_task(self.config.params, {**options, "fluid_start": 5.0})
 
@@ -299,6 +300,6 @@ class BalArmRandomEnv(BalArmBaseEnv):
             raise TypeError(f"task_ranges must be a RandomTaskRanges or a dict, got {type(task_ranges).__name__}")
         self.task_ranges = task_ranges
 
-    def _make_task(self, options: dict | None) -> Task:
-        return draw_random_task(self.np_random, self.config.params, self.task_ranges, check_options(options),
+    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
+        return draw_random_task(rng, self.config.params, self.task_ranges, check_options(options),
                                 self.config.pitch_limit)

@@ -17,7 +17,7 @@ from numba import njit
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion, static_equilibrium
 from ..physics import kernel as K
 
-__all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
+__all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
            "FAILURES", "REWARD_PARTS", "PREVIEW_TIMES"]
 
 PREVIEW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5)   # planned-motion preview horizons [s]
@@ -46,6 +46,7 @@ for _j in (1, 2):
         _OBS.append((f"q{_j}_plan_{_h:.1f}s", PREVIEW_SCALE, -10.0, 10.0))  # q_plan(t+h) - q_plan(t) [rad]
 
 OBS_NAMES = tuple(o[0] for o in _OBS)
+OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
 OBS_SCALES = tuple(o[1] for o in _OBS)
 OBS_LOW = np.array([o[2] for o in _OBS], dtype=np.float32)
 OBS_HIGH = np.array([o[3] for o in _OBS], dtype=np.float32)

@@ -109,7 +109,7 @@ def balance_margin(params: Params, plan: MotionPlan, horizon: float = 10.0) -> f
         Q = np.zeros((len(q3), 5))
         Q[:, 4] = q3
         out = np.empty((len(q3), 5))
-        K.static_loads(Q, mf, p, out)
+        K.static_loads(Q, np.full(len(q3), mf), p, out)
         ok = np.abs(out[:, 2]) <= params.tau_max
         if ok.any():
             best_lo = min(best_lo, out[ok, 1].min())
@@ -118,7 +118,7 @@ def balance_margin(params: Params, plan: MotionPlan, horizon: float = 10.0) -> f
     Q = np.zeros((len(times), 5))
     Q[:, 2:4] = plan.sample(times)
     out = np.empty((len(times), 5))
-    K.static_loads(Q, 0.0, p, out)
+    K.static_loads(Q, np.zeros(len(times)), p, out)
     need = -out[:, 0]
     return float(min((need - best_lo).min(), (best_hi - need).min()))
 

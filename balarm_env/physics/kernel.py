@@ -103,12 +103,10 @@ S_TAU3 = 11   # compensating joint torque actually applied (after saturation) [N
 NS = 12
 
 NB = 5   # bodies with mass on the arms: link1, link2, payload, comp link, tip
-NA = 5   # chain angles
 NQ = 5   # generalised coordinates
 
 # ---- workspace layout (one float64 buffer per kernel call, reused for every system and substep) ----
-_W_C = 0                       # body coefficients c[b, k]          NB*NA
-_W_M = _W_C + NB * NA          # mass matrix                        NQ*NQ
+_W_M = 0                       # mass matrix                        NQ*NQ
 _W_B = _W_M + NQ * NQ          # bias forces                        NQ
 _W_JX = _W_B + NQ              # Jacobians, x rows                  NB*NQ
 _W_JY = _W_JX + NB * NQ        # Jacobians, y rows                  NB*NQ
@@ -162,72 +160,37 @@ def plan_eval(plan, j, t):
 
 
 @njit(cache=True)
-def _body_coefficients(p, mf, W):
-    """Fill the body coefficients c[b, k], masses and link inertias into the workspace."""
-    for i in range(NB * NA):
-        W[_W_C + i] = 0.0
-    r0 = p[P_R0]
-    L1 = p[P_L1]
-    rs1 = p[P_RS1]
-    # link 1 COM
-    W[_W_C + 0 * NA + 0] = r0
-    W[_W_C + 0 * NA + 1] = p[P_LC1]
-    # link 2 COM
-    W[_W_C + 1 * NA + 0] = r0
-    W[_W_C + 1 * NA + 1] = L1
-    W[_W_C + 1 * NA + 2] = p[P_LC2]
-    # payload
-    W[_W_C + 2 * NA + 0] = r0
-    W[_W_C + 2 * NA + 1] = L1
-    W[_W_C + 2 * NA + 2] = p[P_L2]
-    # compensating link COM
-    W[_W_C + 3 * NA + 3] = rs1
-    W[_W_C + 3 * NA + 4] = p[P_LC3]
-    # tip (bellows)
-    W[_W_C + 4 * NA + 3] = rs1
-    W[_W_C + 4 * NA + 4] = p[P_L3]
-    W[_W_MASS + 0] = p[P_M1]
-    W[_W_MASS + 1] = p[P_M2]
-    W[_W_MASS + 2] = p[P_MP]
-    W[_W_MASS + 3] = p[P_M3]
-    W[_W_MASS + 4] = p[P_MTIP] + mf
-    W[_W_INER + 0] = p[P_I1]
-    W[_W_INER + 1] = p[P_I2]
-    W[_W_INER + 2] = 0.0
-    W[_W_INER + 3] = p[P_I3]
-    W[_W_INER + 4] = 0.0
-
-
-@njit(cache=True)
-def _angle_dependence(k, j):
-    """1 if chain angle k contains coordinate j (j = 0..4 for y, theta, q1, q2, q3), else 0."""
-    if j == 0:
-        return 0.0
-    if j == 1:
-        return 1.0
-    if j == 2:
-        return 1.0 if (k == 1 or k == 2) else 0.0
-    if j == 3:
-        return 1.0 if k == 2 else 0.0
-    return 1.0 if k == 4 else 0.0
-
-
-@njit(cache=True)
-def _link_angle_index(b):
-    """Chain angle giving body b's orientation (-1: point mass)."""
-    if b == 0:
-        return 1
-    if b == 1:
-        return 2
-    if b == 3:
-        return 4
-    return -1
+def _store_body(W, b, m, inertia, dx, dy, ax, ay, s1x, s1y, s2x, s2y, s3x, s3y):
+    """Record body b: mass, rotary inertia, COM position d and velocity-product acceleration A (both
+    relative to the base COM), and its Jacobian columns: (0, 1) for y, perp(lever) for each angle, where
+    the lever of coordinate j is the vector from the joint that j turns to the COM (d itself for theta)."""
+    W[_W_MASS + b] = m
+    W[_W_INER + b] = inertia
+    W[_W_RX + b] = dx
+    W[_W_RY + b] = dy
+    W[_W_AX + b] = ax
+    W[_W_AY + b] = ay
+    o = b * NQ
+    W[_W_JX + o + 0] = 0.0
+    W[_W_JY + o + 0] = 1.0
+    W[_W_JX + o + 1] = -dy
+    W[_W_JY + o + 1] = dx
+    W[_W_JX + o + 2] = -s1y
+    W[_W_JY + o + 2] = s1x
+    W[_W_JX + o + 3] = -s2y
+    W[_W_JY + o + 3] = s2x
+    W[_W_JX + o + 4] = -s3y
+    W[_W_JY + o + 4] = s3x
 
 
 @njit(cache=True)
 def mass_bias(q, qd, mf, p, W):
-    """Assemble M (into W[_W_M:]) and b (into W[_W_B:]); also body positions, Jacobians, accelerations."""
-    _body_coefficients(p, mf, W)
+    """Assemble M (into W[_W_M:]) and b (into W[_W_B:]); also body positions, Jacobians, accelerations.
+
+    With every Jacobian column of a body either (0, 1) (for y) or perp(s) for a lever s, the entries are
+    M_yy = total mass, M_yj = sum m s_j,x, M_ij = sum m s_i . s_j (+ rotary inertias), and
+    b_y = sum m (A_y + g) (+ base weight), b_j = sum s_j x m (A + g y_hat).
+    """
     g = p[P_G]
     th = q[1]
     a0 = th + p[P_PHI0]
@@ -235,61 +198,85 @@ def mass_bias(q, qd, mf, p, W):
     a2 = a1 + q[3]
     a3 = th + p[P_BETA1]
     a4 = a3 + q[4]
-    w0 = qd[1]
-    w1 = w0 + qd[2]
+    w0s = qd[1] * qd[1]
+    w1 = qd[1] + qd[2]
+    w1s = w1 * w1
     w2 = w1 + qd[3]
-    w4 = w0 + qd[4]
-    cs = (math.cos(a0), math.cos(a1), math.cos(a2), math.cos(a3), math.cos(a4))
-    sn = (math.sin(a0), math.sin(a1), math.sin(a2), math.sin(a3), math.sin(a4))
-    ww = (w0 * w0, w1 * w1, w2 * w2, w0 * w0, w4 * w4)
-    for b in range(NB):
-        rx = 0.0
-        ry = 0.0
-        ax = 0.0
-        ay = 0.0
-        for j in range(NQ):
-            W[_W_JX + b * NQ + j] = 0.0
-            W[_W_JY + b * NQ + j] = 1.0 if j == 0 else 0.0
-        for k in range(NA):
-            c = W[_W_C + b * NA + k]
-            if c == 0.0:
-                continue
-            ck = c * cs[k]
-            sk = c * sn[k]
-            rx += ck
-            ry += sk
-            ax -= ck * ww[k]
-            ay -= sk * ww[k]
-            for j in range(1, NQ):
-                if _angle_dependence(k, j) != 0.0:
-                    W[_W_JX + b * NQ + j] -= sk
-                    W[_W_JY + b * NQ + j] += ck
-        W[_W_RX + b] = rx
-        W[_W_RY + b] = ry
-        W[_W_AX + b] = ax
-        W[_W_AY + b] = ay
-    # base: translational mass (dry + sump fluid) on y, rotational inertia on theta
-    m_base = p[P_MB] + (p[P_INV] - mf)
+    w2s = w2 * w2
+    w4 = qd[1] + qd[4]
+    w4s = w4 * w4
+    c0, s0 = math.cos(a0), math.sin(a0)
+    c1, s1 = math.cos(a1), math.sin(a1)
+    c2, s2 = math.cos(a2), math.sin(a2)
+    c3, s3 = math.cos(a3), math.sin(a3)
+    c4, s4 = math.cos(a4), math.sin(a4)
+    r0, L1, lc1, L2, lc2 = p[P_R0], p[P_L1], p[P_LC1], p[P_L2], p[P_LC2]
+    rs1, L3, lc3 = p[P_RS1], p[P_L3], p[P_LC3]
+    m1, m2, mpl, m3, mt = p[P_M1], p[P_M2], p[P_MP], p[P_M3], p[P_MTIP] + mf
+    I1, I2, I3 = p[P_I1], p[P_I2], p[P_I3]
+    # joints and their velocity-product accelerations
+    px, py = r0 * c0, r0 * s0
+    pax, pay = -r0 * w0s * c0, -r0 * w0s * s0
+    ex, ey = px + L1 * c1, py + L1 * s1
+    eax, eay = pax - L1 * w1s * c1, pay - L1 * w1s * s1
+    sx, sy = rs1 * c3, rs1 * s3
+    sax, say = -rs1 * w0s * c3, -rs1 * w0s * s3
+    # bodies: link 1, link 2, payload (main arm); compensating link, tip (compensating arm)
+    _store_body(W, 0, m1, I1, px + lc1 * c1, py + lc1 * s1, pax - lc1 * w1s * c1, pay - lc1 * w1s * s1,
+                lc1 * c1, lc1 * s1, 0.0, 0.0, 0.0, 0.0)
+    _store_body(W, 1, m2, I2, ex + lc2 * c2, ey + lc2 * s2, eax - lc2 * w2s * c2, eay - lc2 * w2s * s2,
+                ex - px + lc2 * c2, ey - py + lc2 * s2, lc2 * c2, lc2 * s2, 0.0, 0.0)
+    _store_body(W, 2, mpl, 0.0, ex + L2 * c2, ey + L2 * s2, eax - L2 * w2s * c2, eay - L2 * w2s * s2,
+                ex - px + L2 * c2, ey - py + L2 * s2, L2 * c2, L2 * s2, 0.0, 0.0)
+    _store_body(W, 3, m3, I3, sx + lc3 * c4, sy + lc3 * s4, sax - lc3 * w4s * c4, say - lc3 * w4s * s4,
+                0.0, 0.0, 0.0, 0.0, lc3 * c4, lc3 * s4)
+    _store_body(W, 4, mt, 0.0, sx + L3 * c4, sy + L3 * s4, sax - L3 * w4s * c4, say - L3 * w4s * s4,
+                0.0, 0.0, 0.0, 0.0, L3 * c4, L3 * s4)
+    for i in range(NQ * NQ):
+        W[_W_M + i] = 0.0
     for i in range(NQ):
-        bi = 0.0
-        for j in range(i, NQ):
-            mij = 0.0
-            for b in range(NB):
-                m = W[_W_MASS + b]
-                mij += m * (W[_W_JX + b * NQ + i] * W[_W_JX + b * NQ + j]
-                            + W[_W_JY + b * NQ + i] * W[_W_JY + b * NQ + j])
-                kb = _link_angle_index(b)
-                if kb >= 0:
-                    mij += W[_W_INER + b] * _angle_dependence(kb, i) * _angle_dependence(kb, j)
-            W[_W_M + i * NQ + j] = mij
-            W[_W_M + j * NQ + i] = mij
-        for b in range(NB):
-            bi += W[_W_MASS + b] * (W[_W_JX + b * NQ + i] * W[_W_AX + b]
-                               + W[_W_JY + b * NQ + i] * (W[_W_AY + b] + g))
-        W[_W_B + i] = bi
+        W[_W_B + i] = 0.0
+    for b in range(NB):
+        m = W[_W_MASS + b]
+        fx = m * W[_W_AX + b]
+        fy = m * (W[_W_AY + b] + g)
+        o = b * NQ
+        for i in range(NQ):
+            jxi = W[_W_JX + o + i]
+            jyi = W[_W_JY + o + i]
+            if jxi == 0.0 and jyi == 0.0:
+                continue
+            W[_W_B + i] += jxi * fx + jyi * fy
+            for j in range(i, NQ):
+                W[_W_M + i * NQ + j] += m * (jxi * W[_W_JX + o + j] + jyi * W[_W_JY + o + j])
+    # rotary inertias: link 1 turns with theta + q1, link 2 with theta + q1 + q2, the comp link with theta + q3
+    W[_W_M + 1 * NQ + 1] += p[P_IB] + I1 + I2 + I3
+    W[_W_M + 1 * NQ + 2] += I1 + I2
+    W[_W_M + 1 * NQ + 3] += I2
+    W[_W_M + 1 * NQ + 4] += I3
+    W[_W_M + 2 * NQ + 2] += I1 + I2
+    W[_W_M + 2 * NQ + 3] += I2
+    W[_W_M + 3 * NQ + 3] += I2
+    W[_W_M + 4 * NQ + 4] += I3
+    # base: translational mass (dry + sump fluid) on y
+    m_base = p[P_MB] + (p[P_INV] - mf)
     W[_W_M + 0] += m_base
-    W[_W_M + 1 * NQ + 1] += p[P_IB]
     W[_W_B + 0] += m_base * g
+    for i in range(NQ):
+        for j in range(i + 1, NQ):
+            W[_W_M + j * NQ + i] = W[_W_M + i * NQ + j]
+
+
+@njit(cache=True)
+def _link_alpha(b, qdd):
+    """Angular acceleration of body b (0 for the point masses)."""
+    if b == 0:
+        return qdd[1] + qdd[2]
+    if b == 1:
+        return qdd[1] + qdd[2] + qdd[3]
+    if b == 3:
+        return qdd[1] + qdd[4]
+    return 0.0
 
 
 @njit(cache=True)
@@ -463,13 +450,7 @@ def arm_loads(qdd, p, W):
         for j in range(NQ):
             axb += W[_W_JX + b * NQ + j] * qdd[j]
             ayb += W[_W_JY + b * NQ + j] * qdd[j]
-        mom = W[_W_MASS + b] * (W[_W_RX + b] * (ayb + g) - W[_W_RY + b] * axb)
-        kb = _link_angle_index(b)
-        if kb >= 0:
-            alpha = 0.0
-            for j in range(NQ):
-                alpha += _angle_dependence(kb, j) * qdd[j]
-            mom += W[_W_INER + b] * alpha
+        mom = W[_W_MASS + b] * (W[_W_RX + b] * (ayb + g) - W[_W_RY + b] * axb) + W[_W_INER + b] * _link_alpha(b, qdd)
         if b < 3:
             t_main -= mom
         else:
@@ -479,13 +460,13 @@ def arm_loads(qdd, p, W):
 
 
 @njit(cache=True)
-def static_loads(Q, mf, p, out):
-    """Static gravity loads of many configurations (rows of Q, the base at rest): out[i] =
-    (T_main, T_comp, holding torque of the compensating joint, servo torque 1, servo torque 2)."""
+def static_loads(Q, MF, p, out):
+    """Static gravity loads of many configurations (rows of Q, bellows fluid MF[i], base at rest):
+    out[i] = (T_main, T_comp, holding torque of the compensating joint, servo torque 1, servo torque 2)."""
     W = new_workspace()
     zero = np.zeros(NQ)
     for i in range(Q.shape[0]):
-        mass_bias(Q[i], zero, mf, p, W)
+        mass_bias(Q[i], zero, MF[i], p, W)
         t_main, t_comp, _ = arm_loads(zero, p, W)
         out[i, 0] = t_main
         out[i, 1] = t_comp

@@ -1,0 +1,153 @@
+"""One evaluation harness for classical and learned policies (``balarm evaluate``).
+
+Episode k of an evaluation uses seed ``seed + k``. Every policy is driven through the same loop: the
+observation goes to ``policy.predict(obs, state, episode_start, deterministic=True)``, the action to
+``env.step``, and the metrics below are computed from the env's ``info``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import balarm_env  # noqa: F401  (registers the ids)
+
+__all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "resolve_policy", "format_table"]
+
+METRICS = ("return", "rms_pitch", "max_abs_pitch", "rms_bounce", "max_abs_bounce", "initial_error_torque",
+           "error_torque_settle_s", "comp_energy_j", "fluid_moved_kg", "failures")
+SETTLE_THRESHOLD = 0.5  # N m
+DT = 0.01
+
+
+def episode_metrics(trace: dict) -> dict:
+    """Metrics of one episode from its trace.
+
+    ``trace`` holds arrays over the steps (one sample after each step): ``reward``, ``pitch``, ``bounce``,
+    ``t_arms``, ``tau3``, ``q3_rate``, ``fluid_mass``, ``time``; the reset values ``t_arms0`` and
+    ``fluid0``; and ``failed`` (bool).
+    """
+    pitch = np.asarray(trace["pitch"], float)
+    bounce = np.asarray(trace["bounce"], float)
+    t_arms = np.concatenate([[trace["t_arms0"]], np.asarray(trace["t_arms"], float)])
+    times = np.concatenate([[0.0], np.asarray(trace["time"], float)])
+    over = np.nonzero(np.abs(t_arms) > SETTLE_THRESHOLD)[0]
+    fluid = np.concatenate([[trace["fluid0"]], np.asarray(trace["fluid_mass"], float)])
+    power = np.abs(np.asarray(trace["tau3"], float) * np.asarray(trace["q3_rate"], float))
+    return {
+        "return": float(np.sum(trace["reward"])),
+        "rms_pitch": float(np.sqrt(np.mean(pitch ** 2))),
+        "max_abs_pitch": float(np.max(np.abs(pitch))),
+        "rms_bounce": float(np.sqrt(np.mean(bounce ** 2))),
+        "max_abs_bounce": float(np.max(np.abs(bounce))),
+        "initial_error_torque": float(trace["t_arms0"]),
+        "error_torque_settle_s": float(times[over[-1]]) if len(over) else 0.0,
+        "comp_energy_j": float(np.sum(power) * DT),
+        "fluid_moved_kg": float(np.sum(np.abs(np.diff(fluid)))),
+        "failures": int(bool(trace["failed"])),
+    }
+
+
+_TRACE_KEYS = ("pitch", "bounce", "t_arms", "tau3", "q3_rate", "fluid_mass", "time", "t_main", "t_comp",
+               "valve_opening", "tau1", "tau2", "q3")
+
+
+def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None) -> dict:
+    """Run one episode; return its trace (see :func:`episode_metrics`) with extra plotting series."""
+    obs, info = env.reset(seed=seed, options=options)
+    trace: dict[str, Any] = {k: [] for k in _TRACE_KEYS}
+    trace.update(reward=[], t_arms0=float(info["t_arms"]), fluid0=float(info["fluid_mass"]), failed=False,
+                 info0=info)
+    state, start = None, np.ones((1,), dtype=bool)
+    while True:
+        action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
+        start = np.zeros((1,), dtype=bool)
+        obs, reward, terminated, truncated, info = env.step(action)
+        trace["reward"].append(reward)
+        for k in _TRACE_KEYS:
+            trace[k].append(float(info[k]))
+        if terminated or truncated:
+            trace["failed"] = bool(terminated and info.get("failure"))
+            trace["failure"] = info.get("failure", "")
+            break
+    return trace
+
+
+def resolve_policy(name_or_path: str, env_id: str):
+    """A controller from ``baselines`` by name, or a saved stable-baselines3 model by path."""
+    from baselines import CONTROLLERS, make_controller
+
+    if name_or_path in CONTROLLERS:
+        return make_controller(name_or_path, env_id)
+    path = Path(name_or_path)
+    if path.exists():
+        from agents.policy import load_policy
+        return load_policy(path, env_id)
+    raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({sorted(CONTROLLERS)}) and no such "
+                     "file or directory (give the path of a saved stable-baselines3 model)")
+
+
+def _make_env(env_id: str, env_kwargs: dict | None) -> gym.Env:
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown env id {env_id!r}; BalArm ids: {list(balarm_env.ENV_IDS)}")
+    return gym.make(env_id, **(env_kwargs or {}))
+
+
+def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | None = None,
+             policy_name: str | None = None, keep_traces: bool = False) -> dict:
+    """Score ``policy`` on ``episodes`` episodes with seeds seed, seed+1, ...; the harness's JSON layout."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if isinstance(policy, str):
+        policy_name = policy_name or policy
+        policy = resolve_policy(policy, env_id)
+    env = _make_env(env_id, env_kwargs)
+    per, traces = [], []
+    for k in range(episodes):
+        tr = run_episode(env, policy, seed + k)
+        m = episode_metrics(tr)
+        m["seed"] = seed + k
+        per.append(m)
+        if keep_traces:
+            traces.append(tr)
+    env.close()
+    agg = {key: {"mean": float(np.mean([m[key] for m in per])), "std": float(np.std([m[key] for m in per]))}
+           for key in METRICS}
+    out = {"policy": policy_name or type(policy).__name__, "env": env_id, "episodes": episodes, "seed": seed,
+           "env_kwargs": env_kwargs or {}, "aggregate": agg, "per_episode": per}
+    if keep_traces:
+        out["traces"] = traces
+    return out
+
+
+_UNITS = {"return": "", "rms_pitch": "rad", "max_abs_pitch": "rad", "rms_bounce": "m", "max_abs_bounce": "m",
+          "initial_error_torque": "N m", "error_torque_settle_s": "s", "comp_energy_j": "J",
+          "fluid_moved_kg": "kg", "failures": ""}
+
+
+def _fmt(v: float) -> str:
+    if v == 0 or (1e-2 <= abs(v) < 1e4):
+        return f"{v:.3f}"
+    return f"{v:.3e}"
+
+
+def format_table(results: list[dict]) -> str:
+    """A Markdown table: one row per result, mean ± std of every metric."""
+    head = "| policy | env | " + " | ".join(f"{k} [{_UNITS[k]}]" if _UNITS[k] else k for k in METRICS) + " |"
+    sep = "|" + "---|" * (len(METRICS) + 2)
+    rows = [head, sep]
+    for r in results:
+        cells = [f"{_fmt(r['aggregate'][k]['mean'])} ± {_fmt(r['aggregate'][k]['std'])}" for k in METRICS]
+        rows.append(f"| {r['policy']} | {r['env']} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def save_json(result: dict, path: str | Path) -> None:
+    clean = {k: v for k, v in result.items() if k != "traces"}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(clean, indent=2))
+
+

@@ -1,0 +1,30 @@
+"""Classical baselines for BalArm: the paper's PI (+ hydraulic logic), a passive hold and a model-based
+controller. ``make_controller(name, env_id)`` builds one with the tuned gains of ``gains.json``."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic
+
+__all__ = ["CONTROLLERS", "make_controller", "tuned_gains", "Controller", "Passive", "PIFixed",
+           "PIHydraulic", "ModelBased"]
+
+CONTROLLERS = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased)}
+GAINS_FILE = Path(__file__).with_name("gains.json")
+
+
+def tuned_gains(name: str) -> dict:
+    """The gains recorded by the tuning sweep (``balarm tune-baselines``), or {} if none."""
+    if not GAINS_FILE.exists():
+        return {}
+    data = json.loads(GAINS_FILE.read_text())
+    return dict(data.get(name, {}).get("gains", {}))
+
+
+def make_controller(name: str, env_id: str = "BalArm-v0", **gains) -> Controller:
+    """A controller by name, for the action space of ``env_id``, with tuned gains overridden by ``gains``."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; known: {sorted(CONTROLLERS)}")
+    action_dim = 1 if "FixedMass" in env_id else 2
+    return CONTROLLERS[name](action_dim=action_dim, **{**tuned_gains(name), **gains})

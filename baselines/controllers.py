@@ -1,0 +1,367 @@
+"""Classical controllers for the BalArm environments.
+
+Every controller answers stable-baselines3's call
+``predict(observation, state=None, episode_start=None, deterministic=True) -> (action, state)``,
+on one observation (shape (24,)) or a batch (shape (N, 24)), so one evaluation harness scores classical
+and learned policies alike. They act on the observation only, as a real controller acts on its sensors;
+``state`` carries what a controller remembers (its integrators, the start angle), one row per env.
+
+Gains may be scalars or arrays of one value per env (the tuning sweep runs many gain sets in one batch).
+The gravity feed-forward of the compensating joint and the model-based controller's static moments come
+from :mod:`balarm_env.physics` (the same kernel the environment runs), on the nominal parameters.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from balarm_env.envs.core import OBS_INDEX, OBS_SCALES, PREVIEW_SCALE, PREVIEW_TIMES
+from balarm_env.physics import Params
+from balarm_env.physics import kernel as K
+
+__all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "ModelBased", "Readings"]
+
+DT = 0.01  # control period [s]
+_NPREV = len(PREVIEW_TIMES)
+
+
+class Readings:
+    """Physical sensor values decoded from a batch of observations (N, 24)."""
+
+    def __init__(self, obs: np.ndarray, params: Params) -> None:
+        ix = OBS_INDEX
+        sc = OBS_SCALES
+        col = lambda name: obs[:, ix[name]] * sc[ix[name]]  # noqa: E731
+        self.theta = col("pitch")
+        self.theta_rate = col("pitch_rate")
+        self.q1 = col("q1")
+        self.q2 = col("q2")
+        self.q1_rate = col("q1_rate")
+        self.q2_rate = col("q2_rate")
+        self.q3 = col("q3")
+        self.q3_rate = col("q3_rate")
+        self.fluid = obs[:, ix["fluid_mass"]] * params.fluid_max
+        self.opening = col("valve_opening")
+        self.t_arms = col("error_torque")
+        self.arm_force = col("arm_force")
+        self.bounce = col("bounce_dev")
+        self.bounce_rate = col("bounce_rate")
+        k = ix["q1_plan_0.1s"]
+        self.preview_q1 = self.q1[:, None] + PREVIEW_SCALE * obs[:, k:k + _NPREV]
+        self.preview_q2 = self.q2[:, None] + PREVIEW_SCALE * obs[:, k + _NPREV:k + 2 * _NPREV]
+
+
+def static_loads(params_array: np.ndarray, theta, q1, q2, q3, fluid) -> np.ndarray:
+    """(N, 5) static loads (T_main, T_comp, holding torque, servo torques) from the physics kernel."""
+    n = len(q3)
+    Q = np.zeros((n, 5))
+    Q[:, 1] = theta
+    Q[:, 2] = q1
+    Q[:, 3] = q2
+    Q[:, 4] = q3
+    out = np.empty((n, 5))
+    K.static_loads(Q, np.ascontiguousarray(np.broadcast_to(fluid, (n,)), dtype=np.float64), params_array, out)
+    return out
+
+
+class Controller:
+    """Base class: batching, state handling, gains and the action format."""
+
+    name = "controller"
+    defaults: dict = {}
+    state_size = 1
+
+    def __init__(self, action_dim: int = 2, params: Params | None = None, **gains) -> None:
+        if action_dim not in (1, 2):
+            raise ValueError(f"action_dim must be 1 (fixed mass) or 2, got {action_dim}")
+        unknown = sorted(set(gains) - set(self.defaults))
+        if unknown:
+            raise TypeError(f"{type(self).__name__} has no gain(s) {unknown}; gains: {sorted(self.defaults)}")
+        self.action_dim = action_dim
+        self.params = Params() if params is None else params
+        self._p = self.params.to_array()
+        self.gains = {**self.defaults, **gains}
+        for k, v in self.gains.items():
+            a = np.asarray(v, dtype=float)
+            if not np.isfinite(a).all():
+                raise ValueError(f"gain {k} must be finite, got {v!r}")
+            self.gains[k] = a
+
+    def g(self, name: str, n: int) -> np.ndarray:
+        return np.broadcast_to(self.gains[name], (n,))
+
+    def initial_state(self, r: Readings) -> np.ndarray:
+        return np.zeros((len(r.q3), self.state_size))
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        obs2 = np.atleast_2d(obs)
+        if obs2.ndim != 2 or obs2.shape[1] != len(OBS_SCALES):
+            raise ValueError(f"observation must have shape ({len(OBS_SCALES)},) or (N, {len(OBS_SCALES)}), "
+                             f"got {obs.shape}")
+        r = Readings(obs2, self.params)
+        fresh = self.initial_state(r)
+        if state is None:
+            state = fresh
+        else:
+            state = np.array(state, dtype=np.float64).reshape(fresh.shape)
+            if episode_start is not None:
+                starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+                state[starts] = fresh[starts]
+        tau, valve, state = self._act(r, state)
+        act = np.empty((len(tau), self.action_dim), dtype=np.float32)
+        act[:, 0] = np.clip(tau / self.params.tau_max, -1.0, 1.0)
+        if self.action_dim == 2:
+            act[:, 1] = np.clip(valve, -1.0, 1.0)
+        return (act[0] if single else act), state
+
+    def _hold(self, r: Readings, q3_ref: np.ndarray, n: int) -> np.ndarray:
+        """Inner loop: PD on q3 plus the gravity feed-forward of the compensating arm [N m]."""
+        grav = static_loads(self._p, r.theta, r.q1, r.q2, r.q3, r.fluid)[:, 2]
+        return grav + self.g("kp", n) * (q3_ref - r.q3) - self.g("kd", n) * r.q3_rate
+
+    def _act(self, r: Readings, state: np.ndarray):
+        raise NotImplementedError
+
+
+class Passive(Controller):
+    """Holds the compensating arm at its start angle (PD + gravity feed-forward); valves closed."""
+
+    name = "passive"
+    defaults = {"kp": 400.0, "kd": 40.0}
+
+    def initial_state(self, r):
+        return r.q3[:, None].copy()
+
+    def _act(self, r, state):
+        n = len(r.q3)
+        return self._hold(r, state[:, 0], n), np.zeros(n), state
+
+
+class PIFixed(Controller):
+    """The paper's PI on the error torque, driving the compensating arm; valves closed.
+
+    The PI turns the error torque e = T_arms into the compensating arm's angle set point,
+    ``q3_ref = q3_start - (k_p e + k_i ∫e dt)`` (turning q3 up raises T_comp in the working range), and an
+    inner PD + gravity feed-forward loop tracks it. The integrator is clamped so q3_ref stays in the
+    joint's travel (anti-windup).
+    """
+
+    name = "pi-fixed"
+    defaults = {"kp": 400.0, "kd": 40.0, "kp_t": 0.01, "ki_t": 0.02}
+    state_size = 2  # [q3_start, integral of e]
+
+    def initial_state(self, r):
+        s = np.zeros((len(r.q3), self.state_size))
+        s[:, 0] = r.q3
+        return s
+
+    def _pi(self, r, state):
+        n = len(r.q3)
+        e = r.t_arms
+        ki = self.g("ki_t", n)
+        state[:, 1] += e * DT
+        lo, hi = self.params.q3_min + 0.05, self.params.q3_max - 0.05
+        # anti-windup: keep the integral's share of the set point inside the travel
+        with np.errstate(divide="ignore", invalid="ignore"):
+            i_lo = np.where(ki > 0, (state[:, 0] - hi) / ki, -np.inf)
+            i_hi = np.where(ki > 0, (state[:, 0] - lo) / ki, np.inf)
+        state[:, 1] = np.clip(state[:, 1], i_lo, i_hi)
+        q3_ref = np.clip(state[:, 0] - (self.g("kp_t", n) * e + ki * state[:, 1]), lo, hi)
+        return self._hold(r, q3_ref, n)
+
+    def _act(self, r, state):
+        return self._pi(r, state), np.zeros(len(r.q3)), state
+
+
+class PIHydraulic(PIFixed):
+    """The paper's PI plus its hydraulic logic (Figs. 7-9).
+
+    The error torque is compared with a set point of zero. "Detect decrease" (e below -deadband and not
+    rising) opens the charge valve, "detect increase" (e above +deadband and not falling) opens the
+    discharge valve; otherwise both are closed. Charging raises T_comp (the bellows hangs on the far side of
+    the base COM), so a negative error torque calls for fluid. Commands are full on or off, as the paper's
+    direction control valves.
+    """
+
+    name = "pi-hydraulic"
+    defaults = {**PIFixed.defaults, "deadband": 0.5}
+    state_size = 3  # [q3_start, integral of e, previous e]
+
+    def initial_state(self, r):
+        s = super().initial_state(r)
+        s[:, 2] = r.t_arms
+        return s
+
+    def _act(self, r, state):
+        n = len(r.q3)
+        e = r.t_arms
+        prev = state[:, 2].copy()
+        tau = self._pi(r, state)
+        db = self.g("deadband", n)
+        valve = np.where((e < -db) & (e <= prev), 1.0, np.where((e > db) & (e >= prev), -1.0, 0.0))
+        state[:, 2] = e
+        return tau, valve, state
+
+
+class ModelBased(Controller):
+    """LQR about the moving balanced equilibrium, with the main arm's planned moment fed forward.
+
+    Uses :mod:`balarm_env.physics` (the environment's own kernel) as its model, on the nominal parameters
+    except the payload, which it reads off the vertical arm force at the start of the episode (at rest,
+    ``F_arm = -(arm masses + payload) g``):
+
+    1. **Target.** For the main arm's planned configuration ``lead`` seconds ahead (from the preview), the
+       balanced equilibrium: level base, T_comp = -T_main, the arm at its start angle and the bellows
+       filled to balance (or, if the bellows cannot, the fill at its limit and the arm turned to balance).
+       The references move towards it at most ``max_rate`` rad/s and ``fill_rate`` x the pumps' flow.
+    2. **Feedback.** A discrete LQR on the state [y, theta, q3, rates, fluid, valve opening] about that
+       equilibrium, from the kernel's linearisation (finite differences of its right-hand side, 100 Hz
+       zero-order hold). The weights mirror the reward (pitch, bounce, torque, valve) plus ``q3_weight``
+       and ``fluid_weight`` on the distance from the equilibrium. Relinearised every ``relin_steps``.
+    3. **Feed-forward.** The main arm's inertial reaction from the planned accelerations (second
+       differences of the preview) is cancelled by the compensating motor's reaction torque, scaled by
+       ``ff_gain``.
+
+    The LQR trades the motor's reaction torque (fast, but it pushes the base) against moving weight with
+    the arm and the bellows (slow, but reaction-free) as the weights say.
+    """
+
+    name = "model-based"
+    defaults = {"lead": 0.2, "q3_weight": 1.0, "fluid_weight": 1.0, "torque_weight": 0.01, "valve_weight": 0.01,
+                "rate_weight": 0.0, "ff_gain": 1.0, "relin_steps": 50.0, "max_rate": 100.0,
+                "fill_rate": 100.0}
+    state_size = 5  # [q3_start, payload estimate, steps since start, q3 reference, fill reference]
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self._gains_cache: dict = {}
+
+    def initial_state(self, r):
+        s = np.zeros((len(r.q3), self.state_size))
+        s[:, 0] = r.q3
+        g = self.params.gravity
+        arm = self.params.link1_mass + self.params.link2_mass + self.params.comp_mass + self.params.tip_dry_mass
+        s[:, 1] = np.clip(-r.arm_force / g - arm - r.fluid, 0.0, None)
+        s[:, 3] = r.q3
+        s[:, 4] = r.fluid
+        return s
+
+    # -- model pieces (all from the physics kernel) --
+    def _params_array(self, payload: float) -> np.ndarray:
+        key = round(float(payload), 3)
+        if key not in self._gains_cache:
+            self._gains_cache[key] = {"p": self.params.replace(payload_mass=key).to_array(), "K": {}}
+        return self._gains_cache[key]["p"]
+
+    def _equilibrium(self, p, q1, q2, q3_start):
+        """(q3*, m*, tau3*) of the balanced equilibrium (level base) for main-arm angles q1, q2."""
+        fmax = p[K.P_MFMAX]
+        one = lambda q3, mf: static_loads(p, 0.0, [q1], [q2], [q3], mf)[0]  # noqa: E731
+        t_main = one(q3_start, 0.0)[0]
+        c0 = one(q3_start, 0.0)[1]
+        c1 = one(q3_start, fmax)[1]
+        m = (-t_main - c0) / (c1 - c0) * fmax if c1 != c0 else 0.0
+        q3 = q3_start
+        if not 0.0 <= m <= fmax:
+            m = min(max(m, 0.0), fmax)
+            for _ in range(8):  # Newton on q3 with the fill at its limit
+                a = one(q3, m)[1]
+                b = one(q3 + 1e-5, m)[1]
+                slope = (b - a) / 1e-5
+                if abs(slope) < 1e-6:
+                    break
+                q3 = float(np.clip(q3 + (-t_main - a) / slope, p[K.P_Q3MIN] + 0.05, p[K.P_Q3MAX] - 0.05))
+        tau = one(q3, m)[2]
+        return q3, m, tau
+
+    def _lqr(self, p, q1, q2, x_eq, tau_eq, n_idx):
+        from scipy.linalg import expm, solve_discrete_are
+        plan = np.zeros((2, 1, 5))
+        plan[0, 0] = (np.inf, np.inf, q1, q1, 0.0)
+        plan[1, 0] = (np.inf, np.inf, q2, q2, 0.0)
+        W = K.new_workspace()
+        nx, nu = 8, 2
+        f = np.empty(nx)
+
+        def rhs(x, u):
+            K.derivative(0.0, x, u[0], u[1], plan, p, W, f)
+            return f.copy()
+
+        u0 = np.array([tau_eq, 0.0])
+        A = np.empty((nx, nx))
+        B = np.empty((nx, nu))
+        for j in range(nx):
+            d = np.zeros(nx)
+            d[j] = 1e-6 * max(1.0, abs(x_eq[j]))
+            A[:, j] = (rhs(x_eq + d, u0) - rhs(x_eq - d, u0)) / (2 * d[j])
+        for j in range(nu):
+            d = np.zeros(nu)
+            d[j] = 1e-4
+            B[:, j] = (rhs(x_eq, u0 + d) - rhs(x_eq, u0 - d)) / 2e-4
+        M = np.zeros((nx + nu, nx + nu))
+        M[:nx, :nx] = A * DT
+        M[:nx, nx:] = B * DT
+        E = expm(M)
+        Ad, Bd = E[:nx, :nx], E[:nx, nx:]
+        gw = lambda k: float(self.g(k, n_idx + 1)[n_idx])  # noqa: E731
+        Q = np.diag([0.1 / 2e-5 ** 2, 1.0 / 2e-3 ** 2, gw("q3_weight"), 0.0, gw("rate_weight"),
+                     gw("rate_weight"), gw("fluid_weight"), 0.0]) * DT
+        Q[3, 3] = 1e-6
+        R = np.diag([gw("torque_weight") / p[K.P_TAUMAX] ** 2, gw("valve_weight")]) * DT
+        try:
+            P = solve_discrete_are(Ad, Bd, Q, R)
+        except (np.linalg.LinAlgError, ValueError):
+            return np.zeros((nu, nx))
+        return np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+
+    def _act(self, r, state):
+        n = len(r.q3)
+        tau = np.zeros(n)
+        valve = np.zeros(n)
+        h = np.array((0.0,) + PREVIEW_TIMES)
+        q1p = np.column_stack([r.q1, r.preview_q1])
+        q2p = np.column_stack([r.q2, r.preview_q2])
+        lead = np.clip(self.g("lead", n), 0.0, PREVIEW_TIMES[-1])
+        relin = np.maximum(1, self.g("relin_steps", n).astype(np.int64))
+        for i in range(n):
+            p = self._params_array(state[i, 1])
+            q1l = float(np.interp(lead[i], h, q1p[i]))
+            q2l = float(np.interp(lead[i], h, q2p[i]))
+            q3s, ms, _ = self._equilibrium(p, q1l, q2l, state[i, 0])
+            # move the references towards the balanced equilibrium no faster than the arm and pumps should
+            rate = self.g("max_rate", n)[i] * DT
+            state[i, 3] += np.clip(q3s - state[i, 3], -rate, rate)
+            flow = self.g("fill_rate", n)[i] * p[K.P_QMAX] * DT
+            state[i, 4] += np.clip(ms - state[i, 4], -flow, flow)
+            q3s, ms = state[i, 3], state[i, 4]
+            taus = static_loads(p, 0.0, [q1l], [q2l], [q3s], ms)[0, 2]
+            y_s = 0.0  # the observation's bounce is already the deviation from static equilibrium
+            x = np.array([r.bounce[i], r.theta[i], r.q3[i], r.bounce_rate[i], r.theta_rate[i], r.q3_rate[i],
+                          r.fluid[i], r.opening[i]])
+            x_eq = np.array([y_s, 0.0, q3s, 0.0, 0.0, 0.0, ms, 0.0])
+            step = int(state[i, 2])
+            key = (i, int(step // relin[i]))
+            cache = self._gains_cache[round(float(state[i, 1]), 3)]["K"]
+            if key not in cache:
+                cache.clear() if len(cache) > 4 * n + 16 else None
+                x_lin = x_eq.copy()
+                x_lin[0] = -self.params.total_mass * self.params.gravity / (p[K.P_K1] + p[K.P_K2])
+                cache[key] = self._lqr(p, q1l, q2l, x_lin, taus, i)
+            Kg = cache[key]
+            u = np.array([taus, 0.0]) - Kg @ (x - x_eq)
+            # feed-forward of the main arm's planned inertial reaction (second differences of the preview)
+            qdd1 = (q1p[i, 2] - 2 * q1p[i, 1] + q1p[i, 0]) / 0.01
+            qdd2 = (q2p[i, 2] - 2 * q2p[i, 1] + q2p[i, 0]) / 0.01
+            qd1 = (q1p[i, 1] - q1p[i, 0]) / 0.1
+            qd2 = (q2p[i, 1] - q2p[i, 0]) / 0.1
+            W = K.new_workspace()
+            qq = np.array([0.0, r.theta[i], r.q1[i], r.q2[i], r.q3[i]])
+            K.mass_bias(qq, np.array([0.0, 0.0, qd1, qd2, 0.0]), r.fluid[i], p, W)
+            t_dyn = K.arm_loads(np.array([0.0, 0.0, qdd1, qdd2, 0.0]), p, W)[0]
+            K.mass_bias(qq, np.zeros(5), r.fluid[i], p, W)
+            t_stat = K.arm_loads(np.zeros(5), p, W)[0]
+            tau[i] = u[0] + self.g("ff_gain", n)[i] * (t_dyn - t_stat)
+            valve[i] = u[1]
+            state[i, 2] += 1
+        return tau, valve, state

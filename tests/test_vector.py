@@ -1,0 +1,131 @@
+"""The native vector env and the SB3 adapter against single envs, step by step."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+import balarm_env
+from balarm_env.envs.vector import BalArmVectorEnv
+
+IDS = balarm_env.ENV_IDS
+
+
+def _actions(rng, obs, n_act, t):
+    """The passive controller plus small noise; env 0 also gets bursts of large random actions."""
+    from baselines import make_controller
+    hold = make_controller("passive").predict(obs)[0][:, :n_act]
+    a = hold + 0.02 * rng.uniform(-1, 1, hold.shape).astype(np.float32)
+    if (t // 150) % 3 == 0:
+        a[0] = rng.uniform(-1, 1, n_act)
+    return a.astype(np.float32)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_make_vec_returns_native_vector_env(env_id):
+    v = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point")
+    assert isinstance(v, VectorEnv) and isinstance(v.unwrapped, BalArmVectorEnv)
+    assert v.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert v.observation_space.shape == (3, 24)
+    obs, info = v.reset(seed=0)
+    assert v.observation_space.contains(obs)
+    assert info["pitch"].shape == (3,)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_vector_env_equals_single_envs_across_autoresets(env_id):
+    n = 5
+    v = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    envs = [gym.make(env_id) for _ in range(n)]
+    obs, _ = v.reset(seed=42)
+    for i, e in enumerate(envs):
+        o, _ = e.reset(seed=42 + i)
+        assert np.array_equal(obs[i], o)
+    rng = np.random.default_rng(0)
+    done = np.zeros(n, bool)
+    n_term = n_trunc = 0
+    for t in range(2100):
+        a = _actions(rng, obs, v.action_space.shape[1], t)
+        obs, r, te, tr, info = v.step(a)
+        for i, e in enumerate(envs):
+            if done[i]:
+                o, _ = e.reset()
+                ri, tei, tri = 0.0, False, False
+            else:
+                o, ri, tei, tri, inf = e.step(a[i])
+                assert info["t_arms"][i] == inf["t_arms"] and info["failure"][i] == inf["failure"]
+            assert np.array_equal(obs[i], o), (t, i)
+            assert r[i] == ri and te[i] == tei and tr[i] == tri
+        done = te | tr
+        n_term += te.sum()
+        n_trunc += tr.sum()
+    assert n_term > 0 and n_trunc > 0   # both kinds of episode end were exercised
+
+
+def test_vector_random_env_draws_separate_tasks():
+    v = gym.make_vec("BalArmRandom-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    v.reset(seed=0)
+    payloads = [t.params.payload_mass for t in v.unwrapped.engine.tasks]
+    assert len(set(payloads)) == 4
+
+
+def test_vector_env_bad_actions():
+    v = gym.make_vec("BalArm-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    v.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        v.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        v.step(np.array([[0, 0], [np.nan, 0]]))
+    with pytest.raises(TypeError):
+        gym.make_vec("BalArm-v0", num_envs=2, vectorization_mode="vector_entry_point", bogus=1)
+
+
+def test_same_step_autoreset_mode():
+    v = BalArmVectorEnv(balarm_env.envs.BalArmEnv, 2, autoreset_mode="SameStep")
+    v.reset(seed=0)
+    for _ in range(40):
+        obs, r, te, tr, info = v.step(np.array([[1.0, 0.0], [0.0, 0.0]]))
+        if te.any():
+            break
+    assert te[0] and info["_final_obs"][0] and not info["_final_obs"][1]
+    fresh = gym.make("BalArm-v0").reset(seed=0)[0]
+    assert np.array_equal(obs[0], fresh)             # already reset, in the same step
+    assert not np.array_equal(info["final_obs"][0], obs[0])
+
+
+@pytest.mark.parametrize("env_id", ["BalArm-v0", "BalArmRandom-v0"])
+def test_sb3_adapter_matches_dummy_vec_env(env_id):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from balarm_env.integrations.sb3 import BalArmSB3VecEnv
+    n = 4
+    ours = BalArmSB3VecEnv(env_id, n)
+    ref = DummyVecEnv([lambda: gym.make(env_id)] * n)
+    ours.seed(7)
+    ref.seed(7)
+    o1, o2 = ours.reset(), ref.reset()
+    assert np.array_equal(o1, o2)
+    rng = np.random.default_rng(1)
+    ends = 0
+    for t in range(1200):
+        a = _actions(rng, o1, ours.action_space.shape[0], t)
+        o1, r1, d1, i1 = ours.step(a)
+        o2, r2, d2, i2 = ref.step(a)
+        assert np.array_equal(o1, o2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
+        assert r1.dtype == r2.dtype
+        for k in np.nonzero(d1)[0]:
+            ends += 1
+            assert np.array_equal(i1[k]["terminal_observation"], i2[k]["terminal_observation"])
+            assert i1[k]["TimeLimit.truncated"] == i2[k]["TimeLimit.truncated"]
+    assert ends > 0
+
+
+def test_sb3_trains_on_adapter():
+    from stable_baselines3 import PPO
+
+    from balarm_env.integrations.sb3 import BalArmSB3VecEnv
+    venv = BalArmSB3VecEnv("BalArm-v0", 4)
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.learn(256)
+    assert model.num_timesteps >= 256
