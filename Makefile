@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned to the CPU build (constraints.txt), so nothing pulls a CUDA build.
 	$(BIN)/python -m pip install -q -c constraints.txt torch
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,plot,render,train,tune,zoo]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,plot,render,train,tune,zoo,ray]'
 	touch $(STAMP)
 
 demo: $(STAMP)

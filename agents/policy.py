@@ -19,8 +19,15 @@ __all__ = ["SB3Policy", "load_policy"]
 class SB3Policy:
     """predict() of a saved model, with its VecNormalize observation statistics applied."""
 
-    def __init__(self, model, obs_rms=None, clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "sb3"):
+    def __init__(self, model, obs_rms=None, clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "sb3",
+                 residual: str | None = None, residual_scale: float = 1.0, env_id: str = "BalArm-v0"):
         self.model = model
+        self.residual = residual
+        self.residual_scale = residual_scale
+        self.base = None
+        if residual:
+            from baselines import make_controller
+            self.base = make_controller(residual, env_id)
         self.obs_rms = obs_rms
         self.clip_obs = clip_obs
         self.epsilon = epsilon
@@ -33,9 +40,14 @@ class SB3Policy:
                        -self.clip_obs, self.clip_obs).astype(np.float32)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """The agent's action; ``state`` carries the residual base controller's memory (None otherwise)."""
         obs = np.asarray(observation, dtype=np.float32)
-        return self.model.predict(self.normalize(obs), state=state, episode_start=episode_start,
-                                  deterministic=deterministic)
+        action, _ = self.model.predict(self.normalize(obs), deterministic=deterministic)
+        if self.base is None:
+            return action, None
+        from .residual import combine
+        base, state = self.base.predict(obs, state=state, episode_start=episode_start)
+        return combine(base, action, self.residual_scale), state
 
 
 def _find(path: Path) -> tuple[Path, Path, Path | None]:
@@ -102,4 +114,39 @@ def load_policy(path: str | Path, env_id: str | None = None) -> SB3Policy:
     elif cfg.get("normalize"):
         raise FileNotFoundError(f"{cfg_path} says the agent was trained with VecNormalize, but no "
                                 f"vecnormalize.pkl is beside {model_path}")
-    return SB3Policy(model, obs_rms, clip, name=f"{algo}:{model_path}")
+    return SB3Policy(model, obs_rms, clip, name=f"{algo}:{model_path}", residual=cfg.get("residual"),
+                     residual_scale=float(cfg.get("residual_scale", 1.0)), env_id=target)
+
+
+class RLlibPolicy:
+    """predict() of an RLlib checkpoint's RLModule (its deterministic action: the Gaussian's mean)."""
+
+    def __init__(self, path: Path) -> None:
+        import torch  # noqa: F401
+        from ray.rllib.core.rl_module.rl_module import RLModule
+        mod_dir = path / "learner_group" / "learner" / "rl_module" / "default_policy"
+        if not mod_dir.exists():
+            raise FileNotFoundError(f"{path} is an RLlib checkpoint without learner_group/learner/rl_module/"
+                                    "default_policy; cannot find its policy")
+        self.module = RLModule.from_checkpoint(str(mod_dir))
+        self.name = f"rllib:{path}"
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        import torch
+        obs = np.asarray(observation, dtype=np.float32)
+        single = obs.ndim == 1
+        batch = torch.from_numpy(np.atleast_2d(obs))
+        with torch.no_grad():
+            out = self.module.forward_inference({"obs": batch})
+        dist = out["action_dist_inputs"].numpy()
+        mean = dist[:, : dist.shape[1] // 2]
+        act = np.clip(mean, -1.0, 1.0).astype(np.float32)
+        return (act[0] if single else act), None
+
+
+def load_any(path: str | Path, env_id: str | None = None):
+    """A saved stable-baselines3 agent or an RLlib checkpoint (``rllib_checkpoint.json``) as a policy."""
+    path = Path(path)
+    if path.is_dir() and (path / "rllib_checkpoint.json").exists():
+        return RLlibPolicy(path)
+    return load_policy(path, env_id)

@@ -91,14 +91,18 @@ def resolve(hp: dict, n_envs_override: int | None):
     return hp, n_timesteps, n_envs, norm, (noise_type, noise_std)
 
 
-def _make_vec(env_id, n_envs, env_kwargs, seed, monitor_path=None):
+def _make_vec(env_id, n_envs, env_kwargs, seed, monitor_path=None, residual=None, residual_scale=1.0):
     from stable_baselines3.common.vec_env import VecMonitor
 
     from balarm_env.integrations.sb3 import make_sb3_vec_env
     venv = make_sb3_vec_env(env_id, n_envs, env_kwargs)
     venv.seed(seed)
-    return VecMonitor(venv, filename=str(monitor_path) if monitor_path else None,
+    venv = VecMonitor(venv, filename=str(monitor_path) if monitor_path else None,
                       info_keywords=("failure",) if monitor_path else ())
+    if residual:
+        from .residual import ResidualVecEnv
+        venv = ResidualVecEnv(venv, residual, env_id, residual_scale)
+    return venv
 
 
 def _latest_checkpoint(run: Path):
@@ -187,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--eval-episodes", type=int, default=5)
     ap.add_argument("--checkpoint-freq", type=int, default=20_000, help="checkpoint every this many timesteps")
     ap.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (1 suits 2 cores)")
+    ap.add_argument("--residual", default=None, metavar="CONTROLLER",
+                    help="learn a residual on top of this baselines controller (e.g. passive); see agents/residual.py")
+    ap.add_argument("--residual-scale", type=float, default=1.0, help="scale of the learned residual action")
     ap.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return ap
 
@@ -210,6 +217,7 @@ def main(argv=None) -> int:
         args.algo, args.env, args.seed = cfg["algo"], cfg["env_id"], cfg["seed"]
         env_kwargs = cfg["env_kwargs"]
         total = int(args.timesteps or cfg["n_timesteps"])
+        args.residual, args.residual_scale = cfg.get("residual"), cfg.get("residual_scale", 1.0)
         run = resume
         hp_raw = cfg["hyperparams"]
         n_envs_cli = cfg["n_envs"]
@@ -226,12 +234,16 @@ def main(argv=None) -> int:
         n_envs_cli = args.n_envs
     hp, n_timesteps, n_envs, norm, (noise_type, noise_std) = resolve(hp_raw, n_envs_cli)
     total = total or int(args.timesteps or n_timesteps)
+    if "learning_starts" in hp and hp["learning_starts"] >= total:  # tiny budgets (smoke runs) still learn
+        hp["learning_starts"] = total // 2
     run.mkdir(parents=True, exist_ok=True)
     set_random_seed(args.seed)
     cls = algo_class(args.algo)
     train_seed = TRAIN_SEED0 + 1000 * args.seed
-    venv = _make_vec(args.env, n_envs, env_kwargs, train_seed, run / "monitor.csv")
-    eval_env = _make_vec(args.env, args.eval_episodes, env_kwargs, EVAL_SEED0)
+    venv = _make_vec(args.env, n_envs, env_kwargs, train_seed, run / "monitor.csv", args.residual,
+                     args.residual_scale)
+    eval_env = _make_vec(args.env, args.eval_episodes, env_kwargs, EVAL_SEED0, None, args.residual,
+                         args.residual_scale)
     if norm is not None:
         venv = VecNormalize(venv, gamma=hp.get("gamma", 0.99), **norm)
         eval_env = VecNormalize(eval_env, training=False, norm_reward=False, **{k: v for k, v in norm.items()
@@ -257,6 +269,7 @@ def main(argv=None) -> int:
         config = {"algo": args.algo, "env_id": args.env, "env_kwargs": env_kwargs, "seed": args.seed,
                   "n_envs": n_envs, "n_timesteps": total, "hyperparams": hp_raw, "normalize": norm is not None,
                   "train_seed0": train_seed, "eval_seed0": EVAL_SEED0, "threads": args.threads,
+                  "residual": args.residual, "residual_scale": args.residual_scale,
                   "versions": _versions()}
         (run / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
     with (run / "command.txt").open("a") as fh:

@@ -1,12 +1,17 @@
-"""``make demo``: the paper's scenario with the compensating arm held still and the valves closed.
+"""``make demo``: the project's main job.
 
-Prints MODEL.md's check values and writes a PNG of pitch, bounce deviation and error torque.
+1. The paper's scenario with the compensating arm held still and the valves closed: MODEL.md's check
+   values and a PNG of pitch, bounce deviation and error torque.
+2. ``balarm reproduce``: the paper's Table 2 and Figs. 10-16 on the corrected model.
+3. The evaluation table of every baseline and every shipped agent on the paper's scenario and on 20
+   ``BalArmRandom-v0`` tasks.
 """
 from __future__ import annotations
 
 import argparse
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 
@@ -45,8 +50,25 @@ def check_values(params: Params | None = None) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", default="results", help="output directory for the PNG")
+    ap.add_argument("--out", default="results", help="output directory")
+    ap.add_argument("--random-episodes", type=int, default=20, help="BalArmRandom-v0 tasks in the table")
+    ap.add_argument("--held-arm-only", action="store_true", help="only the check values and the held-arm run")
     args = ap.parse_args(argv)
+    held_arm(args.out)
+    if args.held_arm_only:
+        return 0
+    from .reproduce import main as reproduce
+    print("\n== balarm reproduce: the paper's study on the corrected model ==")
+    reproduce(["--out", os.path.join(args.out, "reproduce")])
+    print("\n== evaluation: baselines and shipped agents (paper's scenario; "
+          f"{args.random_episodes} BalArmRandom-v0 tasks, seeds 0..{args.random_episodes - 1}) ==")
+    from agents.benchmark import run, write
+    res = run({"BalArm-v0": 1, "BalArmRandom-v0": args.random_episodes})
+    print(write(res, Path(args.out) / "demo_benchmark"))
+    return 0
+
+
+def held_arm(out: str) -> None:
     cv = check_values()
     ref = {"main_arm_moment_Nm": -23.5, "comp_arm_moment_Nm": 17.8, "net_moment_Nm": -5.7,
            "static_bounce_mm": -3.62}
@@ -57,7 +79,7 @@ def main(argv=None) -> int:
     print(f"static pitch {cv['static_pitch_rad']:.5f} rad; error torque at the pitched equilibrium "
           f"{cv['initial_error_torque_at_equilibrium_Nm']:.2f} N m")
     eq, r = held_arm_episode()
-    os.makedirs(args.out, exist_ok=True)
+    os.makedirs(out, exist_ok=True)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -76,12 +98,11 @@ def main(argv=None) -> int:
     for a in ax:
         a.grid(alpha=0.3)
     fig.tight_layout()
-    path = os.path.join(args.out, "held_arm.png")
+    path = os.path.join(out, "held_arm.png")
     fig.savefig(path, dpi=110)
     print(f"max |pitch| {np.abs(r[:, 1]).max():.5f} rad, max |bounce dev| {1e3 * np.abs(r[:, 2]).max():.4f} mm, "
           f"final error torque {r[-1, 3]:.2f} N m")
     print(f"wrote {path}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -77,15 +77,15 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None) ->
 
 
 def resolve_policy(name_or_path: str, env_id: str):
-    """A controller from ``baselines`` by name, or a saved stable-baselines3 model by path."""
+    """A controller from ``baselines`` by name, a saved stable-baselines3 agent or an RLlib checkpoint by path."""
     from baselines import CONTROLLERS, make_controller
 
     if name_or_path in CONTROLLERS:
         return make_controller(name_or_path, env_id)
     path = Path(name_or_path)
     if path.exists():
-        from agents.policy import load_policy
-        return load_policy(path, env_id)
+        from agents.policy import load_any
+        return load_any(path, env_id)
     raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({sorted(CONTROLLERS)}) and no such "
                      "file or directory (give the path of a saved stable-baselines3 model)")
 

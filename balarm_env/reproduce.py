@@ -84,7 +84,7 @@ def _fmt(v, unit):
     if unit == "m":
         return f"{v:.3e} m"
     if unit == "rad":
-        return f"{v:.4f} rad"
+        return f"{v:.3g} rad"
     if unit == "%":
         return f"{v:.1f} %"
     return f"{v:.2f} {unit}"

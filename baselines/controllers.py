@@ -230,7 +230,7 @@ class ModelBased(Controller):
     name = "model-based"
     defaults = {"lead": 0.2, "q3_weight": 1.0, "fluid_weight": 1.0, "torque_weight": 0.01, "valve_weight": 0.01,
                 "rate_weight": 0.0, "ff_gain": 1.0, "relin_steps": 50.0, "max_rate": 100.0,
-                "fill_rate": 100.0}
+                "fill_rate": 0.8}
     state_size = 5  # [q3_start, payload estimate, steps since start, q3 reference, fill reference]
 
     def __init__(self, *args, **kw) -> None:
@@ -275,7 +275,7 @@ class ModelBased(Controller):
         tau = one(q3, m)[2]
         return q3, m, tau
 
-    def _lqr(self, p, q1, q2, x_eq, tau_eq, n_idx):
+    def _lqr(self, p, q1, q2, x_eq, tau_eq, gw):
         from scipy.linalg import expm, solve_discrete_are
         plan = np.zeros((2, 1, 5))
         plan[0, 0] = (np.inf, np.inf, q1, q1, 0.0)
@@ -304,7 +304,6 @@ class ModelBased(Controller):
         M[:nx, nx:] = B * DT
         E = expm(M)
         Ad, Bd = E[:nx, :nx], E[:nx, nx:]
-        gw = lambda k: float(self.g(k, n_idx + 1)[n_idx])  # noqa: E731
         Q = np.diag([0.1 / 2e-5 ** 2, 1.0 / 2e-3 ** 2, gw("q3_weight"), 0.0, gw("rate_weight"),
                      gw("rate_weight"), gw("fluid_weight"), 0.0]) * DT
         Q[3, 3] = 1e-6
@@ -347,7 +346,9 @@ class ModelBased(Controller):
                 cache.clear() if len(cache) > 4 * n + 16 else None
                 x_lin = x_eq.copy()
                 x_lin[0] = -self.params.total_mass * self.params.gravity / (p[K.P_K1] + p[K.P_K2])
-                cache[key] = self._lqr(p, q1l, q2l, x_lin, taus, i)
+                weights = {k: float(self.g(k, n)[i]) for k in ("q3_weight", "fluid_weight", "torque_weight",
+                                                                "valve_weight", "rate_weight")}
+                cache[key] = self._lqr(p, q1l, q2l, x_lin, taus, weights.__getitem__)
             Kg = cache[key]
             u = np.array([taus, 0.0]) - Kg @ (x - x_eq)
             # feed-forward of the main arm's planned inertial reaction (second differences of the preview)

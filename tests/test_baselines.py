@@ -40,11 +40,18 @@ def test_pi_fixed_same_on_fixed_mass_env(paper_results):
 
 
 def test_pi_hydraulic_against_pi_fixed_settling(paper_results):
-    """The paper: varying the tip mass settles the error torque sooner. Measured on the corrected model."""
+    """The paper: varying the tip mass settles the error torque sooner (3 s against 8.5 s).
+
+    Measured on the corrected model, with both controllers' gains tuned for RMS pitch, the opposite holds:
+    the bang-bang valves keep cycling around the deadband, so |T_arms| keeps crossing 0.5 N m until the
+    end (settling time 10 s) while pi-fixed settles in about 4.7 s. The hydraulics do lower the RMS pitch.
+    This test pins that measured behaviour; README and table2.md report it.
+    """
     hyd = paper_results[("pi-hydraulic", "BalArm-v0")]["per_episode"][0]
     fix = paper_results[("pi-fixed", "BalArmFixedMass-v0")]["per_episode"][0]
     assert hyd["fluid_moved_kg"] > 0.1            # the hydraulics act
-    assert hyd["error_torque_settle_s"] <= fix["error_torque_settle_s"]
+    assert hyd["error_torque_settle_s"] > fix["error_torque_settle_s"]   # the paper's claim fails here
+    assert hyd["rms_pitch"] < fix["rms_pitch"]                           # but pitch is lower
 
 
 def test_controllers_predict_batches_like_single_observations():
@@ -74,11 +81,12 @@ def test_controller_errors():
 def test_metrics_on_synthetic_trajectory():
     n = 1000
     t = 0.01 * np.arange(1, n + 1)
-    pitch = np.where(t < 5, 0.002, -0.001)
+    k = np.arange(n)
+    pitch = np.where(k < 500, 0.002, -0.001)       # first 5 s at +2 mrad, then -1 mrad
     bounce = 1e-5 * np.sin(2 * np.pi * t)
-    t_arms = np.where(t <= 3.0, 2.0, 0.1)
+    t_arms = np.where(k < 300, 2.0, 0.1)           # above 0.5 N m until t = 3.00 s
     tau3 = np.full(n, 10.0)
-    q3_rate = np.where(t < 2, 0.5, -0.5)
+    q3_rate = np.where(k < 200, 0.5, -0.5)
     fluid = 5.0 - 0.1 * np.minimum(t, 1.0)        # 0.1 kg out over the first second
     trace = dict(reward=-np.ones(n), pitch=pitch, bounce=bounce, t_arms=t_arms, tau3=tau3, q3_rate=q3_rate,
                  fluid_mass=fluid, time=t, t_arms0=-6.0, fluid0=5.0, failed=False)

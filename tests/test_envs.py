@@ -229,3 +229,13 @@ def test_render_rgb_array_headless(monkeypatch):
     assert len(np.unique(f0.reshape(-1, 3), axis=0)) > 10     # a drawing, not a blank frame
     assert not np.array_equal(f0, f1)                         # the compensating arm moved
     env.close()
+
+
+def test_video_command_writes_a_gif(tmp_path, monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    import imageio.v2 as imageio
+    from balarm_env.video import main
+    out = tmp_path / "episode.gif"
+    assert main(["--policy", "passive", "--env", "BalArm-v0", "--every", "100", "--out", str(out)]) == 0
+    frames = imageio.mimread(out)
+    assert len(frames) == 11 and frames[0].shape[:2] == (480, 640)

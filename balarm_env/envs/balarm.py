@@ -19,17 +19,20 @@ __all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv"
 
 
 def check_action(action, shape: tuple) -> np.ndarray:
-    """The action as float64 of the given shape, clipped to [-1, 1]; ValueError for a wrong shape or NaN."""
-    try:
-        a = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"action must be a numeric array of shape {shape}, got {action!r}") from None
-    if a.shape != shape:
-        raise ValueError(f"action must have shape {shape}, got shape {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"action contains NaN or infinite values: {a.tolist()}; "
-                         "actions must be finite (values outside [-1, 1] are clipped)")
-    return np.clip(a, -1.0, 1.0)
+    """The action as an array of the given shape; ValueError for a wrong shape or a non-numeric action.
+
+    Finiteness is checked, and clipping to [-1, 1] done, by the compiled step (before it steps).
+    """
+    if type(action) is not np.ndarray:
+        try:
+            action = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be a numeric array of shape {shape}, got {action!r}") from None
+    if action.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got shape {action.shape}")
+    if action.dtype.kind not in "fiu":
+        raise ValueError(f"action must be numeric, got dtype {action.dtype}")
+    return action
 
 
 class BalArmBaseEnv(gym.Env):
@@ -84,16 +87,19 @@ class BalArmBaseEnv(gym.Env):
             raise gym.error.ResetNeeded("call reset() before step()")
         a = check_action(action, self.action_space.shape)
         e = self._engine
-        e.act[0, 0] = a[0]
-        e.act[0, 1] = a[1] if self.hydraulics else 0.0
+        if self.hydraulics:
+            e.act[0] = a
+        else:
+            e.act[0, 0] = a[0]
+            e.act[0, 1] = 0.0
         e.step()
-        terms = e.terms[0]
-        reward = float(terms[0] + terms[1] + terms[2] + terms[3] + terms[4])
-        terminated = bool(e.status[0] != 0)
         info = e.info_row(0)
+        reward = (info["reward_pitch"] + info["reward_bounce"] + info["reward_torque"] + info["reward_valve"]
+                  + info["reward_failure"])
+        terminated = e.status[0] != 0.0
         if self.render_mode == "human":
             self.render()
-        return e.obs[0].astype(np.float32), reward, terminated, False, info
+        return e.obs[0].astype(np.float32), reward, bool(terminated), False, info
 
     def render(self):
         if self.render_mode is None:

@@ -137,16 +137,28 @@ class Task:
                              f"{self.params.q3_max:.3f}] rad, got {self.q3_start}")
 
 
+# ---- the engine's row layout: one float64 row per env (one array crosses into compiled code) ----
+R_X = 0                                   # physics state (kernel layout), NX
+R_T = R_X + K.NX                          # time
+R_Y0 = R_T + 1                            # static bounce of the task's start
+R_ACT = R_Y0 + 1                          # normalised action [tau3/tau_max, valve], 2
+R_S = R_ACT + 2                           # sensors (kernel layout), NS
+R_STATUS = R_S + K.NS                     # 0 ok, 1 pitch limit, 2 non-finite state
+R_INFO = R_STATUS + 1                     # info block (INFO_KEYS), reward parts first
+INFO_KEYS = REWARD_PARTS + ("pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening",
+                            "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time")
+R_OBS = R_INFO + len(INFO_KEYS)           # observation, NOBS
+NR = R_OBS + NOBS
+
+
 @njit(cache=True)
-def _observe(i, X, T, plans, P, S, Y0, C, obs):
-    x = X[i]
-    p = P[0] if P.shape[0] == 1 else P[i]
-    t = T[i]
-    plan = plans[i]
+def _observe(row, plan, p, C, lo, hi):
+    x = row[R_X:R_X + K.NX]
+    t = row[R_T]
     q1, q1d, _ = K.plan_eval(plan, 0, t)
     q2, q2d, _ = K.plan_eval(plan, 1, t)
-    o = obs[i]
-    o[0] = (x[K.X_Y] - Y0[i]) / 1e-4
+    o = row[R_OBS:R_OBS + NOBS]
+    o[0] = (x[K.X_Y] - row[R_Y0]) / 1e-4
     o[1] = x[K.X_TH] / 1e-2
     o[2] = x[K.X_YD] / 1e-2
     o[3] = x[K.X_THD] / 1e-1
@@ -158,73 +170,122 @@ def _observe(i, X, T, plans, P, S, Y0, C, obs):
     o[9] = x[K.X_Q3D] / 5.0
     o[10] = x[K.X_MF] / p[K.P_MFMAX]
     o[11] = x[K.X_OPEN]
-    o[12] = S[i, K.S_TARMS] / 10.0
-    o[13] = S[i, K.S_FARM] / 250.0
+    o[12] = row[R_S + K.S_TARMS] / 10.0
+    o[13] = row[R_S + K.S_FARM] / 250.0
     n = NC - _C_PREV
     for k in range(n):
         h = C[_C_PREV + k]
         o[14 + k] = (K.plan_eval(plan, 0, t + h)[0] - q1) / PREVIEW_SCALE
         o[14 + n + k] = (K.plan_eval(plan, 1, t + h)[0] - q2) / PREVIEW_SCALE
+    for j in range(NOBS):
+        o[j] = min(max(o[j], lo[j]), hi[j])
 
 
 @njit(cache=True)
-def observe_batch(X, T, plans, P, S, Y0, C, lo, hi, obs):
-    for i in range(X.shape[0]):
-        _observe(i, X, T, plans, P, S, Y0, C, obs)
-        for j in range(obs.shape[1]):
-            obs[i, j] = min(max(obs[i, j], lo[j]), hi[j])
+def _info(row):
+    x = row[R_X:R_X + K.NX]
+    s = row[R_S:R_S + K.NS]
+    f = row[R_INFO:R_INFO + len(INFO_KEYS)]
+    k = len(REWARD_PARTS)
+    f[k + 0] = x[K.X_TH]
+    f[k + 1] = x[K.X_Y] - row[R_Y0]
+    f[k + 2] = s[K.S_TARMS]
+    f[k + 3] = s[K.S_TMAIN]
+    f[k + 4] = s[K.S_TCOMP]
+    f[k + 5] = x[K.X_MF]
+    f[k + 6] = x[K.X_OPEN]
+    f[k + 7] = s[K.S_TAU3]
+    f[k + 8] = x[K.X_Q3]
+    f[k + 9] = x[K.X_Q3D]
+    f[k + 10] = s[K.S_TAU1]
+    f[k + 11] = s[K.S_TAU2]
+    f[k + 12] = s[K.S_FARM]
+    f[k + 13] = row[R_T]
 
 
 @njit(cache=True)
-def env_step(X, T, act, plans, P, dt, n_sub, S, Y0, C, lo, hi, obs, terms, status):
-    """One control step of N environments: physics, then status, reward parts and observation.
+def refresh_rows(B, plans, P, C, lo, hi, first, last):
+    """Recompute sensors, observation and info of rows first..last-1 from their state (after a reset)."""
+    W = K.new_workspace()
+    for i in range(first, last):
+        row = B[i]
+        p = P[0] if P.shape[0] == 1 else P[i]
+        K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p, W,
+                  row[R_S:R_S + K.NS])
+        for j in range(len(REWARD_PARTS)):
+            row[R_INFO + j] = 0.0
+        row[R_STATUS] = 0.0
+        _observe(row, plans[i], p, C, lo, hi)
+        _info(row)
 
-    act: (N, 2) normalised actions [tau3 / tau_max, valve], already checked and clipped to [-1, 1].
-    terms: (N, 5) reward parts (layout of REWARD_PARTS). status: 0 ok, 1 pitch limit, 2 non-finite.
-    A system whose state is not finite keeps its previous observation; its reward is only the penalty.
+
+@njit(cache=True)
+def env_step(B, plans, P, C, lo, hi, dt, n_sub):
+    """One control step of every row of B: physics, then status, reward parts, observation and info.
+
+    The actions (row[R_ACT:R_ACT+2]) are checked here: if any is not finite, nothing is stepped and the
+    function returns False (the caller raises). Finite actions are clipped to [-1, 1]. A row whose state
+    turns non-finite keeps its previous observation, and its reward is only the failure penalty.
     """
-    N = X.shape[0]
+    N = B.shape[0]
+    for i in range(N):
+        for j in range(2):
+            if not math.isfinite(B[i, R_ACT + j]):
+                return False
     tau3 = np.empty(N)
     u = np.empty(N)
     for i in range(N):
         p = P[0] if P.shape[0] == 1 else P[i]
-        tau3[i] = act[i, 0] * p[K.P_TAUMAX]
-        u[i] = K.valve_target(act[i, 1], p)
+        a0 = min(max(B[i, R_ACT], -1.0), 1.0)
+        a1 = min(max(B[i, R_ACT + 1], -1.0), 1.0)
+        B[i, R_ACT] = a0
+        B[i, R_ACT + 1] = a1
+        tau3[i] = a0 * p[K.P_TAUMAX]
+        u[i] = K.valve_target(a1, p)
+    X = B[:, R_X:R_X + K.NX]
+    T = B[:, R_T]
+    S = B[:, R_S:R_S + K.NS]
     K.step_batch(X, T, tau3, u, plans, P, dt, n_sub, S)
     for i in range(N):
-        x = X[i]
+        row = B[i]
         finite = True
         for j in range(K.NX):
-            if not math.isfinite(x[j]):
+            if not math.isfinite(row[R_X + j]):
                 finite = False
         for j in range(K.NS):
-            if not math.isfinite(S[i, j]):
+            if not math.isfinite(row[R_S + j]):
                 finite = False
+        terms = row[R_INFO:R_INFO + len(REWARD_PARTS)]
         if not finite:
-            status[i] = 2
-            for j in range(5):
-                terms[i, j] = 0.0
-            terms[i, 4] = -C[_C_FPEN]
+            row[R_STATUS] = 2.0
+            for j in range(len(REWARD_PARTS)):
+                terms[j] = 0.0
+            terms[4] = -C[_C_FPEN]
             continue
-        th = x[K.X_TH] / C[_C_PS]
-        dy = (x[K.X_Y] - Y0[i]) / C[_C_YS]
-        terms[i, 0] = -C[_C_WP] * th * th
-        terms[i, 1] = -C[_C_WB] * dy * dy
-        terms[i, 2] = -C[_C_WT] * act[i, 0] * act[i, 0]
-        terms[i, 3] = -C[_C_WV] * u[i] * u[i]
-        if abs(x[K.X_TH]) > C[_C_PLIM]:
-            status[i] = 1
-            terms[i, 4] = -C[_C_FPEN]
+        th = row[R_X + K.X_TH] / C[_C_PS]
+        dy = (row[R_X + K.X_Y] - row[R_Y0]) / C[_C_YS]
+        terms[0] = -C[_C_WP] * th * th
+        terms[1] = -C[_C_WB] * dy * dy
+        terms[2] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
+        terms[3] = -C[_C_WV] * u[i] * u[i]
+        if abs(row[R_X + K.X_TH]) > C[_C_PLIM]:
+            row[R_STATUS] = 1.0
+            terms[4] = -C[_C_FPEN]
         else:
-            status[i] = 0
-            terms[i, 4] = 0.0
-        _observe(i, X, T, plans, P, S, Y0, C, obs)
-        for j in range(obs.shape[1]):
-            obs[i, j] = min(max(obs[i, j], lo[j]), hi[j])
+            row[R_STATUS] = 0.0
+            terms[4] = 0.0
+        p = P[0] if P.shape[0] == 1 else P[i]
+        _observe(row, plans[i], p, C, lo, hi)
+        _info(row)
+    return True
 
 
 class BatchEngine:
-    """N BalArm systems as arrays, advanced together; row i is reset to its own :class:`Task`."""
+    """N BalArm systems as rows of one array, advanced together; row i is reset to its own :class:`Task`.
+
+    ``B`` holds, per row, the physics state, time, static bounce, action, sensors, status, info block and
+    observation (``R_*`` offsets); ``X``, ``S``, ``obs``, ``act``... are views into it.
+    """
 
     _LO = OBS_LOW.astype(np.float64)
     _HI = OBS_HIGH.astype(np.float64)
@@ -233,52 +294,72 @@ class BatchEngine:
         self.n = n
         self.config = config
         self.max_segments = max_segments
-        self.X = np.zeros((n, K.NX))
-        self.T = np.zeros(n)
+        self.B = np.zeros((n, NR))
         self.plans = np.zeros((n, 2, max_segments, 5))
         self.P = np.tile(config.params.to_array(), (n, 1))
-        self.S = np.zeros((n, K.NS))
-        self.Y0 = np.zeros(n)
         self.C = config.to_array()
-        self.obs = np.zeros((n, NOBS), dtype=np.float64)
-        self.terms = np.zeros((n, len(REWARD_PARTS)))
-        self.status = np.zeros(n, dtype=np.int64)
-        self.act = np.zeros((n, 2))
         self.tasks: list[Task | None] = [None] * n
         self.dt = DEFAULT_DT
         self.n_sub = config.n_substeps
+        self._cache: dict = {}
+        self._views()
+
+    def _views(self) -> None:
+        B = self.B
+        self.X = B[:, R_X:R_X + K.NX]
+        self.T = B[:, R_T]
+        self.Y0 = B[:, R_Y0]
+        self.act = B[:, R_ACT:R_ACT + 2]
+        self.S = B[:, R_S:R_S + K.NS]
+        self.status = B[:, R_STATUS]
+        self.info = B[:, R_INFO:R_INFO + len(INFO_KEYS)]
+        self.terms = B[:, R_INFO:R_INFO + len(REWARD_PARTS)]
+        self.obs = B[:, R_OBS:R_OBS + NOBS]
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        for k in ("X", "T", "Y0", "act", "S", "status", "info", "terms", "obs"):
+            state.pop(k)
+        state["_cache"] = {}
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._views()
+
+    def _prepared(self, task: Task):
+        """(initial row, padded plan, params array) of a task; repeated tasks come from a small cache."""
+        hit = self._cache.get(task)
+        if hit is None:
+            eq = static_equilibrium(*task.plan.starts, task.q3_start, task.fluid_start, task.params)
+            row = np.zeros(NR)
+            row[R_X:R_X + K.NX] = (eq.y, eq.theta, task.q3_start, 0.0, 0.0, 0.0, task.fluid_start, 0.0)
+            row[R_Y0] = eq.y
+            row[R_ACT] = eq.tau3 / task.params.tau_max
+            hit = (row, task.plan.padded(self.max_segments), task.params.to_array())
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[task] = hit
+        return hit
 
     def reset_row(self, i: int, task: Task) -> None:
-        eq = static_equilibrium(*task.plan.starts, task.q3_start, task.fluid_start, task.params)
+        row, plan, p = self._prepared(task)
         self.tasks[i] = task
-        self.P[i] = task.params.to_array()
-        self.plans[i] = task.plan.padded(self.max_segments)
-        self.X[i] = (eq.y, eq.theta, task.q3_start, 0.0, 0.0, 0.0, task.fluid_start, 0.0)
-        self.T[i] = 0.0
-        self.Y0[i] = eq.y
-        self.act[i] = (eq.tau3 / task.params.tau_max, 0.0)
-        self.status[i] = 0
-        self.terms[i] = 0.0
-        W = K.new_workspace()
-        K.sensors(0.0, self.X[i], eq.tau3, 0.0, self.plans[i], self.P[i], W, self.S[i])
-        sl = slice(i, i + 1)
-        observe_batch(self.X[sl], self.T[sl], self.plans[sl], self.P[sl], self.S[sl], self.Y0[sl], self.C,
-                      self._LO, self._HI, self.obs[sl])
+        self.B[i] = row
+        self.plans[i] = plan
+        self.P[i] = p
+        refresh_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, i, i + 1)
 
     def step(self) -> None:
-        """Advance every row by one control step using the actions in ``self.act`` (already clipped)."""
-        env_step(self.X, self.T, self.act, self.plans, self.P, self.dt, self.n_sub, self.S, self.Y0, self.C,
-                 self._LO, self._HI, self.obs, self.terms, self.status)
+        """Advance every row by one control step using the actions in ``self.act``."""
+        if not env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub):
+            bad = np.nonzero(~np.isfinite(self.act).all(axis=1))[0]
+            raise ValueError(f"action of env(s) {bad.tolist()} contains NaN or infinite values: "
+                             f"{self.act[bad].tolist()}; actions must be finite (values outside [-1, 1] "
+                             "are clipped)")
 
     def info_row(self, i: int) -> dict:
         """The physical quantities users plot, and the reward parts, for row i."""
-        x, s, t = self.X[i], self.S[i], self.terms[i]
-        return {
-            "reward_pitch": t[0], "reward_bounce": t[1], "reward_torque": t[2], "reward_valve": t[3],
-            "reward_failure": t[4],
-            "pitch": x[K.X_TH], "bounce": x[K.X_Y] - self.Y0[i], "t_arms": s[K.S_TARMS],
-            "t_main": s[K.S_TMAIN], "t_comp": s[K.S_TCOMP], "fluid_mass": x[K.X_MF],
-            "valve_opening": x[K.X_OPEN], "tau3": s[K.S_TAU3], "q3": x[K.X_Q3], "q3_rate": x[K.X_Q3D],
-            "tau1": s[K.S_TAU1], "tau2": s[K.S_TAU2], "arm_force": s[K.S_FARM], "time": self.T[i],
-            "failure": FAILURES[self.status[i]],
-        }
+        info = dict(zip(INFO_KEYS, self.info[i].tolist()))
+        info["failure"] = FAILURES[int(self.status[i])]
+        return info

@@ -14,9 +14,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv
-from ..physics import kernel as K
-from .core import FAILURES, BatchEngine
+from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv, check_action
+from .core import FAILURES, INFO_KEYS, BatchEngine
 
 __all__ = ["BalArmVectorEnv", "make_balarm_vec", "make_fixed_mass_vec", "make_random_vec"]
 
@@ -93,17 +92,7 @@ class BalArmVectorEnv(VectorEnv):
         return self.engine.obs.astype(np.float32), self._infos()
 
     def _check_actions(self, actions) -> np.ndarray:
-        try:
-            a = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"actions must be a numeric array of shape {self.action_space.shape}") from None
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"actions must have shape {self.action_space.shape}, got shape {a.shape}")
-        if not np.isfinite(a).all():
-            bad = np.nonzero(~np.isfinite(a).all(axis=1))[0]
-            raise ValueError(f"actions of sub-environments {bad.tolist()} contain NaN or infinite values; "
-                             "actions must be finite (values outside [-1, 1] are clipped)")
-        return np.clip(a, -1.0, 1.0)
+        return check_action(actions, self.action_space.shape)
 
     def step(self, actions):
         if not self._ready:
@@ -114,8 +103,9 @@ class BalArmVectorEnv(VectorEnv):
         e.act[:, 1] = a[:, 1] if self.hydraulics else 0.0
         e.step()
         self._elapsed += 1
-        rewards = e.terms.sum(axis=1)
-        terminated = e.status != 0
+        t = e.terms
+        rewards = t[:, 0] + t[:, 1] + t[:, 2] + t[:, 3] + t[:, 4]
+        terminated = e.status != 0.0
         truncated = (self._elapsed >= self.max_episode_steps) & ~terminated
         mode = self.metadata["autoreset_mode"]
         infos = self._infos()
@@ -147,17 +137,10 @@ class BalArmVectorEnv(VectorEnv):
 
     def _infos(self) -> dict:
         e = self.engine
-        x, s, t = e.X, e.S, e.terms
-        return {
-            "reward_pitch": t[:, 0].copy(), "reward_bounce": t[:, 1].copy(), "reward_torque": t[:, 2].copy(),
-            "reward_valve": t[:, 3].copy(), "reward_failure": t[:, 4].copy(),
-            "pitch": x[:, K.X_TH].copy(), "bounce": x[:, K.X_Y] - e.Y0, "t_arms": s[:, K.S_TARMS].copy(),
-            "t_main": s[:, K.S_TMAIN].copy(), "t_comp": s[:, K.S_TCOMP].copy(),
-            "fluid_mass": x[:, K.X_MF].copy(), "valve_opening": x[:, K.X_OPEN].copy(),
-            "tau3": s[:, K.S_TAU3].copy(), "q3": x[:, K.X_Q3].copy(), "q3_rate": x[:, K.X_Q3D].copy(),
-            "tau1": s[:, K.S_TAU1].copy(), "tau2": s[:, K.S_TAU2].copy(), "arm_force": s[:, K.S_FARM].copy(),
-            "time": e.T.copy(), "failure": _INFO_FAILURES[e.status],
-        }
+        block = e.info.T.copy()   # one copy: row k is INFO_KEYS[k] over the envs
+        info = dict(zip(INFO_KEYS, block))
+        info["failure"] = _INFO_FAILURES[e.status.astype(np.int64)]
+        return info
 
     def close_extras(self, **kwargs: Any) -> None:
         self.prototype.close()

@@ -25,8 +25,9 @@ joint torques and the compensating joint's end stops. The fluid moves with the b
 its flow momentum is neglected, so a change of m_f changes ``M`` and ``b`` but adds no thrust term.
 
 ``M`` and ``b`` are assembled body by body from point-mass Jacobians (Kane's form of Lagrange's
-equations): each body's COM is ``r = (0, y) + sum_k c_k e(alpha_k)`` with the five chain angles
-``alpha = [th+phi0, th+phi0+q1, th+phi0+q1+q2, th+beta1, th+beta1+q3]``.
+equations). A body's Jacobian column is (0, 1) for y and perp(s) for each angle it turns with, where the
+lever s runs from the joint that coordinate turns to the body's COM (for theta, from the base COM); the
+bodies are link 1, link 2 and the payload (main arm), and the compensating link and its tip (bellows).
 """
 from __future__ import annotations
 

@@ -138,6 +138,9 @@ class MotionPlan:
     def __eq__(self, other) -> bool:
         return isinstance(other, MotionPlan) and self.starts == other.starts and self.segments == other.segments
 
+    def __hash__(self) -> int:
+        return hash((self.starts, self.segments))
+
     def __reduce__(self):
         return (MotionPlan, (self.starts[0], self.starts[1], self.segments[0], self.segments[1],
                              self.array.shape[1]))

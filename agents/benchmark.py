@@ -1,0 +1,124 @@
+"""The benchmark: every baseline and every shipped agent, same harness, held-out seeds.
+
+    python -m agents.benchmark [--out results/benchmark] [--random-episodes 50] [--balarm-episodes 20]
+
+Held-out seeds start at 0 (episode k uses seed k). They are disjoint from the baselines' tuning seeds
+(10 000 …), the agents' training seeds (200 000 + 1000·seed + i) and their evaluation-callback seeds
+(500 000 …). Writes ``benchmark.md``, ``benchmark.json`` and ``benchmark.png`` (bars of RMS and max
+pitch, with the targets against pi-hydraulic marked).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from balarm_env.evaluation import evaluate, format_table
+
+TRAINED = Path(__file__).with_name("trained")
+BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based")
+TARGETS = {"BalArm-v0": 0.8, "BalArmRandom-v0": 0.7}
+
+
+def shipped_agents(env_id: str) -> list[Path]:
+    root = TRAINED / env_id
+    return sorted(p for p in root.glob("*") if (p / "config.yml").exists()) if root.exists() else []
+
+
+def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True) -> list[dict]:
+    results = []
+    for env_id, n in episodes.items():
+        for name in BASELINES:
+            results.append(evaluate(name, env_id, n, seed))
+        if include_agents:
+            for path in shipped_agents(env_id):
+                r = evaluate(str(path), env_id, n, seed)
+                r["policy"] = f"{path.name} (agents/trained/{env_id}/{path.name})"
+                results.append(r)
+    return results
+
+
+def ratios(results: list[dict]) -> list[str]:
+    """Lines comparing each agent with pi-hydraulic and model-based on its env."""
+    lines = []
+    by = {(r["env"], r["policy"]): r for r in results}
+    for r in results:
+        if r["policy"] in BASELINES:
+            continue
+        env = r["env"]
+        ref = by[(env, "pi-hydraulic")]["aggregate"]
+        mb = by[(env, "model-based")]["aggregate"]
+        a = r["aggregate"]
+        rp = a["rms_pitch"]["mean"] / ref["rms_pitch"]["mean"]
+        mp = a["max_abs_pitch"]["mean"] / ref["max_abs_pitch"]["mean"]
+        mb_r = a["rms_pitch"]["mean"] / mb["rms_pitch"]["mean"]
+        bb = a["max_abs_bounce"]["mean"] / ref["max_abs_bounce"]["mean"]
+        target = TARGETS.get(env)
+        ok = rp <= target and bb <= 1.5 and (env != "BalArm-v0" or mp <= 1.0)
+        lines.append(f"- {r['policy']} on {env}: rms_pitch {rp:.2f}× pi-hydraulic (target ≤ {target}), "
+                     f"max_abs_pitch {mp:.2f}×, max_abs_bounce {bb:.2f}× (target ≤ 1.5), "
+                     f"rms_pitch {mb_r:.2f}× model-based — {'meets' if ok else 'misses'} the targets")
+    return lines
+
+
+def bar_chart(results: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    envs = list(dict.fromkeys(r["env"] for r in results))
+    fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4.2), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        rs = [r for r in results if r["env"] == env]
+        names = [r["policy"].split(" (")[0] for r in rs]
+        x = np.arange(len(rs))
+        rms = [1e3 * r["aggregate"]["rms_pitch"]["mean"] for r in rs]
+        rms_e = [1e3 * r["aggregate"]["rms_pitch"]["std"] for r in rs]
+        mx = [1e3 * r["aggregate"]["max_abs_pitch"]["mean"] for r in rs]
+        ax.bar(x - 0.2, rms, 0.4, yerr=rms_e, capsize=3, label="RMS pitch")
+        ax.bar(x + 0.2, mx, 0.4, label="max |pitch|", alpha=0.7)
+        ref = next(r for r in rs if r["policy"] == "pi-hydraulic")["aggregate"]["rms_pitch"]["mean"] * 1e3
+        ax.axhline(TARGETS[env] * ref, color="k", ls="--", lw=1,
+                   label=f"target: {TARGETS[env]}× pi-hydraulic RMS")
+        ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
+        ax.set_ylabel("pitch [mrad]")
+        n = rs[0]["episodes"]
+        ax.set_title(f"{env}, {n} held-out seeds", fontsize=10)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write(results: list[dict], out: Path) -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    md = "\n\n".join(format_table([r for r in results if r["env"] == env])
+                     for env in dict.fromkeys(r["env"] for r in results))
+    comp = ratios(results)
+    if comp:
+        md += "\n\n" + "\n".join(comp)
+    (out / "benchmark.md").write_text(md + "\n")
+    (out / "benchmark.json").write_text(json.dumps(
+        [{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2) + "\n")
+    bar_chart(results, out / "benchmark.png")
+    return md
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m agents.benchmark", description=__doc__)
+    ap.add_argument("--out", default="results/benchmark")
+    ap.add_argument("--balarm-episodes", type=int, default=20)
+    ap.add_argument("--random-episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-agents", action="store_true", help="baselines only")
+    a = ap.parse_args(argv)
+    res = run({"BalArm-v0": a.balarm_episodes, "BalArmRandom-v0": a.random_episodes}, a.seed, not a.no_agents)
+    print(write(res, Path(a.out)))
+    print(f"wrote {a.out}/benchmark.md, benchmark.json, benchmark.png")
+    return 0
+
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

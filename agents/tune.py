@@ -1,0 +1,231 @@
+"""``balarm tune``: Optuna hyperparameter search for ``balarm train``, shared by any number of workers.
+
+    balarm tune --algo sac --env BalArm-v0 --trials 20 --storage journal:./optuna.log --study sac-balarm
+    balarm tune ... --storage postgresql://user:password@host:5432/optuna      (many machines)
+
+Every worker runs the same command against the same storage and study; Optuna hands each a different
+trial. Trials are pruned on the evaluation metric (the mean evaluation return, reported every
+``--eval-freq`` steps) by a median pruner. With a relational storage, workers send heartbeats, so a trial
+whose worker dies is marked failed and retried once by another worker (``RetryFailedTrialCallback``).
+The best trial's hyperparameters are written in the ``agents/hyperparams`` format.
+
+SQLite is refused: it serialises writers with file locks, which parallel workers turn into "database is
+locked" errors and lost trials (and it is not safe on network file systems). Use a journal file for one
+machine, PostgreSQL (or MySQL) for many.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .train import ALGOS, EVAL_SEED0, TRAIN_SEED0, algo_class, load_hyperparams, resolve
+
+import os
+
+HEARTBEAT_S = int(os.environ.get("BALARM_TUNE_HEARTBEAT_S", "10"))  # tests shorten it
+
+
+class StorageError(ValueError):
+    pass
+
+
+def make_storage(url: str):
+    """An Optuna storage from a URL: ``journal:PATH`` (or a ``.log`` path), or an RDB URL (not SQLite)."""
+    from optuna.storages import JournalStorage, RDBStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    if url.startswith("sqlite"):
+        raise StorageError(
+            f"SQLite storage ({url}) is refused for `balarm tune`: parallel workers contend for its file lock "
+            "('database is locked'), lose trials, and it is unsafe on network file systems. Use "
+            "`--storage journal:PATH` for workers on one machine, or a PostgreSQL URL "
+            "(postgresql://user:password@host:5432/db) for workers on many machines.")
+    if url.startswith("journal:") or url.endswith(".log"):
+        path = url[len("journal:"):] if url.startswith("journal:") else url
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        return JournalStorage(JournalFileBackend(path))
+    if "://" not in url:
+        raise StorageError(f"unknown storage {url!r}: give journal:PATH or an RDB URL such as "
+                           "postgresql://user:password@host:5432/db")
+    try:
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # heartbeats are marked experimental in Optuna
+            return RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=3 * HEARTBEAT_S,
+                              engine_kwargs={"pool_pre_ping": True, "connect_args": _connect_args(url)},
+                              **_stale_callback())
+    except Exception as e:  # sqlalchemy's OperationalError, ImportError for a missing driver, ...
+        raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: "
+                           f"{str(e).splitlines()[0] if str(e) else ''} -- is the server running and "
+                           "reachable, and the database created?") from None
+
+
+def _stale_callback() -> dict:
+    """Retry (once) a trial whose worker stopped sending heartbeats, with whichever API this Optuna has."""
+    import optuna.storages as st
+    if hasattr(st, "RetryHeartbeatStaleTrialCallback"):
+        return {"heartbeat_stale_trial_callback": st.RetryHeartbeatStaleTrialCallback(max_retry=1)}
+    return {"failed_trial_callback": st.RetryFailedTrialCallback(max_retry=1)}
+
+
+def _connect_args(url: str) -> dict:
+    return {"connect_timeout": 5} if url.startswith("postgresql") else {}
+
+
+def _redact(url: str) -> str:
+    if "@" in url and "://" in url:
+        scheme, rest = url.split("://", 1)
+        return f"{scheme}://***@{rest.split('@', 1)[1]}"
+    return url
+
+
+def sample(trial, algo: str, base: dict) -> dict:
+    """Hyperparameters of one trial, on top of the yml entry ``base``."""
+    hp = dict(base)
+    hp["learning_rate"] = trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True)
+    hp["gamma"] = trial.suggest_categorical("gamma", [0.98, 0.99, 0.995])
+    width = trial.suggest_categorical("net_width", [64, 128, 256])
+    if algo in ("sac", "td3", "tqc"):
+        hp["batch_size"] = trial.suggest_categorical("batch_size", [128, 256, 512])
+        hp["tau"] = trial.suggest_categorical("tau", [0.005, 0.01, 0.02])
+        extra = ", n_critics=2" if algo == "tqc" else ""
+        sde = ", log_std_init=-3" if hp.get("use_sde") else ""
+        hp["policy_kwargs"] = f"dict(net_arch=[{width}, {width}]{sde}{extra})"
+    else:
+        hp["n_steps"] = trial.suggest_categorical("n_steps", [128, 256, 512])
+        hp["gae_lambda"] = trial.suggest_categorical("gae_lambda", [0.9, 0.95, 0.98])
+        hp["clip_range"] = trial.suggest_categorical("clip_range", [0.1, 0.2, 0.3])
+        hp["ent_coef"] = trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True)
+        hp["policy_kwargs"] = (f"dict(log_std_init=-2, ortho_init=False, activation_fn=nn.Tanh, "
+                               f"net_arch=dict(pi=[{width}, {width}], vf=[{width}, {width}]))")
+    return hp
+
+
+def objective_factory(args, base: dict):
+    import optuna
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .train import _make_vec
+
+    class _Prune(BaseCallback):
+        def __init__(self, trial, eval_env, every):
+            super().__init__()
+            self.trial, self.eval_env, self.every = trial, eval_env, every
+            self.last = -np.inf
+            self.step_i = 0
+
+        def _on_step(self) -> bool:
+            if self.n_calls % self.every:
+                return True
+            if isinstance(self.eval_env, VecNormalize):
+                self.eval_env.obs_rms = self.model.get_vec_normalize_env().obs_rms
+            self.eval_env.seed(EVAL_SEED0)
+            mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=args.eval_episodes,
+                                      deterministic=True)
+            self.last = float(mean)
+            self.step_i += 1
+            self.trial.report(self.last, self.step_i)
+            if self.trial.should_prune():
+                raise optuna.TrialPruned()
+            return True
+
+    def objective(trial):
+        import torch
+        torch.set_num_threads(args.threads)
+        hp_raw = sample(trial, args.algo, base)
+        hp, _n, n_envs, norm, (noise_type, noise_std) = resolve(hp_raw, args.n_envs)
+        venv = _make_vec(args.env, n_envs, {}, TRAIN_SEED0 + trial.number)
+        eval_env = _make_vec(args.env, args.eval_episodes, {}, EVAL_SEED0)
+        if norm is not None:
+            venv = VecNormalize(venv, gamma=hp.get("gamma", 0.99), **norm)
+            eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
+        if noise_type:
+            from stable_baselines3.common.noise import NormalActionNoise
+            k = venv.action_space.shape[0]
+            hp["action_noise"] = NormalActionNoise(np.zeros(k), noise_std * np.ones(k))
+        if "learning_starts" in hp:   # tiny budgets (smoke tests) must still reach the learning phase
+            hp["learning_starts"] = min(hp["learning_starts"], args.timesteps // 4)
+        model = algo_class(args.algo)(env=venv, seed=trial.number, device="cpu", verbose=0, **hp)
+        cb = _Prune(trial, eval_env, max(1, args.eval_freq // max(1, n_envs)))
+        try:
+            model.learn(args.timesteps, callback=cb)
+        finally:
+            venv.close()
+            eval_env.close()
+        if cb.step_i == 0:   # budget shorter than one evaluation period: evaluate once at the end
+            cb.n_calls = cb.every
+            cb._on_step()
+        trial.set_user_attr("hyperparams", hp_raw)
+        return cb.last
+
+    return objective
+
+
+def write_best(study, env_id: str, algo: str, base: dict, out: Path, timesteps: int) -> Path:
+    best = study.best_trial
+    hp = dict(best.user_attrs.get("hyperparams", {})) or sample(_Fixed(best.params), algo, base)
+    hp["n_timesteps"] = float(base.get("n_timesteps", timesteps))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    header = (f"# Best of Optuna study {study.study_name!r}: trial {best.number}, mean evaluation return "
+              f"{best.value:.4g}\n# written by `balarm tune`; use with `balarm train --hyperparams {out}`\n")
+    out.write_text(header + yaml.safe_dump({env_id: hp}, sort_keys=False))
+    return out
+
+
+class _Fixed:
+    """A stand-in trial that answers with fixed parameters (to rebuild a config from best.params)."""
+
+    def __init__(self, params):
+        self.params = params
+
+    def suggest_float(self, name, *a, **k):
+        return self.params[name]
+
+    suggest_categorical = suggest_float
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="balarm tune", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--algo", choices=ALGOS, default="sac")
+    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--trials", type=int, default=20, help="trials this worker runs")
+    ap.add_argument("--storage", required=True, help="journal:PATH or postgresql://... (SQLite is refused)")
+    ap.add_argument("--study", required=True, help="study name; workers with the same name share it")
+    ap.add_argument("--timesteps", type=int, default=20_000, help="training budget of one trial")
+    ap.add_argument("--eval-freq", type=int, default=5_000)
+    ap.add_argument("--eval-episodes", type=int, default=3)
+    ap.add_argument("--n-envs", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=None, help="best config file (default runs/tune/<study>/best_<algo>.yml)")
+    args = ap.parse_args(argv)
+    import optuna
+    try:
+        storage = make_storage(args.storage)
+    except StorageError as e:
+        print(f"balarm tune: error: {e}", file=sys.stderr)
+        return 2
+    base = load_hyperparams(args.algo, args.env)
+    study = optuna.create_study(study_name=args.study, storage=storage, direction="maximize", load_if_exists=True,
+                                sampler=optuna.samplers.TPESampler(n_startup_trials=5),
+                                pruner=optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1))
+    study.optimize(objective_factory(args, base), n_trials=args.trials, catch=(ValueError,))
+    out = Path(args.out or f"runs/tune/{args.study}/best_{args.algo}.yml")
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if done:
+        path = write_best(study, args.env, args.algo, base, out, args.timesteps)
+        print(f"best trial {study.best_trial.number}: {study.best_value:.4g}; wrote {path}")
+    print(json.dumps({"trials": len(study.trials), "complete": len(done)}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

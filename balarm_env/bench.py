@@ -1,0 +1,161 @@
+"""``balarm bench``: step times of BalArm beside Gymnasium's own environments, in one process.
+
+Everything is timed in this process, back to back, so the ratios hold on a noisy shared machine even when
+the absolute numbers drift. Single envs are timed over their ``step`` calls only (resets happen outside
+the timed region); vector envs are timed over whole ``step`` calls, autoresets included. Actions are
+uniform random, drawn before the timed loop.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+_STARTUP = """
+import time, sys
+t0 = time.perf_counter()
+import numpy as np, gymnasium as gym, balarm_env
+env = gym.make("BalArm-v0")
+env.reset(seed=0)
+env.step(np.zeros(2, np.float32))
+v = gym.make_vec("BalArm-v0", num_envs=2, vectorization_mode="vector_entry_point")
+v.reset(seed=0)
+v.step(np.zeros((2, 2), np.float32))
+print(time.perf_counter() - t0)
+"""
+
+
+def _startup_time(cache_dir: str) -> float:
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    out = subprocess.run([sys.executable, "-c", _STARTUP], env=env, capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def time_single(env, n_steps: int, seed: int = 0) -> float:
+    """Mean seconds per env.step over n_steps random actions (resets excluded)."""
+    rng = np.random.default_rng(seed)
+    space = env.action_space
+    if hasattr(space, "n"):
+        actions = rng.integers(0, space.n, n_steps)
+    else:
+        actions = rng.uniform(space.low, space.high, (n_steps,) + space.shape).astype(space.dtype)
+    env.reset(seed=seed)
+    total = 0.0
+    step = env.step
+    for a in actions:
+        t0 = time.perf_counter()
+        _, _, term, trunc, _ = step(a)
+        total += time.perf_counter() - t0
+        if term or trunc:
+            env.reset()
+    return total / n_steps
+
+
+def time_vector(venv, n_steps: int, seed: int = 0) -> float:
+    """Env-steps per second of a vector env over n_steps batched random steps (autoresets included)."""
+    rng = np.random.default_rng(seed)
+    space = venv.single_action_space
+    n = venv.num_envs
+    if hasattr(space, "n"):
+        actions = rng.integers(0, space.n, (n_steps, n))
+    else:
+        actions = rng.uniform(space.low, space.high, (n_steps, n) + space.shape).astype(space.dtype)
+    venv.reset(seed=seed)
+    venv.step(actions[0])
+    t0 = time.perf_counter()
+    for a in actions:
+        venv.step(a)
+    return n * n_steps / (time.perf_counter() - t0)
+
+
+def time_kernel(n: int = 1024, reps: int = 50) -> float:
+    """Microseconds per system per control step of the bare compiled kernel (batch of n)."""
+    from .physics import Simulator
+    from .physics import kernel as K
+    sim = Simulator()
+    eq = sim.reset()
+    b = sim._b
+    X = np.tile(b.X, (n, 1))
+    T = np.zeros(n)
+    tau = np.full(n, eq.tau3)
+    u = np.zeros(n)
+    plans = np.tile(b.plans, (n, 1, 1, 1))
+    S = np.zeros((n, K.NS))
+    K.step_batch(X, T, tau, u, plans, b.P, sim.dt, sim.n_substeps, S)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        K.step_batch(X, T, tau, u, plans, b.P, sim.dt, sim.n_substeps, S)
+    return (time.perf_counter() - t0) / (reps * n) * 1e6
+
+
+def run(quick: bool = False) -> dict:
+    import gymnasium as gym
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    import balarm_env  # noqa: F401
+    n_single = 5_000 if quick else 30_000
+    res: dict = {}
+    with tempfile.TemporaryDirectory() as d:
+        res["compile_cold_s"] = _startup_time(d)
+        res["import_cached_s"] = min(_startup_time(d) for _ in range(3))
+    envs = {"single_step_us": gym.make("BalArm-v0"), "pendulum_step_us": gym.make("Pendulum-v1"),
+            "cartpole_step_us": gym.make("CartPole-v1")}
+    for key, env in envs.items():
+        time_single(env, 500)  # warm up
+    for key, env in envs.items():
+        res[key] = 1e6 * min(time_single(env, n_single, seed=s) for s in range(2))
+    res["vector_env_steps_per_s"] = {}
+    for n in (1, 64, 1024):
+        v = gym.make_vec("BalArm-v0", num_envs=n, vectorization_mode="vector_entry_point")
+        steps = max(20, (2_000 if quick else 10_000) // n)
+        res["vector_env_steps_per_s"][str(n)] = max(time_vector(v, steps, seed=s) for s in range(2))
+    cp = CartPoleVectorEnv(num_envs=1024)
+    res["cartpole_vector_env_steps_per_s"] = max(time_vector(cp, 200 if quick else 1000, seed=s) for s in range(2))
+    res["kernel_us_per_env_step"] = min(time_kernel() for _ in range(3))
+    return res
+
+
+def table(res: dict) -> str:
+    p = res["pendulum_step_us"]
+    c = res["cartpole_vector_env_steps_per_s"]
+    v = res["vector_env_steps_per_s"]
+    rows = [
+        "| measurement | value | ratio |",
+        "|---|---|---|",
+        f"| `gym.make(\"BalArm-v0\")` step | {res['single_step_us']:.1f} µs | {res['single_step_us'] / p:.2f}× Pendulum-v1 |",
+        f"| `gym.make(\"Pendulum-v1\")` step | {p:.1f} µs | 1.00× |",
+        f"| `gym.make(\"CartPole-v1\")` step | {res['cartpole_step_us']:.1f} µs | {res['cartpole_step_us'] / p:.2f}× Pendulum-v1 |",
+    ]
+    for n, sps in v.items():
+        rows.append(f"| BalArm-v0 vector env, N = {n} | {sps:,.0f} env-steps/s | {sps / c:.2f}× CartPoleVectorEnv(1024) |")
+    rows += [
+        f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | 1.00× |",
+        f"| bare kernel (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per env-step | – |",
+        f"| numba cold compile (import → first steps) | {res['compile_cold_s']:.1f} s | – |",
+        f"| start-up with a warm numba cache | {res['import_cached_s']:.2f} s | – |",
+    ]
+    return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="balarm bench", description=__doc__)
+    ap.add_argument("--json", default=None, help="write the numbers to this JSON file")
+    ap.add_argument("--quick", action="store_true", help="fewer steps (a smoke run; noisier)")
+    a = ap.parse_args(argv)
+    res = run(quick=a.quick)
+    print(table(res))
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(res, fh, indent=2)
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,190 @@
+"""Training: smoke runs of every algorithm, resume, reproducibility, loading errors, the rl-zoo3 entry point."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+TRAIN = [sys.executable, "-m", "agents.train"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _train(tmp: Path, *args, timeout=600):
+    r = subprocess.run(TRAIN + list(args) + ["--no-progress"], capture_output=True, text=True, timeout=timeout,
+                       cwd=ROOT)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    return r
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3", "tqc"])
+def test_smoke_train_each_algorithm(tmp_path, algo):
+    run = tmp_path / algo
+    n_envs = ["--n-envs", "2"] if algo == "ppo" else []
+    _train(tmp_path, "--algo", algo, "--env", "BalArm-v0", "--timesteps", "256", "--out", str(run),
+           "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "128", *n_envs)
+    for f in ("model.zip", "config.yml", "command.txt", "monitor.csv", "vecnormalize.pkl", "best/best_model.zip",
+              "best/evaluations.npz", "learning_curve.png"):
+        assert (run / f).exists(), f
+    assert any((run / "tb").rglob("events.out.tfevents*"))
+    ck = sorted((run / "checkpoints").glob("ckpt_*_steps.zip"))
+    assert ck
+    if algo != "ppo":
+        assert sorted((run / "checkpoints").glob("ckpt_replay_buffer_*_steps.pkl"))
+    cfg = yaml.safe_load((run / "config.yml").read_text())
+    assert cfg["algo"] == algo and cfg["env_id"] == "BalArm-v0" and cfg["n_timesteps"] == 256
+
+
+def test_resume_continues_timesteps_and_curve(tmp_path):
+    run = tmp_path / "sac"
+    common = ["--algo", "sac", "--env", "BalArm-v0", "--eval-freq", "100000", "--checkpoint-freq", "200"]
+    _train(tmp_path, *common, "--timesteps", "400", "--out", str(run))
+    _train(tmp_path, "--resume", str(run), "--timesteps", "800")
+    from stable_baselines3 import SAC
+    model = SAC.load(run / "model.zip", device="cpu")
+    assert model.num_timesteps == 800
+    steps = sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*_steps.zip"))
+    assert steps[-1] == 800 and 400 in steps
+    # the TensorBoard curve carries on in the same run directory
+    assert len(list((run / "tb").iterdir())) == 1
+    lines = (run / "command.txt").read_text().splitlines()
+    assert len(lines) == 2 and "--resume" in lines[1]
+    timing = [json.loads(x) for x in (run / "timing.json").read_text().splitlines()]
+    assert [t["timesteps"] for t in timing] == [400, 800]
+
+
+def test_sigint_saves_a_checkpoint_then_resume(tmp_path):
+    run = tmp_path / "ppo"
+    p = subprocess.Popen(TRAIN + ["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "2", "--timesteps", "10000000",
+                                  "--out", str(run), "--eval-freq", "10000000", "--checkpoint-freq", "10000000",
+                                  "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "monitor.csv").exists():
+        time.sleep(0.5)
+    time.sleep(8)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 130, out
+    assert "checkpoint saved" in out
+    ck = sorted((run / "checkpoints").glob("ckpt_*_steps.zip"))
+    assert ck
+    done = int(ck[-1].stem.split("_")[1])
+    assert done > 0
+    _train(tmp_path, "--resume", str(run), "--timesteps", str(done + 64))
+    from stable_baselines3 import PPO
+    assert PPO.load(run / "model.zip", device="cpu").num_timesteps >= done + 64
+
+
+def test_same_seed_gives_same_first_actions(tmp_path):
+    acts = []
+    for k in range(2):
+        run = tmp_path / f"r{k}"
+        _train(tmp_path, "--algo", "td3", "--env", "BalArm-v0", "--timesteps", "300", "--out", str(run),
+               "--eval-freq", "100000", "--seed", "3")
+        from agents.policy import load_policy
+        pol = load_policy(run)
+        import gymnasium as gym
+        env = gym.make("BalArm-v0")
+        obs, _ = env.reset(seed=0)
+        seq = []
+        for _ in range(5):
+            a, _ = pol.predict(obs)
+            seq.append(a)
+            obs, *_ = env.step(a)
+        acts.append(np.array(seq))
+    assert np.array_equal(acts[0], acts[1])
+
+
+def test_residual_agent_round_trip(tmp_path):
+    run = tmp_path / "res"
+    _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "200", "--out", str(run),
+           "--eval-freq", "100000", "--residual", "passive", "--residual-scale", "0.5")
+    from agents.policy import load_policy
+    from balarm_env.evaluation import evaluate
+    pol = load_policy(run)
+    assert pol.residual == "passive" and pol.residual_scale == 0.5
+    res = evaluate(pol, "BalArm-v0", 1, 0)
+    assert res["per_episode"][0]["return"] < 0
+
+
+def test_loading_bad_models_gives_clear_errors(tmp_path):
+    from agents.policy import load_policy
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_policy(tmp_path / "nothing.zip")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "model.zip").write_bytes(b"this is not a zip")
+    (bad / "config.yml").write_text("algo: sac\nenv_id: BalArm-v0\n")
+    with pytest.raises(ValueError, match="not a stable-baselines3 model"):
+        load_policy(bad)
+    nocfg = tmp_path / "nocfg"
+    nocfg.mkdir()
+    (nocfg / "model.zip").write_bytes(b"PK\x05\x06" + b"\0" * 18)
+    with pytest.raises(FileNotFoundError, match="config.yml"):
+        load_policy(nocfg)
+    # a real model, trained on the fixed-mass env (1 action), does not fit BalArm-v0 (2 actions)
+    run = tmp_path / "fm"
+    _train(tmp_path, "--algo", "sac", "--env", "BalArmFixedMass-v0", "--timesteps", "100", "--out", str(run),
+           "--eval-freq", "100000")
+    with pytest.raises(ValueError, match="does not fit"):
+        load_policy(run, "BalArm-v0")
+    # a truncated archive
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    data = (run / "model.zip").read_bytes()
+    (broken / "model.zip").write_bytes(data[: len(data) // 2])
+    (broken / "config.yml").write_text((run / "config.yml").read_text())
+    with pytest.raises(ValueError):
+        load_policy(broken)
+
+
+def test_evaluate_cli_scores_a_saved_agent(tmp_path):
+    run = tmp_path / "agent"
+    _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "100", "--out", str(run),
+           "--eval-freq", "100000")
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, "-m", "balarm_env.cli", "evaluate", "--policy", str(run), "--env",
+                        "BalArm-v0", "--episodes", "1", "--json", str(out)], capture_output=True, text=True,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["per_episode"][0]["rms_pitch"] > 0
+
+
+def test_rl_zoo3_train_entry_point(tmp_path):
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "BalArm-v0", "--gym-packages",
+           "balarm_env", "--conf-file", str(ROOT / "agents/hyperparams/sac.yml"), "-n", "300",
+           "--eval-freq", "-1", "-f", str(tmp_path / "logs"), "--seed", "0"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    saved = list((tmp_path / "logs").rglob("BalArm-v0.zip"))
+    assert saved, list((tmp_path / "logs").rglob("*"))
+
+
+def test_hyperparams_files_parse_for_every_env():
+    from agents.train import ALGOS, load_hyperparams, resolve
+    import balarm_env
+    for algo in ALGOS:
+        for env_id in balarm_env.ENV_IDS:
+            hp, n, n_envs, norm, _ = resolve(load_hyperparams(algo, env_id), None)
+            assert n > 0 and n_envs >= 1 and "policy" in hp
+
+
+@pytest.mark.expensive
+def test_full_training_reaches_target(tmp_path):
+    """A full training run (about an hour); run with `make test-all`."""
+    run = tmp_path / "full"
+    _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--residual", "passive", "--out", str(run),
+           timeout=4 * 3600)
+    from balarm_env.evaluation import evaluate
+    agent = evaluate(str(run), "BalArm-v0", 1, 10_000)
+    base = evaluate("pi-hydraulic", "BalArm-v0", 1, 10_000)
+    assert agent["aggregate"]["rms_pitch"]["mean"] <= 0.8 * base["aggregate"]["rms_pitch"]["mean"]

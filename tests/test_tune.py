@@ -1,0 +1,114 @@
+"""Hyperparameter sweeps: two `balarm tune` workers on one PostgreSQL study, storage errors, rl-zoo3's path."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import pg_server
+
+TUNE = [sys.executable, "-m", "balarm_env.cli", "tune", "--algo", "sac", "--env", "BalArm-v0",
+        "--timesteps", "300", "--eval-freq", "150", "--eval-episodes", "1"]
+
+
+@pytest.fixture(scope="module")
+def pg_url():
+    if not pg_server.available():
+        if os.environ.get("CI"):
+            pytest.fail("PostgreSQL binaries not found; .ci/run installs the postgresql package")
+        pytest.skip("PostgreSQL is not installed (apt-get install postgresql)")
+    server = pg_server.Server()
+    url = server.start()
+    yield url
+    server.stop()
+
+
+def _trials(url, study):
+    import optuna
+    return optuna.load_study(study_name=study, storage=url).get_trials(deepcopy=False)
+
+
+def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path):
+    import optuna
+    from optuna.trial import TrialState
+    env = dict(os.environ, BALARM_TUNE_HEARTBEAT_S="1")
+    study = "two-workers"
+    out = tmp_path / "best.yml"
+    common = TUNE + ["--storage", pg_url, "--study", study, "--out", str(out)]
+    a = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    b = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    # kill worker b in the middle of a trial: wait until two trials run at once, then SIGKILL b
+    deadline = time.time() + 120
+    killed = False
+    while time.time() < deadline and a.poll() is None:
+        try:
+            running = [t for t in _trials(pg_url, study) if t.state == TrialState.RUNNING]
+        except KeyError:
+            running = []
+        if len(running) >= 2 and any(t.number >= 1 for t in running):
+            b.send_signal(signal.SIGKILL)
+            b.wait()
+            killed = True
+            break
+        time.sleep(0.2)
+    assert killed, "never saw both workers running a trial"
+    output, _ = a.communicate(timeout=300)
+    assert a.returncode == 0, output
+    trials = _trials(pg_url, study)
+    numbers = [t.number for t in trials]
+    assert len(numbers) == len(set(numbers))                        # every trial recorded once
+    states = [t.state for t in trials]
+    assert TrialState.RUNNING not in states, states                 # the killed trial did not stay running
+    assert TrialState.FAIL in states                                # it was marked failed ...
+    retried = [t for t in trials if t.system_attrs.get("failed_trial") is not None]
+    assert retried, "the stale trial was not retried"               # ... and retried by the live worker
+    assert sum(s in (TrialState.COMPLETE, TrialState.PRUNED) for s in states) >= 6  # worker a ran all 6
+    assert out.exists() and "BalArm-v0:" in out.read_text()
+    best = optuna.load_study(study_name=study, storage=pg_url).best_trial
+    assert f"trial {best.number}" in out.read_text()
+
+
+def test_sqlite_is_refused_with_alternatives(tmp_path):
+    r = subprocess.run(TUNE + ["--storage", f"sqlite:///{tmp_path}/o.db", "--study", "x", "--trials", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "SQLite" in r.stderr and "journal:" in r.stderr and "postgresql://" in r.stderr
+
+
+def test_unreachable_storage_gives_clear_error():
+    r = subprocess.run(TUNE + ["--storage", "postgresql://u:secret@127.0.0.1:1/db", "--study", "x",
+                               "--trials", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "cannot open the storage" in r.stderr and "server running" in r.stderr
+    assert "secret" not in r.stderr                                   # the password is not printed
+
+
+def test_journal_storage_single_machine(tmp_path):
+    log = tmp_path / "optuna.log"
+    r = subprocess.run(TUNE + ["--storage", f"journal:{log}", "--study", "j", "--trials", "2", "--out",
+                               str(tmp_path / "best.yml")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert log.exists() and (tmp_path / "best.yml").exists()
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+    st = optuna.load_study(study_name="j", storage=JournalStorage(JournalFileBackend(str(log))))
+    assert len(st.trials) == 2
+
+
+def test_rl_zoo3_optimize_with_storage(tmp_path):
+    log = tmp_path / "zoo.log"
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "BalArm-v0", "--gym-packages",
+           "balarm_env", "--conf-file", os.path.abspath("agents/hyperparams/sac.yml"), "-optimize",
+           "--n-trials", "1", "--n-timesteps", "300", "--n-evaluations", "1", "--eval-episodes", "1",
+           "--storage", str(log), "--study-name", "zoo", "--no-optim-plots", "-f", str(tmp_path / "logs"),
+           "--n-startup-trials", "1", "--sampler", "random", "--pruner", "none", "--seed", "0"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    assert log.exists() and log.stat().st_size > 0
