@@ -188,3 +188,21 @@ def test_full_training_reaches_target(tmp_path):
     agent = evaluate(str(run), "BalArm-v0", 1, 10_000)
     base = evaluate("pi-hydraulic", "BalArm-v0", 1, 10_000)
     assert agent["aggregate"]["rms_pitch"]["mean"] <= 0.8 * base["aggregate"]["rms_pitch"]["mean"]
+
+
+def test_shipped_agents_load_and_benchmark_writes_its_files(tmp_path):
+    from agents.benchmark import TRAINED, run, shipped_agents, write
+    for env_id in ("BalArm-v0", "BalArmRandom-v0"):
+        agents = shipped_agents(env_id)
+        assert agents, f"no shipped agent for {env_id}"
+        for a in agents:
+            assert sum(p.stat().st_size for p in a.iterdir()) <= 5 * 1024 * 1024
+            assert (a / "config.yml").exists() and (a / "command.txt").exists()
+    res = run({"BalArm-v0": 1}, include_agents=True)
+    assert {r["policy"].split(" ")[0] for r in res} >= {"passive", "pi-fixed", "pi-hydraulic", "model-based"}
+    assert any("agents/trained" in r["policy"] for r in res)
+    md = write(res, tmp_path)
+    assert "pi-hydraulic" in md and "×" in md
+    for f in ("benchmark.md", "benchmark.json", "benchmark.png"):
+        assert (tmp_path / f).stat().st_size > 100
+    assert TRAINED.exists()

@@ -143,7 +143,9 @@ class BalArmVectorEnv(VectorEnv):
         return info
 
     def close_extras(self, **kwargs: Any) -> None:
-        self.prototype.close()
+        prototype = getattr(self, "prototype", None)   # absent if __init__ failed
+        if prototype is not None:
+            prototype.close()
 
 
 def make_balarm_vec(num_envs: int = 1, **kwargs: Any) -> BalArmVectorEnv:

@@ -233,23 +233,46 @@ def mass_bias(q, qd, mf, p, W):
                 0.0, 0.0, 0.0, 0.0, lc3 * c4, lc3 * s4)
     _store_body(W, 4, mt, 0.0, sx + L3 * c4, sy + L3 * s4, sax - L3 * w4s * c4, say - L3 * w4s * s4,
                 0.0, 0.0, 0.0, 0.0, L3 * c4, L3 * s4)
-    for i in range(NQ * NQ):
-        W[_W_M + i] = 0.0
-    for i in range(NQ):
-        W[_W_B + i] = 0.0
+    # accumulate in registers: J_y = (0, 1) and J_j = perp(s_j) give M_yj = m s_j,x, M_ij = m s_i . s_j and
+    # b_j = s_j x F with F = m (A + g y_hat); the levers are read back from the Jacobian columns just stored
+    M00 = M01 = M02 = M03 = M04 = 0.0
+    M11 = M12 = M13 = M14 = M22 = M23 = M24 = M33 = M34 = M44 = 0.0
+    b0 = b1 = b2 = b3 = b4 = 0.0
     for b in range(NB):
         m = W[_W_MASS + b]
         fx = m * W[_W_AX + b]
         fy = m * (W[_W_AY + b] + g)
         o = b * NQ
-        for i in range(NQ):
-            jxi = W[_W_JX + o + i]
-            jyi = W[_W_JY + o + i]
-            if jxi == 0.0 and jyi == 0.0:
-                continue
-            W[_W_B + i] += jxi * fx + jyi * fy
-            for j in range(i, NQ):
-                W[_W_M + i * NQ + j] += m * (jxi * W[_W_JX + o + j] + jyi * W[_W_JY + o + j])
+        dx, dy = W[_W_JY + o + 1], -W[_W_JX + o + 1]
+        ax_, ay_ = W[_W_JY + o + 2], -W[_W_JX + o + 2]
+        bx_, by_ = W[_W_JY + o + 3], -W[_W_JX + o + 3]
+        cx_, cy_ = W[_W_JY + o + 4], -W[_W_JX + o + 4]
+        M00 += m
+        M01 += m * dx
+        M02 += m * ax_
+        M03 += m * bx_
+        M04 += m * cx_
+        M11 += m * (dx * dx + dy * dy)
+        M12 += m * (dx * ax_ + dy * ay_)
+        M13 += m * (dx * bx_ + dy * by_)
+        M14 += m * (dx * cx_ + dy * cy_)
+        M22 += m * (ax_ * ax_ + ay_ * ay_)
+        M23 += m * (ax_ * bx_ + ay_ * by_)
+        M24 += m * (ax_ * cx_ + ay_ * cy_)
+        M33 += m * (bx_ * bx_ + by_ * by_)
+        M34 += m * (bx_ * cx_ + by_ * cy_)
+        M44 += m * (cx_ * cx_ + cy_ * cy_)
+        b0 += fy
+        b1 += dx * fy - dy * fx
+        b2 += ax_ * fy - ay_ * fx
+        b3 += bx_ * fy - by_ * fx
+        b4 += cx_ * fy - cy_ * fx
+    W[_W_M + 0], W[_W_M + 1], W[_W_M + 2], W[_W_M + 3], W[_W_M + 4] = M00, M01, M02, M03, M04
+    W[_W_M + 6], W[_W_M + 7], W[_W_M + 8], W[_W_M + 9] = M11, M12, M13, M14
+    W[_W_M + 12], W[_W_M + 13], W[_W_M + 14] = M22, M23, M24
+    W[_W_M + 18], W[_W_M + 19] = M33, M34
+    W[_W_M + 24] = M44
+    W[_W_B + 0], W[_W_B + 1], W[_W_B + 2], W[_W_B + 3], W[_W_B + 4] = b0, b1, b2, b3, b4
     # rotary inertias: link 1 turns with theta + q1, link 2 with theta + q1 + q2, the comp link with theta + q3
     W[_W_M + 1 * NQ + 1] += p[P_IB] + I1 + I2 + I3
     W[_W_M + 1 * NQ + 2] += I1 + I2

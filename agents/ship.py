@@ -1,0 +1,49 @@
+"""Copy a finished run's agent into ``agents/trained/<env-id>/<algo>/`` (at most 5 MB).
+
+    python -m agents.ship runs/sac_balarm [--name sac] [--final]
+
+Ships EvalCallback's best model (chosen on the evaluation seeds) unless ``--final``, with its
+VecNormalize statistics, the run's config, learning curve, timing and the exact command lines.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+import yaml
+
+LIMIT = 5 * 1024 * 1024
+TRAINED = Path(__file__).with_name("trained")
+
+
+def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
+    cfg = yaml.safe_load((run / "config.yml").read_text())
+    dest = TRAINED / cfg["env_id"] / (name or cfg["algo"])
+    dest.mkdir(parents=True, exist_ok=True)
+    src_model = run / "model.zip" if final else run / "best" / "best_model.zip"
+    src_vn = run / "vecnormalize.pkl" if final else run / "best" / "vecnormalize.pkl"
+    shutil.copy(src_model, dest / "model.zip")
+    if src_vn.exists():
+        shutil.copy(src_vn, dest / "vecnormalize.pkl")
+    for f in ("config.yml", "learning_curve.png", "command.txt", "timing.json"):
+        if (run / f).exists():
+            shutil.copy(run / f, dest / f)
+    size = sum(p.stat().st_size for p in dest.iterdir())
+    if size > LIMIT:
+        raise SystemExit(f"{dest} is {size / 2**20:.1f} MB, over the 5 MB limit")
+    return dest
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m agents.ship", description=__doc__)
+    ap.add_argument("run")
+    ap.add_argument("--name", default=None, help="directory name under agents/trained/<env>/ (default: algo)")
+    ap.add_argument("--final", action="store_true", help="ship the final model instead of the best one")
+    a = ap.parse_args(argv)
+    print(ship(Path(a.run), a.name, a.final))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
