@@ -52,17 +52,23 @@ def make_storage(url: str):
     if "://" not in url:
         raise StorageError(f"unknown storage {url!r}: give journal:PATH or an RDB URL such as "
                            "postgresql://user:password@host:5432/db")
-    try:
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")   # heartbeats are marked experimental in Optuna
-            return RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=3 * HEARTBEAT_S,
-                              engine_kwargs={"pool_pre_ping": True, "connect_args": _connect_args(url)},
-                              **_stale_callback())
-    except Exception as e:  # sqlalchemy's OperationalError, ImportError for a missing driver, ...
-        raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: "
-                           f"{str(e).splitlines()[0] if str(e) else ''} -- is the server running and "
-                           "reachable, and the database created?") from None
+    import time
+    import warnings
+    for attempt in range(6):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")   # heartbeats are marked experimental in Optuna
+                return RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=3 * HEARTBEAT_S,
+                                  engine_kwargs={"pool_pre_ping": True, "connect_args": _connect_args(url)},
+                                  **_stale_callback())
+        except Exception as e:  # sqlalchemy's OperationalError, ImportError for a missing driver, ...
+            # workers starting together on a fresh database race to create Optuna's tables: retry
+            if type(e).__name__ in ("IntegrityError", "ProgrammingError") and attempt < 5:
+                time.sleep(0.5 * (attempt + 1))
+                continue
+            raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: "
+                               f"{str(e).splitlines()[0] if str(e) else ''} -- is the server running and "
+                               "reachable, and the database created?") from None
 
 
 def _stale_callback() -> dict:

@@ -132,10 +132,11 @@ def table(res: dict) -> str:
         f"| `gym.make(\"Pendulum-v1\")` step | {p:.1f} µs | 1.00× |",
         f"| `gym.make(\"CartPole-v1\")` step | {res['cartpole_step_us']:.1f} µs | {res['cartpole_step_us'] / p:.2f}× Pendulum-v1 |",
     ]
+    single = 1e6 / res["single_step_us"]
     for n, sps in v.items():
-        rows.append(f"| BalArm-v0 vector env, N = {n} | {sps:,.0f} env-steps/s | {sps / c:.2f}× CartPoleVectorEnv(1024) |")
+        rows.append(f"| BalArm-v0 vector env, N = {n} | {sps:,.0f} env-steps/s | {sps / single:.1f}× the single env |")
     rows += [
-        f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | 1.00× |",
+        f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | {c / v['1024']:.0f}× BalArm's N = 1024 |",
         f"| bare kernel (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per env-step | – |",
         f"| numba cold compile (import → first steps) | {res['compile_cold_s']:.1f} s | – |",
         f"| start-up with a warm numba cache | {res['import_cached_s']:.2f} s | – |",

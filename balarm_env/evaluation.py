@@ -140,7 +140,11 @@ def format_table(results: list[dict]) -> str:
     sep = "|" + "---|" * (len(METRICS) + 2)
     rows = [head, sep]
     for r in results:
-        cells = [f"{_fmt(r['aggregate'][k]['mean'])} ± {_fmt(r['aggregate'][k]['std'])}" for k in METRICS]
+        cells = []
+        for k in METRICS:
+            mean, std = r["aggregate"][k]["mean"], r["aggregate"][k]["std"]
+            std = 0.0 if std <= 1e-9 * max(abs(mean), 1e-300) else std   # rounding noise of identical episodes
+            cells.append(f"{_fmt(mean)} ± {_fmt(std)}")
         rows.append(f"| {r['policy']} | {r['env']} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
