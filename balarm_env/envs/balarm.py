@@ -167,7 +167,7 @@ class BalArmEnv(BalArmBaseEnv):
     `r = −(w_pitch·(θ/θ_scale)² + w_bounce·(Δy/y_scale)² + w_torque·(τ3/τ_max)² + w_valve·u²) − failure`,
     with `failure = failure_penalty` on the step that ends the episode by failure, else 0. `info` carries
     each part: `reward_pitch`, `reward_bounce`, `reward_torque`, `reward_valve`, `reward_failure`; they
-    sum to the reward. With the defaults, the passive arm on the paper's scenario costs about 0.9 per step
+    sum to the reward. With the defaults, the passive arm on the paper's scenario costs about 0.9 per step at the start (0.27 per step over the whole episode)
     (its static pitch is about −1.9 mrad).
 
     ## Starting State
