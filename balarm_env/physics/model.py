@@ -160,10 +160,8 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
 
     def residual(y, th):
         K.mass_bias(np.array([y, th, q1, q2, q3]), zero, mf, p, W)
-        h1, h2 = p[K.P_H1], p[K.P_H2]
-        f1 = p[K.P_K1] * (y + h1 * th)
-        f2 = p[K.P_K2] * (y - h2 * th)
-        return np.array([-(f1 + f2) - W[K._W_B + 0], -(h1 * f1 - h2 * f2) - W[K._W_B + 1]])
+        Qy, Qth = K._suspension(np.array([y, th, q3, 0.0, 0.0, 0.0, mf, 0.0]), p)  # the kernel's spring law
+        return np.array([Qy - W[K._W_B + 0], Qth - W[K._W_B + 1]])
 
     x = np.zeros(2)
     for _ in range(50):
