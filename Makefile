@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m balarm_env.demo --out results
+	$(BIN)/python -m agents.demo --out results
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from balarm_env.evaluation import evaluate, format_table
 
+from .policy import resolve_policy
+
 TRAINED = Path(__file__).with_name("trained")
 BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based")
 TARGETS = {"BalArm-v0": 0.8, "BalArmRandom-v0": 0.7}
@@ -29,10 +31,10 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True) ->
     results = []
     for env_id, n in episodes.items():
         for name in BASELINES:
-            results.append(evaluate(name, env_id, n, seed))
+            results.append(evaluate(resolve_policy(name, env_id), env_id, n, seed, policy_name=name))
         if include_agents:
             for path in shipped_agents(env_id):
-                r = evaluate(str(path), env_id, n, seed)
+                r = evaluate(resolve_policy(str(path), env_id), env_id, n, seed)
                 r["policy"] = f"{path.name} (agents/trained/{env_id}/{path.name})"
                 results.append(r)
     return results

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ["SB3Policy", "load_policy"]
+__all__ = ["SB3Policy", "load_policy", "load_any", "resolve_policy"]
 
 
 class SB3Policy:
@@ -76,7 +76,7 @@ def _find(path: Path) -> tuple[Path, Path, Path | None]:
 
 def load_policy(path: str | Path, env_id: str | None = None) -> SB3Policy:
     """A :class:`SB3Policy` from a saved agent; errors name the problem and the file."""
-    from agents.train import algo_class
+    from agents.experiment import algo_class
     import balarm_env
     import gymnasium as gym
 
@@ -122,7 +122,6 @@ class RLlibPolicy:
     """predict() of an RLlib checkpoint's RLModule (its deterministic action: the Gaussian's mean)."""
 
     def __init__(self, path: Path) -> None:
-        import torch  # noqa: F401
         from ray.rllib.core.rl_module.rl_module import RLModule
         mod_dir = path / "learner_group" / "learner" / "rl_module" / "default_policy"
         if not mod_dir.exists():
@@ -150,3 +149,16 @@ def load_any(path: str | Path, env_id: str | None = None):
     if path.is_dir() and (path / "rllib_checkpoint.json").exists():
         return RLlibPolicy(path)
     return load_policy(path, env_id)
+
+
+def resolve_policy(name_or_path: str, env_id: str):
+    """A controller of ``baselines`` by name, or a saved stable-baselines3 agent or RLlib checkpoint by path."""
+    from baselines import CONTROLLERS, make_controller
+
+    if name_or_path in CONTROLLERS:
+        return make_controller(name_or_path, env_id)
+    path = Path(name_or_path)
+    if path.exists():
+        return load_any(path, env_id)
+    raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({sorted(CONTROLLERS)}) and no such "
+                     "file or directory (give the path of a saved stable-baselines3 model)")

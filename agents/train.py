@@ -25,84 +25,14 @@ import re
 import shlex
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-ALGOS = ("ppo", "sac", "td3", "tqc")
-HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
-TRAIN_SEED0 = 200_000
-EVAL_SEED0 = 500_000
-OFF_POLICY = ("sac", "td3", "tqc")
-
-
-def algo_class(name: str):
-    name = name.lower()
-    if name in ("ppo", "sac", "td3"):
-        import stable_baselines3 as sb3
-        return getattr(sb3, name.upper())
-    if name == "tqc":
-        try:
-            from sb3_contrib import TQC
-        except ImportError as e:
-            raise SystemExit("TQC needs sb3-contrib: pip install sb3-contrib") from e
-        return TQC
-    raise ValueError(f"unknown algorithm {name!r}; choose from {ALGOS}")
-
-
-def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict:
-    """The rl-zoo3 style entry of ``env_id`` in ``agents/hyperparams/<algo>.yml`` (or ``path``)."""
-    path = Path(path) if path else HYPERPARAMS_DIR / f"{algo}.yml"
-    if not path.exists():
-        raise FileNotFoundError(f"hyperparameter file {path} not found")
-    data = yaml.safe_load(path.read_text())
-    if env_id not in data:
-        raise KeyError(f"{path} has no entry for {env_id!r}; entries: {sorted(k for k in data if k != 'default')}")
-    return dict(data[env_id])
-
-
-def _linear(initial: float):
-    def schedule(progress_remaining: float) -> float:
-        return progress_remaining * initial
-    return schedule
-
-
-def resolve(hp: dict, n_envs_override: int | None):
-    """Split a zoo entry into (algo kwargs, n_timesteps, n_envs, normalize kwargs or None)."""
-    import torch.nn as nn  # noqa: F401  (used by policy_kwargs strings)
-    hp = dict(hp)
-    n_timesteps = int(float(hp.pop("n_timesteps", 1e5)))
-    n_envs = int(hp.pop("n_envs", 1))
-    if n_envs_override:
-        n_envs = n_envs_override
-    normalize = hp.pop("normalize", False)
-    if isinstance(normalize, str):
-        normalize = eval(normalize, {"__builtins__": {}}, {"True": True, "False": False})  # zoo format
-    norm = (normalize if isinstance(normalize, dict) else {}) if normalize else None
-    if "policy_kwargs" in hp and isinstance(hp["policy_kwargs"], str):
-        hp["policy_kwargs"] = eval(hp["policy_kwargs"], {"__builtins__": {}}, {"dict": dict, "nn": nn})
-    for key in ("learning_rate", "clip_range"):
-        v = hp.get(key)
-        if isinstance(v, str) and v.startswith("lin_"):
-            hp[key] = _linear(float(v[4:]))
-    noise_type = hp.pop("noise_type", None)
-    noise_std = hp.pop("noise_std", 0.1)
-    return hp, n_timesteps, n_envs, norm, (noise_type, noise_std)
-
-
-def _make_vec(env_id, n_envs, env_kwargs, seed, monitor_path=None, residual=None, residual_scale=1.0):
-    from stable_baselines3.common.vec_env import VecMonitor
-
-    from balarm_env.integrations.sb3 import make_sb3_vec_env
-    venv = make_sb3_vec_env(env_id, n_envs, env_kwargs)
-    venv.seed(seed)
-    venv = VecMonitor(venv, filename=str(monitor_path) if monitor_path else None,
-                      info_keywords=("failure",) if monitor_path else ())
-    if residual:
-        from .residual import ResidualVecEnv
-        venv = ResidualVecEnv(venv, residual, env_id, residual_scale)
-    return venv
+from .experiment import (ALGOS, EVAL_SEED0, OFF_POLICY, TRAIN_SEED0, algo_class, load_hyperparams,  # noqa: F401
+                         make_envs, make_model, resolve)
 
 
 def _latest_checkpoint(run: Path):
@@ -198,116 +128,147 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+@dataclass
+class RunConfig:
+    """Everything a run is made from; a resumed run reads it back from its ``config.yml``."""
+
+    algo: str
+    env_id: str
+    env_kwargs: dict
+    seed: int
+    total: int                   # timesteps to reach
+    hp_raw: dict                 # the zoo entry as written (what config.yml records)
+    n_envs_override: int | None
+    run: Path
+    residual: str | None
+    residual_scale: float
+    resume: bool
+
+    @property
+    def train_seed(self) -> int:
+        return TRAIN_SEED0 + 1000 * self.seed
+
+
+def configure(args) -> RunConfig:
+    """The run's configuration: from the command line, or from the run directory for ``--resume``."""
+    import balarm_env
+    if args.resume:
+        run = Path(args.resume)
+        if not (run / "config.yml").exists():
+            raise SystemExit(f"balarm train: --resume {run}: no config.yml there (not a run directory)")
+        cfg = yaml.safe_load((run / "config.yml").read_text())
+        return RunConfig(cfg["algo"], cfg["env_id"], cfg["env_kwargs"], cfg["seed"],
+                         int(args.timesteps or cfg["n_timesteps"]), cfg["hyperparams"], cfg["n_envs"], run,
+                         cfg.get("residual"), cfg.get("residual_scale", 1.0), True)
+    try:
+        env_kwargs = json.loads(args.env_kwargs)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"balarm train: --env-kwargs is not valid JSON: {e}")
+    if args.env not in balarm_env.ENV_IDS:
+        raise SystemExit(f"balarm train: unknown env {args.env!r}; choose from {list(balarm_env.ENV_IDS)}")
+    hp_raw = load_hyperparams(args.algo, args.env, args.hyperparams)
+    total = int(args.timesteps or resolve(hp_raw).n_timesteps)
+    return RunConfig(args.algo, args.env, env_kwargs, args.seed, total, hp_raw, args.n_envs,
+                     Path(args.out or f"runs/{args.algo}/{args.env}_{args.seed}"), args.residual,
+                     args.residual_scale, False)
+
+
+def load_model(rc: RunConfig, setup, venv):
+    """The newest checkpoint of a run (with its normalisation statistics and replay buffer), on ``venv``."""
+    from stable_baselines3.common.vec_env import VecNormalize
+    steps, ck = _latest_checkpoint(rc.run)
+    vn = rc.run / "checkpoints" / f"ckpt_vecnormalize_{steps}_steps.pkl"
+    if setup.normalize is not None and vn.exists():
+        venv = VecNormalize.load(str(vn), venv.venv)
+    model = algo_class(rc.algo).load(ck, env=venv, device="cpu", tensorboard_log=str(rc.run / "tb"))
+    rb = rc.run / "checkpoints" / f"ckpt_replay_buffer_{steps}_steps.pkl"
+    if rc.algo in OFF_POLICY and rb.exists():
+        model.load_replay_buffer(rb)
+    print(f"resuming {rc.run} from {ck.name} ({model.num_timesteps} of {rc.total} timesteps)")
+    return model, venv
+
+
+def write_config(rc: RunConfig, setup, threads: int) -> None:
+    config = {"algo": rc.algo, "env_id": rc.env_id, "env_kwargs": rc.env_kwargs, "seed": rc.seed,
+              "n_envs": setup.n_envs, "n_timesteps": rc.total, "hyperparams": rc.hp_raw,
+              "normalize": setup.normalize is not None, "train_seed0": rc.train_seed, "eval_seed0": EVAL_SEED0,
+              "threads": threads, "residual": rc.residual, "residual_scale": rc.residual_scale,
+              "versions": _versions()}
+    (rc.run / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
+
+
+def make_callbacks(rc: RunConfig, setup, eval_env, args):
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    from .callbacks import SaveVecNormalize, SeededEvalCallback
+    norm = setup.normalize is not None
+    per_env = max(1, setup.n_envs)
+    on_best = SaveVecNormalize(rc.run / "best" / "vecnormalize.pkl") if norm else None
+    eval_cb = SeededEvalCallback(eval_env, EVAL_SEED0, callback_on_new_best=on_best,
+                                 best_model_save_path=str(rc.run / "best"), log_path=str(rc.run / "best"),
+                                 eval_freq=max(1, args.eval_freq // per_env), n_eval_episodes=args.eval_episodes,
+                                 deterministic=True, verbose=0)
+    ck_cb = CheckpointCallback(save_freq=max(1, args.checkpoint_freq // per_env),
+                               save_path=str(rc.run / "checkpoints"), name_prefix="ckpt",
+                               save_replay_buffer=rc.algo in OFF_POLICY, save_vecnormalize=norm)
+    return CallbackList([ck_cb, eval_cb])
+
+
+def learn(model, rc: RunConfig, callbacks, progress_bar: bool) -> tuple[bool, float]:
+    """Train up to ``rc.total`` timesteps; Ctrl-C saves a checkpoint. Returns (interrupted, wall seconds)."""
+    remaining = rc.total - model.num_timesteps
+    t0 = time.perf_counter()
+    interrupted = False
+    if remaining > 0:
+        try:
+            model.learn(remaining, callback=callbacks, reset_num_timesteps=not rc.resume, tb_log_name="run",
+                        progress_bar=progress_bar)
+        except KeyboardInterrupt:
+            interrupted = True
+            path = save_checkpoint(model, rc.run, rc.algo in OFF_POLICY)
+            print(f"\ninterrupted at {model.num_timesteps} timesteps; checkpoint saved to {path}; "
+                  f"continue with: balarm train --resume {rc.run}")
+    return interrupted, time.perf_counter() - t0
+
+
+def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> None:
+    """The final model and statistics (unless interrupted), timing and the learning curve."""
+    if not interrupted:
+        save_checkpoint(model, rc.run, rc.algo in OFF_POLICY)
+        model.save(rc.run / "model.zip")
+        if setup.normalize is not None:
+            model.get_vec_normalize_env().save(str(rc.run / "vecnormalize.pkl"))
+    with (rc.run / "timing.json").open("a") as fh:
+        fh.write(json.dumps({"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
+                             "interrupted": interrupted}) + "\n")
+    plot_learning_curve(rc.run, f"{rc.algo.upper()} on {rc.env_id}")
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     import torch
     torch.set_num_threads(args.threads)
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import VecNormalize
 
-    import balarm_env
-
-    resume = Path(args.resume) if args.resume else None
-    if resume:
-        if not (resume / "config.yml").exists():
-            raise SystemExit(f"balarm train: --resume {resume}: no config.yml there (not a run directory)")
-        cfg = yaml.safe_load((resume / "config.yml").read_text())
-        args.algo, args.env, args.seed = cfg["algo"], cfg["env_id"], cfg["seed"]
-        env_kwargs = cfg["env_kwargs"]
-        total = int(args.timesteps or cfg["n_timesteps"])
-        args.residual, args.residual_scale = cfg.get("residual"), cfg.get("residual_scale", 1.0)
-        run = resume
-        hp_raw = cfg["hyperparams"]
-        n_envs_cli = cfg["n_envs"]
+    rc = configure(args)
+    setup = resolve(rc.hp_raw, rc.n_envs_override)
+    rc.run.mkdir(parents=True, exist_ok=True)
+    set_random_seed(rc.seed)
+    venv, eval_env = make_envs(setup, rc.env_id, rc.env_kwargs, rc.train_seed, args.eval_episodes,
+                               rc.run / "monitor.csv", rc.residual, rc.residual_scale)
+    if rc.resume:
+        model, venv = load_model(rc, setup, venv)
     else:
-        try:
-            env_kwargs = json.loads(args.env_kwargs)
-        except json.JSONDecodeError as e:
-            raise SystemExit(f"balarm train: --env-kwargs is not valid JSON: {e}")
-        if args.env not in balarm_env.ENV_IDS:
-            raise SystemExit(f"balarm train: unknown env {args.env!r}; choose from {list(balarm_env.ENV_IDS)}")
-        hp_raw = load_hyperparams(args.algo, args.env, args.hyperparams)
-        run = Path(args.out or f"runs/{args.algo}/{args.env}_{args.seed}")
-        total = None
-        n_envs_cli = args.n_envs
-    hp, n_timesteps, n_envs, norm, (noise_type, noise_std) = resolve(hp_raw, n_envs_cli)
-    total = total or int(args.timesteps or n_timesteps)
-    if "learning_starts" in hp and hp["learning_starts"] >= total:  # tiny budgets (smoke runs) still learn
-        hp["learning_starts"] = total // 2
-    run.mkdir(parents=True, exist_ok=True)
-    set_random_seed(args.seed)
-    cls = algo_class(args.algo)
-    train_seed = TRAIN_SEED0 + 1000 * args.seed
-    venv = _make_vec(args.env, n_envs, env_kwargs, train_seed, run / "monitor.csv", args.residual,
-                     args.residual_scale)
-    eval_env = _make_vec(args.env, args.eval_episodes, env_kwargs, EVAL_SEED0, None, args.residual,
-                         args.residual_scale)
-    if norm is not None:
-        venv = VecNormalize(venv, gamma=hp.get("gamma", 0.99), **norm)
-        eval_env = VecNormalize(eval_env, training=False, norm_reward=False, **{k: v for k, v in norm.items()
-                                                                               if k != "norm_reward"})
-    if noise_type:
-        from stable_baselines3.common.noise import NormalActionNoise
-        n_act = venv.action_space.shape[0]
-        hp["action_noise"] = NormalActionNoise(np.zeros(n_act), noise_std * np.ones(n_act))
-
-    off = args.algo in OFF_POLICY
-    if resume:
-        steps, ck = _latest_checkpoint(run)
-        vn = run / "checkpoints" / f"ckpt_vecnormalize_{steps}_steps.pkl"
-        if norm is not None and vn.exists():
-            venv = VecNormalize.load(str(vn), venv.venv)
-        model = cls.load(ck, env=venv, device="cpu", tensorboard_log=str(run / "tb"))
-        rb = run / "checkpoints" / f"ckpt_replay_buffer_{steps}_steps.pkl"
-        if off and rb.exists():
-            model.load_replay_buffer(rb)
-        print(f"resuming {run} from {ck.name} ({model.num_timesteps} of {total} timesteps)")
-    else:
-        model = cls(env=venv, seed=args.seed, device="cpu", tensorboard_log=str(run / "tb"), verbose=0, **hp)
-        config = {"algo": args.algo, "env_id": args.env, "env_kwargs": env_kwargs, "seed": args.seed,
-                  "n_envs": n_envs, "n_timesteps": total, "hyperparams": hp_raw, "normalize": norm is not None,
-                  "train_seed0": train_seed, "eval_seed0": EVAL_SEED0, "threads": args.threads,
-                  "residual": args.residual, "residual_scale": args.residual_scale,
-                  "versions": _versions()}
-        (run / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
-    with (run / "command.txt").open("a") as fh:
+        model = make_model(rc.algo, setup, venv, rc.total, rc.seed, tensorboard_log=str(rc.run / "tb"))
+        write_config(rc, setup, args.threads)
+    with (rc.run / "command.txt").open("a") as fh:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm train {shlex.join(argv)}\n")
-
-    per_env = max(1, n_envs)
-    on_best = _SaveVecNormalize(run / "best" / "vecnormalize.pkl") if norm is not None else None
-    eval_cb = _SeededEval(eval_env, EVAL_SEED0, callback_on_new_best=on_best,
-                          best_model_save_path=str(run / "best"), log_path=str(run / "best"),
-                          eval_freq=max(1, args.eval_freq // per_env), n_eval_episodes=args.eval_episodes,
-                          deterministic=True, verbose=0)
-    ck_cb = CheckpointCallback(save_freq=max(1, args.checkpoint_freq // per_env), save_path=str(run / "checkpoints"),
-                               name_prefix="ckpt", save_replay_buffer=off, save_vecnormalize=norm is not None)
-    remaining = total - model.num_timesteps
-    t0 = time.perf_counter()
-    interrupted = False
-    if remaining > 0:
-        try:
-            model.learn(remaining, callback=CallbackList([ck_cb, eval_cb]), reset_num_timesteps=resume is None,
-                        tb_log_name="run", progress_bar=not args.no_progress)
-        except KeyboardInterrupt:
-            interrupted = True
-            path = save_checkpoint(model, run, off)
-            print(f"\ninterrupted at {model.num_timesteps} timesteps; checkpoint saved to {path}; "
-                  f"continue with: balarm train --resume {run}")
-    wall = time.perf_counter() - t0
-    if not interrupted:
-        save_checkpoint(model, run, off)
-        model.save(run / "model.zip")
-        if norm is not None:
-            model.get_vec_normalize_env().save(str(run / "vecnormalize.pkl"))
-    with (run / "timing.json").open("a") as fh:
-        fh.write(json.dumps({"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
-                             "interrupted": interrupted}) + "\n")
-    plot_learning_curve(run, f"{args.algo.upper()} on {args.env}")
+    interrupted, wall = learn(model, rc, make_callbacks(rc, setup, eval_env, args), not args.no_progress)
+    save_run(model, rc, setup, interrupted, wall)
     venv.close()
     eval_env.close()
-    print(f"{'stopped' if interrupted else 'done'}: {model.num_timesteps} timesteps in {wall:.0f} s -> {run}")
+    print(f"{'stopped' if interrupted else 'done'}: {model.num_timesteps} timesteps in {wall:.0f} s -> {rc.run}")
     return 130 if interrupted else 0
 
 
@@ -320,37 +281,6 @@ def _versions() -> dict:
     return {"python": platform.python_version(), "balarm_env": balarm_env.__version__,
             "stable_baselines3": stable_baselines3.__version__, "gymnasium": gymnasium.__version__,
             "torch": str(torch.__version__)}
-
-
-from stable_baselines3.common.callbacks import BaseCallback, EvalCallback  # noqa: E402
-
-
-class _SaveVecNormalize(BaseCallback):
-    """Saves the VecNormalize statistics next to a new best model, so the two always match."""
-
-    def __init__(self, path: Path):
-        super().__init__()
-        self.path = path
-
-    def _on_step(self) -> bool:
-        vn = self.model.get_vec_normalize_env()
-        if vn is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            vn.save(str(self.path))
-        return True
-
-
-class _SeededEval(EvalCallback):
-    """EvalCallback that reseeds its env before every evaluation, so each one scores the same tasks."""
-
-    def __init__(self, eval_env, seed: int, **kw):
-        super().__init__(eval_env, **kw)
-        self._eval_seed = seed
-
-    def _on_step(self) -> bool:
-        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            self.eval_env.seed(self._eval_seed)
-        return super()._on_step()
 
 
 if __name__ == "__main__":

@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
-import numpy as np
 import yaml
 
-from .train import ALGOS, EVAL_SEED0, TRAIN_SEED0, algo_class, load_hyperparams, resolve
-
-import os
+from .experiment import ALGOS, EVAL_SEED0, TRAIN_SEED0, load_hyperparams, make_envs, make_model, resolve
 
 HEARTBEAT_S = int(os.environ.get("BALARM_TUNE_HEARTBEAT_S", "10"))  # tests shorten it
 
@@ -113,61 +111,24 @@ def sample(trial, algo: str, base: dict) -> dict:
 
 
 def objective_factory(args, base: dict):
-    import optuna
-    from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.vec_env import VecNormalize
-
-    from .train import _make_vec
-
-    class _Prune(BaseCallback):
-        def __init__(self, trial, eval_env, every):
-            super().__init__()
-            self.trial, self.eval_env, self.every = trial, eval_env, every
-            self.last = -np.inf
-            self.step_i = 0
-
-        def _on_step(self) -> bool:
-            if self.n_calls % self.every:
-                return True
-            if isinstance(self.eval_env, VecNormalize):
-                self.eval_env.obs_rms = self.model.get_vec_normalize_env().obs_rms
-            self.eval_env.seed(EVAL_SEED0)
-            mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=args.eval_episodes,
-                                      deterministic=True)
-            self.last = float(mean)
-            self.step_i += 1
-            self.trial.report(self.last, self.step_i)
-            if self.trial.should_prune():
-                raise optuna.TrialPruned()
-            return True
+    from .callbacks import TrialEvalCallback
 
     def objective(trial):
         import torch
         torch.set_num_threads(args.threads)
         hp_raw = sample(trial, args.algo, base)
-        hp, _n, n_envs, norm, (noise_type, noise_std) = resolve(hp_raw, args.n_envs)
-        venv = _make_vec(args.env, n_envs, {}, TRAIN_SEED0 + trial.number)
-        eval_env = _make_vec(args.env, args.eval_episodes, {}, EVAL_SEED0)
-        if norm is not None:
-            venv = VecNormalize(venv, gamma=hp.get("gamma", 0.99), **norm)
-            eval_env = VecNormalize(eval_env, training=False, norm_reward=False)
-        if noise_type:
-            from stable_baselines3.common.noise import NormalActionNoise
-            k = venv.action_space.shape[0]
-            hp["action_noise"] = NormalActionNoise(np.zeros(k), noise_std * np.ones(k))
-        if "learning_starts" in hp:   # tiny budgets (smoke tests) must still reach the learning phase
-            hp["learning_starts"] = min(hp["learning_starts"], args.timesteps // 4)
-        model = algo_class(args.algo)(env=venv, seed=trial.number, device="cpu", verbose=0, **hp)
-        cb = _Prune(trial, eval_env, max(1, args.eval_freq // max(1, n_envs)))
+        setup = resolve(hp_raw, args.n_envs)
+        venv, eval_env = make_envs(setup, args.env, {}, TRAIN_SEED0 + trial.number, args.eval_episodes)
+        model = make_model(args.algo, setup, venv, args.timesteps, trial.number)
+        cb = TrialEvalCallback(trial, eval_env, max(1, args.eval_freq // max(1, setup.n_envs)), EVAL_SEED0,
+                               args.eval_episodes)
         try:
             model.learn(args.timesteps, callback=cb)
+            if cb.n_reports == 0:   # budget shorter than one evaluation period: evaluate once at the end
+                cb.evaluate_and_report()
         finally:
             venv.close()
             eval_env.close()
-        if cb.step_i == 0:   # budget shorter than one evaluation period: evaluate once at the end
-            cb.n_calls = cb.every
-            cb._on_step()
         trial.set_user_attr("hyperparams", hp_raw)
         return cb.last
 

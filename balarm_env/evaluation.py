@@ -1,5 +1,8 @@
 """One evaluation harness for classical and learned policies (``balarm evaluate``).
 
+The harness takes policy *objects* (anything with SB3's ``predict``); turning a controller name or a
+saved agent's path into one is the job of the layers above (``agents.policy.resolve_policy``).
+
 Episode k of an evaluation uses seed ``seed + k``. Every policy is driven through the same loop: the
 observation goes to ``policy.predict(obs, state, episode_start, deterministic=True)``, the action to
 ``env.step``, and the metrics below are computed from the env's ``info``.
@@ -14,13 +17,13 @@ import gymnasium as gym
 import numpy as np
 
 import balarm_env  # noqa: F401  (registers the ids)
+from balarm_env.physics import DEFAULT_DT as DT
 
-__all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "resolve_policy", "format_table"]
+__all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "check_env_id", "format_table", "save_json"]
 
 METRICS = ("return", "rms_pitch", "max_abs_pitch", "rms_bounce", "max_abs_bounce", "initial_error_torque",
            "error_torque_settle_s", "comp_energy_j", "fluid_moved_kg", "failures")
 SETTLE_THRESHOLD = 0.5  # N m
-DT = 0.01
 
 
 def episode_metrics(trace: dict) -> dict:
@@ -55,9 +58,15 @@ _TRACE_KEYS = ("pitch", "bounce", "t_arms", "tau3", "q3_rate", "fluid_mass", "ti
                "valve_opening", "tau1", "tau2", "q3")
 
 
-def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None) -> dict:
-    """Run one episode; return its trace (see :func:`episode_metrics`) with extra plotting series."""
+def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None, on_step=None) -> dict:
+    """Run one episode; return its trace (see :func:`episode_metrics`) with extra plotting series.
+
+    ``on_step(env, k)``, if given, is called after the reset (k = 0) and after the k-th step (a video
+    grabs its frames there).
+    """
     obs, info = env.reset(seed=seed, options=options)
+    if on_step is not None:
+        on_step(env, 0)
     trace: dict[str, Any] = {k: [] for k in _TRACE_KEYS}
     trace.update(reward=[], t_arms0=float(info["t_arms"]), fluid0=float(info["fluid_mass"]), failed=False,
                  info0=info)
@@ -67,6 +76,8 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None) ->
         start = np.zeros((1,), dtype=bool)
         obs, reward, terminated, truncated, info = env.step(action)
         trace["reward"].append(reward)
+        if on_step is not None:
+            on_step(env, len(trace["reward"]))
         for k in _TRACE_KEYS:
             trace[k].append(float(info[k]))
         if terminated or truncated:
@@ -76,24 +87,15 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None) ->
     return trace
 
 
-def resolve_policy(name_or_path: str, env_id: str):
-    """A controller from ``baselines`` by name, a saved stable-baselines3 agent or an RLlib checkpoint by path."""
-    from baselines import CONTROLLERS, make_controller
-
-    if name_or_path in CONTROLLERS:
-        return make_controller(name_or_path, env_id)
-    path = Path(name_or_path)
-    if path.exists():
-        from agents.policy import load_any
-        return load_any(path, env_id)
-    raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({sorted(CONTROLLERS)}) and no such "
-                     "file or directory (give the path of a saved stable-baselines3 model)")
+def check_env_id(env_id: str) -> str:
+    """``env_id`` if Gymnasium knows it, else a ValueError listing the BalArm ids."""
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown env id {env_id!r}; BalArm ids: {list(balarm_env.ENV_IDS)}")
+    return env_id
 
 
 def _make_env(env_id: str, env_kwargs: dict | None) -> gym.Env:
-    if env_id not in gym.registry:
-        raise ValueError(f"unknown env id {env_id!r}; BalArm ids: {list(balarm_env.ENV_IDS)}")
-    return gym.make(env_id, **(env_kwargs or {}))
+    return gym.make(check_env_id(env_id), **(env_kwargs or {}))
 
 
 def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | None = None,
@@ -101,9 +103,9 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | N
     """Score ``policy`` on ``episodes`` episodes with seeds seed, seed+1, ...; the harness's JSON layout."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    if isinstance(policy, str):
-        policy_name = policy_name or policy
-        policy = resolve_policy(policy, env_id)
+    if not callable(getattr(policy, "predict", None)):
+        raise TypeError(f"policy must have a predict(obs, state, episode_start, deterministic) method, got "
+                        f"{type(policy).__name__}; resolve names and paths with agents.policy.resolve_policy")
     env = _make_env(env_id, env_kwargs)
     per, traces = [], []
     for k in range(episodes):
@@ -116,7 +118,7 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | N
     env.close()
     agg = {key: {"mean": float(np.mean([m[key] for m in per])), "std": float(np.std([m[key] for m in per]))}
            for key in METRICS}
-    out = {"policy": policy_name or type(policy).__name__, "env": env_id, "episodes": episodes, "seed": seed,
+    out = {"policy": policy_name or getattr(policy, "name", type(policy).__name__), "env": env_id, "episodes": episodes, "seed": seed,
            "env_kwargs": env_kwargs or {}, "aggregate": agg, "per_episode": per}
     if keep_traces:
         out["traces"] = traces

@@ -1,46 +1,41 @@
-"""``balarm video``: write a GIF or MP4 of one episode of a policy (rgb_array rendering)."""
+"""Videos of one episode (rgb_array rendering), written as GIF or MP4; ``balarm video`` is the command."""
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
+__all__ = ["record", "save"]
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="balarm video", description=__doc__)
-    ap.add_argument("--policy", default="pi-hydraulic", help="controller name or saved-model path")
-    ap.add_argument("--env", default="BalArm-v0")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--every", type=int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
-    ap.add_argument("--out", default="results/episode.gif", help=".gif or .mp4 (mp4 needs imageio-ffmpeg)")
-    a = ap.parse_args(argv)
+
+def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
+    """Frames of one episode of ``policy`` (an object with ``predict``): after the reset and every ``every`` steps."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     import gymnasium as gym
-    import imageio.v2 as imageio
 
-    from .evaluation import resolve_policy
-    policy = resolve_policy(a.policy, a.env)
-    env = gym.make(a.env, render_mode="rgb_array")
-    obs, _ = env.reset(seed=a.seed)
-    frames = [env.render()]
-    state, k = None, 0
-    start = [True]
-    while True:
-        act, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
-        start = [False]
-        obs, _r, term, trunc, _ = env.step(act)
-        k += 1
-        if k % a.every == 0:
-            frames.append(env.render())
-        if term or trunc:
-            break
-    env.close()
-    out = Path(a.out)
+    from .evaluation import run_episode
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    env = gym.make(env_id, render_mode="rgb_array")
+    frames: list = []
+
+    def grab(e, k):
+        if k % every == 0:
+            frames.append(e.render())
+
+    try:
+        run_episode(env, policy, seed, on_step=grab)
+    finally:
+        env.close()
+    return frames
+
+
+def save(frames: list, out: str | Path, fps: float) -> Path:
+    """Write frames to ``out``: ``.gif``, or ``.mp4`` (needs imageio-ffmpeg)."""
+    import imageio.v2 as imageio
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fps = 100 / a.every
     if out.suffix == ".gif":
         imageio.mimsave(out, frames, duration=1000 / fps, loop=0)
     else:
         imageio.mimsave(out, frames, fps=fps)
-    print(f"wrote {out} ({len(frames)} frames, {fps:g} fps)")
-    return 0
+    return out

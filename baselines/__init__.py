@@ -1,11 +1,14 @@
 """Classical baselines for BalArm: the paper's PI (+ hydraulic logic), a passive hold and a model-based
-controller. ``make_controller(name, env_id)`` builds one with the tuned gains of ``gains.json``."""
+controller. ``make_controller(name, env)`` builds one with the tuned gains of ``gains.json``.
+
+Layer: ``baselines`` builds on ``balarm_env`` (its physics, observation layout and harness) and imports
+nothing from ``agents``."""
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic
+from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic, action_dim_of
 
 __all__ = ["CONTROLLERS", "make_controller", "tuned_gains", "Controller", "Passive", "PIFixed",
            "PIHydraulic", "ModelBased"]
@@ -22,9 +25,9 @@ def tuned_gains(name: str) -> dict:
     return dict(data.get(name, {}).get("gains", {}))
 
 
-def make_controller(name: str, env_id: str = "BalArm-v0", **gains) -> Controller:
-    """A controller by name, for the action space of ``env_id``, with tuned gains overridden by ``gains``."""
+def make_controller(name: str, env="BalArm-v0", **gains) -> Controller:
+    """A controller by name, for the action space of ``env`` (an env id, an env or an action space), with
+    tuned gains overridden by ``gains``."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; known: {sorted(CONTROLLERS)}")
-    action_dim = 1 if "FixedMass" in env_id else 2
-    return CONTROLLERS[name](action_dim=action_dim, **{**tuned_gains(name), **gains})
+    return CONTROLLERS[name](action_dim=action_dim_of(env), **{**tuned_gains(name), **gains})

@@ -12,42 +12,41 @@ from :mod:`balarm_env.physics` (the same kernel the environment runs), on the no
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
-from balarm_env.envs.core import OBS_INDEX, OBS_SCALES, PREVIEW_SCALE, PREVIEW_TIMES
+from balarm_env.envs import EnvConfig
+from balarm_env.envs.observation import PREVIEW_TIMES, Readings, decode
+from balarm_env.physics import DEFAULT_DT as DT
 from balarm_env.physics import Params
 from balarm_env.physics import kernel as K
 
-__all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "ModelBased", "Readings"]
+__all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "ModelBased", "action_dim_of"]
 
-DT = 0.01  # control period [s]
-_NPREV = len(PREVIEW_TIMES)
+_REWARD = EnvConfig()   # the env's default reward weights and scales
 
 
-class Readings:
-    """Physical sensor values decoded from a batch of observations (N, 24)."""
+@functools.lru_cache(maxsize=None)
+def _action_space_of_id(env_id: str):
+    import gymnasium as gym
+    e = gym.make(env_id)
+    space = e.action_space
+    e.close()
+    return space
 
-    def __init__(self, obs: np.ndarray, params: Params) -> None:
-        ix = OBS_INDEX
-        sc = OBS_SCALES
-        col = lambda name: obs[:, ix[name]] * sc[ix[name]]  # noqa: E731
-        self.theta = col("pitch")
-        self.theta_rate = col("pitch_rate")
-        self.q1 = col("q1")
-        self.q2 = col("q2")
-        self.q1_rate = col("q1_rate")
-        self.q2_rate = col("q2_rate")
-        self.q3 = col("q3")
-        self.q3_rate = col("q3_rate")
-        self.fluid = obs[:, ix["fluid_mass"]] * params.fluid_max
-        self.opening = col("valve_opening")
-        self.t_arms = col("error_torque")
-        self.arm_force = col("arm_force")
-        self.bounce = col("bounce_dev")
-        self.bounce_rate = col("bounce_rate")
-        k = ix["q1_plan_0.1s"]
-        self.preview_q1 = self.q1[:, None] + PREVIEW_SCALE * obs[:, k:k + _NPREV]
-        self.preview_q2 = self.q2[:, None] + PREVIEW_SCALE * obs[:, k + _NPREV:k + 2 * _NPREV]
+
+def action_dim_of(env) -> int:
+    """The action dimension of an env id, an env or an action space (1: fixed mass, 2: with valves)."""
+    if isinstance(env, str):
+        import balarm_env  # noqa: F401  (registers the ids)
+        space = _action_space_of_id(env)
+    else:
+        space = getattr(env, "single_action_space", None) or getattr(env, "action_space", env)
+    shape = getattr(space, "shape", None)
+    if shape is None or len(shape) != 1 or shape[0] not in (1, 2):
+        raise ValueError(f"a BalArm controller needs an action space of shape (1,) or (2,), got {space!r}")
+    return int(shape[0])
 
 
 def static_loads(params_array: np.ndarray, theta, q1, q2, q3, fluid) -> np.ndarray:
@@ -90,16 +89,11 @@ class Controller:
         return np.broadcast_to(self.gains[name], (n,))
 
     def initial_state(self, r: Readings) -> np.ndarray:
-        return np.zeros((len(r.q3), self.state_size))
+        return np.zeros((r.n, self.state_size))
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        obs = np.asarray(observation, dtype=np.float64)
-        single = obs.ndim == 1
-        obs2 = np.atleast_2d(obs)
-        if obs2.ndim != 2 or obs2.shape[1] != len(OBS_SCALES):
-            raise ValueError(f"observation must have shape ({len(OBS_SCALES)},) or (N, {len(OBS_SCALES)}), "
-                             f"got {obs.shape}")
-        r = Readings(obs2, self.params)
+        single = np.ndim(observation) == 1
+        r = decode(observation, self.params.fluid_max)
         fresh = self.initial_state(r)
         if state is None:
             state = fresh
@@ -117,7 +111,7 @@ class Controller:
 
     def _hold(self, r: Readings, q3_ref: np.ndarray, n: int) -> np.ndarray:
         """Inner loop: PD on q3 plus the gravity feed-forward of the compensating arm [N m]."""
-        grav = static_loads(self._p, r.theta, r.q1, r.q2, r.q3, r.fluid)[:, 2]
+        grav = static_loads(self._p, r.pitch, r.q1, r.q2, r.q3, r.fluid_mass)[:, 2]
         return grav + self.g("kp", n) * (q3_ref - r.q3) - self.g("kd", n) * r.q3_rate
 
     def _act(self, r: Readings, state: np.ndarray):
@@ -134,7 +128,7 @@ class Passive(Controller):
         return r.q3[:, None].copy()
 
     def _act(self, r, state):
-        n = len(r.q3)
+        n = r.n
         return self._hold(r, state[:, 0], n), np.zeros(n), state
 
 
@@ -152,13 +146,13 @@ class PIFixed(Controller):
     state_size = 2  # [q3_start, integral of e]
 
     def initial_state(self, r):
-        s = np.zeros((len(r.q3), self.state_size))
+        s = np.zeros((r.n, self.state_size))
         s[:, 0] = r.q3
         return s
 
     def _pi(self, r, state):
-        n = len(r.q3)
-        e = r.t_arms
+        n = r.n
+        e = r.error_torque
         ki = self.g("ki_t", n)
         state[:, 1] += e * DT
         lo, hi = self.params.q3_min + 0.05, self.params.q3_max - 0.05
@@ -171,7 +165,7 @@ class PIFixed(Controller):
         return self._hold(r, q3_ref, n)
 
     def _act(self, r, state):
-        return self._pi(r, state), np.zeros(len(r.q3)), state
+        return self._pi(r, state), np.zeros(r.n), state
 
 
 class PIHydraulic(PIFixed):
@@ -190,12 +184,12 @@ class PIHydraulic(PIFixed):
 
     def initial_state(self, r):
         s = super().initial_state(r)
-        s[:, 2] = r.t_arms
+        s[:, 2] = r.error_torque
         return s
 
     def _act(self, r, state):
-        n = len(r.q3)
-        e = r.t_arms
+        n = r.n
+        e = r.error_torque
         prev = state[:, 2].copy()
         tau = self._pi(r, state)
         db = self.g("deadband", n)
@@ -228,7 +222,8 @@ class ModelBased(Controller):
     """
 
     name = "model-based"
-    defaults = {"lead": 0.2, "q3_weight": 1.0, "fluid_weight": 1.0, "torque_weight": 0.01, "valve_weight": 0.01,
+    defaults = {"lead": 0.2, "q3_weight": 1.0, "fluid_weight": 1.0, "torque_weight": _REWARD.torque_weight,
+                "valve_weight": _REWARD.valve_weight,
                 "rate_weight": 0.0, "ff_gain": 1.0, "relin_steps": 50.0, "max_rate": 100.0,
                 "fill_rate": 0.8}
     state_size = 5  # [q3_start, payload estimate, steps since start, q3 reference, fill reference]
@@ -238,13 +233,13 @@ class ModelBased(Controller):
         self._gains_cache: dict = {}
 
     def initial_state(self, r):
-        s = np.zeros((len(r.q3), self.state_size))
+        s = np.zeros((r.n, self.state_size))
         s[:, 0] = r.q3
         g = self.params.gravity
         arm = self.params.link1_mass + self.params.link2_mass + self.params.comp_mass + self.params.tip_dry_mass
-        s[:, 1] = np.clip(-r.arm_force / g - arm - r.fluid, 0.0, None)
+        s[:, 1] = np.clip(-r.arm_force / g - arm - r.fluid_mass, 0.0, None)
         s[:, 3] = r.q3
-        s[:, 4] = r.fluid
+        s[:, 4] = r.fluid_mass
         return s
 
     # -- model pieces (all from the physics kernel) --
@@ -304,7 +299,8 @@ class ModelBased(Controller):
         M[:nx, nx:] = B * DT
         E = expm(M)
         Ad, Bd = E[:nx, :nx], E[:nx, nx:]
-        Q = np.diag([0.1 / 2e-5 ** 2, 1.0 / 2e-3 ** 2, gw("q3_weight"), 0.0, gw("rate_weight"),
+        Q = np.diag([_REWARD.bounce_weight / _REWARD.bounce_scale ** 2, _REWARD.pitch_weight / _REWARD.pitch_scale ** 2,
+                     gw("q3_weight"), 0.0, gw("rate_weight"),
                      gw("rate_weight"), gw("fluid_weight"), 0.0]) * DT
         Q[3, 3] = 1e-6
         R = np.diag([gw("torque_weight") / p[K.P_TAUMAX] ** 2, gw("valve_weight")]) * DT
@@ -315,10 +311,11 @@ class ModelBased(Controller):
         return np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
 
     def _act(self, r, state):
-        n = len(r.q3)
+        n = r.n
         tau = np.zeros(n)
         valve = np.zeros(n)
         h = np.array((0.0,) + PREVIEW_TIMES)
+        hp = PREVIEW_TIMES[0]   # spacing of the preview samples (uniform, from t) [s]
         q1p = np.column_stack([r.q1, r.preview_q1])
         q2p = np.column_stack([r.q2, r.preview_q2])
         lead = np.clip(self.g("lead", n), 0.0, PREVIEW_TIMES[-1])
@@ -336,8 +333,8 @@ class ModelBased(Controller):
             q3s, ms = state[i, 3], state[i, 4]
             taus = static_loads(p, 0.0, [q1l], [q2l], [q3s], ms)[0, 2]
             y_s = 0.0  # the observation's bounce is already the deviation from static equilibrium
-            x = np.array([r.bounce[i], r.theta[i], r.q3[i], r.bounce_rate[i], r.theta_rate[i], r.q3_rate[i],
-                          r.fluid[i], r.opening[i]])
+            x = np.array([r.bounce_dev[i], r.pitch[i], r.q3[i], r.bounce_rate[i], r.pitch_rate[i], r.q3_rate[i],
+                          r.fluid_mass[i], r.valve_opening[i]])
             x_eq = np.array([y_s, 0.0, q3s, 0.0, 0.0, 0.0, ms, 0.0])
             step = int(state[i, 2])
             key = (i, int(step // relin[i]))
@@ -352,15 +349,15 @@ class ModelBased(Controller):
             Kg = cache[key]
             u = np.array([taus, 0.0]) - Kg @ (x - x_eq)
             # feed-forward of the main arm's planned inertial reaction (second differences of the preview)
-            qdd1 = (q1p[i, 2] - 2 * q1p[i, 1] + q1p[i, 0]) / 0.01
-            qdd2 = (q2p[i, 2] - 2 * q2p[i, 1] + q2p[i, 0]) / 0.01
-            qd1 = (q1p[i, 1] - q1p[i, 0]) / 0.1
-            qd2 = (q2p[i, 1] - q2p[i, 0]) / 0.1
+            qdd1 = (q1p[i, 2] - 2 * q1p[i, 1] + q1p[i, 0]) / (hp * hp)
+            qdd2 = (q2p[i, 2] - 2 * q2p[i, 1] + q2p[i, 0]) / (hp * hp)
+            qd1 = (q1p[i, 1] - q1p[i, 0]) / hp
+            qd2 = (q2p[i, 1] - q2p[i, 0]) / hp
             W = K.new_workspace()
-            qq = np.array([0.0, r.theta[i], r.q1[i], r.q2[i], r.q3[i]])
-            K.mass_bias(qq, np.array([0.0, 0.0, qd1, qd2, 0.0]), r.fluid[i], p, W)
+            qq = np.array([0.0, r.pitch[i], r.q1[i], r.q2[i], r.q3[i]])
+            K.mass_bias(qq, np.array([0.0, 0.0, qd1, qd2, 0.0]), r.fluid_mass[i], p, W)
             t_dyn = K.arm_loads(np.array([0.0, 0.0, qdd1, qdd2, 0.0]), p, W)[0]
-            K.mass_bias(qq, np.zeros(5), r.fluid[i], p, W)
+            K.mass_bias(qq, np.zeros(5), r.fluid_mass[i], p, W)
             t_stat = K.arm_loads(np.zeros(5), p, W)[0]
             tau[i] = u[0] + self.g("ff_gain", n)[i] * (t_dyn - t_stat)
             valve[i] = u[1]

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import balarm_env  # noqa: F401
-from balarm_env.evaluation import METRICS, episode_metrics, evaluate, resolve_policy
+from agents.policy import resolve_policy
+from balarm_env.evaluation import METRICS, episode_metrics, evaluate
 from baselines import CONTROLLERS, make_controller
 
 
@@ -18,8 +19,9 @@ from baselines import CONTROLLERS, make_controller
 def paper_results():
     out = {}
     for name in CONTROLLERS:
-        out[(name, "BalArm-v0")] = evaluate(name, "BalArm-v0", 1, 0, keep_traces=True)
-    out[("pi-fixed", "BalArmFixedMass-v0")] = evaluate("pi-fixed", "BalArmFixedMass-v0", 1, 0, keep_traces=True)
+        out[(name, "BalArm-v0")] = evaluate(make_controller(name), "BalArm-v0", 1, 0, keep_traces=True)
+    out[("pi-fixed", "BalArmFixedMass-v0")] = evaluate(make_controller("pi-fixed", "BalArmFixedMass-v0"),
+                                                       "BalArmFixedMass-v0", 1, 0, keep_traces=True)
     return out
 
 
@@ -106,7 +108,7 @@ def test_metrics_on_synthetic_trajectory():
 
 def test_harness_json_layout(tmp_path):
     out = tmp_path / "r.json"
-    rc = subprocess.run([sys.executable, "-m", "balarm_env.cli", "evaluate", "--policy", "passive", "--env",
+    rc = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", "passive", "--env",
                          "BalArmRandom-v0", "--episodes", "2", "--seed", "7", "--json", str(out)],
                         capture_output=True, text=True)
     assert rc.returncode == 0, rc.stderr
@@ -128,7 +130,7 @@ def test_harness_json_layout(tmp_path):
     (["--policy", "passive", "--env-kwargs", '{"pitch_limt": 1}'], "pitch_limt"),
 ])
 def test_evaluate_cli_errors(args, message):
-    rc = subprocess.run([sys.executable, "-m", "balarm_env.cli", "evaluate", "--episodes", "1", *args],
+    rc = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--episodes", "1", *args],
                         capture_output=True, text=True)
     assert rc.returncode == 2
     assert message in rc.stderr
@@ -140,7 +142,7 @@ def test_resolve_policy_unknown():
 
 
 def test_reproduce_end_to_end(tmp_path):
-    from balarm_env.reproduce import main
+    from baselines.reproduce import main
     assert main(["--out", str(tmp_path)]) == 0
     expected = ["table2.md", "table2.json", "fig10_torques.png", "fig11_tip_mass.png", "fig12_error_torque.png",
                 "fig13_bounce_varying.png", "fig14_bounce_fixed.png", "fig15_pitch_varying.png",

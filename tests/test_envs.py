@@ -234,8 +234,8 @@ def test_render_rgb_array_headless(monkeypatch):
 def test_video_command_writes_a_gif(tmp_path, monkeypatch):
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     import imageio.v2 as imageio
-    from balarm_env.video import main
+    from agents.cli import cmd_video
     out = tmp_path / "episode.gif"
-    assert main(["--policy", "passive", "--env", "BalArm-v0", "--every", "100", "--out", str(out)]) == 0
+    assert cmd_video(["--policy", "passive", "--env", "BalArm-v0", "--every", "100", "--out", str(out)]) == 0
     frames = imageio.mimread(out)
     assert len(frames) == 11 and frames[0].shape[:2] == (480, 640)

@@ -133,15 +133,6 @@ def test_static_equilibrium_is_at_rest():
 
 # ---------------- energy and power ----------------
 
-def _energy_run(params, tau3_fn, plan, n_steps, dt, substep, q3=0.0, q3d=0.0):
-    sim = Simulator(params, dt=dt, substep=substep)
-    eq = sim.reset(plan, q3=q3, fluid_mass=5.0)
-    x = sim.state
-    x[K.X_Q3D] = q3d
-    sim.set_state(x)
-    return sim, eq
-
-
 def test_energy_conserved_without_dampers():
     params = P.replace(damper_c1=0.0, damper_c2=0.0, stop_damping=0.0, q3_min=-7.0, q3_max=7.0)
     sim = Simulator(params)

@@ -58,6 +58,7 @@ def test_rllib_ppo_on_two_env_runners(tmp_path):
     meta = json.loads((out / "balarm.json").read_text())
     seeds = [s for runner in meta["env_runner_seeds"] for s in runner]
     assert len(seeds) == 2 and len(set(seeds)) == 2                 # per-worker seeds differ
+    from agents.policy import resolve_policy
     from balarm_env.evaluation import evaluate
-    res = evaluate(str(out), "BalArm-v0", 1, 0)                      # scored by the common harness
+    res = evaluate(resolve_policy(str(out), "BalArm-v0"), "BalArm-v0", 1, 0)                      # scored by the common harness
     assert res["per_episode"][0]["rms_pitch"] > 0

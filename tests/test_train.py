@@ -151,7 +151,7 @@ def test_evaluate_cli_scores_a_saved_agent(tmp_path):
     _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "100", "--out", str(run),
            "--eval-freq", "100000")
     out = tmp_path / "r.json"
-    r = subprocess.run([sys.executable, "-m", "balarm_env.cli", "evaluate", "--policy", str(run), "--env",
+    r = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", str(run), "--env",
                         "BalArm-v0", "--episodes", "1", "--json", str(out)], capture_output=True, text=True,
                        cwd=ROOT)
     assert r.returncode == 0, r.stderr
@@ -170,12 +170,12 @@ def test_rl_zoo3_train_entry_point(tmp_path):
 
 
 def test_hyperparams_files_parse_for_every_env():
-    from agents.train import ALGOS, load_hyperparams, resolve
+    from agents.experiment import ALGOS, load_hyperparams, resolve
     import balarm_env
     for algo in ALGOS:
         for env_id in balarm_env.ENV_IDS:
-            hp, n, n_envs, norm, _ = resolve(load_hyperparams(algo, env_id), None)
-            assert n > 0 and n_envs >= 1 and "policy" in hp
+            setup = resolve(load_hyperparams(algo, env_id), None)
+            assert setup.n_timesteps > 0 and setup.n_envs >= 1 and "policy" in setup.algo_kwargs
 
 
 @pytest.mark.expensive
@@ -184,9 +184,10 @@ def test_full_training_reaches_target(tmp_path):
     run = tmp_path / "full"
     _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--residual", "passive", "--out", str(run),
            timeout=4 * 3600)
+    from agents.policy import resolve_policy
     from balarm_env.evaluation import evaluate
-    agent = evaluate(str(run), "BalArm-v0", 1, 10_000)
-    base = evaluate("pi-hydraulic", "BalArm-v0", 1, 10_000)
+    agent = evaluate(resolve_policy(str(run), "BalArm-v0"), "BalArm-v0", 1, 10_000)
+    base = evaluate(resolve_policy("pi-hydraulic", "BalArm-v0"), "BalArm-v0", 1, 10_000)
     assert agent["aggregate"]["rms_pitch"]["mean"] <= 0.8 * base["aggregate"]["rms_pitch"]["mean"]
 
 

@@ -11,7 +11,7 @@ import pytest
 
 import pg_server
 
-TUNE = [sys.executable, "-m", "balarm_env.cli", "tune", "--algo", "sac", "--env", "BalArm-v0",
+TUNE = [sys.executable, "-m", "agents.cli", "tune", "--algo", "sac", "--env", "BalArm-v0",
         "--timesteps", "300", "--eval-freq", "150", "--eval-episodes", "1"]
 
 

@@ -7,6 +7,7 @@ import pytest
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 import balarm_env
+from balarm_env.envs.observation import NOBS
 from balarm_env.envs.vector import BalArmVectorEnv
 
 IDS = balarm_env.ENV_IDS
@@ -27,7 +28,7 @@ def test_make_vec_returns_native_vector_env(env_id):
     v = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point")
     assert isinstance(v, VectorEnv) and isinstance(v.unwrapped, BalArmVectorEnv)
     assert v.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
-    assert v.observation_space.shape == (3, 24)
+    assert v.observation_space.shape == (3, NOBS)
     obs, info = v.reset(seed=0)
     assert v.observation_space.contains(obs)
     assert info["pitch"].shape == (3,)

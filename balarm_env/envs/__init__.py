@@ -1,7 +1,8 @@
 """BalArm Gymnasium environments."""
 from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv
-from .core import OBS_NAMES, REWARD_PARTS, EnvConfig, Task
+from .core import REWARD_PARTS, EnvConfig, Task
+from .observation import OBS_FIELDS, OBS_NAMES, decode
 from .tasks import RandomTaskRanges
 
 __all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "EnvConfig", "Task",
-           "RandomTaskRanges", "OBS_NAMES", "REWARD_PARTS"]
+           "RandomTaskRanges", "OBS_FIELDS", "OBS_NAMES", "REWARD_PARTS", "decode"]

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import textwrap
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..physics import Params
-from .core import OBS_HIGH, OBS_LOW, BatchEngine, EnvConfig, Task
+from .core import BatchEngine, EnvConfig, Task
+from .observation import OBS_HIGH, OBS_LOW, markdown_table
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
 
 __all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "check_action"]
@@ -41,20 +43,13 @@ class BalArmBaseEnv(gym.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
     hydraulics = True
 
-    def __init__(self, render_mode: str | None = None, *, params: Params | dict | None = None,
-                 valve_mode: str = "proportional", pitch_weight: float = 1.0, bounce_weight: float = 0.1,
-                 torque_weight: float = 0.01, valve_weight: float = 0.01, pitch_scale: float = 2e-3,
-                 bounce_scale: float = 2e-5, pitch_limit: float = 0.05, failure_penalty: float = 100.0,
-                 substep: float = 0.0025) -> None:
+    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+        """``config``: the keyword arguments of :class:`EnvConfig` (the Arguments table), validated there."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
                              f"got {render_mode!r}")
         self.render_mode = render_mode
-        self.config = EnvConfig(
-            params=Params() if params is None else params, valve_mode=valve_mode, pitch_weight=pitch_weight,
-            bounce_weight=bounce_weight, torque_weight=torque_weight, valve_weight=valve_weight,
-            pitch_scale=pitch_scale, bounce_scale=bounce_scale, pitch_limit=pitch_limit,
-            failure_penalty=failure_penalty, substep=substep)
+        self.config = EnvConfig.from_kwargs(type(self).__name__, config)
         self.config = self.config.replace(params=self._adapt_params(self.config.params))
         n_act = 2 if self.hydraulics else 1
         self.action_space = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
@@ -94,8 +89,7 @@ class BalArmBaseEnv(gym.Env):
             e.act[0, 1] = 0.0
         e.step()
         info = e.info_row(0)
-        reward = (info["reward_pitch"] + info["reward_bounce"] + info["reward_torque"] + info["reward_valve"]
-                  + info["reward_failure"])
+        reward = float(e.reward[0])
         terminated = e.status[0] != 0.0
         if self.render_mode == "human":
             self.render()
@@ -144,24 +138,7 @@ class BalArmEnv(BalArmBaseEnv):
     `Box(low, high, (24,), float32)`: each entry is a sensor reading divided by its scale, kept inside
     [Min, Max] (a safety net: the pitch limit terminates at 5).
 
-    | Num | Observation | Scale | Min | Max |
-    |-----|-------------|-------|-----|-----|
-    | 0 | base bounce deviation from static equilibrium y − y_s | 1e-4 m | -100 | 100 |
-    | 1 | base pitch θ | 0.01 rad | -10 | 10 |
-    | 2 | bounce rate ẏ | 0.01 m/s | -100 | 100 |
-    | 3 | pitch rate θ̇ | 0.1 rad/s | -100 | 100 |
-    | 4 | main joint 1 angle q1 | π rad | -2 | 2 |
-    | 5 | main joint 2 angle q2 | π rad | -2 | 2 |
-    | 6 | q̇1 | 1 rad/s | -10 | 10 |
-    | 7 | q̇2 | 1 rad/s | -10 | 10 |
-    | 8 | compensating joint angle q3 | 1 rad | -2 | 2 |
-    | 9 | q̇3 | 5 rad/s | -20 | 20 |
-    | 10 | bellows fluid mass m_f | fluid_max (6 kg) | 0 | 1 |
-    | 11 | valve opening | 1 | -1 | 1 |
-    | 12 | error torque T_arms (the arms' moment on the base) | 10 N·m | -50 | 50 |
-    | 13 | vertical arm force on the base | 250 N | -10 | 10 |
-    | 14-18 | planned q1(t + h) − q1(t), h = 0.1 … 0.5 s | 0.5 rad | -10 | 10 |
-    | 19-23 | planned q2(t + h) − q2(t), h = 0.1 … 0.5 s | 0.5 rad | -10 | 10 |
+    <observation table>
 
     ## Rewards
     `r = −(w_pitch·(θ/θ_scale)² + w_bounce·(Δy/y_scale)² + w_torque·(τ3/τ_max)² + w_valve·u²) − failure`,
@@ -213,14 +190,14 @@ class BalArmFixedMassEnv(BalArmBaseEnv):
     ## Description
     `BalArm-v0` with the hydraulics removed: the bellows holds a fixed 5 kg (the paper's "tip mass
     fixed" case), and the agent drives only the compensating joint. Everything else — task, observation,
-    reward, episode end, arguments — is as in `BalArm-v0`; the observation keeps the same 24 entries (the
+    reward, episode end, arguments — is as in `BalArm-v0`; the observation keeps the same entries (the
     fluid mass reads 5/6 and the valve opening 0 throughout), so controllers transfer between the two.
 
     ## Action Space
     `Box(-1, 1, (1,), float32)`: [τ3 / τ_max]. Clipping and errors as in `BalArm-v0`.
 
     ## Observation Space
-    As `BalArm-v0` (24 entries).
+    As `BalArm-v0` (the same NOBS = 24 entries).
 
     ## Rewards
     As `BalArm-v0`; `reward_valve` is always 0.
@@ -309,3 +286,7 @@ class BalArmRandomEnv(BalArmBaseEnv):
     def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
         return draw_random_task(rng, self.config.params, self.task_ranges, check_options(options),
                                 self.config.pitch_limit)
+
+
+# The observation table is generated from the one layout (observation.OBS_FIELDS), never written by hand.
+BalArmEnv.__doc__ = BalArmEnv.__doc__.replace("    <observation table>", textwrap.indent(markdown_table(), "    "))

@@ -16,43 +16,18 @@ from numba import njit
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion, static_equilibrium
 from ..physics import kernel as K
+from .observation import (NOBS, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL, O_OPENING, O_PITCH, O_PITCH_RATE,
+                          O_PREVIEW_Q1, O_PREVIEW_Q2, O_Q1, O_Q1_RATE, O_Q2, O_Q2_RATE, O_Q3, O_Q3_RATE, O_T_ARMS,
+                          OBS_HIGH, OBS_INDEX, OBS_LOW, OBS_NAMES, OBS_SCALES, PREVIEW_TIMES)
 
 __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
-           "FAILURES", "REWARD_PARTS", "PREVIEW_TIMES"]
+           "FAILURES", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
 
-PREVIEW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5)   # planned-motion preview horizons [s]
-PREVIEW_SCALE = 0.5                          # rad
-
-# (name, scale, low, high) of each observation entry; observation = physical value / scale, and the
-# observation is kept inside [low, high] (a safety net: pitch terminates at 5 units by default).
-_OBS = [
-    ("bounce_dev", 1e-4, -100.0, 100.0),     # y - y_static [m]
-    ("pitch", 1e-2, -10.0, 10.0),            # theta [rad]
-    ("bounce_rate", 1e-2, -100.0, 100.0),    # y' [m/s]
-    ("pitch_rate", 1e-1, -100.0, 100.0),     # theta' [rad/s]
-    ("q1", math.pi, -2.0, 2.0),              # main joint 1 [rad]
-    ("q2", math.pi, -2.0, 2.0),              # main joint 2 [rad]
-    ("q1_rate", 1.0, -10.0, 10.0),           # [rad/s]
-    ("q2_rate", 1.0, -10.0, 10.0),           # [rad/s]
-    ("q3", 1.0, -2.0, 2.0),                  # compensating joint [rad]
-    ("q3_rate", 5.0, -20.0, 20.0),           # [rad/s]
-    ("fluid_mass", None, 0.0, 1.0),          # bellows fluid / fluid_max (capacity, or inventory if less)
-    ("valve_opening", 1.0, -1.0, 1.0),       # [-1, 1]
-    ("error_torque", 10.0, -50.0, 50.0),     # T_arms [N m]
-    ("arm_force", 250.0, -10.0, 10.0),       # vertical arm force on the base [N]
-]
-for _j in (1, 2):
-    for _h in PREVIEW_TIMES:
-        _OBS.append((f"q{_j}_plan_{_h:.1f}s", PREVIEW_SCALE, -10.0, 10.0))  # q_plan(t+h) - q_plan(t) [rad]
-
-OBS_NAMES = tuple(o[0] for o in _OBS)
-OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
-OBS_SCALES = tuple(o[1] for o in _OBS)
-OBS_LOW = np.array([o[2] for o in _OBS], dtype=np.float32)
-OBS_HIGH = np.array([o[3] for o in _OBS], dtype=np.float32)
-NOBS = len(_OBS)
+# the reward's named parts (they sum to the reward); the compiled step writes them by these indices
 REWARD_PARTS = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve", "reward_failure")
-FAILURES = ("", "pitch_limit", "non_finite")
+RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE, RW_FAILURE = range(len(REWARD_PARTS))
+NRW = len(REWARD_PARTS)
+FAILURES = ("", "pitch_limit", "non_finite")   # info["failure"] by status code
 
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
@@ -86,6 +61,16 @@ class EnvConfig:
     failure_penalty: float = 100.0
     substep: float = DEFAULT_SUBSTEP
 
+    @classmethod
+    def from_kwargs(cls, env_name: str, kwargs: dict) -> "EnvConfig":
+        """The config of an env's keyword arguments; an unknown name is a TypeError listing the valid ones."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise TypeError(f"{env_name} got unexpected keyword argument(s) {unknown}; valid keywords: "
+                            f"{['render_mode'] + names}")
+        return cls(**kwargs)
+
     def __post_init__(self) -> None:
         if isinstance(self.params, dict):
             object.__setattr__(self, "params", Params().replace(**self.params))
@@ -101,7 +86,7 @@ class EnvConfig:
             _positive(name, getattr(self, name))
         n = round(DEFAULT_DT / self.substep)
         if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
-            raise ValueError(f"substep={self.substep} must divide the 0.01 s control period exactly")
+            raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
 
     @property
     def n_substeps(self) -> int:
@@ -138,47 +123,52 @@ class Task:
 
 
 # ---- the engine's row layout: one float64 row per env (one array crosses into compiled code) ----
-R_X = 0                                   # physics state (kernel layout), NX
-R_T = R_X + K.NX                          # time
-R_Y0 = R_T + 1                            # static bounce of the task's start
-R_ACT = R_Y0 + 1                          # normalised action [tau3/tau_max, valve], 2
-R_S = R_ACT + 2                           # sensors (kernel layout), NS
-R_STATUS = R_S + K.NS                     # 0 ok, 1 pitch limit, 2 non-finite state
-R_INFO = R_STATUS + 1                     # info block (INFO_KEYS), reward parts first
 INFO_KEYS = REWARD_PARTS + ("pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening",
                             "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time")
-R_OBS = R_INFO + len(INFO_KEYS)           # observation, NOBS
+R_X = 0                                   # physics state (kernel layout), NX
+R_T = R_X + K.NX                          # time [s]
+R_Y0 = R_T + 1                            # static bounce of the task's start [m]
+R_ACT = R_Y0 + 1                          # normalised action [tau3/tau_max, valve], 2
+R_S = R_ACT + 2                           # sensors (kernel layout), NS
+R_STATUS = R_S + K.NS                     # index into FAILURES: 0 ok, 1 pitch limit, 2 non-finite state
+R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
+R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
+R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.OBS_FIELDS), NOBS
 NR = R_OBS + NOBS
+
+# info block entries after the reward parts, by name
+(I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
+ I_ARM_FORCE, I_TIME) = range(NRW, len(INFO_KEYS))
 
 
 @njit(cache=True)
 def _observe(row, plan, p, C, lo, hi):
+    """Write row's observation: each physical reading at its O_* index, then / OBS_SCALES, clipped."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
     q1, q1d, _ = K.plan_eval(plan, 0, t)
     q2, q2d, _ = K.plan_eval(plan, 1, t)
     o = row[R_OBS:R_OBS + NOBS]
-    o[0] = (x[K.X_Y] - row[R_Y0]) / 1e-4
-    o[1] = x[K.X_TH] / 1e-2
-    o[2] = x[K.X_YD] / 1e-2
-    o[3] = x[K.X_THD] / 1e-1
-    o[4] = q1 / math.pi
-    o[5] = q2 / math.pi
-    o[6] = q1d
-    o[7] = q2d
-    o[8] = x[K.X_Q3]
-    o[9] = x[K.X_Q3D] / 5.0
-    o[10] = x[K.X_MF] / p[K.P_MFMAX]
-    o[11] = x[K.X_OPEN]
-    o[12] = row[R_S + K.S_TARMS] / 10.0
-    o[13] = row[R_S + K.S_FARM] / 250.0
-    n = NC - _C_PREV
-    for k in range(n):
+    o[O_BOUNCE] = x[K.X_Y] - row[R_Y0]
+    o[O_PITCH] = x[K.X_TH]
+    o[O_BOUNCE_RATE] = x[K.X_YD]
+    o[O_PITCH_RATE] = x[K.X_THD]
+    o[O_Q1] = q1
+    o[O_Q2] = q2
+    o[O_Q1_RATE] = q1d
+    o[O_Q2_RATE] = q2d
+    o[O_Q3] = x[K.X_Q3]
+    o[O_Q3_RATE] = x[K.X_Q3D]
+    o[O_FILL] = x[K.X_MF] / p[K.P_MFMAX]
+    o[O_OPENING] = x[K.X_OPEN]
+    o[O_T_ARMS] = row[R_S + K.S_TARMS]
+    o[O_ARM_FORCE] = row[R_S + K.S_FARM]
+    for k in range(NC - _C_PREV):
         h = C[_C_PREV + k]
-        o[14 + k] = (K.plan_eval(plan, 0, t + h)[0] - q1) / PREVIEW_SCALE
-        o[14 + n + k] = (K.plan_eval(plan, 1, t + h)[0] - q2) / PREVIEW_SCALE
+        o[O_PREVIEW_Q1 + k] = K.plan_eval(plan, 0, t + h)[0] - q1
+        o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, 1, t + h)[0] - q2
     for j in range(NOBS):
-        o[j] = min(max(o[j], lo[j]), hi[j])
+        o[j] = min(max(o[j] / OBS_SCALES[j], lo[j]), hi[j])
 
 
 @njit(cache=True)
@@ -186,21 +176,46 @@ def _info(row):
     x = row[R_X:R_X + K.NX]
     s = row[R_S:R_S + K.NS]
     f = row[R_INFO:R_INFO + len(INFO_KEYS)]
-    k = len(REWARD_PARTS)
-    f[k + 0] = x[K.X_TH]
-    f[k + 1] = x[K.X_Y] - row[R_Y0]
-    f[k + 2] = s[K.S_TARMS]
-    f[k + 3] = s[K.S_TMAIN]
-    f[k + 4] = s[K.S_TCOMP]
-    f[k + 5] = x[K.X_MF]
-    f[k + 6] = x[K.X_OPEN]
-    f[k + 7] = s[K.S_TAU3]
-    f[k + 8] = x[K.X_Q3]
-    f[k + 9] = x[K.X_Q3D]
-    f[k + 10] = s[K.S_TAU1]
-    f[k + 11] = s[K.S_TAU2]
-    f[k + 12] = s[K.S_FARM]
-    f[k + 13] = row[R_T]
+    f[I_PITCH] = x[K.X_TH]
+    f[I_BOUNCE] = x[K.X_Y] - row[R_Y0]
+    f[I_T_ARMS] = s[K.S_TARMS]
+    f[I_T_MAIN] = s[K.S_TMAIN]
+    f[I_T_COMP] = s[K.S_TCOMP]
+    f[I_FLUID] = x[K.X_MF]
+    f[I_OPENING] = x[K.X_OPEN]
+    f[I_TAU3] = s[K.S_TAU3]
+    f[I_Q3] = x[K.X_Q3]
+    f[I_Q3_RATE] = x[K.X_Q3D]
+    f[I_TAU1] = s[K.S_TAU1]
+    f[I_TAU2] = s[K.S_TAU2]
+    f[I_ARM_FORCE] = s[K.S_FARM]
+    f[I_TIME] = row[R_T]
+
+
+@njit(cache=True)
+def _reward(row, u, C):
+    """Status, the reward's parts (RW_*) and their sum, from the row's state after a step."""
+    terms = row[R_INFO:R_INFO + NRW]
+    th = row[R_X + K.X_TH] / C[_C_PS]
+    dy = (row[R_X + K.X_Y] - row[R_Y0]) / C[_C_YS]
+    terms[RW_PITCH] = -C[_C_WP] * th * th
+    terms[RW_BOUNCE] = -C[_C_WB] * dy * dy
+    terms[RW_TORQUE] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
+    terms[RW_VALVE] = -C[_C_WV] * u * u
+    terms[RW_FAILURE] = 0.0
+    row[R_STATUS] = 0.0
+    if abs(row[R_X + K.X_TH]) > C[_C_PLIM]:
+        row[R_STATUS] = 1.0
+        terms[RW_FAILURE] = -C[_C_FPEN]
+    _sum_reward(row)
+
+
+@njit(cache=True)
+def _sum_reward(row):
+    total = 0.0
+    for j in range(NRW):
+        total += row[R_INFO + j]
+    row[R_REWARD] = total
 
 
 @njit(cache=True)
@@ -212,8 +227,9 @@ def refresh_rows(B, plans, P, C, lo, hi, first, last):
         p = P[0] if P.shape[0] == 1 else P[i]
         K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p, W,
                   row[R_S:R_S + K.NS])
-        for j in range(len(REWARD_PARTS)):
+        for j in range(NRW):
             row[R_INFO + j] = 0.0
+        row[R_REWARD] = 0.0
         row[R_STATUS] = 0.0
         _observe(row, plans[i], p, C, lo, hi)
         _info(row)
@@ -255,25 +271,14 @@ def env_step(B, plans, P, C, lo, hi, dt, n_sub):
         for j in range(K.NS):
             if not math.isfinite(row[R_S + j]):
                 finite = False
-        terms = row[R_INFO:R_INFO + len(REWARD_PARTS)]
         if not finite:
             row[R_STATUS] = 2.0
-            for j in range(len(REWARD_PARTS)):
-                terms[j] = 0.0
-            terms[4] = -C[_C_FPEN]
+            for j in range(NRW):
+                row[R_INFO + j] = 0.0
+            row[R_INFO + RW_FAILURE] = -C[_C_FPEN]
+            _sum_reward(row)
             continue
-        th = row[R_X + K.X_TH] / C[_C_PS]
-        dy = (row[R_X + K.X_Y] - row[R_Y0]) / C[_C_YS]
-        terms[0] = -C[_C_WP] * th * th
-        terms[1] = -C[_C_WB] * dy * dy
-        terms[2] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
-        terms[3] = -C[_C_WV] * u[i] * u[i]
-        if abs(row[R_X + K.X_TH]) > C[_C_PLIM]:
-            row[R_STATUS] = 1.0
-            terms[4] = -C[_C_FPEN]
-        else:
-            row[R_STATUS] = 0.0
-            terms[4] = 0.0
+        _reward(row, u[i], C)
         p = P[0] if P.shape[0] == 1 else P[i]
         _observe(row, plans[i], p, C, lo, hi)
         _info(row)
@@ -313,12 +318,13 @@ class BatchEngine:
         self.S = B[:, R_S:R_S + K.NS]
         self.status = B[:, R_STATUS]
         self.info = B[:, R_INFO:R_INFO + len(INFO_KEYS)]
-        self.terms = B[:, R_INFO:R_INFO + len(REWARD_PARTS)]
+        self.terms = B[:, R_INFO:R_INFO + NRW]
+        self.reward = B[:, R_REWARD]
         self.obs = B[:, R_OBS:R_OBS + NOBS]
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        for k in ("X", "T", "Y0", "act", "S", "status", "info", "terms", "obs"):
+        for k in ("X", "T", "Y0", "act", "S", "status", "info", "terms", "reward", "obs"):
             state.pop(k)
         state["_cache"] = {}
         return state

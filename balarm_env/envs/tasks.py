@@ -85,10 +85,14 @@ def _apply_param_options(params: Params, options: dict) -> Params:
     if "payload_mass" in options:
         changes["payload_mass"] = float(options["payload_mass"])
     if "stiffness_scale" in options:
-        s = np.broadcast_to(np.asarray(options["stiffness_scale"], dtype=float), (2,))
-        changes["spring_k1"] = float(Params.spring_k1 * s[0])
-        changes["spring_k2"] = float(Params.spring_k2 * s[1])
+        changes.update(_scaled_springs(options["stiffness_scale"]))
     return params.replace(**changes) if changes else params
+
+
+def _scaled_springs(scale) -> dict:
+    """Params changes that set both springs to ``scale`` (one factor or a pair) times the default stiffness."""
+    s = np.broadcast_to(np.asarray(scale, dtype=float), (2,))
+    return {"spring_k1": float(Params.spring_k1 * s[0]), "spring_k2": float(Params.spring_k2 * s[1])}
 
 
 def _plan_times(plan: MotionPlan, horizon: float, step: float = 0.05) -> np.ndarray:
@@ -153,8 +157,7 @@ def draw_random_task(rng: np.random.Generator, base: Params, ranges: RandomTaskR
         fluid = rng.uniform(*ranges.fluid_range)
         plan = _draw_plan(rng, ranges)
         params = base.replace(payload_mass=float(options.get("payload_mass", payload)))
-        s = np.broadcast_to(np.asarray(options.get("stiffness_scale", scale), dtype=float), (2,))
-        params = params.replace(spring_k1=float(Params.spring_k1 * s[0]), spring_k2=float(Params.spring_k2 * s[1]))
+        params = params.replace(**_scaled_springs(options.get("stiffness_scale", scale)))
         if "plan" in options:
             plan = plan_from_option(options["plan"])
         fluid = float(options.get("fluid_start", min(fluid, params.fluid_max)))

@@ -103,8 +103,7 @@ class BalArmVectorEnv(VectorEnv):
         e.act[:, 1] = a[:, 1] if self.hydraulics else 0.0
         e.step()
         self._elapsed += 1
-        t = e.terms
-        rewards = t[:, 0] + t[:, 1] + t[:, 2] + t[:, 3] + t[:, 4]
+        rewards = e.reward.copy()
         terminated = e.status != 0.0
         truncated = (self._elapsed >= self.max_episode_steps) & ~terminated
         mode = self.metadata["autoreset_mode"]

@@ -4,7 +4,7 @@ For a *clamped* base (fixed position and pitch), the motion of each arm is known
 each link gives a sparse linear system ``[A]{x} = {b}`` in the link accelerations, the joint forces, the
 joint torques and the moment the arm exerts on the base. This module builds and solves those systems
 with plain numpy, from the link geometry alone. It is a documented piece of the paper, and an independent
-check of the Lagrangian model in :mod:`balarm_env.physics.kernel` (see ``tests/test_constraint_method.py``).
+check of the Lagrangian model in :mod:`balarm_env.physics.kernel` (see ``tests/test_physics.py::test_constraint_method_matches_model_for_clamped_base_along_trajectory``).
 
 Differences from the paper's printed system (README, "The paper's errata"):
 
@@ -43,10 +43,6 @@ def _e(a):
 
 def _perp(a):
     return np.array([-math.sin(a), math.cos(a)])
-
-
-def _cross(r, f):
-    return r[0] * f[1] - r[1] * f[0]
 
 
 @dataclass(frozen=True)

@@ -9,14 +9,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from .physics import Params, Simulator, arm_moments, paper_scenario
-from .physics import kernel as K
+from balarm_env.physics import Params, Simulator, arm_moments, paper_scenario, static_equilibrium
+from balarm_env.physics import kernel as K
 
 
 def held_arm_episode(params: Params | None = None, kp: float = 400.0, kd: float = 40.0):
@@ -41,7 +40,6 @@ def check_values(params: Params | None = None) -> dict:
     sc = paper_scenario()
     q1, q2 = sc.plan.starts
     t_main, t_comp, _ = arm_moments([0.0, 0.0, q1, q2, sc.q3_start], fluid_mass=sc.fluid_start, params=params)
-    from .physics import static_equilibrium
     eq = static_equilibrium(q1, q2, sc.q3_start, sc.fluid_start, params)
     return {"main_arm_moment_Nm": t_main, "comp_arm_moment_Nm": t_comp, "net_moment_Nm": t_main + t_comp,
             "static_bounce_mm": 1e3 * eq.y, "static_pitch_rad": eq.theta,
@@ -57,12 +55,12 @@ def main(argv=None) -> int:
     held_arm(args.out)
     if args.held_arm_only:
         return 0
-    from .reproduce import main as reproduce
+    from baselines.reproduce import main as reproduce
     print("\n== balarm reproduce: the paper's study on the corrected model ==")
     reproduce(["--out", os.path.join(args.out, "reproduce")])
     print("\n== evaluation: baselines and shipped agents (paper's scenario; "
           f"{args.random_episodes} BalArmRandom-v0 tasks, seeds 0..{args.random_episodes - 1}) ==")
-    from agents.benchmark import run, write
+    from .benchmark import run, write
     res = run({"BalArm-v0": 1, "BalArmRandom-v0": args.random_episodes})
     print(write(res, Path(args.out) / "demo_benchmark"))
     return 0

@@ -13,8 +13,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from .evaluation import episode_metrics, resolve_policy, run_episode
-from .physics import paper_scenario, static_equilibrium
+from balarm_env.evaluation import episode_metrics, run_episode
+from balarm_env.physics import paper_scenario, static_equilibrium
+
+from . import make_controller
 
 PAPER = {  # the paper's Table 2
     "initial_error_torque": {"varying": 5.5, "fixed": 9.0, "lower_pct": 38.9},
@@ -47,7 +49,7 @@ def run_study() -> dict:
     for case, policy, env_id in (("fixed", "pi-fixed", "BalArmFixedMass-v0"),
                                  ("varying", "pi-hydraulic", "BalArm-v0")):
         env = gym.make(env_id)
-        trace = run_episode(env, resolve_policy(policy, env_id), seed=0)
+        trace = run_episode(env, make_controller(policy, env), seed=0)
         env.close()
         runs[case] = {"policy": policy, "env": env_id, "trace": trace, "metrics": episode_metrics(trace)}
     return runs

@@ -1,5 +1,8 @@
 """The ``balarm`` command: one entry point for the project's jobs.
 
+It lives in ``agents`` because it is the top layer: it resolves controller names (``baselines``) and
+saved agents (``agents``) into policies for the harness of ``balarm_env``, which knows neither.
+
     balarm evaluate --policy NAME_OR_PATH --env ID --episodes N --seed S [--env-kwargs JSON] [--json FILE]
     balarm reproduce [--out DIR]
     balarm tune-baselines [--controllers ...]
@@ -25,7 +28,9 @@ def _json_arg(text: str) -> dict:
 
 
 def cmd_evaluate(argv) -> int:
-    from .evaluation import evaluate, format_table, save_json
+    from balarm_env.evaluation import check_env_id, evaluate, format_table, save_json
+
+    from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
                     "model-based) or path of a saved stable-baselines3 model")
@@ -36,7 +41,8 @@ def cmd_evaluate(argv) -> int:
     ap.add_argument("--json", default=None, help="write the results as JSON to this file")
     a = ap.parse_args(argv)
     try:
-        res = evaluate(a.policy, a.env, a.episodes, a.seed, a.env_kwargs)
+        policy = resolve_policy(a.policy, check_env_id(a.env))
+        res = evaluate(policy, a.env, a.episodes, a.seed, a.env_kwargs, policy_name=a.policy)
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"balarm evaluate: error: {e}", file=sys.stderr)
         return 2
@@ -48,12 +54,25 @@ def cmd_evaluate(argv) -> int:
 
 
 def cmd_video(argv) -> int:
-    from .video import main
-    return main(argv)
+    from balarm_env.video import record, save
+
+    from .policy import resolve_policy
+    ap = argparse.ArgumentParser(prog="balarm video", description="Write a GIF or MP4 of one episode of a policy.")
+    ap.add_argument("--policy", default="pi-hydraulic", help="controller name or saved-model path")
+    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--every", type=int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
+    ap.add_argument("--out", default="results/episode.gif", help=".gif or .mp4 (mp4 needs imageio-ffmpeg)")
+    a = ap.parse_args(argv)
+    frames = record(resolve_policy(a.policy, a.env), a.env, a.seed, a.every)
+    fps = 100 / a.every
+    out = save(frames, a.out, fps)
+    print(f"wrote {out} ({len(frames)} frames, {fps:g} fps)")
+    return 0
 
 
 def cmd_reproduce(argv) -> int:
-    from .reproduce import main
+    from baselines.reproduce import main
     return main(argv)
 
 
@@ -63,17 +82,17 @@ def cmd_tune_baselines(argv) -> int:
 
 
 def cmd_bench(argv) -> int:
-    from .bench import main
+    from balarm_env.bench import main
     return main(argv)
 
 
 def cmd_train(argv) -> int:
-    from agents.train import main
+    from .train import main
     return main(argv)
 
 
 def cmd_tune(argv) -> int:
-    from agents.tune import main
+    from .tune import main
     return main(argv)
 
 

@@ -1,0 +1,132 @@
+"""The observation layout of every BalArm environment: one table, read by everything.
+
+Each entry of the observation is a physical reading divided by its scale, kept inside [low, high]:
+``obs[i] = clip(value_i / scale_i, low_i, high_i)``. :data:`OBS_FIELDS` is the only place where the
+order, names, scales, units and bounds are written down. The compiled encoder
+(:func:`balarm_env.envs.core._observe`) writes by the ``O_*`` indices and divides by :data:`OBS_SCALES`;
+:func:`decode` turns observations back into physical values (the classical controllers act on it); the
+env docstrings and the README carry :func:`markdown_table` (a test checks the README's copy).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ObsField", "OBS_FIELDS", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH", "NOBS",
+           "PREVIEW_TIMES", "PREVIEW_SCALE", "Readings", "decode", "markdown_table"]
+
+PREVIEW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5)   # planned-motion preview horizons [s]
+PREVIEW_SCALE = 0.5                          # [rad]
+
+
+@dataclass(frozen=True)
+class ObsField:
+    """One observation entry: ``value / scale`` kept inside [low, high].
+
+    ``scale_unit`` is how the docs print the scale; a field whose value is already a fraction (the bellows
+    fill, relative to ``fluid_max``) has scale 1 and names what it is relative to.
+    """
+
+    name: str
+    scale: float
+    low: float
+    high: float
+    description: str
+    scale_unit: str
+
+
+def _preview(joint: int, h: float) -> ObsField:
+    return ObsField(f"q{joint}_plan_{h:.1f}s", PREVIEW_SCALE, -10.0, 10.0,
+                    f"planned q{joint}(t + h) − q{joint}(t), h = {h:.1f} s", f"{PREVIEW_SCALE} rad")
+
+
+OBS_FIELDS: tuple[ObsField, ...] = (
+    ObsField("bounce_dev", 1e-4, -100.0, 100.0, "base bounce deviation from static equilibrium y − y_s", "1e-4 m"),
+    ObsField("pitch", 1e-2, -10.0, 10.0, "base pitch θ", "0.01 rad"),
+    ObsField("bounce_rate", 1e-2, -100.0, 100.0, "bounce rate ẏ", "0.01 m/s"),
+    ObsField("pitch_rate", 1e-1, -100.0, 100.0, "pitch rate θ̇", "0.1 rad/s"),
+    ObsField("q1", math.pi, -2.0, 2.0, "main joint 1 angle q1", "π rad"),
+    ObsField("q2", math.pi, -2.0, 2.0, "main joint 2 angle q2", "π rad"),
+    ObsField("q1_rate", 1.0, -10.0, 10.0, "q̇1", "1 rad/s"),
+    ObsField("q2_rate", 1.0, -10.0, 10.0, "q̇2", "1 rad/s"),
+    ObsField("q3", 1.0, -2.0, 2.0, "compensating joint angle q3", "1 rad"),
+    ObsField("q3_rate", 5.0, -20.0, 20.0, "q̇3", "5 rad/s"),
+    ObsField("fluid_mass", 1.0, 0.0, 1.0, "bellows fluid mass m_f, as a fraction of fluid_max", "fluid_max (6 kg)"),
+    ObsField("valve_opening", 1.0, -1.0, 1.0, "valve opening", "1"),
+    ObsField("error_torque", 10.0, -50.0, 50.0, "error torque T_arms (the arms' moment on the base)", "10 N·m"),
+    ObsField("arm_force", 250.0, -10.0, 10.0, "vertical arm force on the base", "250 N"),
+) + tuple(_preview(1, h) for h in PREVIEW_TIMES) + tuple(_preview(2, h) for h in PREVIEW_TIMES)
+
+OBS_NAMES = tuple(f.name for f in OBS_FIELDS)
+OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
+OBS_SCALES = np.array([f.scale for f in OBS_FIELDS], dtype=np.float64)
+OBS_LOW = np.array([f.low for f in OBS_FIELDS], dtype=np.float32)
+OBS_HIGH = np.array([f.high for f in OBS_FIELDS], dtype=np.float32)
+NOBS = len(OBS_FIELDS)
+NPREVIEW = len(PREVIEW_TIMES)
+
+# indices the compiled encoder writes by (one per physical reading; previews start at O_PREVIEW_Q*)
+O_BOUNCE = OBS_INDEX["bounce_dev"]
+O_PITCH = OBS_INDEX["pitch"]
+O_BOUNCE_RATE = OBS_INDEX["bounce_rate"]
+O_PITCH_RATE = OBS_INDEX["pitch_rate"]
+O_Q1 = OBS_INDEX["q1"]
+O_Q2 = OBS_INDEX["q2"]
+O_Q1_RATE = OBS_INDEX["q1_rate"]
+O_Q2_RATE = OBS_INDEX["q2_rate"]
+O_Q3 = OBS_INDEX["q3"]
+O_Q3_RATE = OBS_INDEX["q3_rate"]
+O_FILL = OBS_INDEX["fluid_mass"]
+O_OPENING = OBS_INDEX["valve_opening"]
+O_T_ARMS = OBS_INDEX["error_torque"]
+O_ARM_FORCE = OBS_INDEX["arm_force"]
+O_PREVIEW_Q1 = OBS_INDEX[f"q1_plan_{PREVIEW_TIMES[0]:.1f}s"]
+O_PREVIEW_Q2 = OBS_INDEX[f"q2_plan_{PREVIEW_TIMES[0]:.1f}s"]
+
+
+class Readings:
+    """Physical values decoded from a batch of observations (N, NOBS): one (N,) array per field.
+
+    Attributes are the field names (``pitch`` [rad], ``bounce_dev`` [m], ``error_torque`` [N m],
+    ``fluid_mass`` [kg], ...), plus ``preview_q1`` and ``preview_q2``: the planned joint angles at
+    ``t + PREVIEW_TIMES`` [rad], shape (N, len(PREVIEW_TIMES)).
+    """
+
+    def __init__(self, values: dict[str, np.ndarray]) -> None:
+        self.__dict__.update(values)
+        self.n = len(values["pitch"])
+
+
+def decode(obs, fluid_max: float) -> Readings:
+    """Physical readings of observations of shape (NOBS,) or (N, NOBS); ``fluid_max`` [kg] of the env's params.
+
+    The inverse of the encoder for every value inside its [low, high] bounds.
+    """
+    o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+    if o.ndim != 2 or o.shape[1] != NOBS:
+        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}), got {np.shape(obs)}")
+    phys = o * OBS_SCALES
+    values = {name: phys[:, i] for i, name in enumerate(OBS_NAMES)}
+    values["fluid_mass"] = phys[:, O_FILL] * fluid_max
+    values["preview_q1"] = values["q1"][:, None] + phys[:, O_PREVIEW_Q1:O_PREVIEW_Q1 + NPREVIEW]
+    values["preview_q2"] = values["q2"][:, None] + phys[:, O_PREVIEW_Q2:O_PREVIEW_Q2 + NPREVIEW]
+    return Readings(values)
+
+
+def _num(v: float) -> str:
+    return f"{v:g}".replace("-", "−")
+
+
+def markdown_table() -> str:
+    """The observation table of the docs (Num | Observation | Scale | Min | Max), previews grouped per joint."""
+    rows = ["| Num | Observation | Scale | Min | Max |", "|-----|-------------|-------|-----|-----|"]
+    for i, f in enumerate(OBS_FIELDS[:O_PREVIEW_Q1]):
+        rows.append(f"| {i} | {f.description} | {f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
+    for j, start in ((1, O_PREVIEW_Q1), (2, O_PREVIEW_Q2)):
+        f = OBS_FIELDS[start]
+        hs = f"h = {PREVIEW_TIMES[0]:.1f} … {PREVIEW_TIMES[-1]:.1f} s"
+        rows.append(f"| {start}–{start + NPREVIEW - 1} | planned q{j}(t + h) − q{j}(t), {hs} | {f.scale_unit} | "
+                    f"{_num(f.low)} | {_num(f.high)} |")
+    return "\n".join(rows)
