@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
-__all__ = ["SaveVecNormalize", "SeededEvalCallback", "TrialEvalCallback"]
+__all__ = ["SaveVecNormalize", "SeededEvalCallback", "AtomicCheckpointCallback", "TrialEvalCallback"]
 
 
 class SaveVecNormalize(BaseCallback):
@@ -25,16 +25,49 @@ class SaveVecNormalize(BaseCallback):
 
 
 class SeededEvalCallback(EvalCallback):
-    """EvalCallback that reseeds its env before every evaluation, so each one scores the same tasks."""
+    """EvalCallback that reseeds its env before every evaluation, so each one scores the same tasks.
 
-    def __init__(self, eval_env, seed: int, **kw):
+    With ``resume=True`` it carries on the run's history: the evaluations in ``evaluations.npz`` up to the
+    resumed timestep are kept (so the learning curve continues), and the best mean score so far (the one
+    whose model is ``best_model.zip``) stays the bar a new best must clear.
+    """
+
+    def __init__(self, eval_env, seed: int, resume: bool = False, **kw):
         super().__init__(eval_env, **kw)
         self._eval_seed = seed
+        self._resume = resume
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        path = Path(self.log_path + ".npz") if self.log_path else None
+        if self._resume and path is not None and path.exists():
+            d = np.load(path)
+            results = [list(r) for r in d["results"]]
+            if results:
+                self.best_mean_reward = float(max(np.mean(r) for r in results))
+            keep = [i for i, t in enumerate(d["timesteps"]) if t <= self.model.num_timesteps]
+            self.evaluations_timesteps = [int(d["timesteps"][i]) for i in keep]
+            self.evaluations_results = [results[i] for i in keep]
+            self.evaluations_length = [list(d["ep_lengths"][i]) for i in keep]
 
     def _on_step(self) -> bool:
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
             self.eval_env.seed(self._eval_seed)
         return super()._on_step()
+
+
+class AtomicCheckpointCallback(BaseCallback):
+    """Every ``save_freq`` calls, a complete checkpoint written atomically, pruned to the newest ``keep``."""
+
+    def __init__(self, save_freq: int, run: Path, off_policy: bool, keep: int):
+        super().__init__()
+        self.save_freq, self.run, self.off_policy, self.keep = save_freq, run, off_policy, keep
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq == 0:
+            from .checkpoints import save_checkpoint
+            save_checkpoint(self.model, self.run, self.off_policy, self.keep)
+        return True
 
 
 class TrialEvalCallback(BaseCallback):

@@ -95,15 +95,24 @@ def resolve(hp: dict, n_envs_override: int | None = None) -> Setup:
 
 
 def make_vec(env_id: str, n_envs: int, env_kwargs: dict, seed: int, monitor_path=None, residual: str | None = None,
-             residual_scale: float = 1.0):
-    """An SB3 VecEnv of ``n_envs`` envs seeded ``seed + i``, monitored, optionally a residual on a controller."""
+             residual_scale: float = 1.0, append_monitor: bool = False):
+    """An SB3 VecEnv of ``n_envs`` envs seeded ``seed + i``, monitored, optionally a residual on a controller.
+
+    ``append_monitor`` continues an existing ``monitor_path`` (a resumed run) instead of starting it anew.
+    """
+    from stable_baselines3.common.monitor import ResultsWriter
     from stable_baselines3.common.vec_env import VecMonitor
 
     from balarm_env.integrations.sb3 import make_sb3_vec_env
     venv = make_sb3_vec_env(env_id, n_envs, env_kwargs)
     venv.seed(seed)
-    venv = VecMonitor(venv, filename=str(monitor_path) if monitor_path else None,
-                      info_keywords=("failure",) if monitor_path else ())
+    keys = ("failure",) if monitor_path else ()
+    appending = append_monitor and monitor_path is not None and Path(monitor_path).exists()
+    venv = VecMonitor(venv, filename=None if appending else (str(monitor_path) if monitor_path else None),
+                      info_keywords=keys)
+    if appending:
+        venv.results_writer = ResultsWriter(str(monitor_path), header={"t_start": venv.t_start, "env_id": env_id},
+                                            extra_keys=keys, override_existing=False)
     if residual:
         from .residual import ResidualVecEnv
         venv = ResidualVecEnv(venv, residual, env_id, residual_scale)
@@ -111,12 +120,14 @@ def make_vec(env_id: str, n_envs: int, env_kwargs: dict, seed: int, monitor_path
 
 
 def make_envs(setup: Setup, env_id: str, env_kwargs: dict, train_seed: int, eval_episodes: int,
-              monitor_path=None, residual: str | None = None, residual_scale: float = 1.0):
+              monitor_path=None, residual: str | None = None, residual_scale: float = 1.0,
+              append_monitor: bool = False):
     """(training env, evaluation env): the same env kwargs and residual prior for both; the evaluation env
     has one env per episode, seeded from EVAL_SEED0, and, when normalising, frozen observation statistics
     (it reads the training env's) and raw rewards."""
     from stable_baselines3.common.vec_env import VecNormalize
-    venv = make_vec(env_id, setup.n_envs, env_kwargs, train_seed, monitor_path, residual, residual_scale)
+    venv = make_vec(env_id, setup.n_envs, env_kwargs, train_seed, monitor_path, residual, residual_scale,
+                    append_monitor)
     eval_env = make_vec(env_id, eval_episodes, env_kwargs, EVAL_SEED0, None, residual, residual_scale)
     if setup.normalize is not None:
         venv = VecNormalize(venv, gamma=setup.gamma, **setup.normalize)

@@ -8,12 +8,15 @@ Each run directory holds:
 * ``best/best_model.zip`` (+ ``best/vecnormalize.pkl``): EvalCallback's best, chosen on evaluation seeds
   ``EVAL_SEED0 + k``, disjoint from the training seeds ``TRAIN_SEED0 + 1000 * seed + i`` and from the
   benchmark's held-out seeds (0, 1, ...);
-* ``checkpoints/``: CheckpointCallback checkpoints, with the replay buffer for off-policy algorithms and
-  the VecNormalize statistics;
+* ``checkpoints/``: the newest ``--keep-checkpoints`` checkpoints (model and VecNormalize statistics; the
+  newest also keeps the replay buffer of off-policy algorithms);
 * ``learning_curve.png``.
 
-``--resume DIR`` continues from the newest checkpoint: the timestep count, the learning-rate schedule and
-the TensorBoard curve carry on. Ctrl-C (SIGINT) saves a checkpoint before exiting.
+``--resume DIR`` continues from the newest *complete* checkpoint (agents/checkpoints.py: every file is
+written atomically; a checkpoint that is incomplete or does not load is skipped, saying why): the timestep
+count, the learning-rate schedule, the TensorBoard curve, ``monitor.csv`` (appended), the evaluation
+history and best score (``best/evaluations.npz``), and the evaluation/checkpoint settings of
+``config.yml`` all carry on. SIGINT (Ctrl-C) and SIGTERM save a checkpoint before exiting.
 """
 from __future__ import annotations
 
@@ -21,8 +24,8 @@ import argparse
 import json
 import os
 import platform
-import re
 import shlex
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -31,34 +34,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from .checkpoints import load_newest_complete, save_checkpoint
 from .experiment import (ALGOS, EVAL_SEED0, OFF_POLICY, TRAIN_SEED0, algo_class, load_hyperparams,  # noqa: F401
                          make_envs, make_model, resolve)
-
-
-def _latest_checkpoint(run: Path):
-    ck = run / "checkpoints"
-    best = None
-    for f in ck.glob("ckpt_*_steps.zip"):
-        m = re.match(r"ckpt_(\d+)_steps\.zip", f.name)
-        if m and (best is None or int(m.group(1)) > best[0]):
-            best = (int(m.group(1)), f)
-    if best is None:
-        raise FileNotFoundError(f"no checkpoint found in {ck}; nothing to resume")
-    return best
-
-
-def save_checkpoint(model, run: Path, off_policy: bool) -> Path:
-    ck = run / "checkpoints"
-    ck.mkdir(parents=True, exist_ok=True)
-    steps = model.num_timesteps
-    path = ck / f"ckpt_{steps}_steps.zip"
-    model.save(path)
-    if off_policy and getattr(model, "replay_buffer", None) is not None:
-        model.save_replay_buffer(ck / f"ckpt_replay_buffer_{steps}_steps.pkl")
-    venv = model.get_vec_normalize_env()
-    if venv is not None:
-        venv.save(str(ck / f"ckpt_vecnormalize_{steps}_steps.pkl"))
-    return path
 
 
 def plot_learning_curve(run: Path, title: str) -> Path | None:
@@ -105,22 +83,51 @@ def plot_learning_curve(run: Path, title: str) -> Path | None:
     return out
 
 
+# schedule settings: saved in config.yml, so a resumed run keeps them unless the command line says otherwise
+SCHEDULE_DEFAULTS = {"eval_freq": 10_000, "eval_episodes": 5, "checkpoint_freq": 20_000, "keep_checkpoints": 3}
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
+
+
+def _pos_int(text: str) -> int:
+    v = _nonneg_int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=ALGOS, default="sac")
     ap.add_argument("--env", default="BalArm-v0")
     ap.add_argument("--env-kwargs", default="{}", help="JSON object of env keyword arguments")
-    ap.add_argument("--timesteps", type=int, default=None, help="total timesteps (default: the yml's n_timesteps)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--n-envs", type=int, default=None, help="number of envs (default: the yml's n_envs)")
+    ap.add_argument("--timesteps", type=_pos_int, default=None, help="total timesteps (default: the yml's n_timesteps)")
+    ap.add_argument("--seed", type=_nonneg_int, default=0)
+    ap.add_argument("--n-envs", type=_pos_int, default=None, help="number of envs (default: the yml's n_envs)")
     ap.add_argument("--out", default=None, help="run directory (default runs/<algo>/<env>_<seed>)")
-    ap.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    ap.add_argument("--resume", default=None, metavar="DIR",
+                    help="continue the run in DIR from its newest complete checkpoint")
     ap.add_argument("--hyperparams", default=None, help="yml file (default agents/hyperparams/<algo>.yml)")
-    ap.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many timesteps")
-    ap.add_argument("--eval-episodes", type=int, default=5)
-    ap.add_argument("--checkpoint-freq", type=int, default=20_000, help="checkpoint every this many timesteps")
-    ap.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (1 suits 2 cores)")
+    d = SCHEDULE_DEFAULTS
+    ap.add_argument("--eval-freq", type=_pos_int, default=None,
+                    help=f"evaluate every this many timesteps (default {d['eval_freq']}, or the resumed run's)")
+    ap.add_argument("--eval-episodes", type=_pos_int, default=None,
+                    help=f"episodes per evaluation (default {d['eval_episodes']}, or the resumed run's)")
+    ap.add_argument("--checkpoint-freq", type=_pos_int, default=None,
+                    help=f"checkpoint every this many timesteps (default {d['checkpoint_freq']}, or the resumed run's)")
+    ap.add_argument("--keep-checkpoints", type=_pos_int, default=None,
+                    help=f"keep the newest K checkpoints; only the newest keeps its replay buffer (default "
+                         f"{d['keep_checkpoints']}, or the resumed run's)")
+    ap.add_argument("--threads", type=_pos_int, default=1, help="torch.set_num_threads (1 suits 2 cores)")
     ap.add_argument("--residual", default=None, metavar="CONTROLLER",
                     help="learn a residual on top of this baselines controller (e.g. passive); see agents/residual.py")
     ap.add_argument("--residual-scale", type=float, default=1.0, help="scale of the learned residual action")
@@ -143,10 +150,17 @@ class RunConfig:
     residual: str | None
     residual_scale: float
     resume: bool
+    schedule: dict               # SCHEDULE_DEFAULTS' keys: evaluation and checkpoint frequencies
 
     @property
     def train_seed(self) -> int:
         return TRAIN_SEED0 + 1000 * self.seed
+
+
+def _schedule(args, saved: dict) -> dict:
+    """Command line first, then the resumed run's saved value, then the default."""
+    return {k: getattr(args, k) if getattr(args, k) is not None else saved.get(k, d)
+            for k, d in SCHEDULE_DEFAULTS.items()}
 
 
 def configure(args) -> RunConfig:
@@ -159,7 +173,8 @@ def configure(args) -> RunConfig:
         cfg = yaml.safe_load((run / "config.yml").read_text())
         return RunConfig(cfg["algo"], cfg["env_id"], cfg["env_kwargs"], cfg["seed"],
                          int(args.timesteps or cfg["n_timesteps"]), cfg["hyperparams"], cfg["n_envs"], run,
-                         cfg.get("residual"), cfg.get("residual_scale", 1.0), True)
+                         cfg.get("residual"), cfg.get("residual_scale", 1.0), True,
+                         _schedule(args, cfg.get("schedule", {})))
     try:
         env_kwargs = json.loads(args.env_kwargs)
     except json.JSONDecodeError as e:
@@ -170,21 +185,25 @@ def configure(args) -> RunConfig:
     total = int(args.timesteps or resolve(hp_raw).n_timesteps)
     return RunConfig(args.algo, args.env, env_kwargs, args.seed, total, hp_raw, args.n_envs,
                      Path(args.out or f"runs/{args.algo}/{args.env}_{args.seed}"), args.residual,
-                     args.residual_scale, False)
+                     args.residual_scale, False, _schedule(args, {}))
 
 
 def load_model(rc: RunConfig, setup, venv):
-    """The newest checkpoint of a run (with its normalisation statistics and replay buffer), on ``venv``."""
+    """The newest complete checkpoint of a run (model, normalisation statistics, replay buffer) on ``venv``;
+    checkpoints that are incomplete or do not load are skipped, each with its reason."""
     from stable_baselines3.common.vec_env import VecNormalize
-    steps, ck = _latest_checkpoint(rc.run)
-    vn = rc.run / "checkpoints" / f"ckpt_vecnormalize_{steps}_steps.pkl"
-    if setup.normalize is not None and vn.exists():
-        venv = VecNormalize.load(str(vn), venv.venv)
-    model = algo_class(rc.algo).load(ck, env=venv, device="cpu", tensorboard_log=str(rc.run / "tb"))
-    rb = rc.run / "checkpoints" / f"ckpt_replay_buffer_{steps}_steps.pkl"
-    if rc.algo in OFF_POLICY and rb.exists():
-        model.load_replay_buffer(rb)
-    print(f"resuming {rc.run} from {ck.name} ({model.num_timesteps} of {rc.total} timesteps)")
+    normalize = setup.normalize is not None
+    off = rc.algo in OFF_POLICY
+
+    def load(ck):
+        env = VecNormalize.load(str(ck.vecnormalize), venv.venv) if normalize else venv
+        model = algo_class(rc.algo).load(ck.model, env=env, device="cpu", tensorboard_log=str(rc.run / "tb"))
+        if off and ck.replay_buffer.exists():
+            model.load_replay_buffer(ck.replay_buffer)
+        return model, env
+
+    ck, (model, venv) = load_newest_complete(rc.run / "checkpoints", load, normalize, off)
+    print(f"resuming {rc.run} from {ck.model.name} ({model.num_timesteps} of {rc.total} timesteps)")
     return model, venv
 
 
@@ -193,48 +212,72 @@ def write_config(rc: RunConfig, setup, threads: int) -> None:
               "n_envs": setup.n_envs, "n_timesteps": rc.total, "hyperparams": rc.hp_raw,
               "normalize": setup.normalize is not None, "train_seed0": rc.train_seed, "eval_seed0": EVAL_SEED0,
               "threads": threads, "residual": rc.residual, "residual_scale": rc.residual_scale,
-              "versions": _versions()}
+              "schedule": rc.schedule, "versions": _versions()}
     (rc.run / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
 
 
-def make_callbacks(rc: RunConfig, setup, eval_env, args):
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+def make_callbacks(rc: RunConfig, setup, eval_env):
+    from stable_baselines3.common.callbacks import CallbackList
 
-    from .callbacks import SaveVecNormalize, SeededEvalCallback
+    from .callbacks import AtomicCheckpointCallback, SaveVecNormalize, SeededEvalCallback
     norm = setup.normalize is not None
     per_env = max(1, setup.n_envs)
+    sch = rc.schedule
     on_best = SaveVecNormalize(rc.run / "best" / "vecnormalize.pkl") if norm else None
-    eval_cb = SeededEvalCallback(eval_env, EVAL_SEED0, callback_on_new_best=on_best,
+    eval_cb = SeededEvalCallback(eval_env, EVAL_SEED0, callback_on_new_best=on_best, resume=rc.resume,
                                  best_model_save_path=str(rc.run / "best"), log_path=str(rc.run / "best"),
-                                 eval_freq=max(1, args.eval_freq // per_env), n_eval_episodes=args.eval_episodes,
+                                 eval_freq=max(1, sch["eval_freq"] // per_env), n_eval_episodes=sch["eval_episodes"],
                                  deterministic=True, verbose=0)
-    ck_cb = CheckpointCallback(save_freq=max(1, args.checkpoint_freq // per_env),
-                               save_path=str(rc.run / "checkpoints"), name_prefix="ckpt",
-                               save_replay_buffer=rc.algo in OFF_POLICY, save_vecnormalize=norm)
+    ck_cb = AtomicCheckpointCallback(max(1, sch["checkpoint_freq"] // per_env), rc.run, rc.algo in OFF_POLICY,
+                                     sch["keep_checkpoints"])
     return CallbackList([ck_cb, eval_cb])
 
 
+class Stop(Exception):
+    """Raised in the training loop by SIGINT (Ctrl-C) or SIGTERM (a scheduler's stop)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stop(signum, frame):
+    raise Stop(signum)
+
+
 def learn(model, rc: RunConfig, callbacks, progress_bar: bool) -> tuple[bool, float]:
-    """Train up to ``rc.total`` timesteps; Ctrl-C saves a checkpoint. Returns (interrupted, wall seconds)."""
+    """Train up to ``rc.total`` timesteps. SIGINT and SIGTERM save a checkpoint and stop, whatever the
+    parent did with the signals (a background job of a non-interactive shell starts with SIGINT ignored);
+    further signals are ignored while that checkpoint is written. Returns (interrupted, wall seconds)."""
     remaining = rc.total - model.num_timesteps
     t0 = time.perf_counter()
     interrupted = False
-    if remaining > 0:
-        try:
-            model.learn(remaining, callback=callbacks, reset_num_timesteps=not rc.resume, tb_log_name="run",
-                        progress_bar=progress_bar)
-        except KeyboardInterrupt:
-            interrupted = True
-            path = save_checkpoint(model, rc.run, rc.algo in OFF_POLICY)
-            print(f"\ninterrupted at {model.num_timesteps} timesteps; checkpoint saved to {path}; "
-                  f"continue with: balarm train --resume {rc.run}")
+    old = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if remaining > 0:
+            print(f"training {rc.run}: {model.num_timesteps} -> {rc.total} timesteps", flush=True)
+            try:
+                model.learn(remaining, callback=callbacks, reset_num_timesteps=not rc.resume, tb_log_name="run",
+                            progress_bar=progress_bar)
+            except (Stop, KeyboardInterrupt) as e:
+                for s in old:
+                    signal.signal(s, signal.SIG_IGN)
+                interrupted = True
+                print(f"\n{e or 'interrupted'}: saving a checkpoint at {model.num_timesteps} timesteps ...",
+                      flush=True)
+                path = save_checkpoint(model, rc.run, rc.algo in OFF_POLICY, rc.schedule["keep_checkpoints"])
+                print(f"interrupted at {model.num_timesteps} timesteps; checkpoint saved to {path}; "
+                      f"continue with: balarm train --resume {rc.run}", flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
     return interrupted, time.perf_counter() - t0
 
 
 def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> None:
     """The final model and statistics (unless interrupted), timing and the learning curve."""
     if not interrupted:
-        save_checkpoint(model, rc.run, rc.algo in OFF_POLICY)
+        save_checkpoint(model, rc.run, rc.algo in OFF_POLICY, rc.schedule["keep_checkpoints"])
         model.save(rc.run / "model.zip")
         if setup.normalize is not None:
             model.get_vec_normalize_env().save(str(rc.run / "vecnormalize.pkl"))
@@ -255,8 +298,8 @@ def main(argv=None) -> int:
     setup = resolve(rc.hp_raw, rc.n_envs_override)
     rc.run.mkdir(parents=True, exist_ok=True)
     set_random_seed(rc.seed)
-    venv, eval_env = make_envs(setup, rc.env_id, rc.env_kwargs, rc.train_seed, args.eval_episodes,
-                               rc.run / "monitor.csv", rc.residual, rc.residual_scale)
+    venv, eval_env = make_envs(setup, rc.env_id, rc.env_kwargs, rc.train_seed, rc.schedule["eval_episodes"],
+                               rc.run / "monitor.csv", rc.residual, rc.residual_scale, append_monitor=rc.resume)
     if rc.resume:
         model, venv = load_model(rc, setup, venv)
     else:
@@ -264,7 +307,7 @@ def main(argv=None) -> int:
         write_config(rc, setup, args.threads)
     with (rc.run / "command.txt").open("a") as fh:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm train {shlex.join(argv)}\n")
-    interrupted, wall = learn(model, rc, make_callbacks(rc, setup, eval_env, args), not args.no_progress)
+    interrupted, wall = learn(model, rc, make_callbacks(rc, setup, eval_env), not args.no_progress)
     save_run(model, rc, setup, interrupted, wall)
     venv.close()
     eval_env.close()

@@ -60,27 +60,146 @@ def test_resume_continues_timesteps_and_curve(tmp_path):
     assert [t["timesteps"] for t in timing] == [400, 800]
 
 
-def test_sigint_saves_a_checkpoint_then_resume(tmp_path):
+class _Child:
+    """A training subprocess whose output is read by a thread, so a test waits on what it prints or writes."""
+
+    def __init__(self, args, ignore_sigint=False):
+        import queue
+        import threading
+        self.lines: list[str] = []
+        self._q: queue.Queue = queue.Queue()
+        pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None
+        self.p = subprocess.Popen(TRAIN + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True, preexec_fn=pre)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            self.lines.append(line)
+            self._q.put(line)
+        self._q.put(None)
+
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, predicate, what, timeout=180):
+        import queue
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            if predicate():
+                return
+            try:
+                if self._q.get(timeout=0.2) is None and not predicate():
+                    raise AssertionError(f"child exited before {what}:\n{self.output()[-3000:]}")
+            except queue.Empty:
+                pass
+        raise AssertionError(f"timed out waiting for {what}:\n{self.output()[-3000:]}")
+
+    def kill(self):
+        if self.p.poll() is None:
+            self.p.kill()
+        self.p.wait()
+
+
+def _monitor_rows(run: Path) -> int:
+    f = run / "monitor.csv"
+    if not f.exists():
+        return 0
+    return sum(1 for ln in f.read_text().splitlines()[2:] if ln.strip())
+
+
+@pytest.mark.parametrize("how", ["sigint-ignored-by-parent", "sigterm"])
+def test_stop_signal_saves_a_checkpoint_then_resume(tmp_path, how):
+    """Ctrl-C works even when the parent started us with SIGINT ignored (a background job), and a
+    scheduler's SIGTERM saves a checkpoint too."""
     run = tmp_path / "ppo"
-    p = subprocess.Popen(TRAIN + ["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "2", "--timesteps", "10000000",
-                                  "--out", str(run), "--eval-freq", "10000000", "--checkpoint-freq", "10000000",
-                                  "--no-progress"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                         text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not (run / "monitor.csv").exists():
-        time.sleep(0.5)
-    time.sleep(8)
-    p.send_signal(signal.SIGINT)
-    out, _ = p.communicate(timeout=120)
-    assert p.returncode == 130, out
-    assert "checkpoint saved" in out
+    child = _Child(["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "2", "--timesteps", "10000000",
+                    "--out", str(run), "--eval-freq", "10000000", "--checkpoint-freq", "10000000",
+                    "--no-progress"], ignore_sigint=how.startswith("sigint"))
+    try:
+        child.wait_for(lambda: _monitor_rows(run) >= 1, "the first finished episode in monitor.csv")
+        child.p.send_signal(signal.SIGINT if how.startswith("sigint") else signal.SIGTERM)
+        child.p.wait(timeout=120)
+        child.wait_for(lambda: child._q.empty() and child.p.poll() is not None, "the child's last output", 30)
+    finally:
+        child.kill()
+    out = child.output()
+    assert child.p.returncode == 130, out
+    assert "checkpoint saved" in out and ("SIGINT" in out or "SIGTERM" in out), out
     ck = sorted((run / "checkpoints").glob("ckpt_*_steps.zip"))
     assert ck
     done = int(ck[-1].stem.split("_")[1])
-    assert done > 0
+    assert done > 0          # it trained before the signal (an episode had finished)
     _train(tmp_path, "--resume", str(run), "--timesteps", str(done + 64))
     from stable_baselines3 import PPO
     assert PPO.load(run / "model.zip", device="cpu").num_timesteps >= done + 64
+
+
+def test_resume_keeps_history_best_score_and_settings(tmp_path):
+    """The issue's repro: nothing of the first part is lost or reset by --resume."""
+    run = tmp_path / "sac"
+    _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "400", "--eval-freq", "100",
+           "--eval-episodes", "1", "--checkpoint-freq", "200", "--out", str(run))
+    rows0 = _monitor_rows(run)
+    monitor0 = (run / "monitor.csv").read_text()
+    ev0 = np.load(run / "best" / "evaluations.npz")
+    best0 = float(ev0["results"].mean(axis=1).max())
+    best_bytes = (run / "best" / "best_model.zip").read_bytes()
+    _train(tmp_path, "--resume", str(run), "--timesteps", "800")
+    assert (run / "monitor.csv").read_text().startswith(monitor0)   # appended, not overwritten ...
+    assert _monitor_rows(run) > rows0
+    ev = np.load(run / "best" / "evaluations.npz")
+    assert list(ev["timesteps"]) == [100, 200, 300, 400, 500, 600, 700, 800]   # ... the curve goes on
+    assert np.array_equal(ev["results"][:4], ev0["results"])
+    later = float(ev["results"][4:].mean(axis=1).max())
+    # the best model is replaced only by a better score than the first part's best
+    assert ((run / "best" / "best_model.zip").read_bytes() != best_bytes) == (later > best0)
+    cfg = yaml.safe_load((run / "config.yml").read_text())
+    assert cfg["schedule"] == {"eval_freq": 100, "eval_episodes": 1, "checkpoint_freq": 200, "keep_checkpoints": 3}
+    steps = sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*_steps.zip"))
+    assert steps == [400, 600, 800]                           # the saved checkpoint frequency, pruned to 3
+    buffers = list((run / "checkpoints").glob("ckpt_replay_buffer_*"))
+    assert [b.name for b in buffers] == ["ckpt_replay_buffer_800_steps.pkl"]   # only the newest keeps it
+
+
+def test_resume_skips_incomplete_checkpoints_and_says_why(tmp_path):
+    run = tmp_path / "sac"
+    _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "600", "--eval-freq", "100000",
+           "--checkpoint-freq", "200", "--out", str(run))
+    ck = run / "checkpoints"
+    newest = ck / "ckpt_600_steps.zip"
+    newest.write_bytes(newest.read_bytes()[:1000])            # truncated newest model
+    (ck / "ckpt_vecnormalize_400_steps.pkl").unlink()          # the next one lacks its statistics
+    (ck / "ckpt_900_steps.zip.tmp").write_bytes(b"half")       # a write that never finished is ignored
+    r = _train(tmp_path, "--resume", str(run), "--timesteps", "700")
+    assert "skipping checkpoint at 600 steps: ckpt_600_steps.zip is not a complete model archive" in r.stdout
+    assert "skipping checkpoint at 400 steps: its normalisation statistics" in r.stdout
+    assert "checkpoint at 200 steps has no replay buffer" in r.stdout and "starts empty" in r.stdout
+    assert "resuming" in r.stdout and "from ckpt_200_steps.zip" in r.stdout
+
+
+def test_checkpoint_writes_are_atomic(tmp_path):
+    """A save that dies half-way leaves the previous checkpoint whole and no partial file under its name."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    import balarm_env  # noqa: F401
+    from agents.checkpoints import list_checkpoints, save_checkpoint
+    model = PPO("MlpPolicy", gym.make("BalArm-v0"), n_steps=64, batch_size=64, device="cpu")
+    model.learn(64)
+    save_checkpoint(model, tmp_path, off_policy=False)
+    model.num_timesteps = 128
+
+    def dies(fh, *a, **k):
+        fh.write(b"PK partial")
+        raise KeyboardInterrupt
+
+    model.save = dies
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(model, tmp_path, off_policy=False)
+    cks = list_checkpoints(tmp_path / "checkpoints")
+    assert [c.steps for c in cks] == [64]
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["ckpt_64_steps.zip"]
 
 
 def test_same_seed_gives_same_first_actions(tmp_path):

@@ -1,0 +1,134 @@
+"""Checkpoints of ``balarm train``: written atomically, pruned, and resumed from the newest complete one.
+
+A checkpoint at N timesteps is ``checkpoints/ckpt_N_steps.zip`` (the model), with
+``ckpt_vecnormalize_N_steps.pkl`` when the run normalises, and ``ckpt_replay_buffer_N_steps.pkl`` for
+off-policy algorithms. Every file is written under a temporary name, flushed to disk and renamed, so a
+file that exists is complete, whatever interrupts the writer; the model is written last, so a checkpoint
+whose model exists has all its parts. Only the newest ``keep`` checkpoints are kept, and only the newest
+keeps its replay buffer (it is the largest file by far: 64 MB for SAC's 300 000 transitions).
+"""
+from __future__ import annotations
+
+import os
+import re
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["Checkpoint", "save_checkpoint", "list_checkpoints", "prune_checkpoints", "load_newest_complete"]
+
+_NAME = re.compile(r"ckpt_(\d+)_steps\.zip$")
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    steps: int
+    model: Path
+    vecnormalize: Path
+    replay_buffer: Path
+
+
+def _paths(ck_dir: Path, steps: int) -> Checkpoint:
+    return Checkpoint(steps, ck_dir / f"ckpt_{steps}_steps.zip", ck_dir / f"ckpt_vecnormalize_{steps}_steps.pkl",
+                      ck_dir / f"ckpt_replay_buffer_{steps}_steps.pkl")
+
+
+def _atomic_write(path: Path, write) -> None:
+    """``write(tmp_path)`` then fsync and rename onto ``path``; a leftover ``*.tmp`` never counts."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
+    """Write a complete checkpoint of ``model`` atomically, then prune to the newest ``keep``."""
+    ck_dir = run / "checkpoints"
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    ck = _paths(ck_dir, int(model.num_timesteps))
+    venv = model.get_vec_normalize_env()
+    if venv is not None:
+        _atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
+    if off_policy and getattr(model, "replay_buffer", None) is not None:
+        def write_buffer(p):
+            with open(p, "wb") as fh:
+                model.save_replay_buffer(fh)
+        _atomic_write(ck.replay_buffer, write_buffer)
+
+    def write_model(p):
+        with open(p, "wb") as fh:
+            model.save(fh)
+    _atomic_write(ck.model, write_model)
+    prune_checkpoints(ck_dir, keep)
+    return ck.model
+
+
+def list_checkpoints(ck_dir: Path) -> list[Checkpoint]:
+    """Checkpoints in ``ck_dir`` (those whose model file exists), newest first."""
+    found = []
+    for f in ck_dir.glob("ckpt_*_steps.zip") if ck_dir.exists() else ():
+        m = _NAME.match(f.name)
+        if m:
+            found.append(_paths(ck_dir, int(m.group(1))))
+    return sorted(found, key=lambda c: c.steps, reverse=True)
+
+
+def prune_checkpoints(ck_dir: Path, keep: int) -> None:
+    """Keep the newest ``keep`` checkpoints, and the replay buffer of the newest only."""
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    cks = list_checkpoints(ck_dir)
+    for i, ck in enumerate(cks):
+        doomed = [ck.replay_buffer] if i else []
+        if i >= keep:
+            doomed += [ck.model, ck.vecnormalize]
+        for f in doomed:
+            if f.exists():
+                f.unlink()
+
+
+def _problem(ck: Checkpoint, normalize: bool) -> str | None:
+    """Why ``ck`` cannot be resumed from, or None."""
+    try:
+        with zipfile.ZipFile(ck.model) as z:
+            bad = z.testzip()
+        if bad is not None:
+            return f"{ck.model.name} is corrupt (bad member {bad})"
+    except (zipfile.BadZipFile, OSError) as e:
+        return f"{ck.model.name} is not a complete model archive ({e})"
+    if normalize and not ck.vecnormalize.exists():
+        return f"its normalisation statistics {ck.vecnormalize.name} are missing"
+    return None
+
+
+def load_newest_complete(ck_dir: Path, load, normalize: bool, off_policy: bool, log=print):
+    """``load(checkpoint)`` on the newest checkpoint that is complete and loads; returns (checkpoint, result).
+
+    Each checkpoint skipped is reported through ``log`` with the reason. A checkpoint without its replay
+    buffer (pruned, or an older run) is usable, but resuming from it says that the buffer starts empty.
+    """
+    cks = list_checkpoints(ck_dir)
+    if not cks:
+        raise FileNotFoundError(f"no checkpoint found in {ck_dir}; nothing to resume")
+    reasons = []
+    for ck in cks:
+        why = _problem(ck, normalize)
+        if why is None:
+            try:
+                result = load(ck)
+            except Exception as e:  # a truncated pickle, a zip SB3 cannot read, ...
+                why = f"it does not load ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+        if why is not None:
+            log(f"skipping checkpoint at {ck.steps} steps: {why}")
+            reasons.append(f"{ck.steps}: {why}")
+            continue
+        if off_policy and not ck.replay_buffer.exists():
+            log(f"checkpoint at {ck.steps} steps has no replay buffer ({ck.replay_buffer.name}); "
+                "the replay buffer starts empty")
+        return ck, result
+    raise FileNotFoundError(f"no complete checkpoint in {ck_dir}: " + "; ".join(reasons))
