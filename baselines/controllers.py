@@ -280,12 +280,11 @@ class ModelBased(Controller):
         plan = np.zeros((2, 1, 5))
         plan[0, 0] = (np.inf, np.inf, q1, q1, 0.0)
         plan[1, 0] = (np.inf, np.inf, q2, q2, 0.0)
-        W = K.new_workspace()
         nx, nu = 8, 2
         f = np.empty(nx)
 
         def rhs(x, u):
-            K.derivative(0.0, x, u[0], u[1], plan, p, W, f)
+            K.derivative(0.0, x, u[0], u[1], plan, p, f)
             return f.copy()
 
         u0 = np.array([tau_eq, 0.0])
@@ -356,12 +355,10 @@ class ModelBased(Controller):
             qdd2 = (q2p[i, 2] - 2 * q2p[i, 1] + q2p[i, 0]) / 0.01
             qd1 = (q1p[i, 1] - q1p[i, 0]) / 0.1
             qd2 = (q2p[i, 1] - q2p[i, 0]) / 0.1
-            W = K.new_workspace()
             qq = np.array([0.0, r.theta[i], r.q1[i], r.q2[i], r.q3[i]])
-            K.mass_bias(qq, np.array([0.0, 0.0, qd1, qd2, 0.0]), r.fluid[i], p, W)
-            t_dyn = K.arm_loads(np.array([0.0, 0.0, qdd1, qdd2, 0.0]), p, W)[0]
-            K.mass_bias(qq, np.zeros(5), r.fluid[i], p, W)
-            t_stat = K.arm_loads(np.zeros(5), p, W)[0]
+            t_dyn = K.arm_loads(qq, np.array([0.0, 0.0, qd1, qd2, 0.0]), np.array([0.0, 0.0, qdd1, qdd2, 0.0]),
+                                r.fluid[i], p)[0]
+            t_stat = K.arm_loads(qq, np.zeros(5), np.zeros(5), r.fluid[i], p)[0]
             tau[i] = u[0] + self.g("ff_gain", n)[i] * (t_dyn - t_stat)
             valve[i] = u[1]
             state[i, 2] += 1

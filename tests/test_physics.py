@@ -168,11 +168,10 @@ def test_power_balance_with_dampers_on():
     sim = Simulator(P, dt=0.001, substep=0.001)
     eq = sim.reset(paper_motion(), q3=0.0, fluid_mass=5.0)
     p = sim._b.P[0]
-    W = K.new_workspace()
     S = np.empty(K.NS)
 
     def power(tau3):
-        K.sensors(sim.t, sim._b.X[0], tau3, 0.0, sim._b.plans[0], p, W, S)
+        K.sensors(sim.t, sim._b.X[0], tau3, 0.0, sim._b.plans[0], p, S)
         x = sim._b.X[0]
         qd = sim.qdot
         d1 = x[K.X_YD] + P.spring_h1 * x[K.X_THD]

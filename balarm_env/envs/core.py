@@ -206,11 +206,10 @@ def _info(row):
 @njit(cache=True)
 def refresh_rows(B, plans, P, C, lo, hi, first, last):
     """Recompute sensors, observation and info of rows first..last-1 from their state (after a reset)."""
-    W = K.new_workspace()
     for i in range(first, last):
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
-        K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p, W,
+        K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p,
                   row[R_S:R_S + K.NS])
         for j in range(len(REWARD_PARTS)):
             row[R_INFO + j] = 0.0
@@ -220,34 +219,34 @@ def refresh_rows(B, plans, P, C, lo, hi, first, last):
 
 
 @njit(cache=True)
-def env_step(B, plans, P, C, lo, hi, dt, n_sub):
-    """One control step of every row of B: physics, then status, reward parts, observation and info.
-
-    The actions (row[R_ACT:R_ACT+2]) are checked here: if any is not finite, nothing is stepped and the
-    function returns False (the caller raises). Finite actions are clipped to [-1, 1]. A row whose state
-    turns non-finite keeps its previous observation, and its reward is only the failure penalty.
-    """
-    N = B.shape[0]
-    for i in range(N):
+def actions_finite(B):
+    """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
+    for i in range(B.shape[0]):
         for j in range(2):
             if not math.isfinite(B[i, R_ACT + j]):
                 return False
-    tau3 = np.empty(N)
-    u = np.empty(N)
-    for i in range(N):
-        p = P[0] if P.shape[0] == 1 else P[i]
-        a0 = min(max(B[i, R_ACT], -1.0), 1.0)
-        a1 = min(max(B[i, R_ACT + 1], -1.0), 1.0)
-        B[i, R_ACT] = a0
-        B[i, R_ACT + 1] = a1
-        tau3[i] = a0 * p[K.P_TAUMAX]
-        u[i] = K.valve_target(a1, p)
-    X = B[:, R_X:R_X + K.NX]
-    T = B[:, R_T]
-    S = B[:, R_S:R_S + K.NS]
-    K.step_batch(X, T, tau3, u, plans, P, dt, n_sub, S)
-    for i in range(N):
+    return True
+
+
+@njit(cache=True, nogil=True)
+def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
+    """One control step of rows first..last-1 of B (actions already checked finite): physics, then status,
+    reward parts, observation and info. Rows are independent, so disjoint ranges may run in parallel
+    threads (the GIL is released) and give the same bits as one call over all rows.
+
+    Finite actions are clipped to [-1, 1]. A row whose state turns non-finite keeps its previous
+    observation, and its reward is only the failure penalty.
+    """
+    for i in range(first, last):
         row = B[i]
+        p = P[0] if P.shape[0] == 1 else P[i]
+        a0 = min(max(row[R_ACT], -1.0), 1.0)
+        a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
+        row[R_ACT] = a0
+        row[R_ACT + 1] = a1
+        u = K.valve_target(a1, p)
+        row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], a0 * p[K.P_TAUMAX], u, plans[i], p, dt, n_sub,
+                                 row[R_S:R_S + K.NS])
         finite = True
         for j in range(K.NX):
             if not math.isfinite(row[R_X + j]):
@@ -267,16 +266,27 @@ def env_step(B, plans, P, C, lo, hi, dt, n_sub):
         terms[0] = -C[_C_WP] * th * th
         terms[1] = -C[_C_WB] * dy * dy
         terms[2] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
-        terms[3] = -C[_C_WV] * u[i] * u[i]
+        terms[3] = -C[_C_WV] * u * u
         if abs(row[R_X + K.X_TH]) > C[_C_PLIM]:
             row[R_STATUS] = 1.0
             terms[4] = -C[_C_FPEN]
         else:
             row[R_STATUS] = 0.0
             terms[4] = 0.0
-        p = P[0] if P.shape[0] == 1 else P[i]
         _observe(row, plans[i], p, C, lo, hi)
         _info(row)
+
+
+@njit(cache=True)
+def env_step(B, plans, P, C, lo, hi, dt, n_sub):
+    """One control step of every row of B (see :func:`env_step_rows`).
+
+    The actions (row[R_ACT:R_ACT+2]) are checked here: if any is not finite, nothing is stepped and the
+    function returns False (the caller raises).
+    """
+    if not actions_finite(B):
+        return False
+    env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, 0, B.shape[0])
     return True
 
 

@@ -4,19 +4,18 @@ Everything that simulates the system calls into this module: the public model AP
 (:mod:`balarm_env.physics.model`), the single environment, the vector environment and the baselines.
 Nothing else writes the equations of motion.
 
-Layouts (all float64, C-contiguous):
+Layouts (all float64, C-contiguous); one table per layout below:
 
-* parameter array ``p`` of length :data:`NP`, built by :meth:`Params.to_array`; indices ``P_*`` below.
-* generalised coordinates ``q = [y, theta, q1, q2, q3]`` (MODEL.md's order).
-* simulation state ``x`` of length :data:`NX`:
-  ``[y, theta, q3, ydot, thetadot, q3dot, fluid_mass, valve_opening]``.
-  The sump holds ``fluid_inventory - fluid_mass``: one number stores the fluid, so sump + bellows equals
-  the inventory by construction.
-* main-arm plan ``plan`` of shape ``(2, K, 5)``: for each main joint (q1, q2), K segments
-  ``[t_start, t_end, q_from, q_to, shape]`` in time order (shape 0 = cycloidal, 1 = quintic). Before the
-  first segment the joint holds ``q_from`` of segment 0, between and after segments it holds the last
-  ``q_to``. Unused rows have ``t_start = inf``.
-* sensor row of length :data:`NS`, indices ``S_*`` below.
+* parameter array ``p`` of length :data:`NP`, built by :meth:`Params.to_array`; indices ``P_*``.
+* generalised coordinates ``q = [y, theta, q1, q2, q3]`` (MODEL.md's order); indices ``Q_*``.
+* simulation state ``x`` of length :data:`NX`, indices ``X_*``. The sump holds
+  ``fluid_inventory - fluid_mass``: one number stores the fluid, so sump + bellows equals the inventory by
+  construction.
+* main-arm plan ``plan`` of shape ``(2, K, NSEG)``: for each main joint (q1, q2), K segments with fields
+  ``SEG_*`` in time order (shape 0 = cycloidal, 1 = quintic). Before the first segment the joint holds
+  ``q_from`` of segment 0, between and after segments it holds the last ``q_to``. Unused rows have
+  ``t_start = inf``.
+* sensor row of length :data:`NS`, indices ``S_*``.
 
 Model (MODEL.md): Lagrange's equations ``M(q, m_f) q'' + b(q, q', m_f) = Q`` for the base (bounce y,
 pitch theta), the main arm driven along its plan by ideal servos, and the compensating joint driven by
@@ -24,71 +23,112 @@ the torque tau3. ``b`` collects Coriolis, centrifugal and gravity terms; ``Q`` h
 joint torques and the compensating joint's end stops. The fluid moves with the body that holds it and
 its flow momentum is neglected, so a change of m_f changes ``M`` and ``b`` but adds no thrust term.
 
-``M`` and ``b`` are assembled body by body from point-mass Jacobians (Kane's form of Lagrange's
-equations). A body's Jacobian column is (0, 1) for y and perp(s) for each angle it turns with, where the
-lever s runs from the joint that coordinate turns to the body's COM (for theta, from the base COM); the
-bodies are link 1, link 2 and the payload (main arm), and the compensating link and its tip (bellows).
+How ``M`` and ``b`` are built (Kane's form of Lagrange's equations). Every body with mass is a point mass
+at its COM (plus, for the links, a rotary inertia). Its Jacobian column is (0, 1) for y and perp(s) for
+each angle it turns with, where the *lever* s runs from the joint that the angle turns to the COM (for
+theta, from the base COM: the COM's position d itself). With F = m (A + g y_hat), A the COM's
+velocity-product acceleration (its acceleration when q'' = 0), that gives
+
+    M_yy = m,  M_yj = m s_j,x,  M_ij = m s_i . s_j,  b_y = F_y,  b_j = s_j x F
+
+per point mass; rotary inertias add to M_ij for every pair of angles the link turns with. Each arm's
+share of these sums is one :class:`ArmTerms` (:func:`_main_arm`, :func:`_comp_arm`); the base adds its
+own mass, weight and pitch inertia. The same shares serve everything: the free 3 x 3 block of the time
+stepper, the full 5 x 5 ``M`` and ``b`` of the API, the servo torques and the arms' loads on the base
+(an arm's load on the base is minus its share of the theta and y rows of ``M q'' + b``: Newton-Euler).
+
+Speed (the hot path, :func:`step_batch`): per right-hand-side evaluation only the free block
+``[y, theta, q3]`` and its coupling to the prescribed joints is solved, in closed form, with every
+quantity a scalar in registers (no work arrays). Angles are split into a base-frame part and the base
+pitch: the main arm's base-frame directions depend on the plan only, so they are computed once per
+RK4 node time (and reused while the plan holds still); each evaluation then costs two sin/cos pairs
+(theta and the compensating link's angle). The plan is evaluated once per distinct stage time
+(2 n_sub + 1 per control step), not per evaluation.
 """
 from __future__ import annotations
 
 import math
+from collections import namedtuple
+from functools import partial
 
 import numpy as np
 from numba import njit
 
-# ---- parameter array layout ----
-P_G = 0
-P_MB = 1
-P_IB = 2
-P_M1 = 3
-P_L1 = 4
-P_LC1 = 5
-P_I1 = 6
-P_M2 = 7
-P_L2 = 8
-P_LC2 = 9
-P_I2 = 10
-P_MP = 11
-P_M3 = 12
-P_L3 = 13
-P_LC3 = 14
-P_I3 = 15
-P_MTIP = 16
-P_R0 = 17
-P_PHI0 = 18
-P_RS1 = 19
-P_BETA1 = 20
-P_K1 = 21
-P_K2 = 22
-P_C1 = 23
-P_C2 = 24
-P_H1 = 25
-P_H2 = 26
-P_TAUMAX = 27
-P_Q3MIN = 28
-P_Q3MAX = 29
-P_KSTOP = 30
-P_CSTOP = 31
-P_INV = 32
-P_MFMAX = 33
-P_QMAX = 34
-P_TAUV = 35
-P_BANG = 36
-P_BANGTH = 37
+# Compiled helpers called only from compiled code: no Python wrapper (it halves the cold compile time).
+# ``_inlined`` ones are inlined into their callers by numba: used for the right-hand side's pieces, each
+# at one or two call sites only, so that an RK4 stage is one straight run of scalar code.
+_internal = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+_inlined = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+
+# ---- parameter array layout (Params.to_array) ----
+P_G = 0          # gravitational acceleration g [m/s^2]
+P_MB = 1         # dry base mass M_b [kg]
+P_IB = 2         # base pitch inertia about its COM I_b [kg m^2]
+P_M1 = 3         # link 1 mass [kg]
+P_L1 = 4         # link 1 length, main pivot to elbow [m]
+P_LC1 = 5        # link 1 COM distance from the main pivot [m]
+P_I1 = 6         # link 1 rotary inertia about its COM [kg m^2]
+P_M2 = 7         # link 2 (SRM) mass [kg]
+P_L2 = 8         # link 2 length, elbow to payload [m]
+P_LC2 = 9        # link 2 COM distance from the elbow [m]
+P_I2 = 10        # link 2 rotary inertia about its COM [kg m^2]
+P_MP = 11        # payload mass (point mass at link 2's tip) [kg]
+P_M3 = 12        # compensating link mass [kg]
+P_L3 = 13        # compensating link length, pivot to tip [m]
+P_LC3 = 14       # compensating link COM distance from its pivot [m]
+P_I3 = 15        # compensating link rotary inertia about its COM [kg m^2]
+P_MTIP = 16      # dry bellows mass at the compensating tip (the fluid adds to it) [kg]
+P_R0 = 17        # main pivot's distance from the base COM, base frame [m]
+P_PHI0 = 18      # main pivot's angle in the base frame; link 1's absolute angle is theta + phi0 + q1 [rad]
+P_RS1 = 19       # compensating pivot's distance from the base COM [m]
+P_BETA1 = 20     # compensating pivot's angle; the link's absolute angle is theta + beta1 + q3 [rad]
+P_K1 = 21        # spring stiffness at x = +h1 (main-arm side) [N/m]
+P_K2 = 22        # spring stiffness at x = -h2 [N/m]
+P_C1 = 23        # damper at x = +h1 [N s/m]
+P_C2 = 24        # damper at x = -h2 [N s/m]
+P_H1 = 25        # spring/damper 1 distance from the base COM [m]
+P_H2 = 26        # spring/damper 2 distance from the base COM [m]
+P_TAUMAX = 27    # compensating-joint torque limit |tau3| <= tau_max [N m]
+P_Q3MIN = 28     # compensating joint's lower end stop [rad]
+P_Q3MAX = 29     # compensating joint's upper end stop [rad]
+P_KSTOP = 30     # end-stop stiffness [N m/rad]
+P_CSTOP = 31     # end-stop damping (acts only while in contact, never pulls) [N m s/rad]
+P_INV = 32       # fluid inventory, sump + bellows [kg]
+P_MFMAX = 33     # most fluid the bellows holds: min(capacity, inventory) [kg]
+P_QMAX = 34      # mass flow at full valve opening [kg/s]
+P_TAUV = 35      # valve opening time constant (0: the opening is the command) [s]
+P_BANG = 36      # 1.0: bang-bang valves (command thresholded to -1, 0, +1); 0.0: proportional
+P_BANGTH = 37    # bang-bang threshold on |u|
 NP = 38
 
-# ---- state layout ----
-X_Y = 0
-X_TH = 1
-X_Q3 = 2
-X_YD = 3
-X_THD = 4
-X_Q3D = 5
-X_MF = 6
-X_OPEN = 7
+# ---- generalised coordinates q ----
+Q_Y = 0          # base bounce from the springs' unstretched position [m]
+Q_TH = 1         # base pitch [rad]
+Q_1 = 2          # main joint 1 (prescribed) [rad]
+Q_2 = 3          # main joint 2 (prescribed) [rad]
+Q_3 = 4          # compensating joint [rad]
+NQ = 5
+
+# ---- simulation state x ----
+X_Y = 0          # base bounce y [m]
+X_TH = 1         # base pitch theta [rad]
+X_Q3 = 2         # compensating joint q3 [rad]
+X_YD = 3         # y' [m/s]
+X_THD = 4        # theta' [rad/s]
+X_Q3D = 5        # q3' [rad/s]
+X_MF = 6         # fluid mass in the bellows m_f [kg]
+X_OPEN = 7       # valve opening in [-1, 1] (> 0 charges the bellows)
 NX = 8
 
-# ---- sensor layout ----
+# ---- plan segment fields (plan[joint, k, SEG_*]) ----
+SEG_T0 = 0       # start time [s]
+SEG_T1 = 1       # end time [s]
+SEG_QFROM = 2    # angle at the start [rad]
+SEG_QTO = 3      # angle at the end [rad]
+SEG_SHAPE = 4    # 0 cycloidal, 1 quintic (minimum jerk)
+NSEG = 5
+
+# ---- sensor row ----
 S_TARMS = 0   # moment of both arms on the base about its COM, I_b theta'' - (suspension moment) [N m]
 S_TMAIN = 1   # main arm's share [N m]
 S_TCOMP = 2   # compensating arm's share [N m]
@@ -103,49 +143,52 @@ S_FLOW = 10   # fluid mass flow into the bellows [kg/s]
 S_TAU3 = 11   # compensating joint torque actually applied (after saturation) [N m]
 NS = 12
 
-NB = 5   # bodies with mass on the arms: link1, link2, payload, comp link, tip
-NQ = 5   # generalised coordinates
+_RK4_WEIGHT = (1.0, 2.0, 2.0, 1.0)   # RK4: x + h/6 (k1 + 2 k2 + 2 k3 + k4)
+_RK4_NEXT = (0.5, 0.5, 1.0, 0.0)     # stage i+1 is evaluated at x + c_i h k_i
 
-# ---- workspace layout (one float64 buffer per kernel call, reused for every system and substep) ----
-_W_M = 0                       # mass matrix                        NQ*NQ
-_W_B = _W_M + NQ * NQ          # bias forces                        NQ
-_W_JX = _W_B + NQ              # Jacobians, x rows                  NB*NQ
-_W_JY = _W_JX + NB * NQ        # Jacobians, y rows                  NB*NQ
-_W_AX = _W_JY + NB * NQ        # velocity-product accelerations     NB
-_W_AY = _W_AX + NB
-_W_RX = _W_AY + NB             # COM positions relative to base COM NB
-_W_RY = _W_RX + NB
-_W_Q = _W_RY + NB              # q, qdot, qddot                     3*NQ
-_W_K = _W_Q + 3 * NQ           # RK4 stages and scratch state       6*NX
-_W_OUT = _W_K + 6 * NX         # per-evaluation outputs             NS
-_W_MASS = _W_OUT + NS          # body masses                        NB
-_W_INER = _W_MASS + NB         # body rotational inertias           NB
-_W_R = _W_INER + NB            # free-block right-hand side, solution 6
-NW = _W_R + 6
+NB = 5   # bodies with mass on the arms: link 1, link 2, payload (main arm); comp link, tip (comp arm)
+
+ArmTerms = namedtuple("ArmTerms", [
+    # One arm's share of M q'' + b. The arm turns with theta and its own joints a and b (main arm: a = q1,
+    # b = q2; compensating arm: a = q3, no b, whose entries are 0).
+    "m",                                  # M_yy share: the arm's mass [kg]
+    "m_yth", "m_ya", "m_yb",              # M_y,theta  M_y,a  M_y,b [kg m]
+    "m_thth", "m_tha", "m_thb",           # M_theta,theta  M_theta,a  M_theta,b [kg m^2]
+    "m_aa", "m_ab", "m_bb",               # M_a,a  M_a,b  M_b,b [kg m^2]
+    "b_y", "b_th", "b_a", "b_b",          # bias forces: weight and velocity products [N, N m]
+    "m_height",                           # sum of m * (COM height above the base COM) [kg m]
+])
+
+PlanPoint = namedtuple("PlanPoint", [
+    "q1", "q1d", "q1dd", "q2", "q2d", "q2dd",   # the main joints' planned motion at one time
+    "c1", "s1", "c2", "s2",                      # cos, sin of link 1's and link 2's base-frame angles
+])
+
+Frame = namedtuple("Frame", [
+    "c_main", "s_main",   # cos, sin of the main pivot's base-frame angle phi0
+    "c_comp", "s_comp",   # cos, sin of the compensating pivot's base-frame angle beta1
+])
 
 
-@njit(cache=True)
-def new_workspace():
-    return np.zeros(NW)
-
+# ---------------- the prescribed main-arm motion ----------------
 
 @njit(cache=True)
 def plan_eval(plan, j, t):
     """Position, velocity and acceleration of main joint ``j`` at time ``t`` (one function for all three)."""
-    q = plan[j, 0, 2]
+    q = plan[j, 0, SEG_QFROM]
     for k in range(plan.shape[1]):
-        t0 = plan[j, k, 0]
+        t0 = plan[j, k, SEG_T0]
         if t <= t0:  # not started yet (unused rows have t0 = inf)
             break
-        t1 = plan[j, k, 1]
-        q0 = plan[j, k, 2]
-        dq = plan[j, k, 3] - q0
+        t1 = plan[j, k, SEG_T1]
+        q0 = plan[j, k, SEG_QFROM]
+        dq = plan[j, k, SEG_QTO] - q0
         if t >= t1:
             q = q0 + dq
             continue
         T = t1 - t0
         s = (t - t0) / T
-        if plan[j, k, 4] == 0.0:  # cycloidal
+        if plan[j, k, SEG_SHAPE] == 0.0:  # cycloidal
             w = 2.0 * math.pi
             f = s - math.sin(w * s) / w
             f1 = 1.0 - math.cos(w * s)
@@ -160,151 +203,159 @@ def plan_eval(plan, j, t):
     return q, 0.0, 0.0
 
 
-@njit(cache=True)
-def _store_body(W, b, m, inertia, dx, dy, ax, ay, s1x, s1y, s2x, s2y, s3x, s3y):
-    """Record body b: mass, rotary inertia, COM position d and velocity-product acceleration A (both
-    relative to the base COM), and its Jacobian columns: (0, 1) for y, perp(lever) for each angle, where
-    the lever of coordinate j is the vector from the joint that j turns to the COM (d itself for theta)."""
-    W[_W_MASS + b] = m
-    W[_W_INER + b] = inertia
-    W[_W_RX + b] = dx
-    W[_W_RY + b] = dy
-    W[_W_AX + b] = ax
-    W[_W_AY + b] = ay
-    o = b * NQ
-    W[_W_JX + o + 0] = 0.0
-    W[_W_JY + o + 0] = 1.0
-    W[_W_JX + o + 1] = -dy
-    W[_W_JY + o + 1] = dx
-    W[_W_JX + o + 2] = -s1y
-    W[_W_JY + o + 2] = s1x
-    W[_W_JX + o + 3] = -s2y
-    W[_W_JY + o + 3] = s2x
-    W[_W_JX + o + 4] = -s3y
-    W[_W_JY + o + 4] = s3x
+@_internal
+def _main_directions(q1, q2, p):
+    """cos, sin of link 1's and link 2's angles in the base frame (phi0 + q1, phi0 + q1 + q2)."""
+    a1 = p[P_PHI0] + q1
+    a2 = a1 + q2
+    return math.cos(a1), math.sin(a1), math.cos(a2), math.sin(a2)
 
 
-@njit(cache=True)
-def mass_bias(q, qd, mf, p, W):
-    """Assemble M (into W[_W_M:]) and b (into W[_W_B:]); also body positions, Jacobians, accelerations.
+@_internal
+def _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p):
+    c1, s1, c2, s2 = _main_directions(q1, q2, p)
+    return PlanPoint(q1, q1d, q1dd, q2, q2d, q2dd, c1, s1, c2, s2)
 
-    With every Jacobian column of a body either (0, 1) (for y) or perp(s) for a lever s, the entries are
-    M_yy = total mass, M_yj = sum m s_j,x, M_ij = sum m s_i . s_j (+ rotary inertias), and
-    b_y = sum m (A_y + g) (+ base weight), b_j = sum s_j x m (A + g y_hat).
+
+@_internal
+def _plan_point(plan, t, p):
+    """The main arm's planned motion and base-frame directions at time t."""
+    q1, q1d, q1dd = plan_eval(plan, 0, t)
+    q2, q2d, q2dd = plan_eval(plan, 1, t)
+    return _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p)
+
+
+@_internal
+def _next_plan_point(plan, t, prev, p):
+    """As :func:`_plan_point`, reusing ``prev``'s directions when the joints have not moved since."""
+    q1, q1d, q1dd = plan_eval(plan, 0, t)
+    q2, q2d, q2dd = plan_eval(plan, 1, t)
+    if q1 == prev.q1 and q2 == prev.q2:   # the same angles give the same cos and sin, bit for bit
+        return PlanPoint(q1, q1d, q1dd, q2, q2d, q2dd, prev.c1, prev.s1, prev.c2, prev.s2)
+    return _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p)
+
+
+@_internal
+def _frame(p):
+    return Frame(math.cos(p[P_PHI0]), math.sin(p[P_PHI0]), math.cos(p[P_BETA1]), math.sin(p[P_BETA1]))
+
+
+@_internal
+def _rotate(c, s, cb, sb):
+    """cos, sin of (angle + base-frame angle) from both pairs: the base-frame direction turned by theta."""
+    return c * cb - s * sb, s * cb + c * sb
+
+
+# ---------------- each arm's share of M q'' + b ----------------
+
+@_internal
+def _point_mass(m, dx, dy, ax, ay, ux, uy, vx, vy, g):
+    """One point mass's :class:`ArmTerms`: COM d and velocity-product acceleration A relative to the base
+    COM; levers u (from the arm's joint a to the COM) and v (from joint b; 0 if it does not turn with b)."""
+    fx = m * ax
+    fy = m * (ay + g)
+    return ArmTerms(m, m * dx, m * ux, m * vx,
+                    m * (dx * dx + dy * dy), m * (dx * ux + dy * uy), m * (dx * vx + dy * vy),
+                    m * (ux * ux + uy * uy), m * (ux * vx + uy * vy), m * (vx * vx + vy * vy),
+                    fy, dx * fy - dy * fx, ux * fy - uy * fx, vx * fy - vy * fx, m * dy)
+
+
+@_internal
+def _add3(a, b, c):
+    return ArmTerms(a.m + b.m + c.m, a.m_yth + b.m_yth + c.m_yth, a.m_ya + b.m_ya + c.m_ya,
+                    a.m_yb + b.m_yb + c.m_yb, a.m_thth + b.m_thth + c.m_thth, a.m_tha + b.m_tha + c.m_tha,
+                    a.m_thb + b.m_thb + c.m_thb, a.m_aa + b.m_aa + c.m_aa, a.m_ab + b.m_ab + c.m_ab,
+                    a.m_bb + b.m_bb + c.m_bb, a.b_y + b.b_y + c.b_y, a.b_th + b.b_th + c.b_th,
+                    a.b_a + b.b_a + c.b_a, a.b_b + b.b_b + c.b_b, a.m_height + b.m_height + c.m_height)
+
+
+@_inlined
+def _arms(th, q3, thd, q3d, mf, pp, fr, p):
+    """Both arms' :class:`ArmTerms` (main arm: link 1, link 2, payload, joints a = q1, b = q2; compensating
+    arm: its link and the bellows tip, joint a = q3) at pitch theta (rate thd), compensating joint q3 (rate
+    q3d), bellows fluid mf and the main arm's plan point pp; fr: the pivots' base-frame directions.
+
+    World directions are the base-frame ones turned by theta; w0, w1, w2, w4 are the absolute angular rates
+    of the base, link 1, link 2 and the compensating link.
     """
     g = p[P_G]
-    th = q[1]
-    a0 = th + p[P_PHI0]
-    a1 = a0 + q[2]
-    a2 = a1 + q[3]
-    a3 = th + p[P_BETA1]
-    a4 = a3 + q[4]
-    w0s = qd[1] * qd[1]
-    w1 = qd[1] + qd[2]
-    w1s = w1 * w1
-    w2 = w1 + qd[3]
-    w2s = w2 * w2
-    w4 = qd[1] + qd[4]
-    w4s = w4 * w4
-    c0, s0 = math.cos(a0), math.sin(a0)
-    c1, s1 = math.cos(a1), math.sin(a1)
-    c2, s2 = math.cos(a2), math.sin(a2)
-    c3, s3 = math.cos(a3), math.sin(a3)
-    c4, s4 = math.cos(a4), math.sin(a4)
+    ct, st = math.cos(th), math.sin(th)
+    w0 = thd
+    w1 = thd + pp.q1d
+    w2 = w1 + pp.q2d
+    w4 = thd + q3d
+    w0s, w1s, w2s, w4s = w0 * w0, w1 * w1, w2 * w2, w4 * w4
+    # -- main arm --
+    c0, s0 = _rotate(ct, st, fr.c_main, fr.s_main)
+    c1, s1 = _rotate(ct, st, pp.c1, pp.s1)
+    c2, s2 = _rotate(ct, st, pp.c2, pp.s2)
     r0, L1, lc1, L2, lc2 = p[P_R0], p[P_L1], p[P_LC1], p[P_L2], p[P_LC2]
-    rs1, L3, lc3 = p[P_RS1], p[P_L3], p[P_LC3]
-    m1, m2, mpl, m3, mt = p[P_M1], p[P_M2], p[P_MP], p[P_M3], p[P_MTIP] + mf
-    I1, I2, I3 = p[P_I1], p[P_I2], p[P_I3]
-    # joints and their velocity-product accelerations
+    # main pivot P and elbow E relative to the base COM, and their velocity-product accelerations
     px, py = r0 * c0, r0 * s0
-    pax, pay = -r0 * w0s * c0, -r0 * w0s * s0
+    pax, pay = -w0s * px, -w0s * py
     ex, ey = px + L1 * c1, py + L1 * s1
-    eax, eay = pax - L1 * w1s * c1, pay - L1 * w1s * s1
-    sx, sy = rs1 * c3, rs1 * s3
-    sax, say = -rs1 * w0s * c3, -rs1 * w0s * s3
-    # bodies: link 1, link 2, payload (main arm); compensating link, tip (compensating arm)
-    _store_body(W, 0, m1, I1, px + lc1 * c1, py + lc1 * s1, pax - lc1 * w1s * c1, pay - lc1 * w1s * s1,
-                lc1 * c1, lc1 * s1, 0.0, 0.0, 0.0, 0.0)
-    _store_body(W, 1, m2, I2, ex + lc2 * c2, ey + lc2 * s2, eax - lc2 * w2s * c2, eay - lc2 * w2s * s2,
-                ex - px + lc2 * c2, ey - py + lc2 * s2, lc2 * c2, lc2 * s2, 0.0, 0.0)
-    _store_body(W, 2, mpl, 0.0, ex + L2 * c2, ey + L2 * s2, eax - L2 * w2s * c2, eay - L2 * w2s * s2,
-                ex - px + L2 * c2, ey - py + L2 * s2, L2 * c2, L2 * s2, 0.0, 0.0)
-    _store_body(W, 3, m3, I3, sx + lc3 * c4, sy + lc3 * s4, sax - lc3 * w4s * c4, say - lc3 * w4s * s4,
-                0.0, 0.0, 0.0, 0.0, lc3 * c4, lc3 * s4)
-    _store_body(W, 4, mt, 0.0, sx + L3 * c4, sy + L3 * s4, sax - L3 * w4s * c4, say - L3 * w4s * s4,
-                0.0, 0.0, 0.0, 0.0, L3 * c4, L3 * s4)
-    # accumulate in registers: J_y = (0, 1) and J_j = perp(s_j) give M_yj = m s_j,x, M_ij = m s_i . s_j and
-    # b_j = s_j x F with F = m (A + g y_hat); the levers are read back from the Jacobian columns just stored
-    M00 = M01 = M02 = M03 = M04 = 0.0
-    M11 = M12 = M13 = M14 = M22 = M23 = M24 = M33 = M34 = M44 = 0.0
-    b0 = b1 = b2 = b3 = b4 = 0.0
-    for b in range(NB):
-        m = W[_W_MASS + b]
-        fx = m * W[_W_AX + b]
-        fy = m * (W[_W_AY + b] + g)
-        o = b * NQ
-        dx, dy = W[_W_JY + o + 1], -W[_W_JX + o + 1]
-        ax_, ay_ = W[_W_JY + o + 2], -W[_W_JX + o + 2]
-        bx_, by_ = W[_W_JY + o + 3], -W[_W_JX + o + 3]
-        cx_, cy_ = W[_W_JY + o + 4], -W[_W_JX + o + 4]
-        M00 += m
-        M01 += m * dx
-        M02 += m * ax_
-        M03 += m * bx_
-        M04 += m * cx_
-        M11 += m * (dx * dx + dy * dy)
-        M12 += m * (dx * ax_ + dy * ay_)
-        M13 += m * (dx * bx_ + dy * by_)
-        M14 += m * (dx * cx_ + dy * cy_)
-        M22 += m * (ax_ * ax_ + ay_ * ay_)
-        M23 += m * (ax_ * bx_ + ay_ * by_)
-        M24 += m * (ax_ * cx_ + ay_ * cy_)
-        M33 += m * (bx_ * bx_ + by_ * by_)
-        M34 += m * (bx_ * cx_ + by_ * cy_)
-        M44 += m * (cx_ * cx_ + cy_ * cy_)
-        b0 += fy
-        b1 += dx * fy - dy * fx
-        b2 += ax_ * fy - ay_ * fx
-        b3 += bx_ * fy - by_ * fx
-        b4 += cx_ * fy - cy_ * fx
-    W[_W_M + 0], W[_W_M + 1], W[_W_M + 2], W[_W_M + 3], W[_W_M + 4] = M00, M01, M02, M03, M04
-    W[_W_M + 6], W[_W_M + 7], W[_W_M + 8], W[_W_M + 9] = M11, M12, M13, M14
-    W[_W_M + 12], W[_W_M + 13], W[_W_M + 14] = M22, M23, M24
-    W[_W_M + 18], W[_W_M + 19] = M33, M34
-    W[_W_M + 24] = M44
-    W[_W_B + 0], W[_W_B + 1], W[_W_B + 2], W[_W_B + 3], W[_W_B + 4] = b0, b1, b2, b3, b4
-    # rotary inertias: link 1 turns with theta + q1, link 2 with theta + q1 + q2, the comp link with theta + q3
-    W[_W_M + 1 * NQ + 1] += p[P_IB] + I1 + I2 + I3
-    W[_W_M + 1 * NQ + 2] += I1 + I2
-    W[_W_M + 1 * NQ + 3] += I2
-    W[_W_M + 1 * NQ + 4] += I3
-    W[_W_M + 2 * NQ + 2] += I1 + I2
-    W[_W_M + 2 * NQ + 3] += I2
-    W[_W_M + 3 * NQ + 3] += I2
-    W[_W_M + 4 * NQ + 4] += I3
-    # base: translational mass (dry + sump fluid) on y
-    m_base = p[P_MB] + (p[P_INV] - mf)
-    W[_W_M + 0] += m_base
-    W[_W_B + 0] += m_base * g
-    for i in range(NQ):
-        for j in range(i + 1, NQ):
-            W[_W_M + j * NQ + i] = W[_W_M + i * NQ + j]
+    eax, eay = pax - w1s * L1 * c1, pay - w1s * L1 * s1
+    # link 1: COM on link 1, turns with q1 only (lever from P)
+    u1x, u1y = lc1 * c1, lc1 * s1
+    link1 = _point_mass(p[P_M1], px + u1x, py + u1y, pax - w1s * u1x, pay - w1s * u1y,
+                        u1x, u1y, 0.0, 0.0, g)
+    # link 2 and the payload: on link 2, levers from P (q1) and from E (q2)
+    v2x, v2y = lc2 * c2, lc2 * s2
+    link2 = _point_mass(p[P_M2], ex + v2x, ey + v2y, eax - w2s * v2x, eay - w2s * v2y,
+                        ex - px + v2x, ey - py + v2y, v2x, v2y, g)
+    vpx, vpy = L2 * c2, L2 * s2
+    payload = _point_mass(p[P_MP], ex + vpx, ey + vpy, eax - w2s * vpx, eay - w2s * vpy,
+                          ex - px + vpx, ey - py + vpy, vpx, vpy, g)
+    t = _add3(link1, link2, payload)
+    # rotary inertias: link 1 turns with theta + q1, link 2 with theta + q1 + q2
+    I1, I2 = p[P_I1], p[P_I2]
+    main = ArmTerms(t.m, t.m_yth, t.m_ya, t.m_yb,
+                    t.m_thth + (I1 + I2), t.m_tha + (I1 + I2), t.m_thb + I2,
+                    t.m_aa + (I1 + I2), t.m_ab + I2, t.m_bb + I2,
+                    t.b_y, t.b_th, t.b_a, t.b_b, t.m_height)
+    # -- compensating arm --
+    c3, s3 = _rotate(ct, st, fr.c_comp, fr.s_comp)
+    a4 = th + p[P_BETA1] + q3
+    c4, s4 = math.cos(a4), math.sin(a4)
+    rs1, L3, lc3 = p[P_RS1], p[P_L3], p[P_LC3]
+    sx, sy = rs1 * c3, rs1 * s3                       # compensating pivot S
+    sax, say = -w0s * sx, -w0s * sy
+    ux, uy = lc3 * c4, lc3 * s4                       # lever of q3 to the link's COM
+    link = _point_mass(p[P_M3], sx + ux, sy + uy, sax - w4s * ux, say - w4s * uy, ux, uy, 0.0, 0.0, g)
+    tx, ty = L3 * c4, L3 * s4                         # lever of q3 to the tip
+    tip = _point_mass(p[P_MTIP] + mf, sx + tx, sy + ty, sax - w4s * tx, say - w4s * ty, tx, ty, 0.0, 0.0, g)
+    I3 = p[P_I3]   # the link turns with theta + q3
+    comp = ArmTerms(link.m + tip.m, link.m_yth + tip.m_yth, link.m_ya + tip.m_ya, 0.0,
+                    link.m_thth + tip.m_thth + I3, link.m_tha + tip.m_tha + I3, 0.0,
+                    link.m_aa + tip.m_aa + I3, 0.0, 0.0,
+                    link.b_y + tip.b_y, link.b_th + tip.b_th, link.b_a + tip.b_a, 0.0,
+                    link.m_height + tip.m_height)
+    return main, comp
 
 
-@njit(cache=True)
-def _link_alpha(b, qdd):
-    """Angular acceleration of body b (0 for the point masses)."""
-    if b == 0:
-        return qdd[1] + qdd[2]
-    if b == 1:
-        return qdd[1] + qdd[2] + qdd[3]
-    if b == 3:
-        return qdd[1] + qdd[4]
-    return 0.0
+@_internal
+def _base_mass(mf, p):
+    """Translational mass of the base: dry plate + the sump's fluid [kg]."""
+    return p[P_MB] + (p[P_INV] - mf)
 
 
-@njit(cache=True)
+@_internal
+def _theta_row(arm, ydd, thdd, qadd, qbdd):
+    """The arm's share of the theta row of M q'' + b: minus its moment on the base about the base COM."""
+    return arm.m_yth * ydd + arm.m_thth * thdd + arm.m_tha * qadd + arm.m_thb * qbdd + arm.b_th
+
+
+@_internal
+def _y_row(arm, ydd, thdd, qadd, qbdd):
+    """The arm's share of the y row of M q'' + b: minus its vertical force on the base."""
+    return arm.m * ydd + arm.m_yth * thdd + arm.m_ya * qadd + arm.m_yb * qbdd + arm.b_y
+
+
+# ---------------- generalised forces ----------------
+
+@_internal
 def _stop_torque(q3, q3d, p):
+    """End-stop torque on the compensating joint (stiff spring-damper, pushes only while in contact)."""
     pen_hi = q3 - p[P_Q3MAX]
     if pen_hi > 0.0:
         return min(0.0, -p[P_KSTOP] * pen_hi - p[P_CSTOP] * q3d)
@@ -327,12 +378,9 @@ def valve_target(u, p):
     return u
 
 
-@njit(cache=True)
-def _suspension(x, p):
-    y = x[X_Y]
-    th = x[X_TH]
-    yd = x[X_YD]
-    thd = x[X_THD]
+@_internal
+def _suspension_forces(y, th, yd, thd, p):
+    """(Q_y, Q_theta) of the half-car springs and dampers (linearised deflections y +- h theta)."""
     h1 = p[P_H1]
     h2 = p[P_H2]
     f1 = p[P_K1] * (y + h1 * th) + p[P_C1] * (yd + h1 * thd)
@@ -340,188 +388,244 @@ def _suspension(x, p):
     return -(f1 + f2), -(h1 * f1 - h2 * f2)
 
 
-@njit(cache=True)
-def _solve3(W, r0, r1, r2, out):
-    """Solve the free-coordinate block M_ff a = r (indices y=0, theta=1, q3=4) by Cholesky."""
-    a00 = W[_W_M + 0]
-    a01 = W[_W_M + 1]
-    a02 = W[_W_M + 4]
-    a11 = W[_W_M + 1 * NQ + 1]
-    a12 = W[_W_M + 1 * NQ + 4]
-    a22 = W[_W_M + 4 * NQ + 4]
-    l00 = math.sqrt(a00)
-    l10 = a01 / l00
-    l20 = a02 / l00
-    l11 = math.sqrt(a11 - l10 * l10)
-    l21 = (a12 - l20 * l10) / l11
-    l22 = math.sqrt(a22 - l20 * l20 - l21 * l21)
-    z0 = r0 / l00
-    z1 = (r1 - l10 * z0) / l11
-    z2 = (r2 - l20 * z0 - l21 * z1) / l22
-    out[2] = z2 / l22
-    out[1] = (z1 - l21 * out[2]) / l11
-    out[0] = (z0 - l10 * out[1] - l20 * out[2]) / l00
+@_internal
+def _suspension(x, p):
+    """(Q_y, Q_theta) of the suspension at state x."""
+    return _suspension_forces(x[X_Y], x[X_TH], x[X_YD], x[X_THD], p)
 
 
-@njit(cache=True)
-def derivative(t, x, tau3, u, plan, p, W, dx):
-    """dx/dt of the simulation state at time t under joint torque tau3 [N m] and valve command u.
-
-    Leaves q, q', q'' (all five coordinates) in the workspace, and the end-stop torque, the flow and the
-    applied torque in the workspace's output slots, for the sensors.
-    """
-    q = W[_W_Q:_W_Q + NQ]
-    qd = W[_W_Q + NQ:_W_Q + 2 * NQ]
-    qdd = W[_W_Q + 2 * NQ:_W_Q + 3 * NQ]
-    q1, q1d, q1dd = plan_eval(plan, 0, t)
-    q2, q2d, q2dd = plan_eval(plan, 1, t)
-    q[0] = x[X_Y]
-    q[1] = x[X_TH]
-    q[2] = q1
-    q[3] = q2
-    q[4] = x[X_Q3]
-    qd[0] = x[X_YD]
-    qd[1] = x[X_THD]
-    qd[2] = q1d
-    qd[3] = q2d
-    qd[4] = x[X_Q3D]
-    qdd[2] = q1dd
-    qdd[3] = q2dd
-    mf = x[X_MF]
-    mass_bias(q, qd, mf, p, W)
-    Qy, Qth = _suspension(x, p)
-    tmax = p[P_TAUMAX]
-    tau = min(max(tau3, -tmax), tmax)
-    tstop = _stop_torque(x[X_Q3], x[X_Q3D], p)
-    r = W[_W_R:_W_R + 3]
-    acc = W[_W_R + 3:_W_R + 6]
-    idx = (0, 1, 4)
-    Qf = (Qy, Qth, tau + tstop)
-    for a in range(3):
-        i = idx[a]
-        r[a] = Qf[a] - W[_W_B + i] - W[_W_M + i * NQ + 2] * q1dd - W[_W_M + i * NQ + 3] * q2dd
-    _solve3(W, r[0], r[1], r[2], acc)
-    qdd[0] = acc[0]
-    qdd[1] = acc[1]
-    qdd[4] = acc[2]
-    # hydraulics: first-order valve lag, flow stops at the bellows and sump limits
-    target = valve_target(u, p)
-    opening = x[X_OPEN]
+@_internal
+def _hydraulics(mf, opening, target, p):
+    """(fluid flow into the bellows, rate of the valve opening): first-order valve lag; the flow stops at
+    the bellows' and the sump's limits."""
     tv = p[P_TAUV]
     dopen = (target - opening) / tv if tv > 0.0 else 0.0
     flow = opening * p[P_QMAX]
     if (flow > 0.0 and mf >= p[P_MFMAX]) or (flow < 0.0 and mf <= 0.0):
         flow = 0.0
-    dx[X_Y] = x[X_YD]
-    dx[X_TH] = x[X_THD]
-    dx[X_Q3] = x[X_Q3D]
-    dx[X_YD] = acc[0]
-    dx[X_THD] = acc[1]
-    dx[X_Q3D] = acc[2]
-    dx[X_MF] = flow
-    dx[X_OPEN] = dopen
-    W[_W_OUT + S_TSTOP] = tstop
-    W[_W_OUT + S_FLOW] = flow
-    W[_W_OUT + S_TAU3] = tau
+    return flow, dopen
+
+
+@_internal
+def _solve_spd3(a00, a01, a02, a11, a12, a22, r0, r1, r2):
+    """Solve the symmetric positive-definite 3 x 3 system A z = r in closed form (adjugate / det)."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    inv = 1.0 / (a00 * c00 + a01 * c01 + a02 * c02)
+    return ((c00 * r0 + c01 * r1 + c02 * r2) * inv, (c01 * r0 + c11 * r1 + c12 * r2) * inv,
+            (c02 * r0 + c12 * r1 + c22 * r2) * inv)
+
+
+@_inlined
+def _dynamics(y, th, q3, yd, thd, q3d, mf, pp, fr, tau3, p):
+    """The free coordinates' accelerations from the y, theta and q3 rows of M q'' + b = Q, the main joints
+    following their plan point pp.
+
+    Returns (y'', theta'', q3'', end-stop torque, applied torque, Q_theta, main ArmTerms, comp ArmTerms).
+    """
+    main, comp = _arms(th, q3, thd, q3d, mf, pp, fr, p)
+    Qy, Qth = _suspension_forces(y, th, yd, thd, p)
+    tmax = p[P_TAUMAX]
+    tau = min(max(tau3, -tmax), tmax)
+    tstop = _stop_torque(q3, q3d, p)
+    mb = _base_mass(mf, p)
+    # right-hand sides: Q - b - (coupling to the prescribed accelerations q1'', q2'')
+    r0 = Qy - (mb * p[P_G] + main.b_y + comp.b_y) - main.m_ya * pp.q1dd - main.m_yb * pp.q2dd
+    r1 = Qth - (main.b_th + comp.b_th) - main.m_tha * pp.q1dd - main.m_thb * pp.q2dd
+    r2 = tau + tstop - comp.b_a
+    ydd, thdd, q3dd = _solve_spd3(mb + main.m + comp.m, main.m_yth + comp.m_yth, comp.m_ya,
+                                  p[P_IB] + main.m_thth + comp.m_thth, comp.m_tha, comp.m_aa, r0, r1, r2)
+    return ydd, thdd, q3dd, tstop, tau, Qth, main, comp
+
+
+@_inlined
+def _rhs(x, pp, fr, tau3, target, p):
+    """dx/dt of the state tuple x (layout X_*) with the main arm at plan point pp."""
+    ydd, thdd, q3dd, _, _, _, _, _ = _dynamics(x[X_Y], x[X_TH], x[X_Q3], x[X_YD], x[X_THD], x[X_Q3D],
+                                               x[X_MF], pp, fr, tau3, p)
+    flow, dopen = _hydraulics(x[X_MF], x[X_OPEN], target, p)
+    return (x[X_YD], x[X_THD], x[X_Q3D], ydd, thdd, q3dd, flow, dopen)
+
+
+@_internal
+def _axpy(x, c, k):
+    """x + c k for state tuples."""
+    return (x[0] + c * k[0], x[1] + c * k[1], x[2] + c * k[2], x[3] + c * k[3],
+            x[4] + c * k[4], x[5] + c * k[5], x[6] + c * k[6], x[7] + c * k[7])
+
+
+@_internal
+def _state(x):
+    return (x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7])
+
+
+@_internal
+def _clamped_fluid(mf, p):
+    return min(max(mf, 0.0), p[P_MFMAX])
+
+
+@_internal
+def _write_sensors(xs, pp, fr, tau3, p, out):
+    """The sensor row (layout S_*) at state tuple xs with the main arm at plan point pp."""
+    y, th, q3, yd, thd, q3d, mf, opening = xs
+    ydd, thdd, q3dd, tstop, tau, Qth, main, comp = _dynamics(y, th, q3, yd, thd, q3d, mf, pp, fr, tau3, p)
+    flow, _ = _hydraulics(mf, opening, 0.0, p)
+    t_main = -_theta_row(main, ydd, thdd, pp.q1dd, pp.q2dd)
+    t_comp = -_theta_row(comp, ydd, thdd, q3dd, 0.0)
+    out[S_TARMS] = p[P_IB] * thdd - Qth
+    out[S_TMAIN] = t_main
+    out[S_TCOMP] = t_comp
+    out[S_FARM] = -(_y_row(main, ydd, thdd, pp.q1dd, pp.q2dd) + _y_row(comp, ydd, thdd, q3dd, 0.0))
+    out[S_TAU1] = main.m_ya * ydd + main.m_tha * thdd + main.m_aa * pp.q1dd + main.m_ab * pp.q2dd + main.b_a
+    out[S_TAU2] = main.m_yb * ydd + main.m_thb * thdd + main.m_ab * pp.q1dd + main.m_bb * pp.q2dd + main.b_b
+    out[S_TSTOP] = tstop
+    out[S_YDD] = ydd
+    out[S_THDD] = thdd
+    out[S_Q3DD] = q3dd
+    out[S_FLOW] = flow
+    out[S_TAU3] = tau
+
+
+# ---------------- public kernel functions ----------------
+
+@njit(cache=True)
+def derivative(t, x, tau3, u, plan, p, dx):
+    """dx/dt of the simulation state x at time t under joint torque tau3 [N m] and valve command u."""
+    pp = _plan_point(plan, t, p)
+    d = _rhs(_state(x), pp, _frame(p), tau3, valve_target(u, p), p)
+    for i in range(NX):
+        dx[i] = d[i]
 
 
 @njit(cache=True)
-def _clamp_fluid(x, p):
-    if x[X_MF] < 0.0:
-        x[X_MF] = 0.0
-    elif x[X_MF] > p[P_MFMAX]:
-        x[X_MF] = p[P_MFMAX]
+def sensors(t, x, tau3, u, plan, p, out):
+    """Sensor readings at state x (time t) under the held commands; writes the row ``out`` (layout S_*).
+
+    ``u`` (the valve command) changes no reading: the flow follows the valve opening, which is state.
+    """
+    _write_sensors(_state(x), _plan_point(plan, t, p), _frame(p), tau3, p, out)
+
+
+@_internal
+def _arms_at(q, qd, mf, p):
+    pp = _joint_point(q[Q_1], qd[Q_1], 0.0, q[Q_2], qd[Q_2], 0.0, p)
+    return _arms(q[Q_TH], q[Q_3], qd[Q_TH], qd[Q_3], mf, pp, _frame(p), p)
 
 
 @njit(cache=True)
-def rk4_substep(t, x, h, tau3, u, plan, p, W):
-    """Advance x in place by one RK4 substep of length h."""
-    k1 = W[_W_K:_W_K + NX]
-    k2 = W[_W_K + NX:_W_K + 2 * NX]
-    k3 = W[_W_K + 2 * NX:_W_K + 3 * NX]
-    k4 = W[_W_K + 3 * NX:_W_K + 4 * NX]
-    xs = W[_W_K + 4 * NX:_W_K + 5 * NX]
-    derivative(t, x, tau3, u, plan, p, W, k1)
-    for i in range(NX):
-        xs[i] = x[i] + 0.5 * h * k1[i]
-    derivative(t + 0.5 * h, xs, tau3, u, plan, p, W, k2)
-    for i in range(NX):
-        xs[i] = x[i] + 0.5 * h * k2[i]
-    derivative(t + 0.5 * h, xs, tau3, u, plan, p, W, k3)
-    for i in range(NX):
-        xs[i] = x[i] + h * k3[i]
-    derivative(t + h, xs, tau3, u, plan, p, W, k4)
-    for i in range(NX):
-        x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-    _clamp_fluid(x, p)
+def mass_bias(q, qd, mf, p, M, b):
+    """The full 5 x 5 mass matrix M and the bias b (Coriolis, centrifugal, gravity) at q, q', m_f, from
+    the same arm terms as the time stepper (not on its hot path). Writes into M (5, 5) and b (5,)."""
+    main, comp = _arms_at(q, qd, mf, p)
+    mb = _base_mass(mf, p)
+    M[:, :] = 0.0
+    M[Q_Y, Q_Y] = mb + main.m + comp.m
+    M[Q_Y, Q_TH] = main.m_yth + comp.m_yth
+    M[Q_Y, Q_1] = main.m_ya
+    M[Q_Y, Q_2] = main.m_yb
+    M[Q_Y, Q_3] = comp.m_ya
+    M[Q_TH, Q_TH] = p[P_IB] + main.m_thth + comp.m_thth
+    M[Q_TH, Q_1] = main.m_tha
+    M[Q_TH, Q_2] = main.m_thb
+    M[Q_TH, Q_3] = comp.m_tha
+    M[Q_1, Q_1] = main.m_aa
+    M[Q_1, Q_2] = main.m_ab
+    M[Q_2, Q_2] = main.m_bb
+    M[Q_3, Q_3] = comp.m_aa     # the main joints and q3 move no common body: M_13 = M_23 = 0
+    for i in range(NQ):
+        for j in range(i + 1, NQ):
+            M[j, i] = M[i, j]
+    b[Q_Y] = mb * p[P_G] + main.b_y + comp.b_y
+    b[Q_TH] = main.b_th + comp.b_th
+    b[Q_1] = main.b_a
+    b[Q_2] = main.b_b
+    b[Q_3] = comp.b_a
 
 
 @njit(cache=True)
-def arm_loads(qdd, p, W):
+def arm_loads(q, qd, qdd, mf, p):
     """Moments of the main and compensating arms on the base about its COM, and their vertical force.
 
-    Newton-Euler for every arm body: the base must supply r x m (a + g) + I alpha to each, so the arms
-    exert the opposite. Uses the body data left in the workspace by :func:`mass_bias` and the full
-    acceleration vector qdd. Returns (T_main, T_comp, F_arm_y).
+    Newton-Euler: the base supplies each arm body's m (a + g) and its moment, so an arm exerts minus its
+    share of the theta and y rows of M q'' + b. Returns (T_main, T_comp, F_arm_y).
     """
-    g = p[P_G]
-    t_main = 0.0
-    t_comp = 0.0
-    f_arm = 0.0
-    for b in range(NB):
-        axb = W[_W_AX + b]
-        ayb = W[_W_AY + b]
-        for j in range(NQ):
-            axb += W[_W_JX + b * NQ + j] * qdd[j]
-            ayb += W[_W_JY + b * NQ + j] * qdd[j]
-        mom = W[_W_MASS + b] * (W[_W_RX + b] * (ayb + g) - W[_W_RY + b] * axb) + W[_W_INER + b] * _link_alpha(b, qdd)
-        if b < 3:
-            t_main -= mom
-        else:
-            t_comp -= mom
-        f_arm -= W[_W_MASS + b] * (ayb + g)
+    main, comp = _arms_at(q, qd, mf, p)
+    ydd, thdd = qdd[Q_Y], qdd[Q_TH]
+    t_main = -_theta_row(main, ydd, thdd, qdd[Q_1], qdd[Q_2])
+    t_comp = -_theta_row(comp, ydd, thdd, qdd[Q_3], 0.0)
+    f_arm = -(_y_row(main, ydd, thdd, qdd[Q_1], qdd[Q_2]) + _y_row(comp, ydd, thdd, qdd[Q_3], 0.0))
     return t_main, t_comp, f_arm
+
+
+@njit(cache=True)
+def gravity_potential(q, mf, p):
+    """Gravitational potential energy of the whole system, zero with every COM at the base COM's y = 0."""
+    zero = np.zeros(NQ)
+    main, comp = _arms_at(q, zero, mf, p)
+    g = p[P_G]
+    return g * ((_base_mass(mf, p) + main.m + comp.m) * q[Q_Y] + main.m_height + comp.m_height)
 
 
 @njit(cache=True)
 def static_loads(Q, MF, p, out):
     """Static gravity loads of many configurations (rows of Q, bellows fluid MF[i], base at rest):
     out[i] = (T_main, T_comp, holding torque of the compensating joint, servo torque 1, servo torque 2)."""
-    W = new_workspace()
     zero = np.zeros(NQ)
     for i in range(Q.shape[0]):
-        mass_bias(Q[i], zero, MF[i], p, W)
-        t_main, t_comp, _ = arm_loads(zero, p, W)
-        out[i, 0] = t_main
-        out[i, 1] = t_comp
-        out[i, 2] = W[_W_B + 4]
-        out[i, 3] = W[_W_B + 2]
-        out[i, 4] = W[_W_B + 3]
+        main, comp = _arms_at(Q[i], zero, MF[i], p)
+        out[i, 0] = -main.b_th
+        out[i, 1] = -comp.b_th
+        out[i, 2] = comp.b_a
+        out[i, 3] = main.b_a
+        out[i, 4] = main.b_b
 
 
 @njit(cache=True)
-def sensors(t, x, tau3, u, plan, p, W, out):
-    """Sensor readings at state x (time t) under the held commands; writes the row ``out`` (layout S_*)."""
-    dx = W[_W_K + 5 * NX:_W_K + 6 * NX]
-    derivative(t, x, tau3, u, plan, p, W, dx)
-    qdd = W[_W_Q + 2 * NQ:_W_Q + 3 * NQ]
-    t_main, t_comp, f_arm = arm_loads(qdd, p, W)
-    Qy, Qth = _suspension(x, p)
-    for k in range(NS):
-        out[k] = W[_W_OUT + k]
-    out[S_TARMS] = p[P_IB] * qdd[1] - Qth
-    out[S_TMAIN] = t_main
-    out[S_TCOMP] = t_comp
-    out[S_FARM] = f_arm
-    for a in range(2):
-        i = 2 + a
-        s = W[_W_B + i]
-        for j in range(NQ):
-            s += W[_W_M + i * NQ + j] * qdd[j]
-        out[S_TAU1 + a] = s
-    out[S_YDD] = qdd[0]
-    out[S_THDD] = qdd[1]
-    out[S_Q3DD] = qdd[4]
+def step_system(x, t, tau3, u, plan, p, dt, n_sub, s):
+    """Advance one system by one control step of length dt (n_sub RK4 substeps) from time t.
+
+    x: its state (NX,), updated in place; s: its sensor row (NS,), written at the end. The plan is
+    evaluated once per distinct stage time; a state that turns non-finite stops integrating for the rest
+    of the step. Returns the new time t + dt.
+    """
+    fr = _frame(p)
+    target = valve_target(u, p)
+    if p[P_TAUV] == 0.0:   # instantaneous valves: the opening is the command
+        x[X_OPEN] = target
+    xs = _state(x)
+    h = dt / n_sub
+    hh = 0.5 * h
+    h6 = h / 6.0
+    t_end = t + dt
+    pp0 = _plan_point(plan, t, p)
+    finite = True
+    for k in range(n_sub):
+        t0 = t + k * h
+        pp_mid = _next_plan_point(plan, t0 + hh, pp0, p)
+        pp_end = _next_plan_point(plan, t_end if k == n_sub - 1 else t0 + h, pp_mid, p)
+        # the four RK4 stages: one call site of the right-hand side, so it is compiled into this loop once
+        stage_pp = (pp0, pp_mid, pp_mid, pp_end)
+        ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        xi = xs
+        for stage in range(4):
+            k = _rhs(xi, stage_pp[stage], fr, tau3, target, p)
+            ksum = _axpy(ksum, _RK4_WEIGHT[stage], k)
+            xi = _axpy(xs, _RK4_NEXT[stage] * h, k)
+        xs = _axpy(xs, h6, ksum)
+        xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
+        pp0 = pp_end
+        if not (math.isfinite(xs[0]) and math.isfinite(xs[1]) and math.isfinite(xs[2])
+                and math.isfinite(xs[3]) and math.isfinite(xs[4]) and math.isfinite(xs[5])):
+            finite = False
+            break
+    for i in range(NX):
+        x[i] = xs[i]
+    _write_sensors(xs, pp0 if finite else _plan_point(plan, t_end, p), fr, tau3, p, s)
+    return t_end
 
 
 @njit(cache=True)
@@ -529,24 +633,22 @@ def step_batch(X, T, tau3, u, plans, P, dt, n_sub, S):
     """Advance N independent systems by one control step of length dt (n_sub RK4 substeps each).
 
     X: (N, NX) states, updated in place; T: (N,) times, advanced by dt; tau3, u: (N,) commands held over
-    the step; plans: (N, 2, K, 5); P: (N, NP) or (1, NP) parameters (shared if one row); S: (N, NS)
+    the step; plans: (N, 2, K, NSEG); P: (N, NP) or (1, NP) parameters (shared if one row); S: (N, NS)
     sensor rows written at the end of the step. A system whose state turns non-finite stops integrating
     for the rest of the step; the caller checks ``np.isfinite``.
     """
-    W = new_workspace()
-    h = dt / n_sub
     shared = P.shape[0] == 1
     for i in range(X.shape[0]):
-        p = P[0] if shared else P[i]
-        x = X[i]
-        plan = plans[i]
-        t = T[i]
-        if p[P_TAUV] == 0.0:   # instantaneous valves: the opening is the command
-            x[X_OPEN] = valve_target(u[i], p)
-        for s in range(n_sub):
-            rk4_substep(t + s * h, x, h, tau3[i], u[i], plan, p, W)
-            if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
-                    and math.isfinite(x[3]) and math.isfinite(x[4]) and math.isfinite(x[5])):
-                break
-        T[i] = t + dt
-        sensors(T[i], x, tau3[i], u[i], plan, p, W, S[i])
+        T[i] = step_system(X[i], T[i], tau3[i], u[i], plans[i], P[0] if shared else P[i], dt, n_sub, S[i])
+
+
+@njit(cache=True)
+def suspension(x, p):
+    """(Q_y, Q_theta) of the suspension at state x (for callers outside the kernel)."""
+    return _suspension(x, p)
+
+
+@njit(cache=True)
+def stop_torque(q3, q3d, p):
+    """End-stop torque on the compensating joint (for callers outside the kernel)."""
+    return _stop_torque(q3, q3d, p)

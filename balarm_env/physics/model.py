@@ -66,26 +66,30 @@ def _fluid(fluid_mass, params_array) -> float:
     return mf
 
 
-def _assemble(q, qdot, fluid_mass, params):
+def _inputs(q, qdot, fluid_mass, params):
     p = _check_params(params)
     q = as_vector("q", q, 5)
     qd = np.zeros(5) if qdot is None else as_vector("qdot", qdot, 5)
     mf = _fluid(fluid_mass, p)
-    W = K.new_workspace()
-    K.mass_bias(q, qd, mf, p, W)
-    return W, p, q, qd, mf
+    return p, q, qd, mf
+
+
+def _mass_bias(q, qdot, fluid_mass, params):
+    p, q, qd, mf = _inputs(q, qdot, fluid_mass, params)
+    M = np.empty((5, 5))
+    b = np.empty(5)
+    K.mass_bias(q, qd, mf, p, M, b)
+    return M, b
 
 
 def mass_matrix(q, fluid_mass: float, params: Params | None = None) -> np.ndarray:
     """The 5x5 mass matrix M(q, m_f) for q = [y, theta, q1, q2, q3] with fluid_mass in the bellows."""
-    W, *_ = _assemble(q, None, fluid_mass, params)
-    return W[K._W_M:K._W_M + 25].reshape(5, 5).copy()
+    return _mass_bias(q, None, fluid_mass, params)[0]
 
 
 def bias_forces(q, qdot, fluid_mass: float, params: Params | None = None) -> np.ndarray:
     """Coriolis, centrifugal and gravity forces b(q, q', m_f), so that M q'' + b = Q."""
-    W, *_ = _assemble(q, qdot, fluid_mass, params)
-    return W[K._W_B:K._W_B + 5].copy()
+    return _mass_bias(q, qdot, fluid_mass, params)[1]
 
 
 def body_points(q, params: Params | None = None) -> dict[str, np.ndarray]:
@@ -110,22 +114,20 @@ def arm_moments(q, qdot=None, qddot=None, fluid_mass: float = 5.0,
 
     With ``qdot`` and ``qddot`` omitted (zero) these are the static gravity loads of the configuration q.
     """
-    W, p, q, qd, mf = _assemble(q, qdot, fluid_mass, params)
+    p, q, qd, mf = _inputs(q, qdot, fluid_mass, params)
     qdd = np.zeros(5) if qddot is None else as_vector("qddot", qddot, 5)
-    t_main, t_comp, f_arm = K.arm_loads(qdd, p, W)
+    t_main, t_comp, f_arm = K.arm_loads(q, qd, qdd, mf, p)
     return float(t_main), float(t_comp), float(f_arm)
 
 
 def mechanical_energy(q, qdot, fluid_mass: float, params: Params | None = None) -> float:
     """Kinetic + gravitational + suspension-spring + end-stop-spring energy [J]."""
-    W, p, q, qd, mf = _assemble(q, qdot, fluid_mass, params)
-    M = W[K._W_M:K._W_M + 25].reshape(5, 5)
+    p, q, qd, mf = _inputs(q, qdot, fluid_mass, params)
+    M = np.empty((5, 5))
+    K.mass_bias(q, qd, mf, p, M, np.empty(5))
     kinetic = 0.5 * qd @ M @ qd
-    g = p[K.P_G]
+    grav = K.gravity_potential(q, mf, p)
     y, th = q[0], q[1]
-    grav = (p[K.P_MB] + p[K.P_INV] - mf) * g * y
-    for b in range(K.NB):
-        grav += W[K._W_MASS + b] * g * (y + W[K._W_RY + b])
     d1 = y + p[K.P_H1] * th
     d2 = y - p[K.P_H2] * th
     springs = 0.5 * p[K.P_K1] * d1 * d1 + 0.5 * p[K.P_K2] * d2 * d2
@@ -155,13 +157,14 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     p = _check_params(params)
     q1, q2, q3 = (_as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
     mf = _fluid(fluid_mass, p)
-    W = K.new_workspace()
     zero = np.zeros(5)
+    M = np.empty((5, 5))
+    b = np.empty(5)
 
     def residual(y, th):
-        K.mass_bias(np.array([y, th, q1, q2, q3]), zero, mf, p, W)
-        Qy, Qth = K._suspension(np.array([y, th, q3, 0.0, 0.0, 0.0, mf, 0.0]), p)  # the kernel's spring law
-        return np.array([Qy - W[K._W_B + 0], Qth - W[K._W_B + 1]])
+        K.mass_bias(np.array([y, th, q1, q2, q3]), zero, mf, p, M, b)
+        Qy, Qth = K.suspension(np.array([y, th, q3, 0.0, 0.0, 0.0, mf, 0.0]), p)  # the kernel's spring law
+        return np.array([Qy - b[K.Q_Y], Qth - b[K.Q_TH]])
 
     x = np.zeros(2)
     for _ in range(50):
@@ -181,10 +184,10 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     plan = MotionPlan(q1, q2).array
     S = np.empty(K.NS)
     # Holding torque: the compensating-joint row of b (end stops included if q3 is outside its travel).
-    K.mass_bias(np.array([x[0], x[1], q1, q2, q3]), zero, mf, p, W)
-    tstop = K._stop_torque(q3, 0.0, p)
-    tau3 = W[K._W_B + 4] - tstop
-    K.sensors(0.0, xs, tau3, 0.0, plan, p, W, S)
+    K.mass_bias(np.array([x[0], x[1], q1, q2, q3]), zero, mf, p, M, b)
+    tstop = K.stop_torque(q3, 0.0, p)
+    tau3 = b[K.Q_3] - tstop
+    K.sensors(0.0, xs, tau3, 0.0, plan, p, S)
     return Equilibrium(float(x[0]), float(x[1]), float(tau3), float(S[K.S_TAU1]), float(S[K.S_TAU2]),
                        float(S[K.S_TMAIN]), float(S[K.S_TCOMP]))
 
@@ -308,7 +311,7 @@ class Simulator:
         self._b.tau3[0] = eq.tau3
         self._b.u[0] = 0.0
         p = self._b.P[0]
-        K.sensors(t, self._b.X[0], eq.tau3, 0.0, self._b.plans[0], p, K.new_workspace(), self._b.S[0])
+        K.sensors(t, self._b.X[0], eq.tau3, 0.0, self._b.plans[0], p, self._b.S[0])
         return eq
 
     def set_state(self, x, t: float | None = None) -> None:
@@ -341,5 +344,5 @@ class Simulator:
         """dx/dt of a state vector: the kernel's own right-hand side (for reference integrators)."""
         dx = np.empty(K.NX)
         K.derivative(float(t), as_vector("state", x, K.NX), float(tau3), float(valve), self._b.plans[0],
-                     self._b.P[0], K.new_workspace(), dx)
+                     self._b.P[0], dx)
         return dx
