@@ -115,9 +115,17 @@ def run(quick: bool = False) -> dict:
         v = gym.make_vec("BalArm-v0", num_envs=n, vectorization_mode="vector_entry_point")
         steps = max(20, (2_000 if quick else 10_000) // n)
         res["vector_env_steps_per_s"][str(n)] = max(time_vector(v, steps, seed=s) for s in range(2))
+    res["vector_env_steps_per_s_threads"] = {}
+    for k in (1, 2):
+        v = gym.make_vec("BalArm-v0", num_envs=1024, vectorization_mode="vector_entry_point", num_threads=k)
+        res["vector_env_steps_per_s_threads"][str(k)] = max(time_vector(v, 4 if quick else 20, seed=s)
+                                                           for s in range(2 if quick else 3))
+        v.close()
     cp = CartPoleVectorEnv(num_envs=1024)
     res["cartpole_vector_env_steps_per_s"] = max(time_vector(cp, 200 if quick else 1000, seed=s) for s in range(2))
     res["kernel_us_per_env_step"] = min(time_kernel() for _ in range(3))
+    # the vector env's time per env-step (one thread, N = 1024) over the bare kernel's
+    res["vector_env_over_kernel"] = 1e6 / res["vector_env_steps_per_s_threads"]["1"] / res["kernel_us_per_env_step"]
     return res
 
 
@@ -135,9 +143,14 @@ def table(res: dict) -> str:
     single = 1e6 / res["single_step_us"]
     for n, sps in v.items():
         rows.append(f"| BalArm-v0 vector env, N = {n} | {sps:,.0f} env-steps/s | {sps / single:.1f}× the single env |")
+    th = res["vector_env_steps_per_s_threads"]
+    for k, sps in th.items():
+        rows.append(f"| BalArm-v0 vector env, N = 1024, `num_threads={k}` | {sps:,.0f} env-steps/s | "
+                    f"{sps / th['1']:.2f}× one thread; {1e6 / sps:.2f} µs per env-step = "
+                    f"{1e6 / sps / res['kernel_us_per_env_step']:.2f}× the bare kernel |")
     rows += [
-        f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | {c / v['1024']:.0f}× BalArm's N = 1024 |",
-        f"| bare kernel (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per env-step | – |",
+        f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | {c / th['1']:.0f}× BalArm's N = 1024 (one thread) |",
+        f"| bare kernel `step_batch` (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per env-step | – |",
         f"| numba cold compile (import → first steps) | {res['compile_cold_s']:.1f} s | – |",
         f"| start-up with a warm numba cache | {res['import_cached_s']:.2f} s | – |",
     ]

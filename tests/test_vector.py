@@ -129,3 +129,36 @@ def test_sb3_trains_on_adapter():
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, seed=0, device="cpu")
     model.learn(256)
     assert model.num_timesteps >= 256
+
+
+@pytest.mark.parametrize("env_id", ["BalArm-v0", "BalArmRandom-v0"])
+def test_threaded_vector_env_equals_one_thread(env_id):
+    """num_threads splits the rows across threads: the same transitions, bit for bit, autoresets included."""
+    n = 64
+    one = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+    two = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", num_threads=2)
+    assert two.unwrapped.engine.num_threads == 2
+    o1, i1 = one.reset(seed=3)
+    o2, i2 = two.reset(seed=3)
+    assert np.array_equal(o1, o2)
+    rng = np.random.default_rng(2)
+    ends = 0
+    for t in range(400):
+        a = _actions(rng, o1, one.action_space.shape[1], t)
+        a[: n // 4] = rng.uniform(-1, 1, (n // 4, a.shape[1]))   # a quarter of the rows fail and reset often
+        o1, r1, te1, tr1, i1 = one.step(a)
+        o2, r2, te2, tr2, i2 = two.step(a)
+        assert np.array_equal(o1, o2) and np.array_equal(r1, r2), t
+        assert np.array_equal(te1, te2) and np.array_equal(tr1, tr2), t
+        assert i1.keys() == i2.keys()
+        for k in i1:
+            assert np.array_equal(i1[k], i2[k]), (t, k)
+        ends += int(te1.sum() + tr1.sum())
+    assert ends > 10   # autoresets were exercised
+    two.close()
+
+
+def test_num_threads_is_validated():
+    for bad in (0, -1, 1.5, "2", True):
+        with pytest.raises(ValueError, match="num_threads"):
+            gym.make_vec("BalArm-v0", num_envs=2, vectorization_mode="vector_entry_point", num_threads=bad)

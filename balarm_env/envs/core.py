@@ -300,8 +300,12 @@ class BatchEngine:
     _LO = OBS_LOW.astype(np.float64)
     _HI = OBS_HIGH.astype(np.float64)
 
-    def __init__(self, n: int, config: EnvConfig, max_segments: int = 4) -> None:
+    def __init__(self, n: int, config: EnvConfig, max_segments: int = 4, num_threads: int = 1) -> None:
+        if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
+            raise ValueError(f"num_threads must be a positive integer, got {num_threads!r}")
         self.n = n
+        self.num_threads = int(num_threads)
+        self._pool = None
         self.config = config
         self.max_segments = max_segments
         self.B = np.zeros((n, NR))
@@ -331,6 +335,7 @@ class BatchEngine:
         for k in ("X", "T", "Y0", "act", "S", "status", "info", "terms", "obs"):
             state.pop(k)
         state["_cache"] = {}
+        state["_pool"] = None
         return state
 
     def __setstate__(self, state):
@@ -360,9 +365,36 @@ class BatchEngine:
         self.P[i] = p
         refresh_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, i, i + 1)
 
+    def _step_threaded(self, k: int) -> bool:
+        """Split the rows into k contiguous ranges: k - 1 run on a persistent thread pool, one here.
+        The compiled step releases the GIL; rows are independent, so the bits equal one thread's."""
+        if not actions_finite(self.B):
+            return False
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(max_workers=k - 1, thread_name_prefix="balarm-step")
+        edges = [self.n * j // k for j in range(k + 1)]
+        args = (self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
+        futures = [self._pool.submit(env_step_rows, *args, edges[j], edges[j + 1]) for j in range(1, k)]
+        env_step_rows(*args, edges[0], edges[1])
+        for f in futures:
+            f.result()
+        return True
+
+    def close(self) -> None:
+        """Stop the step threads (if any)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
     def step(self) -> None:
         """Advance every row by one control step using the actions in ``self.act``."""
-        if not env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub):
+        k = min(self.num_threads, self.n)
+        if k > 1:
+            ok = self._step_threaded(k)
+        else:
+            ok = env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
+        if not ok:
             bad = np.nonzero(~np.isfinite(self.act).all(axis=1))[0]
             raise ValueError(f"action of env(s) {bad.tolist()} contains NaN or infinite values: "
                              f"{self.act[bad].tolist()}; actions must be finite (values outside [-1, 1] "

@@ -28,14 +28,21 @@ class BalArmVectorEnv(VectorEnv):
     ``autoreset_mode`` is ``NEXT_STEP`` by default (Gymnasium's default): the step after a sub-env ends
     resets it, ignoring its action, and returns its first observation with reward 0. ``SAME_STEP`` resets
     in the same step and puts the last observation in ``infos["final_obs"]`` (as SB3 expects).
+
+    ``num_threads`` (default 1) splits the batch into that many contiguous row ranges, stepped in
+    parallel threads by the compiled step (which releases the GIL): the same transitions, bit for bit,
+    as one thread. Worth it for large batches (N in the hundreds or more) on a machine with free cores.
     """
 
     def __init__(self, env_cls: type[BalArmBaseEnv], num_envs: int, max_episode_steps: int = 1000,
-                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, **env_kwargs: Any) -> None:
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, num_threads: int = 1,
+                 **env_kwargs: Any) -> None:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
+        if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
+            raise ValueError(f"num_threads must be a positive integer, got {num_threads!r}")
         autoreset_mode = AutoresetMode(autoreset_mode)
         if autoreset_mode == AutoresetMode.DISABLED:
             raise ValueError("autoreset_mode DISABLED is not supported; use NEXT_STEP or SAME_STEP")
@@ -52,7 +59,7 @@ class BalArmVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.hydraulics = self.prototype.hydraulics
-        self.engine = BatchEngine(self.num_envs, self.prototype.config)
+        self.engine = BatchEngine(self.num_envs, self.prototype.config, num_threads=int(num_threads))
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
@@ -146,6 +153,9 @@ class BalArmVectorEnv(VectorEnv):
         prototype = getattr(self, "prototype", None)   # absent if __init__ failed
         if prototype is not None:
             prototype.close()
+        engine = getattr(self, "engine", None)
+        if engine is not None:
+            engine.close()
 
 
 def make_balarm_vec(num_envs: int = 1, **kwargs: Any) -> BalArmVectorEnv:
