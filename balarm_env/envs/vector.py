@@ -31,7 +31,7 @@ class BalArmVectorEnv(VectorEnv):
 
     ``num_threads`` (default 1) splits the batch into that many contiguous row ranges, stepped in
     parallel threads by the compiled step (which releases the GIL): the same transitions, bit for bit,
-    as one thread. Worth it for large batches (N in the hundreds or more) on a machine with free cores.
+    as one thread. Meant for large batches (N in the hundreds or more) on a machine with free cores.
     """
 
     def __init__(self, env_cls: type[BalArmBaseEnv], num_envs: int, max_episode_steps: int = 1000,

@@ -54,7 +54,7 @@ from functools import partial
 import numpy as np
 from numba import njit
 
-# Compiled helpers called only from compiled code: no Python wrapper (it halves the cold compile time).
+# Compiled helpers called only from compiled code: no Python wrapper (it cuts the cold compile by about a third).
 # ``_inlined`` ones are inlined into their callers by numba: used for the right-hand side's pieces, each
 # at one or two call sites only, so that an RK4 stage is one straight run of scalar code.
 _internal = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
