@@ -42,8 +42,8 @@ def njit(*args, **kwargs):
             dispatcher._cache = _RecoveringCache(dispatcher._cache)
         return dispatcher
 
-    if len(args) == 1 and callable(args[0]) and not kwargs:
+    if len(args) == 1 and callable(args[0]):
         return decorate(args[0])
     if args:
-        raise TypeError("balarm_env._jit.njit takes keyword arguments only (or decorates a function directly)")
+        raise TypeError("balarm_env._jit.njit takes the function and keyword arguments (no signatures)")
     return decorate

@@ -39,6 +39,9 @@ def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path)
     study = "two-workers"
     out = tmp_path / "best.yml"
     common = TUNE + ["--storage", pg_url, "--study", study, "--out", str(out)]
+    # the test's own storage first: its tables then exist before the test polls (the two workers still
+    # race each other to create the study, which `balarm tune` retries)
+    optuna.storages.RDBStorage(pg_url)
     a = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
     b = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,

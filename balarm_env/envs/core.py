@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion, static_equilibrium
+from .._jit import njit
 from ..physics import kernel as K
 from .observation import (NOBS, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL, O_OPENING, O_PITCH, O_PITCH_RATE,
                           O_PREVIEW_Q1, O_PREVIEW_Q2, O_Q1, O_Q1_RATE, O_Q2, O_Q2_RATE, O_Q3, O_Q3_RATE, O_T_ARMS,
@@ -221,11 +221,10 @@ def _sum_reward(row):
 @njit(cache=True)
 def refresh_rows(B, plans, P, C, lo, hi, first, last):
     """Recompute sensors, observation and info of rows first..last-1 from their state (after a reset)."""
-    W = K.new_workspace()
     for i in range(first, last):
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
-        K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p, W,
+        K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p,
                   row[R_S:R_S + K.NS])
         for j in range(NRW):
             row[R_INFO + j] = 0.0
@@ -236,34 +235,34 @@ def refresh_rows(B, plans, P, C, lo, hi, first, last):
 
 
 @njit(cache=True)
-def env_step(B, plans, P, C, lo, hi, dt, n_sub):
-    """One control step of every row of B: physics, then status, reward parts, observation and info.
-
-    The actions (row[R_ACT:R_ACT+2]) are checked here: if any is not finite, nothing is stepped and the
-    function returns False (the caller raises). Finite actions are clipped to [-1, 1]. A row whose state
-    turns non-finite keeps its previous observation, and its reward is only the failure penalty.
-    """
-    N = B.shape[0]
-    for i in range(N):
+def actions_finite(B):
+    """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
+    for i in range(B.shape[0]):
         for j in range(2):
             if not math.isfinite(B[i, R_ACT + j]):
                 return False
-    tau3 = np.empty(N)
-    u = np.empty(N)
-    for i in range(N):
-        p = P[0] if P.shape[0] == 1 else P[i]
-        a0 = min(max(B[i, R_ACT], -1.0), 1.0)
-        a1 = min(max(B[i, R_ACT + 1], -1.0), 1.0)
-        B[i, R_ACT] = a0
-        B[i, R_ACT + 1] = a1
-        tau3[i] = a0 * p[K.P_TAUMAX]
-        u[i] = K.valve_target(a1, p)
-    X = B[:, R_X:R_X + K.NX]
-    T = B[:, R_T]
-    S = B[:, R_S:R_S + K.NS]
-    K.step_batch(X, T, tau3, u, plans, P, dt, n_sub, S)
-    for i in range(N):
+    return True
+
+
+@njit(cache=True, nogil=True)
+def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
+    """One control step of rows first..last-1 of B (actions already checked finite): physics, then status,
+    reward parts, observation and info. Rows are independent, so disjoint ranges may run in parallel
+    threads (the GIL is released) and give the same bits as one call over all rows.
+
+    Finite actions are clipped to [-1, 1]. A row whose state turns non-finite keeps its previous
+    observation, and its reward is only the failure penalty.
+    """
+    for i in range(first, last):
         row = B[i]
+        p = P[0] if P.shape[0] == 1 else P[i]
+        a0 = min(max(row[R_ACT], -1.0), 1.0)
+        a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
+        row[R_ACT] = a0
+        row[R_ACT + 1] = a1
+        u = K.valve_target(a1, p)
+        row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], a0 * p[K.P_TAUMAX], u, plans[i], p, dt, n_sub,
+                                 row[R_S:R_S + K.NS])
         finite = True
         for j in range(K.NX):
             if not math.isfinite(row[R_X + j]):
@@ -278,10 +277,21 @@ def env_step(B, plans, P, C, lo, hi, dt, n_sub):
             row[R_INFO + RW_FAILURE] = -C[_C_FPEN]
             _sum_reward(row)
             continue
-        _reward(row, u[i], C)
-        p = P[0] if P.shape[0] == 1 else P[i]
+        _reward(row, u, C)
         _observe(row, plans[i], p, C, lo, hi)
         _info(row)
+
+
+@njit(cache=True)
+def env_step(B, plans, P, C, lo, hi, dt, n_sub):
+    """One control step of every row of B (see :func:`env_step_rows`).
+
+    The actions (row[R_ACT:R_ACT+2]) are checked here: if any is not finite, nothing is stepped and the
+    function returns False (the caller raises).
+    """
+    if not actions_finite(B):
+        return False
+    env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, 0, B.shape[0])
     return True
 
 
@@ -295,8 +305,12 @@ class BatchEngine:
     _LO = OBS_LOW.astype(np.float64)
     _HI = OBS_HIGH.astype(np.float64)
 
-    def __init__(self, n: int, config: EnvConfig, max_segments: int = 4) -> None:
+    def __init__(self, n: int, config: EnvConfig, max_segments: int = 4, num_threads: int = 1) -> None:
+        if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
+            raise ValueError(f"num_threads must be a positive integer, got {num_threads!r}")
         self.n = n
+        self.num_threads = int(num_threads)
+        self._pool = None
         self.config = config
         self.max_segments = max_segments
         self.B = np.zeros((n, NR))
@@ -327,6 +341,7 @@ class BatchEngine:
         for k in ("X", "T", "Y0", "act", "S", "status", "info", "terms", "reward", "obs"):
             state.pop(k)
         state["_cache"] = {}
+        state["_pool"] = None
         return state
 
     def __setstate__(self, state):
@@ -356,9 +371,36 @@ class BatchEngine:
         self.P[i] = p
         refresh_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, i, i + 1)
 
+    def _step_threaded(self, k: int) -> bool:
+        """Split the rows into k contiguous ranges: k - 1 run on a persistent thread pool, one here.
+        The compiled step releases the GIL; rows are independent, so the bits equal one thread's."""
+        if not actions_finite(self.B):
+            return False
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(max_workers=k - 1, thread_name_prefix="balarm-step")
+        edges = [self.n * j // k for j in range(k + 1)]
+        args = (self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
+        futures = [self._pool.submit(env_step_rows, *args, edges[j], edges[j + 1]) for j in range(1, k)]
+        env_step_rows(*args, edges[0], edges[1])
+        for f in futures:
+            f.result()
+        return True
+
+    def close(self) -> None:
+        """Stop the step threads (if any)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
     def step(self) -> None:
         """Advance every row by one control step using the actions in ``self.act``."""
-        if not env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub):
+        k = min(self.num_threads, self.n)
+        if k > 1:
+            ok = self._step_threaded(k)
+        else:
+            ok = env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
+        if not ok:
             bad = np.nonzero(~np.isfinite(self.act).all(axis=1))[0]
             raise ValueError(f"action of env(s) {bad.tolist()} contains NaN or infinite values: "
                              f"{self.act[bad].tolist()}; actions must be finite (values outside [-1, 1] "
