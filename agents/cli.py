@@ -13,18 +13,9 @@ saved agents (``agents``) into policies for the harness of ``balarm_env``, which
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
-
-def _json_arg(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise argparse.ArgumentTypeError(f"--env-kwargs is not valid JSON ({e.msg} at position {e.pos}): {text!r}")
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"--env-kwargs must be a JSON object, got {type(value).__name__}")
-    return value
+from ._args import json_object, nonneg_int, pos_int, writable_path
 
 
 def cmd_evaluate(argv) -> int:
@@ -35,10 +26,11 @@ def cmd_evaluate(argv) -> int:
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
                     "model-based) or path of a saved stable-baselines3 model")
     ap.add_argument("--env", default="BalArm-v0", help="environment id")
-    ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0, help="episode k uses seed S + k")
-    ap.add_argument("--env-kwargs", type=_json_arg, default={}, help="JSON object of env keyword arguments")
-    ap.add_argument("--json", default=None, help="write the results as JSON to this file")
+    ap.add_argument("--episodes", type=pos_int, default=20)
+    ap.add_argument("--seed", type=nonneg_int, default=0, help="episode k uses seed S + k")
+    ap.add_argument("--env-kwargs", type=json_object, default={}, help="JSON object of env keyword arguments")
+    ap.add_argument("--json", type=writable_path, default=None,
+                    help="write the results as JSON to this file (checked before the evaluation runs)")
     a = ap.parse_args(argv)
     try:
         policy = resolve_policy(a.policy, check_env_id(a.env))
@@ -60,8 +52,8 @@ def cmd_video(argv) -> int:
     ap = argparse.ArgumentParser(prog="balarm video", description="Write a GIF or MP4 of one episode of a policy.")
     ap.add_argument("--policy", default="pi-hydraulic", help="controller name or saved-model path")
     ap.add_argument("--env", default="BalArm-v0")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--every", type=int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
+    ap.add_argument("--seed", type=nonneg_int, default=0)
+    ap.add_argument("--every", type=pos_int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
     ap.add_argument("--out", default="results/episode.gif", help=".gif or .mp4 (mp4 needs imageio-ffmpeg)")
     a = ap.parse_args(argv)
     frames = record(resolve_policy(a.policy, a.env), a.env, a.seed, a.every)

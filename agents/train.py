@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ._args import nonneg_int, pos_int
 from .checkpoints import load_newest_complete, save_checkpoint
 from .experiment import (ALGOS, EVAL_SEED0, OFF_POLICY, TRAIN_SEED0, algo_class, load_hyperparams,  # noqa: F401
                          make_envs, make_model, resolve)
@@ -87,47 +88,30 @@ def plot_learning_curve(run: Path, title: str) -> Path | None:
 SCHEDULE_DEFAULTS = {"eval_freq": 10_000, "eval_episodes": 5, "checkpoint_freq": 20_000, "keep_checkpoints": 3}
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
-
-
-def _pos_int(text: str) -> int:
-    v = _nonneg_int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=ALGOS, default="sac")
     ap.add_argument("--env", default="BalArm-v0")
     ap.add_argument("--env-kwargs", default="{}", help="JSON object of env keyword arguments")
-    ap.add_argument("--timesteps", type=_pos_int, default=None, help="total timesteps (default: the yml's n_timesteps)")
-    ap.add_argument("--seed", type=_nonneg_int, default=0)
-    ap.add_argument("--n-envs", type=_pos_int, default=None, help="number of envs (default: the yml's n_envs)")
+    ap.add_argument("--timesteps", type=pos_int, default=None, help="total timesteps (default: the yml's n_timesteps)")
+    ap.add_argument("--seed", type=nonneg_int, default=0)
+    ap.add_argument("--n-envs", type=pos_int, default=None, help="number of envs (default: the yml's n_envs)")
     ap.add_argument("--out", default=None, help="run directory (default runs/<algo>/<env>_<seed>)")
     ap.add_argument("--resume", default=None, metavar="DIR",
                     help="continue the run in DIR from its newest complete checkpoint")
     ap.add_argument("--hyperparams", default=None, help="yml file (default agents/hyperparams/<algo>.yml)")
     d = SCHEDULE_DEFAULTS
-    ap.add_argument("--eval-freq", type=_pos_int, default=None,
+    ap.add_argument("--eval-freq", type=pos_int, default=None,
                     help=f"evaluate every this many timesteps (default {d['eval_freq']}, or the resumed run's)")
-    ap.add_argument("--eval-episodes", type=_pos_int, default=None,
+    ap.add_argument("--eval-episodes", type=pos_int, default=None,
                     help=f"episodes per evaluation (default {d['eval_episodes']}, or the resumed run's)")
-    ap.add_argument("--checkpoint-freq", type=_pos_int, default=None,
+    ap.add_argument("--checkpoint-freq", type=pos_int, default=None,
                     help=f"checkpoint every this many timesteps (default {d['checkpoint_freq']}, or the resumed run's)")
-    ap.add_argument("--keep-checkpoints", type=_pos_int, default=None,
+    ap.add_argument("--keep-checkpoints", type=pos_int, default=None,
                     help=f"keep the newest K checkpoints; only the newest keeps its replay buffer (default "
                          f"{d['keep_checkpoints']}, or the resumed run's)")
-    ap.add_argument("--threads", type=_pos_int, default=1, help="torch.set_num_threads (1 suits 2 cores)")
+    ap.add_argument("--threads", type=pos_int, default=1, help="torch.set_num_threads (1 suits 2 cores)")
     ap.add_argument("--residual", default=None, metavar="CONTROLLER",
                     help="learn a residual on top of this baselines controller (e.g. passive); see agents/residual.py")
     ap.add_argument("--residual-scale", type=float, default=1.0, help="scale of the learned residual action")

@@ -7,6 +7,8 @@ Every worker runs the same command against the same storage and study; Optuna ha
 trial. Trials are pruned on the evaluation metric (the mean evaluation return, reported every
 ``--eval-freq`` steps) by a median pruner. With a relational storage, workers send heartbeats, so a trial
 whose worker dies is marked failed and retried once by another worker (``RetryFailedTrialCallback``).
+A journal file has no heartbeats; there each trial records its worker (host, pid), and every worker fails
+and retries the trials of dead workers on its machine before each of its trials (:func:`fail_stale_trials`).
 The best trial's hyperparameters are written in the ``agents/hyperparams`` format.
 
 SQLite is refused: it serialises writers with file locks, which parallel workers turn into "database is
@@ -23,6 +25,7 @@ from pathlib import Path
 
 import yaml
 
+from ._args import pos_int
 from .experiment import ALGOS, EVAL_SEED0, TRAIN_SEED0, load_hyperparams, make_envs, make_model, resolve
 
 HEARTBEAT_S = int(os.environ.get("BALARM_TUNE_HEARTBEAT_S", "10"))  # tests shorten it
@@ -45,8 +48,14 @@ def make_storage(url: str):
             "(postgresql://user:password@host:5432/db) for workers on many machines.")
     if url.startswith("journal:") or url.endswith(".log"):
         path = url[len("journal:"):] if url.startswith("journal:") else url
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        return JournalStorage(JournalFileBackend(path))
+        if not path or Path(path).is_dir():
+            raise StorageError(f"journal path {path!r} is a directory (or empty): give a file path, e.g. "
+                               f"journal:{Path(path or '.') / 'optuna.log'}")
+        try:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            return JournalStorage(JournalFileBackend(path))
+        except OSError as e:
+            raise StorageError(f"cannot open the journal file {path}: {e.strerror or e}") from None
     if "://" not in url:
         raise StorageError(f"unknown storage {url!r}: give journal:PATH or an RDB URL such as "
                            "postgresql://user:password@host:5432/db")
@@ -88,6 +97,62 @@ def _redact(url: str) -> str:
     return url
 
 
+# ---- journal storage: a worker that dies leaves its trial RUNNING; live workers fail and retry it ----
+
+def _process_start(pid: int) -> str | None:
+    """The kernel's start time of process ``pid`` (guards against a reused pid), or None if unknown."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def worker_identity() -> dict:
+    import socket
+    return {"host": socket.gethostname(), "pid": os.getpid(), "start": _process_start(os.getpid())}
+
+
+def _alive(worker: dict) -> bool:
+    try:
+        os.kill(int(worker["pid"]), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    start = _process_start(int(worker["pid"]))
+    return worker.get("start") is None or start is None or start == worker["start"]
+
+
+def fail_stale_trials(study, log=print) -> list[int]:
+    """Mark FAIL, and retry once, every RUNNING trial whose worker on this host is gone.
+
+    Journal files serve the workers of one machine, and a journal storage has no heartbeats: each trial
+    records its worker (host, pid, process start time) and every worker checks the others' before each
+    of its trials and at its end. Workers on other hosts are never judged. Two workers that find the same
+    stale trial race harmlessly: only the one whose FAIL is recorded enqueues the retry.
+    """
+    import optuna
+    from optuna.storages import RetryFailedTrialCallback
+    from optuna.trial import TrialState
+    import socket
+    host = socket.gethostname()
+    failed = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        w = t.user_attrs.get("worker")
+        if not w or w.get("host") != host or _alive(w):
+            continue
+        try:
+            if not study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL):
+                continue
+        except (RuntimeError, optuna.exceptions.UpdateFinishedTrialError):
+            continue   # another worker got there first
+        RetryFailedTrialCallback(max_retry=1)(study, study._storage.get_trial(t._trial_id))
+        log(f"trial {t.number}: its worker (pid {w['pid']}) is gone; marked failed and queued for a retry")
+        failed.append(t.number)
+    return failed
+
+
 def sample(trial, algo: str, base: dict) -> dict:
     """Hyperparameters of one trial, on top of the yml entry ``base``."""
     hp = dict(base)
@@ -116,6 +181,9 @@ def objective_factory(args, base: dict):
     def objective(trial):
         import torch
         torch.set_num_threads(args.threads)
+        trial.set_user_attr("worker", worker_identity())
+        if args.journal:
+            fail_stale_trials(trial.study)
         hp_raw = sample(trial, args.algo, base)
         setup = resolve(hp_raw, args.n_envs)
         venv, eval_env = make_envs(setup, args.env, {}, TRAIN_SEED0 + trial.number, args.eval_episodes)
@@ -164,10 +232,10 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=ALGOS, default="sac")
     ap.add_argument("--env", default="BalArm-v0")
-    ap.add_argument("--trials", type=int, default=20, help="trials this worker runs")
+    ap.add_argument("--trials", type=pos_int, default=20, help="trials this worker runs")
     ap.add_argument("--storage", required=True, help="journal:PATH or postgresql://... (SQLite is refused)")
     ap.add_argument("--study", required=True, help="study name; workers with the same name share it")
-    ap.add_argument("--timesteps", type=int, default=20_000, help="training budget of one trial")
+    ap.add_argument("--timesteps", type=pos_int, default=20_000, help="training budget of one trial")
     ap.add_argument("--eval-freq", type=int, default=5_000)
     ap.add_argument("--eval-episodes", type=int, default=3)
     ap.add_argument("--n-envs", type=int, default=None)
@@ -184,7 +252,12 @@ def main(argv=None) -> int:
     study = optuna.create_study(study_name=args.study, storage=storage, direction="maximize", load_if_exists=True,
                                 sampler=optuna.samplers.TPESampler(n_startup_trials=5),
                                 pruner=optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1))
+    args.journal = not isinstance(storage, optuna.storages.RDBStorage)   # RDB storages have heartbeats
+    if args.journal:
+        fail_stale_trials(study)
     study.optimize(objective_factory(args, base), n_trials=args.trials, catch=(ValueError,))
+    if args.journal:
+        fail_stale_trials(study)
     out = Path(args.out or f"runs/tune/{args.study}/best_{args.algo}.yml")
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if done:

@@ -115,3 +115,64 @@ def test_rl_zoo3_optimize_with_storage(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
     assert log.exists() and log.stat().st_size > 0
+
+
+def test_two_workers_share_a_journal_and_survive_a_kill(tmp_path):
+    """A journal file has no heartbeats: the live worker fails and retries the dead worker's trial."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+    from optuna.trial import TrialState
+    log = tmp_path / "optuna.log"
+    study = "journal-two"
+    out = tmp_path / "best.yml"
+    common = TUNE + ["--storage", f"journal:{log}", "--study", study, "--out", str(out)]
+    a = subprocess.Popen(common + ["--trials", "6"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    b = subprocess.Popen(common + ["--trials", "6"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+
+    def trials():
+        if not log.exists():
+            return []
+        try:
+            return optuna.load_study(study_name=study, storage=JournalStorage(JournalFileBackend(str(log)))).trials
+        except KeyError:        # the study is not created yet
+            return []
+
+    try:
+        deadline = time.time() + 180
+        killed = False
+        while time.time() < deadline and a.poll() is None:
+            running = [t for t in trials() if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
+            b_running = [t for t in running if t.user_attrs["worker"]["pid"] == b.pid]
+            if b_running and len(running) >= 2:
+                b.send_signal(signal.SIGKILL)
+                b.wait()
+                killed = True
+                break
+            time.sleep(0.2)
+        assert killed, "never saw both workers running a trial"
+        output, _ = a.communicate(timeout=600)
+    finally:
+        for p in (a, b):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert a.returncode == 0, output
+    assert "its worker (pid" in output and "queued for a retry" in output, output
+    final = trials()
+    numbers = [t.number for t in final]
+    assert len(numbers) == len(set(numbers))
+    states = [t.state for t in final]
+    assert TrialState.RUNNING not in states, states
+    assert TrialState.FAIL in states
+    assert any(t.system_attrs.get("failed_trial") is not None for t in final), "the stale trial was not retried"
+
+
+def test_journal_path_that_is_a_directory_is_refused(tmp_path):
+    r = subprocess.run(TUNE + ["--storage", f"journal:{tmp_path}", "--study", "x", "--trials", "1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "is a directory" in lines[0] and "optuna.log" in lines[0], r.stderr

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..physics import Params
 from .core import BatchEngine, EnvConfig, Task
 from .observation import OBS_HIGH, OBS_LOW, markdown_table
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
@@ -57,6 +58,7 @@ class BalArmBaseEnv(gym.Env):
         self._engine = BatchEngine(1, self.config)
         self._renderer = None
         self.task: Task | None = None
+        self._ended = self._warned_ended = False   # terminated, and warned about stepping on
 
     # ---- what a task class provides ----
     def _adapt_params(self, params: Params) -> Params:
@@ -72,6 +74,7 @@ class BalArmBaseEnv(gym.Env):
         self.task = self._make_task(options, self.np_random)
         e = self._engine
         e.reset_row(0, self.task)
+        self._ended = self._warned_ended = False
         info = e.info_row(0)
         if self.render_mode == "human":
             self.render()
@@ -87,10 +90,17 @@ class BalArmBaseEnv(gym.Env):
         else:
             e.act[0, 0] = a[0]
             e.act[0, 1] = 0.0
-        e.step()
+        if self._ended and not self._warned_ended:
+            gym.logger.warn("step() called after this episode terminated; the results are undefined. Call "
+                            "reset() first (warned once per episode).")
+            self._warned_ended = True
+        if not e.step():
+            raise ValueError(f"action contains NaN or infinite values: {np.asarray(action).tolist()}; actions "
+                             "must be finite (values outside [-1, 1] are clipped)")
         info = e.info_row(0)
         reward = float(e.reward[0])
         terminated = e.status[0] != 0.0
+        self._ended = terminated
         if self.render_mode == "human":
             self.render()
         return e.obs[0].astype(np.float32), reward, bool(terminated), False, info
@@ -278,7 +288,7 @@ class BalArmRandomEnv(BalArmBaseEnv):
         if task_ranges is None:
             task_ranges = RandomTaskRanges()
         elif isinstance(task_ranges, dict):
-            task_ranges = RandomTaskRanges(**task_ranges)
+            task_ranges = RandomTaskRanges.from_dict(task_ranges)
         elif not isinstance(task_ranges, RandomTaskRanges):
             raise TypeError(f"task_ranges must be a RandomTaskRanges or a dict, got {type(task_ranges).__name__}")
         self.task_ranges = task_ranges

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion, static_equilibrium
+from ..physics.model import check_substep
 from .._jit import njit
 from ..physics import kernel as K
 from .observation import (NOBS, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL, O_OPENING, O_PITCH, O_PITCH_RATE,
@@ -27,7 +28,11 @@ __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SC
 REWARD_PARTS = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve", "reward_failure")
 RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE, RW_FAILURE = range(len(REWARD_PARTS))
 NRW = len(REWARD_PARTS)
-FAILURES = ("", "pitch_limit", "non_finite")   # info["failure"] by status code
+FAILURES = ("", "pitch_limit", "non_finite", "diverged")   # info["failure"] by status code
+# a state beyond these has left the model's physical range (the linear half car, one arm turn): "diverged"
+DIVERGED_PITCH = 0.5 * math.pi   # [rad]
+DIVERGED_BOUNCE = 1.0            # deviation from the static bounce [m]
+DIVERGED_RATE = 1e4              # any rate [m/s, rad/s]
 
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
@@ -250,8 +255,8 @@ def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
     reward parts, observation and info. Rows are independent, so disjoint ranges may run in parallel
     threads (the GIL is released) and give the same bits as one call over all rows.
 
-    Finite actions are clipped to [-1, 1]. A row whose state turns non-finite keeps its previous
-    observation, and its reward is only the failure penalty.
+    Finite actions are clipped to [-1, 1]. A row whose state turns non-finite, or leaves the model's
+    physical range (DIVERGED_*), keeps its previous observation, and its reward is only the failure penalty.
     """
     for i in range(first, last):
         row = B[i]
@@ -263,15 +268,20 @@ def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
         u = K.valve_target(a1, p)
         row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], a0 * p[K.P_TAUMAX], u, plans[i], p, dt, n_sub,
                                  row[R_S:R_S + K.NS])
-        finite = True
+        status = 0.0
         for j in range(K.NX):
             if not math.isfinite(row[R_X + j]):
-                finite = False
+                status = 2.0
         for j in range(K.NS):
             if not math.isfinite(row[R_S + j]):
-                finite = False
-        if not finite:
-            row[R_STATUS] = 2.0
+                status = 2.0
+        if status == 0.0 and (abs(row[R_X + K.X_TH]) > DIVERGED_PITCH
+                              or abs(row[R_X + K.X_Y] - row[R_Y0]) > DIVERGED_BOUNCE
+                              or abs(row[R_X + K.X_YD]) > DIVERGED_RATE or abs(row[R_X + K.X_THD]) > DIVERGED_RATE
+                              or abs(row[R_X + K.X_Q3D]) > DIVERGED_RATE):
+            status = 3.0
+        if status != 0.0:
+            row[R_STATUS] = status
             for j in range(NRW):
                 row[R_INFO + j] = 0.0
             row[R_INFO + RW_FAILURE] = -C[_C_FPEN]
@@ -353,6 +363,7 @@ class BatchEngine:
         hit = self._cache.get(task)
         if hit is None:
             eq = static_equilibrium(*task.plan.starts, task.q3_start, task.fluid_start, task.params)
+            self._check_start(task, eq)
             row = np.zeros(NR)
             row[R_X:R_X + K.NX] = (eq.y, eq.theta, task.q3_start, 0.0, 0.0, 0.0, task.fluid_start, 0.0)
             row[R_Y0] = eq.y
@@ -362,6 +373,21 @@ class BatchEngine:
                 self._cache.clear()
             self._cache[task] = hit
         return hit
+
+    def _check_start(self, task: Task, eq) -> None:
+        """ValueError for a task the engine cannot run: RK4 unstable at the substep, or a start outside the
+        model's range or already beyond the pitch limit (the episode would end on its first step)."""
+        if abs(eq.y) > DIVERGED_BOUNCE:
+            raise ValueError(f"with these parameters the base's static bounce is {eq.y:.4g} m: the springs "
+                             f"(spring_k1={task.params.spring_k1:.4g}, spring_k2={task.params.spring_k2:.4g} N/m) "
+                             f"cannot carry the {task.params.total_mass:.4g} kg the model holds within "
+                             f"{DIVERGED_BOUNCE} m; use stiffer springs or smaller masses")
+        if abs(eq.theta) > self.config.pitch_limit:
+            raise ValueError(f"the task's static pitch is {eq.theta:.4g} rad, beyond pitch_limit="
+                             f"{self.config.pitch_limit}: every episode would end on its first step; check the "
+                             "parameters (masses, lengths, springs) or raise pitch_limit")
+        check_substep([eq.y, eq.theta, *task.plan.starts, task.q3_start], task.fluid_start, task.params,
+                      self.config.substep)
 
     def reset_row(self, i: int, task: Task) -> None:
         row, plan, p = self._prepared(task)
@@ -393,18 +419,15 @@ class BatchEngine:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def step(self) -> None:
-        """Advance every row by one control step using the actions in ``self.act``."""
+    def step(self) -> bool:
+        """Advance every row by one control step using the actions in ``self.act``.
+
+        Returns False, having stepped nothing, if any action is not finite (the env raises, in its words).
+        """
         k = min(self.num_threads, self.n)
         if k > 1:
-            ok = self._step_threaded(k)
-        else:
-            ok = env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
-        if not ok:
-            bad = np.nonzero(~np.isfinite(self.act).all(axis=1))[0]
-            raise ValueError(f"action of env(s) {bad.tolist()} contains NaN or infinite values: "
-                             f"{self.act[bad].tolist()}; actions must be finite (values outside [-1, 1] "
-                             "are clipped)")
+            return self._step_threaded(k)
+        return env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
 
     def info_row(self, i: int) -> dict:
         """The physical quantities users plot, and the reward parts, for row i."""

@@ -7,6 +7,7 @@ of the vector environment draws exactly what a single environment with the same 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -44,13 +45,32 @@ class RandomTaskRanges:
     def __post_init__(self) -> None:
         for name in ("payload_range", "stiffness_scale_range", "fluid_range", "n_moves_range",
                      "move_duration_range", "first_move_range", "pause_range", "q1_range", "q2_range"):
-            lo, hi = getattr(self, name)
+            value = getattr(self, name)
+            try:
+                lo, hi = (float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ValueError(f"task_ranges.{name} must be a (low, high) pair of numbers, got {value!r}") from None
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ValueError(f"{name} must be a finite (low, high) pair with low <= high, got {(lo, hi)}")
+                raise ValueError(f"task_ranges.{name} must be a finite (low, high) pair with low <= high, "
+                                 f"got {value!r}")
+        for name in ("max_turn", "horizon", "start_pitch_fraction"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"task_ranges.{name} must be a finite number > 0, got {v!r}")
         if self.payload_range[0] < 0 or self.fluid_range[0] < 0 or self.stiffness_scale_range[0] <= 0:
-            raise ValueError("payload, fluid and stiffness ranges must be non-negative (stiffness positive)")
+            raise ValueError("task_ranges: payload, fluid and stiffness ranges must be non-negative (stiffness "
+                             "positive)")
         if self.move_duration_range[0] <= 0:
-            raise ValueError("move_duration_range must be positive")
+            raise ValueError("task_ranges.move_duration_range must be positive")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RandomTaskRanges":
+        """From a dict of field values; an unknown key is a TypeError listing the fields."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise TypeError(f"task_ranges has no field(s) {unknown}; fields: {names}")
+        return cls(**d)
 
 
 def paper_task(params: Params, options: dict) -> Task:
@@ -61,13 +81,48 @@ def paper_task(params: Params, options: dict) -> Task:
 
 
 def check_options(options: dict | None, allowed=TASK_OPTIONS) -> dict:
+    """The reset options, checked: known keys only, and each value of the right kind (numbers as floats,
+    ``stiffness_scale`` as a pair of positive factors); a ValueError names the option and what it takes."""
     options = {} if options is None else options
     if not isinstance(options, dict):
         raise TypeError(f"reset options must be a dict, got {type(options).__name__}")
     unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise ValueError(f"unknown reset option(s) {unknown}; valid options: {list(allowed)}")
-    return options
+    out = dict(options)
+    for name, unit in (("q3_start", "rad"), ("fluid_start", "kg"), ("payload_mass", "kg")):
+        if name in out:
+            out[name] = _number_option(name, out[name], unit)
+    if out.get("payload_mass", 0.0) < 0:
+        raise ValueError(f"reset option payload_mass must be >= 0 kg, got {out['payload_mass']}")
+    if "stiffness_scale" in out:
+        out["stiffness_scale"] = _scale_pair(out["stiffness_scale"])
+    return out
+
+
+def _number_option(name: str, value, unit: str) -> float:
+    if isinstance(value, bool):
+        value = "a bool"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"reset option {name} must be a number [{unit}], got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"reset option {name} must be finite, got {v}")
+    return v
+
+
+def _scale_pair(value) -> tuple[float, float]:
+    """One positive factor for both springs, or a (k1, k2) pair."""
+    try:
+        s = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        s = np.array([np.nan])
+    if s.shape not in ((), (1,), (2,)) or not np.all(np.isfinite(s)) or not np.all(s > 0):
+        raise ValueError(f"reset option stiffness_scale must be one positive factor or a pair (k1, k2) of them, "
+                         f"got {value!r}")
+    s = np.broadcast_to(s.reshape(-1) if s.shape == (1,) else s, (2,))
+    return float(s[0]), float(s[1])
 
 
 def plan_from_option(value) -> MotionPlan:
@@ -83,16 +138,17 @@ def plan_from_option(value) -> MotionPlan:
 def _apply_param_options(params: Params, options: dict) -> Params:
     changes = {}
     if "payload_mass" in options:
-        changes["payload_mass"] = float(options["payload_mass"])
+        changes["payload_mass"] = options["payload_mass"]
     if "stiffness_scale" in options:
-        changes.update(_scaled_springs(options["stiffness_scale"]))
+        changes.update(_scaled_springs(params, options["stiffness_scale"]))
     return params.replace(**changes) if changes else params
 
 
-def _scaled_springs(scale) -> dict:
-    """Params changes that set both springs to ``scale`` (one factor or a pair) times the default stiffness."""
-    s = np.broadcast_to(np.asarray(scale, dtype=float), (2,))
-    return {"spring_k1": float(Params.spring_k1 * s[0]), "spring_k2": float(Params.spring_k2 * s[1])}
+def _scaled_springs(params: Params, scale) -> dict:
+    """Params changes that scale the springs of ``params`` (the env's, 40 kN/m by default) by ``scale``
+    (one factor or a pair)."""
+    s = _scale_pair(scale)
+    return {"spring_k1": float(params.spring_k1 * s[0]), "spring_k2": float(params.spring_k2 * s[1])}
 
 
 def _plan_times(plan: MotionPlan, horizon: float, step: float = 0.05) -> np.ndarray:
@@ -157,7 +213,7 @@ def draw_random_task(rng: np.random.Generator, base: Params, ranges: RandomTaskR
         fluid = rng.uniform(*ranges.fluid_range)
         plan = _draw_plan(rng, ranges)
         params = base.replace(payload_mass=float(options.get("payload_mass", payload)))
-        params = params.replace(**_scaled_springs(options.get("stiffness_scale", scale)))
+        params = params.replace(**_scaled_springs(base, options.get("stiffness_scale", scale)))
         if "plan" in options:
             plan = plan_from_option(options["plan"])
         fluid = float(options.get("fluid_start", min(fluid, params.fluid_max)))

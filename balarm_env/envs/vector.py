@@ -108,7 +108,10 @@ class BalArmVectorEnv(VectorEnv):
         e = self.engine
         e.act[:, 0] = a[:, 0]
         e.act[:, 1] = a[:, 1] if self.hydraulics else 0.0
-        e.step()
+        if not e.step():
+            bad = np.nonzero(~np.isfinite(a).all(axis=1))[0]
+            raise ValueError(f"actions of env(s) {bad.tolist()} contain NaN or infinite values: "
+                             f"{a[bad].tolist()}; actions must be finite (values outside [-1, 1] are clipped)")
         self._elapsed += 1
         rewards = e.reward.copy()
         terminated = e.status != 0.0

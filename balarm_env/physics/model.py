@@ -20,7 +20,8 @@ from .params import Params
 
 __all__ = [
     "mass_matrix", "bias_forces", "arm_moments", "mechanical_energy", "body_points", "static_equilibrium",
-    "Equilibrium", "Sensors", "Simulator", "as_vector", "DEFAULT_DT", "DEFAULT_SUBSTEP",
+    "Equilibrium", "Sensors", "Simulator", "as_vector", "DEFAULT_DT", "DEFAULT_SUBSTEP", "stiffest_modes",
+    "check_substep",
 ]
 
 DEFAULT_DT = 0.01         # control period [s] (100 Hz)
@@ -176,10 +177,12 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
             J[:, j] = (residual(*(x + d)) - residual(*(x - d))) / 2e-6
         dx = np.linalg.solve(J, -r)
         x = x + dx
-        if np.max(np.abs(dx)) < 1e-15:
+        if np.max(np.abs(dx)) < 1e-15 or np.all(np.abs(dx) <= 1e-13 * np.abs(x)):   # (relative: huge loads)
             break
-    else:  # pragma: no cover - the residual is nearly linear; this would be a modelling error
-        raise RuntimeError("static_equilibrium did not converge")
+    else:
+        raise ValueError(f"no static equilibrium found for q = ({q1:.4g}, {q2:.4g}, {q3:.4g}) rad with "
+                         f"{mf:.4g} kg in the bellows (last y = {x[0]:.4g} m, pitch = {x[1]:.4g} rad): check that the "
+                         "springs (spring_k1, spring_k2) can carry the masses")
     xs = np.array([x[0], x[1], q3, 0.0, 0.0, 0.0, mf, 0.0])
     plan = MotionPlan(q1, q2).array
     S = np.empty(K.NS)
@@ -305,6 +308,8 @@ class Simulator:
         t = _as_scalar("t", t)
         qm, _, _ = self.plan.evaluate(t)
         eq = static_equilibrium(qm[0], qm[1], q3, fluid_mass, self.params)
+        check_substep([eq.y, eq.theta, qm[0], qm[1], q3], fluid_mass, self.params, self.dt / self.n_substeps,
+                      self.dt)
         self._b.plans = self.plan.array[None].copy()
         self._b.X[0] = (eq.y, eq.theta, float(q3), 0.0, 0.0, 0.0, float(fluid_mass), valve_opening)
         self._b.T[0] = t
@@ -346,3 +351,52 @@ class Simulator:
         K.derivative(float(t), as_vector("state", x, K.NX), float(tau3), float(valve), self._b.plans[0],
                      self._b.P[0], dx)
         return dx
+
+
+# RK4's amplification factor R(z) = 1 + z + z²/2 + z³/6 + z⁴/24: a mode with eigenvalue λ is integrated
+# stably at step h only if |R(λh)| <= 1 (on the imaginary axis up to |λh| = 2.83, on the real axis 2.79).
+def _rk4_growth(z: np.ndarray) -> np.ndarray:
+    return np.abs(1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24)
+
+
+def stiffest_modes(q, fluid_mass: float, params: Params | None = None) -> np.ndarray:
+    """Eigenvalues [1/s] of the free coordinates' (y, theta, q3) linearised dynamics at configuration q:
+    the mass matrix's free block against the suspension's springs and dampers and the end stops' (taken as
+    engaged, the stiffest case). Gravity's small geometric stiffness is left out."""
+    params = Params() if params is None else params
+    free = [K.Q_Y, K.Q_TH, K.Q_3]
+    M = mass_matrix(q, fluid_mass, params)[np.ix_(free, free)]
+    k1, k2, c1, c2 = params.spring_k1, params.spring_k2, params.damper_c1, params.damper_c2
+    h1, h2 = params.spring_h1, params.spring_h2
+    Kf = np.array([[k1 + k2, k1 * h1 - k2 * h2, 0.0],
+                   [k1 * h1 - k2 * h2, k1 * h1 ** 2 + k2 * h2 ** 2, 0.0],
+                   [0.0, 0.0, params.stop_stiffness]])
+    Cf = np.array([[c1 + c2, c1 * h1 - c2 * h2, 0.0],
+                   [c1 * h1 - c2 * h2, c1 * h1 ** 2 + c2 * h2 ** 2, 0.0],
+                   [0.0, 0.0, params.stop_damping]])
+    from scipy.linalg import eigvals
+    # det(λ² M + λ C + K) = 0 as a generalised eigenproblem (no inverse of a possibly ill-conditioned M)
+    A = np.block([[np.zeros((3, 3)), np.eye(3)], [-Kf, -Cf]])
+    B = np.block([[np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M]])
+    lam = eigvals(A, B)
+    return lam[np.isfinite(lam)]
+
+
+def check_substep(q, fluid_mass: float, params: Params, substep: float, dt: float = DEFAULT_DT) -> None:
+    """ValueError unless RK4 at ``substep`` integrates every mode of :func:`stiffest_modes` stably; the
+    message names the largest stable substep that divides the control period ``dt``."""
+    lam = stiffest_modes(q, fluid_mass, params)
+    lam = lam[lam.real <= 0.0]   # a growing mode is the physics', not the integrator's: RK4 follows it
+    if len(lam) == 0 or np.max(_rk4_growth(lam * substep)) <= 1.0 + 1e-12:
+        return
+    fastest = float(np.max(np.abs(lam)))
+    us = round(dt * 1e6)   # candidate substeps: whole microseconds that divide the control period
+    for n in (n for n in range(round(dt / substep) + 1, us + 1) if us % n == 0):
+        h = us // n * 1e-6
+        if np.max(_rk4_growth(lam * h)) <= 1.0 + 1e-12:
+            break
+    raise ValueError(
+        f"RK4 with substep={substep} s is unstable for these parameters: their stiffest mode is "
+        f"{fastest:.4g} rad/s (spring_k1={params.spring_k1:.4g}, spring_k2={params.spring_k2:.4g} N/m, "
+        f"stop_stiffness={params.stop_stiffness:.4g} N m/rad); the simulation would diverge. Use substep={h:g} "
+        f"(it divides the {dt} s control period and is stable), or softer springs")

@@ -1,0 +1,161 @@
+"""Nothing lost or silently wrong when the env or the commands are fed nonsense (one test per failure mode).
+
+Training-side reliability (signals, resume, atomic and pruned checkpoints) is in test_train.py; sweeps
+that survive a killed worker on a journal file are in test_tune.py.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import balarm_env  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "agents.cli"]
+
+_STEP = """
+import warnings, numpy as np, gymnasium as gym, balarm_env
+warnings.simplefilter("always")
+e = gym.make("BalArm-v0")
+e.reset(seed=0)
+print("reward", e.step(np.zeros(2, np.float32))[1])
+"""
+
+
+def test_a_corrupt_numba_cache_entry_is_recompiled_not_fatal(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    run = lambda: subprocess.run([sys.executable, "-c", _STEP], env=env, capture_output=True, text=True,  # noqa: E731
+                                 timeout=300, cwd=ROOT)
+    first = run()
+    assert first.returncode == 0, first.stderr[-2000:]
+    entries = sorted((tmp_path / "cache").rglob("core.env_step-*.nbc"))   # the step the env calls
+    assert entries, sorted(p.name for p in (tmp_path / "cache").rglob("*"))
+    entries[0].write_bytes(entries[0].read_bytes()[:10])      # a truncated cache file (a killed writer)
+    second = run()
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert second.stdout == first.stdout                        # the same step
+    assert "corrupt" in second.stderr and "compiling it afresh" in second.stderr, second.stderr[-2000:]
+    third = run()                                                # the fresh compilation replaced the entry
+    assert third.returncode == 0 and "corrupt" not in third.stderr, third.stderr[-2000:]
+
+
+# ---------------- stiff springs, divergence ----------------
+
+def test_stiff_springs_are_refused_with_the_substep_that_works():
+    env = gym.make("BalArm-v0")
+    with pytest.raises(ValueError, match=r"unstable.*Use substep=0\.\d+"):
+        env.reset(options={"stiffness_scale": 1000})
+    with pytest.raises(ValueError, match="spring_k1=1e\\+09"):
+        gym.make("BalArm-v0", params={"spring_k1": 1e9}).reset(seed=0)
+    # the suggested substep does run them, finitely
+    try:
+        gym.make("BalArm-v0", params={"spring_k1": 1e9}).reset(seed=0)
+    except ValueError as e:
+        substep = float(str(e).split("Use substep=")[1].split(" ")[0])
+    stiff = gym.make("BalArm-v0", params={"spring_k1": 1e9}, substep=substep)
+    stiff.reset(seed=0)
+    hold = stiff.unwrapped._engine.act[0].copy()
+    for _ in range(100):
+        obs, r, te, tr, info = stiff.step(hold.astype(np.float32))
+        assert np.isfinite(obs).all() and np.isfinite(r) and not te
+
+
+def test_a_state_that_leaves_the_physical_range_is_a_failure_not_a_huge_reward():
+    env = gym.make("BalArm-v0")
+    obs0, _ = env.reset(seed=0)
+    env.unwrapped._engine.X[0, 1] = 2.0            # the base pitched past 90°: no half car does that
+    obs, r, te, tr, info = env.step(np.zeros(2, np.float32))
+    assert te and info["failure"] == "diverged"
+    assert r == -env.unwrapped.config.failure_penalty and np.array_equal(obs, obs0)
+
+
+def test_user_spring_settings_are_honoured():
+    rnd = gym.make("BalArmRandom-v0", params={"spring_k1": 10_000.0, "spring_k2": 20_000.0})
+    for seed in range(5):
+        rnd.reset(seed=seed)
+        p = rnd.unwrapped.task.params
+        assert 8_000 <= p.spring_k1 <= 12_000 and 16_000 <= p.spring_k2 <= 24_000   # the ±20 % around the user's
+    env = gym.make("BalArm-v0", params={"spring_k1": 30_000.0})
+    env.reset(options={"stiffness_scale": 2.0})
+    assert env.unwrapped.task.params.spring_k1 == 60_000.0 and env.unwrapped.task.params.spring_k2 == 80_000.0
+
+
+# ---------------- clear errors ----------------
+
+@pytest.mark.parametrize("make, reset, match", [
+    ({}, {"payload_mass": "abc"}, "reset option payload_mass must be a number"),
+    ({}, {"stiffness_scale": [1, 2, 3]}, "stiffness_scale must be one positive factor or a pair"),
+    ({}, {"stiffness_scale": -1}, "stiffness_scale must be one positive factor"),
+    ({"params": {"payload_mass": 1e9}}, None, "springs .* cannot carry"),
+    ({"params": {"comp_length": 1e9}}, None, "static pitch is .* beyond pitch_limit"),
+])
+def test_bad_values_name_the_option(make, reset, match):
+    env = gym.make("BalArm-v0", **make)
+    with pytest.raises(ValueError, match=match):
+        env.reset(seed=0, options=reset)
+
+
+def test_task_ranges_errors_name_the_field():
+    with pytest.raises(ValueError, match="task_ranges.payload_range must be a \\(low, high\\) pair"):
+        gym.make("BalArmRandom-v0", task_ranges={"payload_range": 3})
+    with pytest.raises(TypeError, match="no field.*payload_rng.*payload_range"):
+        gym.make("BalArmRandom-v0", task_ranges={"payload_rng": (0, 1)})
+
+
+def test_nan_action_is_reported_as_the_user_sent_it():
+    fm = gym.make("BalArmFixedMass-v0")
+    fm.reset(seed=0)
+    with pytest.raises(ValueError) as e:
+        fm.step(np.array([np.nan], np.float32))
+    assert "[nan]" in str(e.value) and "[[" not in str(e.value) and "env(s)" not in str(e.value)
+    v = gym.make_vec("BalArmFixedMass-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    v.reset(seed=0)
+    with pytest.raises(ValueError, match=r"env\(s\) \[1\]"):
+        v.step(np.array([[0.0], [np.inf], [0.0]], np.float32))
+
+
+def test_stepping_after_termination_warns_once_per_episode():
+    env = gym.make("BalArm-v0")
+    env.reset(seed=0)
+    te = False
+    while not te:
+        _, _, te, _, _ = env.step(np.ones(2, np.float32))
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        env.step(np.ones(2, np.float32))
+        env.step(np.ones(2, np.float32))
+    assert [str(x.message) for x in w if "after this episode terminated" in str(x.message)].__len__() == 1
+    env.reset(seed=0)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        env.step(np.zeros(2, np.float32))
+    assert not [x for x in w if "terminated" in str(x.message)]
+
+
+@pytest.mark.parametrize("args, match", [
+    (["evaluate", "--policy", "passive", "--seed", "-5"], "non-negative integer"),
+    (["train", "--seed", "-5"], "non-negative integer"),
+    (["evaluate", "--policy", "passive", "--episodes", "0"], "positive integer"),
+])
+def test_negative_seeds_and_counts_are_refused(args, match):
+    r = subprocess.run(CLI + args, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and match in r.stderr, r.stderr
+
+
+def test_evaluate_checks_its_json_path_before_running(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    r = subprocess.run(CLI + ["evaluate", "--policy", "passive", "--episodes", "50", "--json",
+                              str(blocker / "out.json")], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "is not a directory" in r.stderr, r.stderr
+    assert "| policy |" not in r.stdout              # refused before any episode ran
+    r = subprocess.run(CLI + ["evaluate", "--policy", "passive", "--json", str(tmp_path)], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "is a directory" in r.stderr
