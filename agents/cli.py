@@ -3,8 +3,9 @@
 It lives in ``agents`` because it is the top layer: it resolves controller names (``baselines``) and
 saved agents (``agents``) into policies for the harness of ``balarm_env``, which knows neither.
 
-    balarm evaluate --policy NAME_OR_PATH --env ID --episodes N --seed S [--env-kwargs JSON] [--json FILE]
-    balarm reproduce [--out DIR]
+    balarm evaluate --policy NAME_OR_PATH --env ID --episodes N --seed S [--env-kwargs JSON]
+                    [--policy-kwargs JSON] [--json FILE]
+    balarm reproduce [--out DIR] [--sensitivity]
     balarm tune-baselines [--controllers ...]
     balarm video --policy NAME_OR_PATH --env ID [--seed S] [--out FILE.gif|.mp4]
     balarm bench [--json FILE]
@@ -27,25 +28,46 @@ def _json_arg(text: str) -> dict:
     return value
 
 
+def policy_kwargs(text: str | None) -> dict:
+    """``--policy-kwargs``: a JSON object of a controller's gains, each a number; a ValueError says what is wrong."""
+    if text is None:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--policy-kwargs is not valid JSON ({e.msg} at position {e.pos}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--policy-kwargs must be a JSON object of gains, got {type(value).__name__}: {text!r}")
+    for k, v in value.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"--policy-kwargs: gain {k} must be a number, got {v!r}")
+    return value
+
+
 def cmd_evaluate(argv) -> int:
     from balarm_env.evaluation import check_env_id, evaluate, format_table, save_json
 
     from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
-                    "model-based) or path of a saved stable-baselines3 model")
+                    "pi-hydraulic-lp, model-based, ...) or path of a saved stable-baselines3 model")
     ap.add_argument("--env", default="BalArm-v0", help="environment id")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0, help="episode k uses seed S + k")
     ap.add_argument("--env-kwargs", type=_json_arg, default={}, help="JSON object of env keyword arguments")
+    ap.add_argument("--policy-kwargs", default=None, metavar="JSON",
+                    help='JSON object overriding a controller\'s tuned gains, e.g. \'{"kp": 100, "kd": 20}\'')
     ap.add_argument("--json", default=None, help="write the results as JSON to this file")
     a = ap.parse_args(argv)
     try:
-        policy = resolve_policy(a.policy, check_env_id(a.env))
+        gains = policy_kwargs(a.policy_kwargs)
+        policy = resolve_policy(a.policy, check_env_id(a.env), gains=gains)
         res = evaluate(policy, a.env, a.episodes, a.seed, a.env_kwargs, policy_name=a.policy)
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"balarm evaluate: error: {e}", file=sys.stderr)
         return 2
+    if gains:
+        res["policy_kwargs"] = gains
     print(format_table([res]))
     if a.json:
         save_json(res, a.json)

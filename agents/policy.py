@@ -151,12 +151,16 @@ def load_any(path: str | Path, env_id: str | None = None):
     return load_policy(path, env_id)
 
 
-def resolve_policy(name_or_path: str, env_id: str):
-    """A controller of ``baselines`` by name, or a saved stable-baselines3 agent or RLlib checkpoint by path."""
+def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None):
+    """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), or a saved
+    stable-baselines3 agent or RLlib checkpoint by path (``gains`` must then be empty)."""
     from baselines import CONTROLLERS, make_controller
 
     if name_or_path in CONTROLLERS:
-        return make_controller(name_or_path, env_id)
+        return make_controller(name_or_path, env_id, **(gains or {}))
+    if gains:
+        raise ValueError(f"gains {sorted(gains)} apply only to a controller ({sorted(CONTROLLERS)}), "
+                         f"not to {name_or_path!r}")
     path = Path(name_or_path)
     if path.exists():
         return load_any(path, env_id)

@@ -8,12 +8,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic, action_dim_of
+from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic, PIHydraulicFiltered, action_dim_of
 
 __all__ = ["CONTROLLERS", "make_controller", "tuned_gains", "Controller", "Passive", "PIFixed",
-           "PIHydraulic", "ModelBased"]
+           "PIHydraulic", "PIHydraulicFiltered", "ModelBased"]
 
 CONTROLLERS = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased)}
+CONTROLLERS[PIHydraulicFiltered.name] = PIHydraulicFiltered   # not the paper's: its valve logic on a low-passed e
 GAINS_FILE = Path(__file__).with_name("gains.json")
 
 

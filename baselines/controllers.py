@@ -22,7 +22,8 @@ from balarm_env.physics import DEFAULT_DT as DT
 from balarm_env.physics import Params
 from balarm_env.physics import kernel as K
 
-__all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "ModelBased", "action_dim_of"]
+__all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "PIHydraulicFiltered", "ModelBased",
+           "action_dim_of", "lowpass_coefficients", "lowpass"]
 
 _REWARD = EnvConfig()   # the env's default reward weights and scales
 
@@ -72,17 +73,21 @@ class Controller:
     def __init__(self, action_dim: int = 2, params: Params | None = None, **gains) -> None:
         if action_dim not in (1, 2):
             raise ValueError(f"action_dim must be 1 (fixed mass) or 2, got {action_dim}")
+        who = f"controller {self.name!r} ({type(self).__name__})"
         unknown = sorted(set(gains) - set(self.defaults))
         if unknown:
-            raise TypeError(f"{type(self).__name__} has no gain(s) {unknown}; gains: {sorted(self.defaults)}")
+            raise TypeError(f"{who} has no gain(s) {unknown}; its gains: {', '.join(sorted(self.defaults))}")
         self.action_dim = action_dim
         self.params = Params() if params is None else params
         self._p = self.params.to_array()
         self.gains = {**self.defaults, **gains}
         for k, v in self.gains.items():
-            a = np.asarray(v, dtype=float)
+            try:
+                a = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"gain {k} of {who} must be a number (or an array of numbers), got {v!r}") from None
             if not np.isfinite(a).all():
-                raise ValueError(f"gain {k} must be finite, got {v!r}")
+                raise ValueError(f"gain {k} of {who} must be finite, got {v!r}")
             self.gains[k] = a
 
     def g(self, name: str, n: int) -> np.ndarray:
@@ -192,9 +197,81 @@ class PIHydraulic(PIFixed):
         e = r.error_torque
         prev = state[:, 2].copy()
         tau = self._pi(r, state)
-        db = self.g("deadband", n)
-        valve = np.where((e < -db) & (e <= prev), 1.0, np.where((e > db) & (e >= prev), -1.0, 0.0))
+        valve = detect_valves(e, prev, self.g("deadband", n))
         state[:, 2] = e
+        return tau, valve, state
+
+
+def detect_valves(e: np.ndarray, prev: np.ndarray, deadband: np.ndarray) -> np.ndarray:
+    """The paper's hydraulic logic (Figs. 7-9): +1 charge when e < -deadband and not rising, -1 discharge
+    when e > +deadband and not falling, 0 otherwise."""
+    return np.where((e < -deadband) & (e <= prev), 1.0, np.where((e > deadband) & (e >= prev), -1.0, 0.0))
+
+
+def lowpass_coefficients(cutoff_hz, dt: float = DT) -> tuple[np.ndarray, ...]:
+    """(b0, b1, b2, a1, a2) of a second-order Butterworth low-pass (bilinear transform, pre-warped)."""
+    k = np.tan(np.pi * np.asarray(cutoff_hz, dtype=float) * dt)
+    norm = 1.0 / (1.0 + np.sqrt(2.0) * k + k * k)
+    b0 = k * k * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - np.sqrt(2.0) * k + k * k) * norm
+
+
+def lowpass_rest(x0, coeffs) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's two states (transposed direct form II) at rest on a constant input ``x0``."""
+    b0, b1, b2, a1, a2 = coeffs
+    z2 = (b2 - a2) * x0
+    return (b1 - a1) * x0 + z2, z2
+
+
+def lowpass_step(x, z1, z2, coeffs):
+    """One sample of the filter: (output, new z1, new z2)."""
+    b0, b1, b2, a1, a2 = coeffs
+    y = b0 * x + z1
+    return y, b1 * x - a1 * y + z2, b2 * x - a2 * y
+
+
+def lowpass(signal, cutoff_hz: float, dt: float = DT) -> np.ndarray:
+    """A whole signal through the filter of :class:`PIHydraulicFiltered`, starting at rest on its first
+    sample."""
+    x = np.asarray(signal, dtype=float)
+    c = lowpass_coefficients(cutoff_hz, dt)
+    z1, z2 = lowpass_rest(x[0], c)
+    out = np.empty_like(x)
+    for i, xi in enumerate(x):
+        out[i], z1, z2 = lowpass_step(xi, z1, z2, c)
+    return out
+
+
+class PIHydraulicFiltered(PIHydraulic):
+    """The paper's PI and valve logic, with the valve logic fed a low-passed error torque (not the paper's).
+
+    The PI is :class:`PIFixed`'s, on the raw error torque, unchanged. Only the hydraulic logic differs: it
+    sees the error torque through a second-order Butterworth low-pass at ``cutoff_hz`` (default 0.5 Hz),
+    below the pitch oscillation that T_arms contains (T_arms = I_b θ̈ − the springs' moment): 1.5-1.7 Hz in
+    closed loop on the paper's scenario (the base's open-loop pitch mode is 2.28 Hz), attenuated about
+    10-fold at 1.6 Hz and 21-fold at 2.3 Hz. So the valves follow the slow imbalance that the bellows can
+    correct and stop chasing the pitch oscillation. The deadband and the detect-increase/decrease tests
+    are the paper's, applied to the filtered signal.
+    """
+
+    name = "pi-hydraulic-lp"
+    defaults = {**PIHydraulic.defaults, "cutoff_hz": 0.5}
+    state_size = 5  # [q3_start, integral of e, previous filtered e, filter state z1, z2]
+
+    def _coeffs(self, n: int):
+        return lowpass_coefficients(self.g("cutoff_hz", n))
+
+    def initial_state(self, r):
+        s = super().initial_state(r)   # s[:, 2] = e at the start (the filter starts at rest on it)
+        s[:, 3], s[:, 4] = lowpass_rest(r.error_torque, self._coeffs(r.n))
+        return s
+
+    def _act(self, r, state):
+        n = r.n
+        tau = self._pi(r, state)
+        ef, state[:, 3], state[:, 4] = lowpass_step(r.error_torque, state[:, 3], state[:, 4], self._coeffs(n))
+        valve = detect_valves(ef, state[:, 2], self.g("deadband", n))
+        state[:, 2] = ef
         return tau, valve, state
 
 
