@@ -12,7 +12,7 @@ import pytest
 import balarm_env  # noqa: F401
 from agents.policy import resolve_policy
 from balarm_env.evaluation import METRICS, episode_metrics, evaluate
-from baselines import CONTROLLERS, make_controller
+from baselines import CONTROLLERS, make_controller, tuned_gains
 
 
 @pytest.fixture(scope="module")
@@ -146,9 +146,184 @@ def test_reproduce_end_to_end(tmp_path):
     assert main(["--out", str(tmp_path)]) == 0
     expected = ["table2.md", "table2.json", "fig10_torques.png", "fig11_tip_mass.png", "fig12_error_torque.png",
                 "fig13_bounce_varying.png", "fig14_bounce_fixed.png", "fig15_pitch_varying.png",
-                "fig16_pitch_fixed.png", "reproduce_overview.png"]
+                "fig16_pitch_fixed.png", "reproduce_overview.png", "reproduce_overview_tuned.png",
+                "limit_cycle.png"]
     for f in expected:
         assert (tmp_path / f).stat().st_size > 500, f
     t = json.loads((tmp_path / "table2.json").read_text())
-    assert t["rows"]["initial_error_torque"]["varying"] == pytest.approx(6.08, rel=0.01)
-    assert "paper" in (tmp_path / "table2.md").read_text()
+    for name in ("same_gain", "separately_tuned"):
+        assert t[name]["rows"]["initial_error_torque"]["varying"] == pytest.approx(6.08, rel=0.01)
+        for key, row in t[name]["rows"].items():      # every verdict is the one the numbers give
+            if row["verdict"] is not None:
+                want = "equal" if row["varying"] == pytest.approx(row["fixed"], rel=1e-9) else \
+                    ("holds" if row["varying"] < row["fixed"] else "fails")
+                assert row["verdict"] == want, (name, key)
+    # the same-gain comparison: identical PI gains in both cases, the recorded ones, only the valves differ
+    same = t["same_gain"]
+    fixed, varying = same["gains"]["fixed"], same["gains"]["varying"]
+    assert same["policies"] == {"fixed": "pi-fixed", "varying": "pi-hydraulic"}
+    assert set(varying) - set(fixed) == {"deadband"}
+    assert {k: varying[k] for k in fixed} == fixed
+    recorded = tuned_gains("paper-comparison")
+    assert fixed == {k: recorded[k] for k in ("kp", "kd", "kp_t", "ki_t")}
+    assert varying["deadband"] == recorded["deadband"]
+    assert same["pi_gains_identical"]
+    # the separately tuned comparison keeps each controller's own tuned gains
+    assert t["separately_tuned"]["gains"]["fixed"] == {**CONTROLLERS["pi-fixed"].defaults, **tuned_gains("pi-fixed")}
+    logic = t["valve_logic"]
+    assert {k: logic["gains"]["filtered"][k] for k in fixed} == logic["gains"]["fixed"]
+    assert 1.4 < t["pitch_oscillation_hz"] < 2.0      # the closed-loop pitch oscillation the valves chase
+    md = (tmp_path / "table2.md").read_text()
+    assert "paper" in md and "verdict" in md
+
+
+# ---- issue 13: the paper's comparison with one PI, --policy-kwargs, the low-passed valve logic ----
+
+def _cli_evaluate(*args):
+    return subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--episodes", "1", *args],
+                          capture_output=True, text=True)
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ('{"ki": 1.0}', "controller 'pi-hydraulic' (PIHydraulic) has no gain(s) ['ki']; its gains: deadband, kd, "
+                    "ki_t, kp, kp_t"),
+    ('{kp: 100', "--policy-kwargs is not valid JSON"),
+    ('{"kp": NaN}', "gain kp of controller 'pi-hydraulic' (PIHydraulic) must be finite"),
+    ('{"kp": "stiff"}', "gain kp must be a number"),
+    ('[100, 20]', "must be a JSON object"),
+])
+def test_evaluate_policy_kwargs_errors(kwargs, message):
+    rc = _cli_evaluate("--policy", "pi-hydraulic", "--policy-kwargs", kwargs)
+    assert rc.returncode == 2
+    lines = rc.stderr.strip().splitlines()
+    assert len(lines) == 1, rc.stderr
+    assert message in lines[0]
+
+
+def test_policy_kwargs_rejected_for_a_saved_agent():
+    with pytest.raises(ValueError, match="apply only to a controller"):
+        resolve_policy("agents/trained", "BalArm-v0", gains={"kp": 1.0})
+
+
+def test_controller_gain_errors_name_the_controller():
+    with pytest.raises(ValueError, match="gain deadband of controller 'pi-hydraulic'.*finite"):
+        make_controller("pi-hydraulic", deadband=float("nan"))
+    with pytest.raises(TypeError, match="'pi-hydraulic-lp'.*cutoff_hz"):
+        make_controller("pi-hydraulic-lp", cutof_hz=1.0)
+
+
+def test_evaluate_policy_kwargs_override_gains(tmp_path):
+    """The issue's soft PI row, rerun by hand: 5.70 s with the hydraulics on the paper's scenario."""
+    out = tmp_path / "r.json"
+    gains = {"kp": 100, "kd": 20, "kp_t": 0, "ki_t": 0.01, "deadband": 0.5}
+    rc = _cli_evaluate("--policy", "pi-hydraulic", "--policy-kwargs", json.dumps(gains), "--json", str(out))
+    assert rc.returncode == 0, rc.stderr
+    data = json.loads(out.read_text())
+    assert data["policy_kwargs"] == gains
+    assert data["per_episode"][0]["error_torque_settle_s"] == pytest.approx(5.70)
+
+
+def test_lowpass_passes_slow_drift_and_rejects_the_pitch_oscillation():
+    from baselines.controllers import lowpass
+    dt, fc = 0.01, 0.5
+    t = dt * np.arange(1000)
+    drift = -6.0 + 0.6 * t                                  # a slow drift of the imbalance [N m]
+    osc = np.sin(2 * np.pi * 2.3 * t)                        # ±1 N m at the base's pitch mode
+    assert lowpass(np.full(500, -6.0), fc, dt) == pytest.approx(-6.0, abs=1e-12)   # starts at rest, DC gain 1
+    y = lowpass(drift + osc, fc, dt)
+    late = t > 4.0
+    lag = 2 ** 0.5 / (2 * np.pi * fc)                        # a 2nd-order Butterworth's ramp lag [s]
+    residual = y[late] - (drift[late] - 0.6 * lag)
+    assert np.abs(residual).max() < 0.08                    # the 2.3 Hz oscillation is cut ~20-fold
+    assert np.abs(lowpass(osc, fc, dt)[late]).max() < 0.06
+    closed_loop = np.sin(2 * np.pi * 1.6 * t)               # the limit cycle's frequency in closed loop
+    assert np.abs(lowpass(closed_loop, fc, dt)[late]).max() < 0.12
+    slow = np.sin(2 * np.pi * 0.05 * t)
+    assert np.abs(lowpass(slow, fc, dt)[late]).max() == pytest.approx(1.0, abs=0.02)   # passes 0.05 Hz
+
+
+def test_lowpassed_valve_logic_ignores_an_oscillating_error_torque():
+    """The paper's logic opens its valves on a ±1 N m, 2.3 Hz error torque; the low-passed one does not,
+    and it charges on a slow negative imbalance."""
+    from balarm_env.envs.observation import OBS_INDEX, OBS_SCALES
+    env = gym.make("BalArm-v0")
+    obs0, _ = env.reset(seed=0)
+    env.close()
+    i = OBS_INDEX["error_torque"]
+    paper, filt = make_controller("pi-hydraulic", deadband=0.5), make_controller("pi-hydraulic-lp", deadband=0.5)
+
+    def valves(ctrl, signal):
+        obs = np.repeat(obs0[None], len(signal), axis=0)
+        obs[:, i] = signal / OBS_SCALES[i]
+        state, out = None, []
+        for o in obs:
+            a, state = ctrl.predict(o, state)
+            out.append(a[1])
+        return np.array(out)
+
+    t = 0.01 * np.arange(400)
+    osc = np.sin(2 * np.pi * 2.3 * t)
+    assert np.abs(valves(paper, osc)).max() == 1.0
+    assert np.abs(valves(filt, osc)).max() == 0.0
+    slow = -2.0 * np.minimum(t, 1.0)                        # a slow imbalance down to -2 N m
+    assert valves(filt, slow)[-1] == 1.0                    # charge the bellows
+
+
+def test_fixed_mass_env_is_balarm_with_the_valves_closed():
+    """The same-gain comparison's fixed case: BalArmFixedMass-v0 and BalArm-v0 with the valves closed give
+    the same episode, step for step."""
+    from balarm_env.evaluation import run_episode
+    gains = {"kp": 100.0, "kd": 20.0, "kp_t": 0.0, "ki_t": 0.01}
+    traces = []
+    for env_id in ("BalArmFixedMass-v0", "BalArm-v0"):
+        env = gym.make(env_id)
+        traces.append(run_episode(env, make_controller("pi-fixed", env, **gains), seed=0))
+        env.close()
+    a, b = traces
+    for k in ("pitch", "bounce", "t_arms", "q3", "tau3", "fluid_mass"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_batched_paper_runs_match_the_harness():
+    from balarm_env.evaluation import run_episode
+    from baselines.controllers import PIHydraulic
+    from baselines.sensitivity import paper_batch
+    gains = {"kp": [100.0, 800.0], "kd": [20.0, 160.0], "kp_t": 0.0, "ki_t": 0.01, "deadband": 0.5}
+    batch = paper_batch(PIHydraulic, gains)
+    np.testing.assert_allclose(batch["settle_s"], [5.70, 10.0])          # the issue's table
+    env = gym.make("BalArm-v0")
+    m = episode_metrics(run_episode(env, make_controller("pi-hydraulic", env, kp=800.0, kd=160.0, kp_t=0.0,
+                                                         ki_t=0.01, deadband=0.5), seed=0))
+    env.close()
+    assert batch["settle_s"][1] == pytest.approx(m["error_torque_settle_s"], abs=1e-9)
+    assert batch["rms_pitch"][1] == pytest.approx(m["rms_pitch"], rel=1e-12)
+    assert batch["fluid_moved_kg"][1] == pytest.approx(m["fluid_moved_kg"], rel=1e-9)
+
+
+def test_verdicts():
+    from baselines.sensitivity import verdict
+    assert verdict(3.0, 8.5) == "holds"
+    assert verdict(10.0, 4.65) == "fails"
+    assert verdict(6.08, 6.08) == "equal"
+
+
+def test_sensitivity_sweep_small_grid(tmp_path):
+    """The sweep, its summary and its figures on a 2 x 2 grid (the full one is `reproduce --sensitivity`)."""
+    from baselines import sensitivity as S
+    grid = {"kp": [100.0, 800.0], "kd": [20.0, 160.0], "kp_t": [0.0], "ki_t": [0.01]}
+    res = S.sweep(grid, deadbands=[0.5, 1.0], cutoffs=(0.5,))
+    assert len(res["fixed"]["settle_s"]) == 4 and np.shape(res["hydraulic"]["settle_s"]) == (2, 4)
+    i = [k for k in range(4) if (res["pi"]["kp"][k], res["pi"]["kd"][k]) == (800.0, 160.0)][0]
+    assert res["fixed"]["settle_s"][i] == pytest.approx(7.60)            # the issue's table
+    assert res["hydraulic"]["settle_s"][0][i] == pytest.approx(10.0)
+    s = S.summarize(res)["hydraulic"]["0.5"]
+    for m in S.CLAIM_METRICS:
+        assert sum(s[m].values()) == s["both_ran"]
+    best = S.choose_same_gain(res["fixed"])
+    assert res["fixed"]["failures"][best] == 0
+    assert res["fixed"]["settle_s"][best] == min(x for x, f in zip(res["fixed"]["settle_s"], res["fixed"]["failures"])
+                                                 if not f)
+    anchor = {"kp": 100.0, "kd": 20.0, "kp_t": 0.0, "ki_t": 0.01}
+    paths = S.figures(res, {"soft": anchor}, tmp_path)
+    assert all(p.stat().st_size > 1000 for p in paths)
+    assert "sooner" in S.summary_markdown(S.summarize(res))
