@@ -33,7 +33,8 @@ CHOICE_GRID = {"kp": [25.0, 50.0, 100.0, 200.0, 400.0, 800.0, 1600.0],
                "kp_t": [0.0, 0.0005, 0.001], "ki_t": [0.005, 0.01, 0.02, 0.03, 0.04, 0.08]}
 DEADBANDS = [0.1, 0.25, 0.5, 1.0, 2.0]   # [N m]
 CRITERION = ("the PI gains (kp, kd, kp_t, ki_t) on the criterion grid that settle the fixed-mass case fastest "
-             "on the paper's scenario (|T_arms| last above 0.5 N·m), ties broken by the lower RMS pitch; the "
+             "on the paper's scenario (|T_arms| last above 0.5 N·m; failed episodes excluded), ties broken by the "
+             "lower RMS pitch; the "
              "paper's study adds the hydraulics to one PI, so the fair test of its claim is the best PI "
              "without them")
 
