@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -16,6 +17,8 @@ import tempfile
 import time
 
 import numpy as np
+
+from ._jit import njit
 
 _STARTUP = """
 import time, sys
@@ -94,6 +97,35 @@ def time_kernel(n: int = 1024, reps: int = 50) -> float:
     return (time.perf_counter() - t0) / (reps * n) * 1e6
 
 
+@njit(cache=True, nogil=True)
+def _spin(n):
+    s = 0.0
+    for i in range(n):
+        s += math.sin(i * 1e-3) * math.cos(i * 2e-3)
+    return s
+
+
+def parallel_ceiling(n: int = 5_000_000, reps: int = 3) -> float:
+    """What two threads give this machine right now: the speed-up of a compute-only compiled loop (no memory
+    traffic, GIL released) run on two threads against twice on one. A shared or oversubscribed machine
+    gives less than 2; the vector env's two-thread speed-up is to be read against this ceiling."""
+    from concurrent.futures import ThreadPoolExecutor
+    _spin(10)
+    best = 0.0
+    with ThreadPoolExecutor(1) as pool:
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            _spin(n)
+            _spin(n)
+            one = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            f = pool.submit(_spin, n)
+            _spin(n)
+            f.result()
+            best = max(best, one / (time.perf_counter() - t0))
+    return best
+
+
 def run(quick: bool = False) -> dict:
     import gymnasium as gym
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
@@ -116,6 +148,7 @@ def run(quick: bool = False) -> dict:
         steps = max(20, (2_000 if quick else 10_000) // n)
         res["vector_env_steps_per_s"][str(n)] = max(time_vector(v, steps, seed=s) for s in range(2))
     res["vector_env_steps_per_s_threads"] = {}
+    res["parallel_ceiling_2_threads"] = parallel_ceiling()
     for k in (1, 2):
         v = gym.make_vec("BalArm-v0", num_envs=1024, vectorization_mode="vector_entry_point", num_threads=k)
         res["vector_env_steps_per_s_threads"][str(k)] = max(time_vector(v, 4 if quick else 20, seed=s)
@@ -148,6 +181,10 @@ def table(res: dict) -> str:
         rows.append(f"| BalArm-v0 vector env, N = 1024, `num_threads={k}` | {sps:,.0f} env-steps/s | "
                     f"{sps / th['1']:.2f}× one thread; {1e6 / sps:.2f} µs per env-step = "
                     f"{1e6 / sps / res['kernel_us_per_env_step']:.2f}× the bare kernel |")
+    if "parallel_ceiling_2_threads" in res:
+        rows.append(f"| this machine's two-thread ceiling (a compute-only loop on 2 threads) | "
+                    f"{res['parallel_ceiling_2_threads']:.2f}× one thread | vector env: "
+                    f"{th['2'] / th['1'] / res['parallel_ceiling_2_threads']:.2f} of the ceiling |")
     rows += [
         f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | {c / th['1']:.0f}× BalArm's N = 1024 (one thread) |",
         f"| bare kernel `step_batch` (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per env-step | – |",

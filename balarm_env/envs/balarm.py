@@ -165,8 +165,10 @@ class BalArmEnv(BalArmBaseEnv):
 
     ## Episode End
     - Termination: |θ| > `pitch_limit`, or a non-finite simulation state (`info["failure"]` is
-      `"pitch_limit"` or `"non_finite"`, else `""`). A non-finite state never reaches the observation
-      (the last finite one is returned) or the reward.
+      `"pitch_limit"` or `"non_finite"`, else `""`), or a state outside the model's physical range
+      (|θ| > 90°, a bounce 1 m from the static one, a rate above 1e4: `"diverged"`). A non-finite or
+      diverged state never reaches the observation (the last valid one is returned); its reward is the
+      failure penalty alone.
     - Truncation: 1000 steps (10 s), by the `TimeLimit` wrapper of the registration.
 
     ## Arguments
@@ -188,7 +190,9 @@ class BalArmEnv(BalArmBaseEnv):
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
 
     ## Version History
-    - v0: initial version.
+    - v0: initial version. Later fixes that change no valid episode: diverged states end as `"diverged"`
+      with the failure penalty as their reward (before: a reward of about −1e11), and tasks that the
+      integrator cannot run stably are refused at reset.
     """
 
     def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
