@@ -17,9 +17,10 @@ import balarm_env  # noqa: F401  (registers the ids)
 
 __all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "resolve_policy", "format_table"]
 
-METRICS = ("return", "rms_pitch", "max_abs_pitch", "rms_bounce", "max_abs_bounce", "initial_error_torque",
+METRICS = ("return", "rms_pitch", "rms_pitch_after_1s", "max_abs_pitch", "rms_bounce", "max_abs_bounce", "initial_error_torque",
            "error_torque_settle_s", "comp_energy_j", "fluid_moved_kg", "failures")
 SETTLE_THRESHOLD = 0.5  # N m
+AFTER_S = 1.0           # rms_pitch_after_1s starts here [s]
 DT = 0.01
 
 
@@ -28,7 +29,9 @@ def episode_metrics(trace: dict) -> dict:
 
     ``trace`` holds arrays over the steps (one sample after each step): ``reward``, ``pitch``, ``bounce``,
     ``t_arms``, ``tau3``, ``q3_rate``, ``fluid_mass``, ``time``; the reset values ``t_arms0`` and
-    ``fluid0``; and ``failed`` (bool).
+    ``fluid0``; and ``failed`` (bool). ``rms_pitch_after_1s`` is the RMS pitch of the samples from
+    t = 1 s on (recovering from the start's imbalance and cancelling the main arm's motion are different
+    skills); an episode that ends before 1 s gives its whole-episode RMS.
     """
     pitch = np.asarray(trace["pitch"], float)
     bounce = np.asarray(trace["bounce"], float)
@@ -36,10 +39,12 @@ def episode_metrics(trace: dict) -> dict:
     times = np.concatenate([[0.0], np.asarray(trace["time"], float)])
     over = np.nonzero(np.abs(t_arms) > SETTLE_THRESHOLD)[0]
     fluid = np.concatenate([[trace["fluid0"]], np.asarray(trace["fluid_mass"], float)])
+    late = pitch[times[1:] >= AFTER_S - 1e-9]
     power = np.abs(np.asarray(trace["tau3"], float) * np.asarray(trace["q3_rate"], float))
     return {
         "return": float(np.sum(trace["reward"])),
         "rms_pitch": float(np.sqrt(np.mean(pitch ** 2))),
+        "rms_pitch_after_1s": float(np.sqrt(np.mean((late if len(late) else pitch) ** 2))),
         "max_abs_pitch": float(np.max(np.abs(pitch))),
         "rms_bounce": float(np.sqrt(np.mean(bounce ** 2))),
         "max_abs_bounce": float(np.max(np.abs(bounce))),
@@ -56,7 +61,12 @@ _TRACE_KEYS = ("pitch", "bounce", "t_arms", "tau3", "q3_rate", "fluid_mass", "ti
 
 
 def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None) -> dict:
-    """Run one episode; return its trace (see :func:`episode_metrics`) with extra plotting series."""
+    """Run one episode; return its trace (see :func:`episode_metrics`) with extra plotting series.
+
+    A policy with a ``bind(env)`` method (``mpc-oracle`` reads the true task; ``mpc`` the reward weights)
+    is bound to the env before the reset."""
+    if callable(getattr(policy, "bind", None)):
+        policy.bind(env)
     obs, info = env.reset(seed=seed, options=options)
     trace: dict[str, Any] = {k: [] for k in _TRACE_KEYS}
     trace.update(reward=[], t_arms0=float(info["t_arms"]), fluid0=float(info["fluid_mass"]), failed=False,
@@ -123,7 +133,7 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | N
     return out
 
 
-_UNITS = {"return": "", "rms_pitch": "rad", "max_abs_pitch": "rad", "rms_bounce": "m", "max_abs_bounce": "m",
+_UNITS = {"return": "", "rms_pitch": "rad", "rms_pitch_after_1s": "rad", "max_abs_pitch": "rad", "rms_bounce": "m", "max_abs_bounce": "m",
           "initial_error_torque": "N m", "error_torque_settle_s": "s", "comp_energy_j": "J",
           "fluid_moved_kg": "kg", "failures": ""}
 

@@ -1,16 +1,19 @@
 """Classical baselines for BalArm: the paper's PI (+ hydraulic logic), a passive hold and a model-based
-controller. ``make_controller(name, env_id)`` builds one with the tuned gains of ``gains.json``."""
+controller, and two model-predictive controllers (``mpc``: from the sensors; ``mpc-oracle``: the upper
+bound that reads the true task from its env). ``make_controller(name, env_id)`` builds one with the tuned
+gains of ``gains.json``."""
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
 from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic
+from .mpc import MPC, MPCOracle
 
 __all__ = ["CONTROLLERS", "make_controller", "tuned_gains", "Controller", "Passive", "PIFixed",
-           "PIHydraulic", "ModelBased"]
+           "PIHydraulic", "ModelBased", "MPC", "MPCOracle"]
 
-CONTROLLERS = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased)}
+CONTROLLERS = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased, MPC, MPCOracle)}
 GAINS_FILE = Path(__file__).with_name("gains.json")
 
 
