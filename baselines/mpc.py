@@ -531,7 +531,7 @@ class _MPCBase(Controller):
         self.config = {**self.defaults, **self._given}
         self._reward = {k: getattr(EnvConfig(), k) for k in _REWARD_KEYS}
         self.gains = {}
-        self.state_size = 25 + 2 * self.config["horizon"]
+        self.state_size = 26 + 2 * self.config["horizon"]
         self.last_solve_s = 0.0
 
     def bind(self, env) -> None:
@@ -623,8 +623,9 @@ class MPCOracle(_MPCBase):
 _S_INIT, _S_PAYLOAD, _S_DELTA, _S_Y0, _S_A0, _S_A1, _S_MU, _S_STEPS = range(8)
 _S_PLAN = 8      # previous fitted plan: 2 joints x 4 numbers (t0, t1, q_from, q_to)
 _S_SHAPE = 16    # its profile (0 cycloidal, 1 quintic)
+_S_YOFF = 25     # estimated offset of the model's absolute bounce [m]
 _S_XPREV = 17    # previous model state (kernel layout), NX numbers
-_S_U = _S_XPREV + K.NX   # then the warm start, horizon x 2
+_S_U = 26        # then the warm start, horizon x 2
 
 
 class MPC(_MPCBase):
@@ -633,10 +634,12 @@ class MPC(_MPCBase):
     * payload: from the vertical arm force at the first step (at rest ``F_arm = -(arm masses + payload +
       fluid) g``), as ``model-based`` does;
     * springs: nominal total stiffness; their asymmetry (k1 = k (1 + δ), k2 = k (1 - δ)) is fitted so that
-      the model's static equilibrium reproduces the start's measured pitch, then tracked every step from
-      the one-step prediction error of the pitch rate (a Gauss-Newton step through the kernel, low-passed
-      by ``delta_gain``);
-    * bounce: the model's absolute bounce is the observation's deviation plus the model's static bounce;
+      the model's static equilibrium reproduces the start's measured pitch, then tracked, with an offset
+      of the model's absolute bounce, from the one-step prediction errors of the pitch and bounce rates (a
+      Gauss-Newton step through the kernel, low-passed by ``estimator_gain``, damped while the main arm
+      moves);
+    * bounce: the model's absolute bounce is the observation's deviation plus the model's static bounce
+      and the estimated offset;
     * plan: one rest-to-rest move fitted to the preview (:func:`fit_plan`).
 
     ``state`` (one row per env) holds the estimates, the previous action and plan, and the warm start.
@@ -644,7 +647,7 @@ class MPC(_MPCBase):
     """
 
     name = "mpc"
-    defaults = {**MPC_DEFAULTS, "delta_gain": 0.1}
+    defaults = {**MPC_DEFAULTS, "estimator_gain": 0.1}
 
     def _model_params(self, payload: float, delta: float) -> np.ndarray:
         p = self._p.copy()
@@ -698,17 +701,34 @@ class MPC(_MPCBase):
         x[K.X_OPEN] = r.opening[i]
         return x
 
-    def _update_delta(self, s, x_prev, plan_prev, x_now):
-        """Gauss-Newton step on the spring asymmetry from the one-step prediction error of the pitch rate."""
-        h = 0.01
-        P2 = np.stack([self._model_params(s[_S_PAYLOAD], s[_S_DELTA]),
-                       self._model_params(s[_S_PAYLOAD], s[_S_DELTA] + h)])
-        xs = np.empty((2, K.NX))
-        _predict_one_step(x_prev, plan_prev, P2, s[_S_A0] * self.params.tau_max, s[_S_A1], xs)
-        sens = (xs[1, K.X_THD] - xs[0, K.X_THD]) / h
-        err = x_now[K.X_THD] - xs[0, K.X_THD]
-        if abs(sens) > 1e-9 and np.isfinite(err):
-            s[_S_DELTA] = float(np.clip(s[_S_DELTA] + self.config["delta_gain"] * err / sens, -0.6, 0.6))
+    def _update_estimates(self, s, x_prev, plan_prev, x_now, moving):
+        """Gauss-Newton step on the spring asymmetry δ and the bounce offset from the one-step prediction
+        errors of the pitch and bounce rates (sensitivities by finite differences through the kernel),
+        low-passed by ``estimator_gain`` and damped while the main arm moves (when the plan fit, not the
+        springs, dominates the error)."""
+        hd, hy = 0.01, 1e-5
+        pay, d = s[_S_PAYLOAD], s[_S_DELTA]
+        P3 = np.stack([self._model_params(pay, d), self._model_params(pay, d + hd), self._model_params(pay, d)])
+        X3 = np.stack([x_prev, x_prev, x_prev])
+        X3[2, K.X_Y] += hy
+        xs = np.empty((3, K.NX))
+        for i in range(3):
+            _predict_one_step(X3[i], plan_prev, P3[i:i + 1], s[_S_A0] * self.params.tau_max, s[_S_A1], xs[i:i + 1])
+        J = np.array([[(xs[1, K.X_THD] - xs[0, K.X_THD]) / hd, (xs[2, K.X_THD] - xs[0, K.X_THD]) / hy],
+                      [(xs[1, K.X_YD] - xs[0, K.X_YD]) / hd, (xs[2, K.X_YD] - xs[0, K.X_YD]) / hy]])
+        # rates in comparable units: pitch rate at the pitch scale, bounce rate at the bounce scale
+        wgt = np.array([1.0 / 2e-3, 1.0 / 2e-5])
+        e = np.array([x_now[K.X_THD] - xs[0, K.X_THD], x_now[K.X_YD] - xs[0, K.X_YD]]) * wgt
+        Jw = J * wgt[:, None]
+        if not (np.all(np.isfinite(Jw)) and np.all(np.isfinite(e))):
+            return
+        try:
+            step = np.linalg.solve(Jw.T @ Jw + 1e-12 * np.eye(2), Jw.T @ e)
+        except np.linalg.LinAlgError:
+            return
+        g = self.config["estimator_gain"] / (1.0 + (moving / 0.05) ** 2)
+        s[_S_DELTA] = float(np.clip(d + g * step[0], -0.6, 0.6))
+        s[_S_YOFF] = float(np.clip(s[_S_YOFF] + g * step[1], -2e-3, 2e-3))
 
     def _act(self, r: Readings, state: np.ndarray):
         n = len(r.q3)
@@ -727,15 +747,17 @@ class MPC(_MPCBase):
             pos[0, 1:], pos[1, 1:] = r.preview_q1[i], r.preview_q2[i]
             vel[0], vel[1] = r.q1_rate[i], r.q2_rate[i]
             fit_plan(pos, vel, plan)
-            x0 = self._state_vector(r, i, s[_S_Y0])
-            if not first and self.config["delta_gain"] > 0:
+            x0 = self._state_vector(r, i, s[_S_Y0] + s[_S_YOFF])
+            if not first and self.config["estimator_gain"] > 0:
                 prev = np.empty((2, 1, 5))
                 prev[:, 0, :4] = s[_S_PLAN:_S_PLAN + 8].reshape(2, 4)
                 prev[:, 0, 4] = s[_S_SHAPE]
-                self._update_delta(s, s[_S_XPREV:_S_U].copy(), prev, x0)
+                moving = float(np.max(np.abs(pos - pos[:, :1])) / 0.5 + np.max(np.abs(vel)))
+                self._update_estimates(s, s[_S_XPREV:_S_XPREV + K.NX].copy(), prev, x0, moving)
+                x0 = self._state_vector(r, i, s[_S_Y0] + s[_S_YOFF])
             P = self._model_params(s[_S_PAYLOAD], s[_S_DELTA])[None]
             U = s[_S_U:].reshape(H, NU)   # a view: solved in place
-            cfg = self.cost_array(s[_S_Y0])
+            cfg = self.cost_array(s[_S_Y0] + s[_S_YOFF])
             n_iter = self.config["reset_iterations"] if first else self.config["iterations"]
             _, s[_S_MU] = self._solve(x0, 0.0, plan, P, U, cfg, n_iter, s[_S_MU])
             a = U[0].copy()
@@ -743,7 +765,7 @@ class MPC(_MPCBase):
             s[_S_A0], s[_S_A1] = a[0], (a[1] if self.action_dim == 2 else 0.0)
             s[_S_PLAN:_S_PLAN + 8] = plan[:, 0, :4].reshape(-1)
             s[_S_SHAPE] = plan[0, 0, 4]
-            s[_S_XPREV:_S_U] = x0
+            s[_S_XPREV:_S_XPREV + K.NX] = x0
             s[_S_STEPS] += 1
             tau[i] = a[0] * self.params.tau_max
             valve[i] = a[1]
