@@ -5,7 +5,12 @@
 Held-out seeds start at 0 (episode k uses seed k). They are disjoint from the baselines' tuning seeds
 (10 000 …), the agents' training seeds (200 000 + 1000·seed + i) and their evaluation-callback seeds
 (500 000 …). Writes ``benchmark.md``, ``benchmark.json`` and ``benchmark.png`` (bars of RMS and max
-pitch, with the targets against pi-hydraulic marked).
+pitch, with the targets against pi-hydraulic marked, and each policy's RMS pitch as a multiple of
+``mpc-oracle``'s, the floor).
+
+``mpc-oracle`` knows the true task (an upper bound, not a fair baseline); ``mpc`` acts from the sensors.
+On the deterministic ``BalArm-v0`` every seed gives the same episode, so the two MPCs (much slower than
+the other baselines) run ``MPC_DETERMINISTIC_EPISODES`` episodes there.
 """
 from __future__ import annotations
 
@@ -16,8 +21,11 @@ from pathlib import Path
 from balarm_env.evaluation import evaluate, format_table
 
 TRAINED = Path(__file__).with_name("trained")
-BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based")
+BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based", "mpc", "mpc-oracle")
+MPCS = ("mpc", "mpc-oracle")
+MPC_DETERMINISTIC_EPISODES = 2
 TARGETS = {"BalArm-v0": 0.8, "BalArmRandom-v0": 0.7}
+MPC_TARGETS = {"BalArm-v0": 0.7, "BalArmRandom-v0": 0.6}   # the sensor-only mpc's rms_pitch vs pi-hydraulic
 
 
 def shipped_agents(env_id: str) -> list[Path]:
@@ -25,11 +33,15 @@ def shipped_agents(env_id: str) -> list[Path]:
     return sorted(p for p in root.glob("*") if (p / "config.yml").exists()) if root.exists() else []
 
 
-def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True) -> list[dict]:
+def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
+        include_mpc: bool = True) -> list[dict]:
     results = []
     for env_id, n in episodes.items():
         for name in BASELINES:
-            results.append(evaluate(name, env_id, n, seed))
+            if name in MPCS and not include_mpc:
+                continue
+            k = min(n, MPC_DETERMINISTIC_EPISODES) if name in MPCS and env_id == "BalArm-v0" else n
+            results.append(evaluate(name, env_id, k, seed))
         if include_agents:
             for path in shipped_agents(env_id):
                 r = evaluate(str(path), env_id, n, seed)
@@ -43,6 +55,19 @@ def ratios(results: list[dict]) -> list[str]:
     lines = []
     by = {(r["env"], r["policy"]): r for r in results}
     for r in results:
+        if r["policy"] in MPCS and (r["env"], "pi-hydraulic") in by:
+            ref = by[(r["env"], "pi-hydraulic")]["aggregate"]
+            a = r["aggregate"]
+            q = {k: a[k]["mean"] / ref[k]["mean"] for k in ("rms_pitch", "max_abs_bounce", "rms_pitch_after_1s")}
+            tail = ""
+            if r["policy"] == "mpc":
+                t = MPC_TARGETS[r["env"]]
+                ok = q["rms_pitch"] <= t and a["failures"]["mean"] == 0
+                tail = f" (target ≤ {t}, no failures) — {'meets' if ok else 'misses'} the target"
+            lines.append(f"- {r['policy']} on {r['env']}: rms_pitch {q['rms_pitch']:.2f}× pi-hydraulic{tail}; "
+                         f"max_abs_bounce {q['max_abs_bounce']:.2f}×, rms_pitch_after_1s "
+                         f"{q['rms_pitch_after_1s']:.3f}×, failures {a['failures']['mean']:.2f}")
+            continue
         if r["policy"] in BASELINES:
             continue
         env = r["env"]
@@ -80,10 +105,16 @@ def bar_chart(results: list[dict], path: Path) -> None:
         ref = next(r for r in rs if r["policy"] == "pi-hydraulic")["aggregate"]["rms_pitch"]["mean"] * 1e3
         ax.axhline(TARGETS[env] * ref, color="k", ls="--", lw=1,
                    label=f"target: {TARGETS[env]}× pi-hydraulic RMS")
+        floor = next((r for r in rs if r["policy"] == "mpc-oracle"), None)
+        if floor is not None:   # each policy's RMS pitch as a multiple of the oracle's (the floor)
+            f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"]
+            for xi, v in zip(x, rms):
+                ax.annotate(f"{v / f:.1f}×", (xi - 0.2, v), textcoords="offset points", xytext=(0, 3),
+                            ha="center", fontsize=6)
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")
         n = rs[0]["episodes"]
-        ax.set_title(f"{env}, {n} held-out seeds", fontsize=10)
+        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / mpc-oracle's)", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)
     fig.tight_layout()
