@@ -5,6 +5,8 @@
 2. ``balarm reproduce``: the paper's Table 2 and Figs. 10-16 on the corrected model.
 3. The evaluation table of every baseline and every shipped agent on the paper's scenario and on 20
    ``BalArmRandom-v0`` tasks.
+4. The MPCs (``mpc-oracle``, the floor, and the sensor-only ``mpc``) beside ``pi-hydraulic`` on the paper's
+   scenario and 3 random tasks.
 """
 from __future__ import annotations
 
@@ -63,8 +65,11 @@ def main(argv=None) -> int:
     print("\n== evaluation: baselines and shipped agents (paper's scenario; "
           f"{args.random_episodes} BalArmRandom-v0 tasks, seeds 0..{args.random_episodes - 1}) ==")
     from agents.benchmark import run, write
-    res = run({"BalArm-v0": 1, "BalArmRandom-v0": args.random_episodes})
+    res = run({"BalArm-v0": 1, "BalArmRandom-v0": args.random_episodes}, include_mpc=False)
     print(write(res, Path(args.out) / "demo_benchmark"))
+    print("\n== MPC: the oracle (knows the true task: the floor) and the sensor-only MPC, beside pi-hydraulic ==")
+    from baselines.mpc import demo_table
+    print(demo_table(random_tasks=3))
     return 0
 
 

@@ -58,6 +58,8 @@ def test_controllers_predict_batches_like_single_observations():
     env = gym.make("BalArmRandom-v0")
     obs = np.stack([env.reset(seed=s)[0] for s in range(5)])
     for name in CONTROLLERS:
+        if getattr(CONTROLLERS[name], "needs_env", False):   # mpc-oracle controls the one env it is bound to
+            continue
         c = make_controller(name)
         batch, state = c.predict(obs)
         assert batch.shape == (5, 2) and batch.dtype == np.float32
