@@ -21,7 +21,9 @@ The solver (one iLQR iteration per control step, warm-started by the previous so
   directions get no feedback), Levenberg-Marquardt regularisation;
 * forward pass: a parallel line search over a few step sizes (one ``step_batch`` call per MPC step);
 * cost: the env's reward terms (pitch, bounce, torque, valve; its weights and scales by default), plus a
-  terminal cost on pitch, bounce and their rates (and the compensating joint's rate).
+  terminal cost on pitch, bounce and their rates (and the compensating joint's rate), and a small cost on
+  the change of the action from step to step (``action_rate_weight``: without it the optimiser chatters the
+  torque at 100 Hz against the bounce term once the pitch is cancelled; it is not part of the reward).
 
 ``python -m baselines.mpc --bench`` prints the time per control step.
 """
@@ -55,8 +57,9 @@ _OMEGA_BOUNCE = 2 * math.pi * 8.17
 
 # cost/config array layout (cfg)
 (_G_WP, _G_WB, _G_WT, _G_WV, _G_PS, _G_YS, _G_YREF, _G_TERM, _G_Q3R, _G_LO1, _G_HI1, _G_MUMIN,
- _G_MUMAX) = range(13)
-NG = 13
+ _G_MUMAX, _G_WR, _G_UP0, _G_UP1) = range(16)
+NG = 16
+NA = K.NX + NU   # the backward pass's state: the physics state and the previous action (for the rate cost)
 
 MPC_DEFAULTS = {
     "horizon": 100,            # MPC steps of 10 ms
@@ -70,6 +73,7 @@ MPC_DEFAULTS = {
     "bounce_scale": None,
     "terminal_weight": 50.0,   # x the stage weights of pitch and bounce (and their rates, at their frequencies)
     "q3_rate_weight": 10.0,    # terminal cost per (rad/s)² of the compensating joint's rate
+    "action_rate_weight": 1.0,   # cost per squared change of a normalised action from one step to the next
 }
 _REWARD_KEYS = ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "pitch_scale", "bounce_scale")
 
@@ -181,6 +185,9 @@ def _linearize(x0, t0, plan, P, U, cfg, Xn, A, B):
             for i in range(nx):
                 B[k, i, j] = (Xb[r, i] - Xb[r + 1, i]) / du[j] / _SX[i] if du[j] > 0 else 0.0
         cost += cfg[_G_WT] * U[k, 0] ** 2 + cfg[_G_WV] * U[k, 1] ** 2
+        p0 = cfg[_G_UP0] if k == 0 else U[k - 1, 0]
+        p1 = cfg[_G_UP1] if k == 0 else U[k - 1, 1]
+        cost += cfg[_G_WR] * ((U[k, 0] - p0) ** 2 + (U[k, 1] - p1) ** 2)
         cost += _state_cost(Xn[k + 1], cfg, k == H - 1)
     return cost
 
@@ -220,12 +227,18 @@ def _box_qp(Quu, Qu, lo0, hi0, lo1, hi1, d, free):
 
 @njit(cache=True)
 def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
-    """Box-constrained iLQR backward pass; fills feed-forward dvec (H, 2) and gains Kg (H, 2, NX).
-    Returns (ok, expected decrease terms dV1, dV2)."""
+    """Box-constrained iLQR backward pass; fills feed-forward dvec (H, 2) and gains Kg (H, 2, NA) on the
+    state augmented by the previous action (for the action-rate cost). Returns (ok, dV1, dV2)."""
     H = U.shape[0]
     nx = K.NX
-    Vx = np.zeros(nx)
-    Vxx = np.zeros((nx, nx))
+    na = NA
+    wr = cfg[_G_WR]
+    Vx = np.zeros(na)
+    Vxx = np.zeros((na, na))
+    Ak = np.zeros((na, na))
+    Bk = np.zeros((na, NU))
+    Bk[nx, 0] = 1.0
+    Bk[nx + 1, 1] = 1.0
     _state_cost_derivs(Xn[H], cfg, True, Vx, Vxx)
     dv1 = 0.0
     dv2 = 0.0
@@ -234,8 +247,8 @@ def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
     d = np.empty(2)
     free = np.empty(2, dtype=np.bool_)
     for k in range(H - 1, -1, -1):
-        Ak = A[k]
-        Bk = B[k]
+        Ak[:nx, :nx] = A[k]
+        Bk[:nx, :] = B[k]
         Qx = Ak.T @ Vx
         VA = Vxx @ Ak
         VB = Vxx @ Bk
@@ -247,6 +260,14 @@ def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
         Qu[1] = Qu0[1] + 2 * cfg[_G_WV] * U[k, 1]
         Quu0[0, 0] += 2 * cfg[_G_WT]
         Quu0[1, 1] += 2 * cfg[_G_WV]
+        # action-rate cost wr |u_k - u_(k-1)|², u_(k-1) being the augmented state's last two entries
+        for j in range(NU):
+            pj = cfg[_G_UP0 + j] if k == 0 else U[k - 1, j]
+            Qu[j] += 2 * wr * (U[k, j] - pj)
+            Qx[nx + j] -= 2 * wr * (U[k, j] - pj)
+            Quu0[j, j] += 2 * wr
+            Qux[j, nx + j] -= 2 * wr
+            Qxx[nx + j, nx + j] += 2 * wr
         Quu[0, 0] = Quu0[0, 0] + mu
         Quu[1, 1] = Quu0[1, 1] + mu
         Quu[0, 1] = Quu0[0, 1]
@@ -256,7 +277,7 @@ def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
         lo0, hi0 = _bounds(cfg, 0)
         lo1, hi1 = _bounds(cfg, 1)
         _box_qp(Quu, Qu, lo0 - U[k, 0], hi0 - U[k, 0], lo1 - U[k, 1], hi1 - U[k, 1], d, free)
-        Kk = np.zeros((2, nx))
+        Kk = np.zeros((2, na))
         if free[0] and free[1]:
             inv = np.linalg.inv(Quu)
             Kk[:, :] = -inv @ Qux
@@ -300,12 +321,18 @@ def _line_search(x0, t0, plan, P, U, Xn, dvec, Kg, cfg, Unew):
                 v = U[k, j] + _ALPHAS[a] * dvec[k, j]
                 for i in range(nx):
                     v += Kg[k, j, i] * (Xb[a, i] - Xn[k, i]) / _SX[i]
+                if k > 0:
+                    for i in range(NU):
+                        v += Kg[k, j, nx + i] * (Unew[a, k - 1, i] - U[k - 1, i])
                 lo, hi = _bounds(cfg, j)
                 Unew[a, k, j] = min(max(v, lo), hi)
             tau[a] = Unew[a, k, 0] * tmax
             uv[a] = Unew[a, k, 1]
             Tb[a] = t0 + k * DT
             cost[a] += cfg[_G_WT] * Unew[a, k, 0] ** 2 + cfg[_G_WV] * Unew[a, k, 1] ** 2
+            for j in range(NU):
+                pj = cfg[_G_UP0 + j] if k == 0 else Unew[a, k - 1, j]
+                cost[a] += cfg[_G_WR] * (Unew[a, k, j] - pj) ** 2
         K.step_batch(Xb, Tb, tau, uv, plans, P, DT, 1, Sb)
         for a in range(na):
             ok = True
@@ -336,7 +363,7 @@ def mpc_solve(x0, t0, plan, P, U, cfg, n_iter, mu):
     A = np.empty((H, nx, nx))
     B = np.empty((H, nx, NU))
     dvec = np.empty((H, NU))
-    Kg = np.empty((H, NU, nx))
+    Kg = np.empty((H, NU, NA))
     Unew = np.empty((_ALPHAS.shape[0], H, NU))
     mu_min, mu_max = cfg[_G_MUMIN], cfg[_G_MUMAX]
     cost = math.inf
@@ -542,7 +569,7 @@ class _MPCBase(Controller):
         self.params = self.params.replace(valve_mode=cfg.valve_mode)
         self._p = self.params.to_array()
 
-    def cost_array(self, y_ref: float) -> np.ndarray:
+    def cost_array(self, y_ref: float, u_prev=(0.0, 0.0)) -> np.ndarray:
         c = self.config
         w = {k: (self._reward[k] if c[k] is None else c[k]) for k in _REWARD_KEYS}
         g = np.zeros(NG)
@@ -554,6 +581,8 @@ class _MPCBase(Controller):
         g[_G_Q3R] = c["q3_rate_weight"]
         g[_G_LO1], g[_G_HI1] = (-1.0, 1.0) if self.action_dim == 2 else (0.0, 0.0)
         g[_G_MUMIN], g[_G_MUMAX] = 1e-6, 1e6
+        g[_G_WR] = c["action_rate_weight"]
+        g[_G_UP0], g[_G_UP1] = u_prev
         return g
 
     def _solve(self, x0, t0, plan, P, U, cfg, n_iter, mu):
@@ -610,7 +639,7 @@ class MPCOracle(_MPCBase):
             n_iter = self.config["reset_iterations"]
         else:
             n_iter = self.config["iterations"]
-        cfg = self.cost_array(float(eng.Y0[0]))
+        cfg = self.cost_array(float(eng.Y0[0]), eng.act[0])
         x0 = eng.X[0].copy()
         _, self._mu = self._solve(x0, float(eng.T[0]), eng.plans[0].copy(), P, self._U, cfg, n_iter, self._mu)
         a = self._U[0].copy()
@@ -757,7 +786,7 @@ class MPC(_MPCBase):
                 x0 = self._state_vector(r, i, s[_S_Y0] + s[_S_YOFF])
             P = self._model_params(s[_S_PAYLOAD], s[_S_DELTA])[None]
             U = s[_S_U:].reshape(H, NU)   # a view: solved in place
-            cfg = self.cost_array(s[_S_Y0] + s[_S_YOFF])
+            cfg = self.cost_array(s[_S_Y0] + s[_S_YOFF], (s[_S_A0], s[_S_A1]))
             n_iter = self.config["reset_iterations"] if first else self.config["iterations"]
             _, s[_S_MU] = self._solve(x0, 0.0, plan, P, U, cfg, n_iter, s[_S_MU])
             a = U[0].copy()
