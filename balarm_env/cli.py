@@ -28,7 +28,7 @@ def cmd_evaluate(argv) -> int:
     from .evaluation import evaluate, format_table, save_json
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
-                    "model-based) or path of a saved stable-baselines3 model")
+                    "model-based, mpc, mpc-oracle) or path of a saved stable-baselines3 model")
     ap.add_argument("--env", default="BalArm-v0", help="environment id")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0, help="episode k uses seed S + k")

@@ -21,6 +21,8 @@ def main(argv=None) -> int:
     from .evaluation import resolve_policy
     policy = resolve_policy(a.policy, a.env)
     env = gym.make(a.env, render_mode="rgb_array")
+    if callable(getattr(policy, "bind", None)):   # mpc-oracle reads the true task from its env
+        policy.bind(env)
     obs, _ = env.reset(seed=a.seed)
     frames = [env.render()]
     state, k = None, 0
