@@ -57,8 +57,8 @@ _OMEGA_BOUNCE = 2 * math.pi * 8.17
 
 # cost/config array layout (cfg)
 (_G_WP, _G_WB, _G_WT, _G_WV, _G_PS, _G_YS, _G_YREF, _G_TERM, _G_Q3R, _G_LO1, _G_HI1, _G_MUMIN,
- _G_MUMAX, _G_WR, _G_UP0, _G_UP1) = range(16)
-NG = 16
+ _G_MUMAX, _G_WR, _G_UP0, _G_UP1, _G_Q3W, _G_Q3H) = range(18)
+NG = 18
 NA = K.NX + NU   # the backward pass's state: the physics state and the previous action (for the rate cost)
 
 MPC_DEFAULTS = {
@@ -74,6 +74,7 @@ MPC_DEFAULTS = {
     "terminal_weight": 50.0,   # x the stage weights of pitch and bounce (and their rates, at their frequencies)
     "q3_rate_weight": 10.0,    # terminal cost per (rad/s)² of the compensating joint's rate
     "action_rate_weight": 1.0,   # cost per squared change of a normalised action from one step to the next
+    "q3_home_weight": 200.0,   # terminal cost per rad² of the compensating joint away from its start angle
 }
 _REWARD_KEYS = ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "pitch_scale", "bounce_scale")
 
@@ -92,6 +93,8 @@ def _state_cost(x, cfg, terminal):
         yd = x[K.X_YD] / (_OMEGA_BOUNCE * cfg[_G_YS])
         c += cfg[_G_TERM] * (cfg[_G_WP] * (th * th + thd * thd) + cfg[_G_WB] * (dy * dy + yd * yd))
         c += cfg[_G_Q3R] * x[K.X_Q3D] * x[K.X_Q3D]
+        dq = x[K.X_Q3] - cfg[_G_Q3H]
+        c += cfg[_G_Q3W] * dq * dq
     return c
 
 
@@ -113,6 +116,8 @@ def _state_cost_derivs(x, cfg, terminal, gx, hxx):
         hxx[K.X_YD, K.X_YD] += 2 * wyd * _SX[K.X_YD] ** 2
         gx[K.X_Q3D] += 2 * cfg[_G_Q3R] * x[K.X_Q3D] * _SX[K.X_Q3D]
         hxx[K.X_Q3D, K.X_Q3D] += 2 * cfg[_G_Q3R] * _SX[K.X_Q3D] ** 2
+        gx[K.X_Q3] += 2 * cfg[_G_Q3W] * (x[K.X_Q3] - cfg[_G_Q3H]) * _SX[K.X_Q3]
+        hxx[K.X_Q3, K.X_Q3] += 2 * cfg[_G_Q3W] * _SX[K.X_Q3] ** 2
     gx[K.X_TH] += 2 * dpit * x[K.X_TH] * _SX[K.X_TH]
     hxx[K.X_TH, K.X_TH] += 2 * dpit * _SX[K.X_TH] ** 2
     gx[K.X_Y] += 2 * dbou * (x[K.X_Y] - cfg[_G_YREF]) * _SX[K.X_Y]
@@ -569,7 +574,7 @@ class _MPCBase(Controller):
         self.params = self.params.replace(valve_mode=cfg.valve_mode)
         self._p = self.params.to_array()
 
-    def cost_array(self, y_ref: float, u_prev=(0.0, 0.0)) -> np.ndarray:
+    def cost_array(self, y_ref: float, u_prev=(0.0, 0.0), q3_home: float = 0.0) -> np.ndarray:
         c = self.config
         w = {k: (self._reward[k] if c[k] is None else c[k]) for k in _REWARD_KEYS}
         g = np.zeros(NG)
@@ -583,6 +588,7 @@ class _MPCBase(Controller):
         g[_G_MUMIN], g[_G_MUMAX] = 1e-6, 1e6
         g[_G_WR] = c["action_rate_weight"]
         g[_G_UP0], g[_G_UP1] = u_prev
+        g[_G_Q3W], g[_G_Q3H] = c["q3_home_weight"], q3_home
         return g
 
     def _solve(self, x0, t0, plan, P, U, cfg, n_iter, mu):
@@ -639,7 +645,7 @@ class MPCOracle(_MPCBase):
             n_iter = self.config["reset_iterations"]
         else:
             n_iter = self.config["iterations"]
-        cfg = self.cost_array(float(eng.Y0[0]), eng.act[0])
+        cfg = self.cost_array(float(eng.Y0[0]), eng.act[0], e.task.q3_start)
         x0 = eng.X[0].copy()
         _, self._mu = self._solve(x0, float(eng.T[0]), eng.plans[0].copy(), P, self._U, cfg, n_iter, self._mu)
         a = self._U[0].copy()
@@ -649,10 +655,11 @@ class MPCOracle(_MPCBase):
 
 
 # layout of the sensor-only MPC's state row
-_S_INIT, _S_PAYLOAD, _S_DELTA, _S_Y0, _S_A0, _S_A1, _S_MU, _S_STEPS = range(8)
+_S_INIT, _S_PAYLOAD, _S_DELTA, _S_Y0, _S_A0, _S_A1, _S_MU = range(7)
 _S_PLAN = 8      # previous fitted plan: 2 joints x 4 numbers (t0, t1, q_from, q_to)
 _S_SHAPE = 16    # its profile (0 cycloidal, 1 quintic)
 _S_YOFF = 25     # estimated offset of the model's absolute bounce [m]
+_S_Q3H = 7       # the compensating joint's angle at the start (its home) [rad]
 _S_XPREV = 17    # previous model state (kernel layout), NX numbers
 _S_U = 26        # then the warm start, horizon x 2
 
@@ -715,6 +722,7 @@ class MPC(_MPCBase):
         s[_S_Y0] = e.y
         s[_S_A0] = e.tau3 / prm.tau_max
         s[_S_MU] = 1e-6
+        s[_S_Q3H] = q3
         U = self._initial_actions(self.config["horizon"], s[_S_A0])
         s[_S_U:] = U.reshape(-1)
 
@@ -786,7 +794,7 @@ class MPC(_MPCBase):
                 x0 = self._state_vector(r, i, s[_S_Y0] + s[_S_YOFF])
             P = self._model_params(s[_S_PAYLOAD], s[_S_DELTA])[None]
             U = s[_S_U:].reshape(H, NU)   # a view: solved in place
-            cfg = self.cost_array(s[_S_Y0] + s[_S_YOFF], (s[_S_A0], s[_S_A1]))
+            cfg = self.cost_array(s[_S_Y0] + s[_S_YOFF], (s[_S_A0], s[_S_A1]), s[_S_Q3H])
             n_iter = self.config["reset_iterations"] if first else self.config["iterations"]
             _, s[_S_MU] = self._solve(x0, 0.0, plan, P, U, cfg, n_iter, s[_S_MU])
             a = U[0].copy()
@@ -795,7 +803,6 @@ class MPC(_MPCBase):
             s[_S_PLAN:_S_PLAN + 8] = plan[:, 0, :4].reshape(-1)
             s[_S_SHAPE] = plan[0, 0, 4]
             s[_S_XPREV:_S_XPREV + K.NX] = x0
-            s[_S_STEPS] += 1
             tau[i] = a[0] * self.params.tau_max
             valve[i] = a[1]
         return tau, valve, state
