@@ -42,7 +42,7 @@ def cmd_evaluate(argv) -> int:
     from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
-                    "pi-hydraulic-lp, model-based, ...) or path of a saved stable-baselines3 model")
+                    "pi-hydraulic-lp, model-based, mpc, mpc-oracle) or path of a saved stable-baselines3 model")
     ap.add_argument("--env", default="BalArm-v0", help="environment id")
     ap.add_argument("--episodes", type=pos_int, default=20)
     ap.add_argument("--seed", type=nonneg_int, default=0, help="episode k uses seed S + k")
