@@ -1,0 +1,42 @@
+"""DAgger from the mpc-oracle teacher (agents/distill.py) on a tiny budget: labels, fit, save, resume."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import yaml
+
+TINY = ["--env", "BalArmRandom-v0", "--bc-episodes", "2", "--episodes", "1", "--max-steps", "40", "--epochs", "20",
+        "--eval-episodes", "0", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}']
+
+
+def test_dagger_labels_fits_saves_and_resumes(tmp_path):
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from agents.distill import make_student, main
+    from agents.policy import load_policy
+    run = tmp_path / "dagger"
+    assert main(TINY + ["--rounds", "1", "--out", str(run)]) == 0
+    lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
+    assert [ln["round"] for ln in lines] == [0, 1] and [ln["labels"] for ln in lines] == [80, 120]
+    assert lines[0]["beta"] == 1.0 and lines[1]["beta"] == 0.5
+    data = np.load(run / "data.npz")
+    assert data["obs"].shape == (120, 24) and data["acts"].shape == (120, 2)
+    assert np.all(np.abs(data["acts"]) <= 1.0)                       # the teacher's labels are actions
+    # a plain SB3 model with its normalisation: it imitates the teacher far better than an untrained one
+    env = gym.make("BalArmRandom-v0")
+    model = PPO.load(run / "model.zip", device="cpu")
+    vn = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make("BalArmRandom-v0")]))
+    x = vn.normalize_obs(data["obs"])
+    fitted = np.mean((model.predict(x, deterministic=True)[0] - data["acts"]) ** 2)
+    fresh = np.mean((make_student(env).predict(x, deterministic=True)[0] - data["acts"]) ** 2)
+    assert fitted < 0.5 * fresh, (fitted, fresh)
+    assert load_policy(run).predict(data["obs"][0])[0].shape == (2,)   # and the harness loads it
+    cfg = yaml.safe_load((run / "config.yml").read_text())
+    assert cfg["distill"]["rounds_done"] == 2 and cfg["residual"] is None
+    # resume: one more round, appended to the same data and progress
+    assert main(TINY + ["--rounds", "2", "--out", str(run), "--resume"]) == 0
+    lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
+    assert [ln["round"] for ln in lines] == [0, 1, 2] and lines[-1]["labels"] == 160
