@@ -59,7 +59,8 @@ def _normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0):
 
 
 def collect(env_id: str, seeds, beta: float, rng: np.random.Generator, student=None, normalize=None,
-            teacher_kwargs: dict | None = None, max_steps: int | None = None, log=print):
+            teacher_kwargs: dict | None = None, max_steps: int | None = None, log=print,
+            teacher: str = "mpc-oracle"):
     """Roll out one episode per seed and label every visited state with the teacher's action.
 
     The executed action is the teacher's with probability ``beta`` (each step), else the student's
@@ -73,12 +74,13 @@ def collect(env_id: str, seeds, beta: float, rng: np.random.Generator, student=N
     env = gym.make(env_id)
     obs_l, act_l, rets = [], [], []
     for seed in seeds:
-        teacher = make_controller("mpc-oracle", env_id, **(teacher_kwargs or {}))
-        teacher.bind(env)
+        expert = make_controller(teacher, env_id, **(teacher_kwargs or {}))
+        if callable(getattr(expert, "bind", None)):
+            expert.bind(env)
         obs, _ = env.reset(seed=int(seed))
         state, start, ret, n = None, True, 0.0, 0
         while True:
-            a_t, state = teacher.predict(obs, state=state, episode_start=np.array([start]))
+            a_t, state = expert.predict(obs, state=state, episode_start=np.array([start]))
             start = False
             obs_l.append(obs)
             act_l.append(np.asarray(a_t, np.float32))
@@ -156,7 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--epochs", type=pos_int, default=30)
     ap.add_argument("--net-width", type=pos_int, default=128)
     ap.add_argument("--eval-episodes", type=nonneg_int, default=5, help="held-out evaluation episodes per round")
-    ap.add_argument("--teacher-kwargs", default="{}", help="JSON object of mpc-oracle options (e.g. horizon)")
+    ap.add_argument("--teacher", default="mpc-oracle", choices=("mpc-oracle", "mpc"),
+                    help="the expert: the MPC that knows the task (default) or the sensor-only one")
+    ap.add_argument("--teacher-kwargs", default="{}", help="JSON object of the teacher's options (e.g. horizon)")
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--threads", type=pos_int, default=1)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out after its last round")
@@ -207,7 +211,8 @@ def main(argv=None) -> int:
         beta = 1.0 if k == 0 else args.beta0 * 0.5 ** (k - 1)
         seeds = seed0 + 100 * k + np.arange(n_ep)
         print(f"round {k}: {n_ep} episodes, teacher share beta = {beta:.3g}", flush=True)
-        o, a, rets = collect(args.env, seeds, beta, rng, model, normalize, teacher_kwargs, args.max_steps)
+        o, a, rets = collect(args.env, seeds, beta, rng, model, normalize, teacher_kwargs, args.max_steps,
+                             teacher=args.teacher)
         obs = o if obs is None else np.concatenate([obs, o])
         acts = a if acts is None else np.concatenate([acts, a])
         if k == 0:
@@ -215,7 +220,7 @@ def main(argv=None) -> int:
             model = make_student(env, args.net_width, args.seed)
         loss = fit(model, normalize, obs, acts, epochs=args.epochs, seed=args.seed + k)
         config = {"algo": "ppo", "env_id": args.env, "env_kwargs": {}, "seed": args.seed, "normalize": True,
-                  "residual": None, "distill": {"teacher": "mpc-oracle", "teacher_kwargs": teacher_kwargs,
+                  "residual": None, "distill": {"teacher": args.teacher, "teacher_kwargs": teacher_kwargs,
                                                 "rounds_done": k + 1, "labels": int(len(obs)),
                                                 "train_seed0": seed0, "net_width": args.net_width}}
         _save(run, model, normalize, obs, acts, config)
