@@ -108,8 +108,8 @@ def bar_chart(results: list[dict], path: Path) -> None:
         floor = next((r for r in rs if r["policy"] == "mpc-oracle"), None)
         if floor is not None:   # each policy's RMS pitch as a multiple of the oracle's (the floor)
             f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"]
-            for xi, v in zip(x, rms):
-                ax.annotate(f"{v / f:.1f}×", (xi - 0.2, v), textcoords="offset points", xytext=(0, 3),
+            for xi, v, e in zip(x, rms, rms_e):
+                ax.annotate(f"{v / f:.1f}×", (xi - 0.2, v + e), textcoords="offset points", xytext=(0, 3),
                             ha="center", fontsize=6)
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")

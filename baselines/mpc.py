@@ -23,7 +23,11 @@ The solver (one iLQR iteration per control step, warm-started by the previous so
 * cost: the env's reward terms (pitch, bounce, torque, valve; its weights and scales by default), plus a
   terminal cost on pitch, bounce and their rates (and the compensating joint's rate), and a small cost on
   the change of the action from step to step (``action_rate_weight``: without it the optimiser chatters the
-  torque at 100 Hz against the bounce term once the pitch is cancelled; it is not part of the reward).
+  torque at 100 Hz against the bounce term once the pitch is cancelled; it is not part of the reward), and
+  a terminal cost on the compensating joint's distance from its start angle (``q3_home_weight``). The
+  bellows fill moves at most 0.5 kg/s, too slowly for a 1 s horizon to plan; without this term the MPC
+  balances with the arm alone, drives it onto its end stop on some random tasks and is stuck there (RMS
+  pitch above pi-hydraulic's on seeds 12, 35 and 36). With it, the static balance shifts to the bellows.
 
 ``python -m baselines.mpc --bench`` prints the time per control step.
 """
@@ -813,7 +817,7 @@ class MPC(_MPCBase):
 # ------------------------------------------------------------------------------------------------------
 def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=("mpc", "mpc-oracle")) -> dict:
     """Milliseconds per control step (the whole ``predict``: estimation, plan fit and one iLQR iteration;
-    the reset's iterations excluded) over ``steps`` steps of an episode, on one core."""
+    the reset's iterations and the first steps excluded) over ``steps`` steps of an episode, on one core."""
     import gymnasium as gym
 
     from . import make_controller
@@ -825,10 +829,11 @@ def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=
         obs, _ = env.reset(seed=seed)
         state, start = None, np.ones(1, bool)
         times = []
-        for k in range(steps + 1):
+        warmup = 10   # the reset's iterations and the first loads of compiled functions
+        for k in range(steps + warmup + 1):
             t = time.perf_counter()
             a, state = pol.predict(obs, state, start)
-            if k > 0:
+            if k > warmup:
                 times.append(time.perf_counter() - t)
             start = np.zeros(1, bool)
             obs, _, term, trunc, _ = env.step(a)
