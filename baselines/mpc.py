@@ -659,12 +659,18 @@ class MPCOracle(_MPCBase):
 
 
 # layout of the sensor-only MPC's state row
-_S_INIT, _S_PAYLOAD, _S_DELTA, _S_Y0, _S_A0, _S_A1, _S_MU = range(7)
+_S_INIT = 0      # 0 until the first observation of an episode has been seen
+_S_PAYLOAD = 1   # payload estimate [kg]
+_S_DELTA = 2     # spring asymmetry estimate δ
+_S_Y0 = 3        # the model's static bounce at the start [m]
+_S_A0 = 4        # previous action (normalised torque, valve)
+_S_A1 = 5
+_S_MU = 6        # the solver's regularisation
+_S_Q3H = 7       # the compensating joint's angle at the start (its home) [rad]
 _S_PLAN = 8      # previous fitted plan: 2 joints x 4 numbers (t0, t1, q_from, q_to)
 _S_SHAPE = 16    # its profile (0 cycloidal, 1 quintic)
-_S_YOFF = 25     # estimated offset of the model's absolute bounce [m]
-_S_Q3H = 7       # the compensating joint's angle at the start (its home) [rad]
 _S_XPREV = 17    # previous model state (kernel layout), NX numbers
+_S_YOFF = 25     # estimated offset of the model's absolute bounce [m]
 _S_U = 26        # then the warm start, horizon x 2
 
 
