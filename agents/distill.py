@@ -189,7 +189,6 @@ def main(argv=None) -> int:
     env = gym.make(args.env)
     seed0 = TRAIN_SEED0 + 1000 * args.seed
     progress = run / "progress.json"
-    done_rounds = []
     if args.resume and (run / "config.yml").exists():
         cfg = yaml.safe_load((run / "config.yml").read_text())
         d = np.load(run / "data.npz")
