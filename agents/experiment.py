@@ -106,7 +106,7 @@ def make_vec(env_id: str, n_envs: int, env_kwargs: dict, seed: int, monitor_path
     from balarm_env.integrations.sb3 import make_sb3_vec_env
     venv = make_sb3_vec_env(env_id, n_envs, env_kwargs)
     venv.seed(seed)
-    keys = ("failure",) if monitor_path else ()
+    keys = ("failure_code",) if monitor_path else ()   # monitor.csv: 0 none, else balarm_env.envs.FAILURES
     appending = append_monitor and monitor_path is not None and Path(monitor_path).exists()
     venv = VecMonitor(venv, filename=None if appending else (str(monitor_path) if monitor_path else None),
                       info_keywords=keys)

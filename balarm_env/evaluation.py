@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 import balarm_env  # noqa: F401  (registers the ids)
+from balarm_env.envs.core import failure_name
 from balarm_env.physics import DEFAULT_DT as DT
 
 __all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "check_env_id", "format_table", "save_json"]
@@ -81,8 +82,8 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None, on
         for k in _TRACE_KEYS:
             trace[k].append(float(info[k]))
         if terminated or truncated:
-            trace["failed"] = bool(terminated and info.get("failure"))
-            trace["failure"] = info.get("failure", "")
+            trace["failed"] = bool(terminated and info.get("failure_code"))
+            trace["failure"] = failure_name(info.get("failure_code", 0))
             break
     return trace
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import balarm_env
+from balarm_env.envs import FAILURES
 from balarm_env.envs.tasks import balance_margin
 from balarm_env.physics import MotionPlan
 
@@ -105,7 +106,7 @@ def test_reward_is_sum_of_parts(env_id):
         assert all(info[p] <= 0 for p in parts)
         if te:
             saw_failure = True
-            assert info["failure"] == "pitch_limit"
+            assert info["failure_code"] == 1 and FAILURES[1] == "pitch_limit"
             assert info["reward_failure"] == -env.unwrapped.config.failure_penalty
             break
     assert saw_failure
@@ -124,7 +125,7 @@ def test_non_finite_state_never_reaches_observation_or_reward():
     obs0, _ = env.reset(seed=0)
     env.unwrapped._engine.X[0, 1] = np.nan
     obs, r, te, tr, info = env.step(np.zeros(2, np.float32))
-    assert te and info["failure"] == "non_finite"
+    assert te and FAILURES[info["failure_code"]] == "non_finite"
     assert np.isfinite(obs).all() and np.array_equal(obs, obs0)
     assert r == -env.unwrapped.config.failure_penalty
 

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 import balarm_env  # noqa: F401
+from balarm_env.envs import FAILURES
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "agents.cli"]
@@ -72,7 +73,7 @@ def test_a_state_that_leaves_the_physical_range_is_a_failure_not_a_huge_reward()
     obs0, _ = env.reset(seed=0)
     env.unwrapped._engine.X[0, 1] = 2.0            # the base pitched past 90°: no half car does that
     obs, r, te, tr, info = env.step(np.zeros(2, np.float32))
-    assert te and info["failure"] == "diverged"
+    assert te and FAILURES[info["failure_code"]] == "diverged"
     assert r == -env.unwrapped.config.failure_penalty and np.array_equal(obs, obs0)
 
 

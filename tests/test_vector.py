@@ -55,7 +55,7 @@ def test_vector_env_equals_single_envs_across_autoresets(env_id):
                 ri, tei, tri = 0.0, False, False
             else:
                 o, ri, tei, tri, inf = e.step(a[i])
-                assert info["t_arms"][i] == inf["t_arms"] and info["failure"][i] == inf["failure"]
+                assert info["t_arms"][i] == inf["t_arms"] and info["failure_code"][i] == inf["failure_code"]
             assert np.array_equal(obs[i], o), (t, i)
             assert r[i] == ri and te[i] == tei and tr[i] == tri
         done = te | tr
@@ -80,6 +80,73 @@ def test_vector_env_bad_actions():
         v.step(np.array([[0, 0], [np.nan, 0]]))
     with pytest.raises(TypeError):
         gym.make_vec("BalArm-v0", num_envs=2, vectorization_mode="vector_entry_point", bogus=1)
+
+
+def _native_and_sync(env_id, n, mode, max_steps):
+    """The native vector env and Gymnasium's SyncVectorEnv of the same id, both with ``max_steps``."""
+    import copy
+    spec = copy.deepcopy(gym.spec(env_id))
+    spec.max_episode_steps = max_steps
+    native = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", autoreset_mode=mode,
+                          max_episode_steps=max_steps)
+    sync = gym.make_vec(spec, num_envs=n, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode})
+    return native, sync
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+@pytest.mark.parametrize("env_id", IDS)
+def test_vector_env_matches_sync_vector_env_by_gymnasiums_check(env_id, mode):
+    """Gymnasium's own check (one sub-env: it compares terminated as a truth value), random actions: many
+    terminations, and truncations from a 40-step limit."""
+    from gymnasium.utils.env_match import check_environments_match
+    native, sync = _native_and_sync(env_id, 1, mode, 40)
+    check_environments_match(native, sync, num_steps=1500, seed=5, info_comparison="equivalence")
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_vector_env_matches_sync_vector_env_step_by_step(mode):
+    """Four sub-envs ending at different steps (failures and a 60-step limit): observations, rewards, flags and
+    infos (``_key`` masks, ``final_obs`` / ``final_info`` in SameStep mode) equal SyncVectorEnv's, dtypes included."""
+    from gymnasium.utils.env_checker import data_equivalence
+    n = 4
+    native, sync = _native_and_sync("BalArmRandom-v0", n, mode, 60)
+    o1, i1 = native.reset(seed=11)
+    o2, i2 = sync.reset(seed=11)
+    assert data_equivalence(o1, o2, exact=True) and data_equivalence(i1, i2, exact=True)
+    rng = np.random.default_rng(3)
+    ends = {"terminated": 0, "truncated": 0, "both in one step": 0}
+    for t in range(600):
+        a = _actions(rng, o1, 2, t)
+        a[1] = rng.uniform(-1, 1, 2)            # sub-env 1 fails often
+        out1, out2 = native.step(a), sync.step(a)
+        for name, x, y in zip(("obs", "reward", "terminated", "truncated", "info"), out1, out2):
+            assert data_equivalence(x, y, exact=True), (t, name, x, y)
+        o1, _, te, tr, info = out1
+        ends["terminated"] += int(te.sum())
+        ends["truncated"] += int(tr.sum())
+        ends["both in one step"] += int((te | tr).sum() > 1)
+        for k in info:
+            if not k.startswith("_") and k not in ("final_obs", "final_info"):
+                assert info[f"_{k}"].all()
+        if mode == "SameStep" and (te | tr).any():
+            assert info["final_obs"].dtype == object and np.array_equal(info["_final_info"], te | tr)
+            assert info["final_info"]["_time"].tolist() == (te | tr).tolist()
+    assert min(ends.values()) > 0, ends
+
+
+def test_same_step_reset_sub_env_reports_the_new_episode():
+    """The issue's case: in SameStep mode the sub-env that resets reports its new episode's info (time 0,
+    failure_code 0); the finished episode's info is in final_info."""
+    v = gym.make_vec("BalArm-v0", num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode="SameStep")
+    v.reset(seed=0)
+    for _ in range(200):
+        _, _, te, _, info = v.step(np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+        if te[2] or te[0]:
+            break
+    assert te[0] and not te[1]
+    assert info["time"][0] == 0.0 and info["failure_code"][0] == 0
+    assert info["final_info"]["failure_code"][0] == 1 and info["final_info"]["time"][0] > 0
+    assert info["final_info"]["_time"].tolist() == [True, False, False]
 
 
 def test_same_step_autoreset_mode():

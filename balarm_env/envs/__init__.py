@@ -1,8 +1,8 @@
 """BalArm Gymnasium environments."""
 from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv
-from .core import REWARD_PARTS, EnvConfig, Task
+from .core import FAILURES, REWARD_PARTS, EnvConfig, Task, failure_name
 from .observation import OBS_FIELDS, OBS_NAMES, decode
 from .tasks import RandomTaskRanges
 
 __all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "EnvConfig", "Task",
-           "RandomTaskRanges", "OBS_FIELDS", "OBS_NAMES", "REWARD_PARTS", "decode"]
+           "RandomTaskRanges", "OBS_FIELDS", "OBS_NAMES", "REWARD_PARTS", "FAILURES", "failure_name", "decode"]

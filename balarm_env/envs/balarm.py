@@ -164,10 +164,24 @@ class BalArmEnv(BalArmBaseEnv):
     `q3_start`, `fluid_start`, `payload_mass`, `stiffness_scale`).
 
     ## Episode End
-    - Termination: |θ| > `pitch_limit`, or a non-finite simulation state (`info["failure"]` is
-      `"pitch_limit"` or `"non_finite"`, else `""`). A non-finite state never reaches the observation
-      (the last finite one is returned) or the reward.
+    - Termination: |θ| > `pitch_limit`, a non-finite simulation state, or a state beyond the model's
+      physical range (`info["failure_code"]` is 1, 2 or 3, else 0). A non-finite state never reaches the
+      observation (the last finite one is returned) or the reward.
     - Truncation: 1000 steps (10 s), by the `TimeLimit` wrapper of the registration.
+
+    ## Info
+    Every value is a number (so batched clients such as torchrl's can build specs from it), the same keys
+    after `reset` and `step`: the reward parts above; `pitch` [rad], `bounce` [m, from the static
+    equilibrium], `t_arms`, `t_main`, `t_comp` (error torque and its split [N·m]), `fluid_mass` [kg],
+    `valve_opening`, `tau3`, `tau1`, `tau2` [N·m], `q3` [rad], `q3_rate` [rad/s], `arm_force` [N], `time` [s];
+    and `failure_code` (int):
+
+    | failure_code | `balarm_env.envs.FAILURES[code]` | meaning |
+    |---|---|---|
+    | 0 | `""` | no failure |
+    | 1 | `"pitch_limit"` | θ beyond ±`pitch_limit` |
+    | 2 | `"non_finite"` | the simulation state turned NaN or infinite |
+    | 3 | `"diverged"` | the state left the model's physical range (θ beyond ±π/2, bounce beyond ±1 m, a rate beyond ±1e4) |
 
     ## Arguments
     | Parameter | Type | Default | Description |
@@ -188,7 +202,10 @@ class BalArmEnv(BalArmBaseEnv):
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
 
     ## Version History
-    - v0: initial version.
+    - v0: initial version. Within v0 (no change of dynamics, observation or reward):
+      `info["failure"]` (a string) became `info["failure_code"]` (an int, names in
+      `balarm_env.envs.FAILURES`), and the native vector env's infos follow Gymnasium's (masks,
+      same-step `final_info`, truncation also on a terminating last step).
     """
 
     def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
@@ -223,7 +240,7 @@ class BalArmFixedMassEnv(BalArmBaseEnv):
     As `BalArm-v0` (`valve_mode` has no effect: `params.max_flow` is set to 0).
 
     ## Version History
-    - v0: initial version.
+    - v0: initial version; `info` changed as in `BalArm-v0`'s history.
     """
 
     hydraulics = False
@@ -279,7 +296,7 @@ class BalArmRandomEnv(BalArmBaseEnv):
     | `task_ranges` | RandomTaskRanges or dict | `RandomTaskRanges()` | the distribution above |
 
     ## Version History
-    - v0: initial version.
+    - v0: initial version; `info` changed as in `BalArm-v0`'s history.
     """
 
     def __init__(self, render_mode: str | None = None, *, task_ranges: RandomTaskRanges | dict | None = None,

@@ -22,13 +22,21 @@ from .observation import (NOBS, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL, O_
                           OBS_HIGH, OBS_INDEX, OBS_LOW, OBS_NAMES, OBS_SCALES, PREVIEW_TIMES)
 
 __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
-           "FAILURES", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
+           "FAILURES", "failure_name", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
 
 # the reward's named parts (they sum to the reward); the compiled step writes them by these indices
 REWARD_PARTS = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve", "reward_failure")
 RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE, RW_FAILURE = range(len(REWARD_PARTS))
 NRW = len(REWARD_PARTS)
-FAILURES = ("", "pitch_limit", "non_finite", "diverged")   # info["failure"] by status code
+# info["failure_code"] k means FAILURES[k]: 0 none, 1 |pitch| > pitch_limit, 2 non-finite state, 3 diverged
+FAILURES = ("", "pitch_limit", "non_finite", "diverged")
+
+
+def failure_name(code) -> str:
+    """The name of an ``info["failure_code"]`` (``""`` for none), e.g. ``failure_name(1) == "pitch_limit"``."""
+    return FAILURES[int(code)]
+
+
 # a state beyond these has left the model's physical range (the linear half car, one arm turn): "diverged"
 DIVERGED_PITCH = 0.5 * math.pi   # [rad]
 DIVERGED_BOUNCE = 1.0            # deviation from the static bounce [m]
@@ -72,8 +80,11 @@ class EnvConfig:
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(kwargs) - set(names))
         if unknown:
-            raise TypeError(f"{env_name} got unexpected keyword argument(s) {unknown}; valid keywords: "
-                            f"{['render_mode'] + names}")
+            # Python's own wording ("got an unexpected keyword argument 'x'"), which clients match on
+            # (torchrl retries without 'frameskip' when it reads it), followed by the valid names
+            what = (f"an unexpected keyword argument {unknown[0]!r}" if len(unknown) == 1 else
+                    "unexpected keyword arguments " + ", ".join(repr(u) for u in unknown))
+            raise TypeError(f"{env_name}.__init__() got {what}; valid keywords: {['render_mode'] + names}")
         return cls(**kwargs)
 
     def __post_init__(self) -> None:
@@ -432,5 +443,5 @@ class BatchEngine:
     def info_row(self, i: int) -> dict:
         """The physical quantities users plot, and the reward parts, for row i."""
         info = dict(zip(INFO_KEYS, self.info[i].tolist()))
-        info["failure"] = FAILURES[int(self.status[i])]
+        info["failure_code"] = int(self.status[i])   # FAILURES[code] is its name
         return info

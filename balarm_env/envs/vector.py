@@ -15,19 +15,24 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv, check_action
-from .core import FAILURES, INFO_KEYS, BatchEngine
+from .core import INFO_KEYS, BatchEngine
 
 __all__ = ["BalArmVectorEnv", "make_balarm_vec", "make_fixed_mass_vec", "make_random_vec"]
-
-_INFO_FAILURES = np.array(FAILURES, dtype=object)
-
 
 class BalArmVectorEnv(VectorEnv):
     """N independent BalArm environments in one batch (Gymnasium ``VectorEnv``).
 
+    Its steps, resets and infos follow Gymnasium's vector semantics exactly, in both autoreset modes: it
+    returns what ``gym.make_vec(id, N, vectorization_mode="sync")`` returns, infos and their ``_key`` masks
+    included (``tests/test_vector.py`` checks it with ``gymnasium.utils.env_match``).
+
     ``autoreset_mode`` is ``NEXT_STEP`` by default (Gymnasium's default): the step after a sub-env ends
     resets it, ignoring its action, and returns its first observation with reward 0. ``SAME_STEP`` resets
-    in the same step and puts the last observation in ``infos["final_obs"]`` (as SB3 expects).
+    in the same step and puts the last observation and info in ``infos["final_obs"]`` and
+    ``infos["final_info"]`` (as SB3 expects). Pass it as a keyword of ``make_vec`` itself:
+    ``gym.make_vec(id, N, vectorization_mode="vector_entry_point", autoreset_mode="SameStep")``
+    (Gymnasium refuses ``vector_kwargs=`` for a vector entry point; for ``"sync"`` and ``"async"`` it is
+    ``vector_kwargs={"autoreset_mode": ...}``).
 
     ``num_threads`` (default 1) splits the batch into that many contiguous row ranges, stepped in
     parallel threads by the compiled step (which releases the GIL): the same transitions, bit for bit,
@@ -102,6 +107,16 @@ class BalArmVectorEnv(VectorEnv):
         return check_action(actions, self.action_space.shape)
 
     def step(self, actions):
+        """One step of every sub-env, with Gymnasium's vector semantics (those of ``SyncVectorEnv``).
+
+        ``NEXT_STEP``: a sub-env that ended on the previous step is reset instead of stepped (its action is
+        ignored); it returns its first observation and reset info, reward 0, ``terminated = truncated =
+        False``. ``SAME_STEP``: a sub-env that ends is reset in the same step; it returns the new episode's
+        observation and reset info, and the finished episode's last observation and info go to
+        ``infos["final_obs"]`` (an object array, ``None`` for the other sub-envs) and
+        ``infos["final_info"]`` (a dict of arrays), each with its ``_`` mask. Every info key ``k`` comes with
+        its boolean mask ``infos["_k"]``.
+        """
         if not self._ready:
             raise RuntimeError("call reset() before step()")
         a = self._check_actions(actions)
@@ -115,40 +130,49 @@ class BalArmVectorEnv(VectorEnv):
         self._elapsed += 1
         rewards = e.reward.copy()
         terminated = e.status != 0.0
-        truncated = (self._elapsed >= self.max_episode_steps) & ~terminated
-        mode = self.metadata["autoreset_mode"]
-        infos = self._infos()
-        if mode == AutoresetMode.NEXT_STEP:
+        truncated = self._elapsed >= self.max_episode_steps   # as TimeLimit: also on a terminating step
+        if self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP:
             pending = np.nonzero(self._needs_reset)[0]
             for i in pending:
                 self._reset_row(i, None)
-            if len(pending):
-                rewards[pending] = 0.0
-                terminated[pending] = False
-                truncated[pending] = False
-                infos = self._infos()
+            rewards[pending] = 0.0
+            terminated[pending] = False
+            truncated[pending] = False
             self._needs_reset = terminated | truncated
-            obs = e.obs.astype(np.float32)
-        else:  # SAME_STEP
-            done = np.nonzero(terminated | truncated)[0]
-            obs_final = e.obs.astype(np.float32)
-            for i in done:
-                self._reset_row(i, None)
-            obs = e.obs.astype(np.float32)
-            if len(done):
-                mask = np.zeros(self.num_envs, dtype=bool)
-                mask[done] = True
-                infos["final_obs"] = obs_final
-                infos["_final_obs"] = mask
-                infos["final_info"] = {k: v for k, v in infos.items() if not k.startswith(("final", "_final"))}
-                infos["_final_info"] = mask
-        return obs, rewards, terminated, truncated, infos
+            return e.obs.astype(np.float32), rewards, terminated, truncated, self._infos()
+        done = terminated | truncated   # SAME_STEP
+        if not done.any():
+            return e.obs.astype(np.float32), rewards, terminated, truncated, self._infos()
+        final_obs = np.full(self.num_envs, None, dtype=object)
+        last = e.obs.astype(np.float32)
+        for i in np.nonzero(done)[0]:
+            final_obs[i] = last[i]
+        final_info = self._infos(done)
+        for i in np.nonzero(done)[0]:
+            self._reset_row(i, None)
+        infos = {"final_obs": final_obs, "_final_obs": done.copy(), "final_info": final_info,
+                 "_final_info": done.copy()}
+        infos.update(self._infos())
+        return e.obs.astype(np.float32), rewards, terminated, truncated, infos
 
-    def _infos(self) -> dict:
+    def _infos(self, mask: np.ndarray | None = None) -> dict:
+        """The sub-envs' infos as Gymnasium's vector envs batch them: per key an array over the sub-envs
+        (float64, ``failure_code`` int64) and its boolean mask ``_key``. With ``mask``, only those sub-envs
+        carry the info; the others hold 0 and False, as ``SyncVectorEnv`` fills them."""
         e = self.engine
         block = e.info.T.copy()   # one copy: row k is INFO_KEYS[k] over the envs
-        info = dict(zip(INFO_KEYS, block))
-        info["failure"] = _INFO_FAILURES[e.status.astype(np.int64)]
+        codes = e.status.astype(np.int64)
+        if mask is None:
+            mask = np.ones(self.num_envs, dtype=bool)
+        else:
+            block[:, ~mask] = 0.0
+            codes[~mask] = 0
+        info: dict = {}
+        for key, values in zip(INFO_KEYS, block):
+            info[key] = values
+            info[f"_{key}"] = mask.copy()
+        info["failure_code"] = codes
+        info["_failure_code"] = mask.copy()
         return info
 
     def close_extras(self, **kwargs: Any) -> None:

@@ -3,7 +3,8 @@
 ``BalArmSB3VecEnv("BalArm-v0", n_envs)`` gives SB3 the same transitions as
 ``DummyVecEnv([lambda: gym.make("BalArm-v0")] * n_envs)`` (same seeding rule: ``seed(s)`` seeds env i with
 ``s + i`` at the next reset), but steps all envs in one compiled call. Infos carry
-``terminal_observation`` and ``TimeLimit.truncated`` as SB3 expects; the physical quantities of the
+``terminal_observation`` and ``TimeLimit.truncated`` as SB3 expects, and the finished episode's
+``failure_code`` (see ``balarm_env.envs.FAILURES``); the physical quantities of the
 single env's info are left out to keep the step cheap.
 """
 from __future__ import annotations
@@ -51,7 +52,7 @@ class BalArmSB3VecEnv(VecEnv):
         for i in np.nonzero(dones)[0]:
             out[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
             out[i]["terminal_observation"] = infos["final_obs"][i]
-            out[i]["failure"] = infos["failure"][i]
+            out[i]["failure_code"] = int(infos["final_info"]["failure_code"][i])
         return obs, rewards.astype(np.float32), dones, out
 
     def close(self) -> None:
