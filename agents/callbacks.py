@@ -10,17 +10,23 @@ __all__ = ["SaveVecNormalize", "SeededEvalCallback", "AtomicCheckpointCallback",
 
 
 class SaveVecNormalize(BaseCallback):
-    """Saves the VecNormalize statistics next to a new best model, so the two always match."""
+    """Runs after EvalCallback saved a new best model: saves the VecNormalize statistics beside it, so the
+    two always match, and, for a residual agent (``residual`` = (controller, scale, env id)), embeds the
+    prior in ``best_model.zip`` (``agents.residual.embed_prior``), so that plain SB3 loads the whole policy."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, residual: tuple | None = None):
         super().__init__()
         self.path = path
+        self.residual = residual
 
     def _on_step(self) -> bool:
         vn = self.model.get_vec_normalize_env()
         if vn is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             vn.save(str(self.path))
+        if self.residual:
+            from .residual import embed_prior, prior_settings
+            embed_prior(self.path.parent / "best_model.zip", prior_settings(*self.residual, vn))
         return True
 
 

@@ -18,6 +18,7 @@ import json
 import sys
 
 from ._args import json_object, nonneg_int, pos_int, writable_path
+from .experiment import ALGOS
 
 
 def policy_kwargs(text: str | None) -> dict:
@@ -42,7 +43,11 @@ def cmd_evaluate(argv) -> int:
     from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
-                    "pi-hydraulic-lp, model-based, ...) or path of a saved stable-baselines3 model")
+                    "pi-hydraulic-lp, model-based, ...) or path of a saved stable-baselines3 model: a run "
+                    "directory of `balarm train` or rl-zoo3, or any SB3 .zip (VecNormalize statistics read from "
+                    "beside it), or an RLlib checkpoint")
+    ap.add_argument("--algo", default=None, choices=ALGOS,
+                    help="algorithm of a saved model (default: from its run's config or from the zip itself)")
     ap.add_argument("--env", default="BalArm-v0", help="environment id")
     ap.add_argument("--episodes", type=pos_int, default=20)
     ap.add_argument("--seed", type=nonneg_int, default=0, help="episode k uses seed S + k")
@@ -54,7 +59,7 @@ def cmd_evaluate(argv) -> int:
     a = ap.parse_args(argv)
     try:
         gains = policy_kwargs(a.policy_kwargs)
-        policy = resolve_policy(a.policy, check_env_id(a.env), gains=gains)
+        policy = resolve_policy(a.policy, check_env_id(a.env), gains=gains, algo=a.algo)
         res = evaluate(policy, a.env, a.episodes, a.seed, a.env_kwargs, policy_name=a.policy)
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"balarm evaluate: error: {e}", file=sys.stderr)
@@ -69,7 +74,8 @@ def cmd_evaluate(argv) -> int:
 
 
 def cmd_video(argv) -> int:
-    from balarm_env.video import record, save
+    from balarm_env.evaluation import check_env_id
+    from balarm_env.video import check_video_path, record, save
 
     from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm video", description="Write a GIF or MP4 of one episode of a policy.")
@@ -78,10 +84,16 @@ def cmd_video(argv) -> int:
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--every", type=pos_int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
     ap.add_argument("--out", default="results/episode.gif", help=".gif or .mp4 (mp4 needs imageio-ffmpeg)")
+    ap.add_argument("--algo", default=None, choices=ALGOS, help="algorithm of a saved model (default: detected)")
     a = ap.parse_args(argv)
-    frames = record(resolve_policy(a.policy, a.env), a.env, a.seed, a.every)
     fps = 100 / a.every
-    out = save(frames, a.out, fps)
+    try:
+        check_video_path(a.out)
+        frames = record(resolve_policy(a.policy, check_env_id(a.env), algo=a.algo), a.env, a.seed, a.every)
+        out = save(frames, a.out, fps)
+    except (ValueError, TypeError, FileNotFoundError, OSError) as e:
+        print(f"balarm video: error: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {out} ({len(frames)} frames, {fps:g} fps)")
     return 0
 

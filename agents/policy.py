@@ -1,8 +1,10 @@
 """Load a saved stable-baselines3 agent as a policy for the evaluation harness.
 
-A saved agent is a directory with ``model.zip`` (or ``best/best_model.zip``), ``config.yml`` and,
-when it was trained with normalised observations, ``vecnormalize.pkl``; or the path of a ``.zip`` with
-``config.yml`` beside it (or one directory up, for ``best/best_model.zip``).
+A saved agent is a run directory of ``balarm train`` (``model.zip`` or ``best/best_model.zip``,
+``config.yml`` and, when it was trained with normalised observations, ``vecnormalize.pkl``), a run
+directory of rl-zoo3 (``<env-id>.zip``, statistics in ``<env-id>/vecnormalize.pkl``), or the path of any
+stable-baselines3 ``.zip`` (the algorithm read from the zip itself unless given; ``vecnormalize.pkl``
+beside it if there is one). A residual agent's prior travels inside its zip (``agents.residual``).
 """
 from __future__ import annotations
 
@@ -21,11 +23,19 @@ class SB3Policy:
 
     def __init__(self, model, obs_rms=None, clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "sb3",
                  residual: str | None = None, residual_scale: float = 1.0, env_id: str = "BalArm-v0"):
+        from .residual import ResidualPolicyMixin
         self.model = model
+        self.embedded = isinstance(model.policy, ResidualPolicyMixin)
+        if self.embedded:   # the model's own prior wins; a config that names another is an error
+            prior = model.policy.prior
+            if residual and (residual, float(residual_scale)) != (prior["controller"], float(prior["scale"])):
+                raise ValueError(f"{name}: the config names the residual prior {residual!r} x {residual_scale}, "
+                                 f"the model carries {prior['controller']!r} x {prior['scale']}")
+            residual, residual_scale = prior["controller"], float(prior["scale"])
         self.residual = residual
         self.residual_scale = residual_scale
         self.base = None
-        if residual:
+        if residual and not self.embedded:
             from baselines import make_controller
             self.base = make_controller(residual, env_id)
         self.obs_rms = obs_rms
@@ -42,6 +52,8 @@ class SB3Policy:
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """The agent's action; ``state`` carries the residual base controller's memory (None otherwise)."""
         obs = np.asarray(observation, dtype=np.float32)
+        if self.embedded:   # the prior travels in the model: give it the raw observation we have
+            return self.model.policy.predict_with_raw(self.normalize(obs), obs, state, episode_start, deterministic)
         action, _ = self.model.predict(self.normalize(obs), deterministic=deterministic)
         if self.base is None:
             return action, None
@@ -50,65 +62,109 @@ class SB3Policy:
         return combine(base, action, self.residual_scale), state
 
 
-def _find(path: Path) -> tuple[Path, Path, Path | None]:
-    """(model zip, config.yml, vecnormalize.pkl or None) for a run directory or a model file."""
+def _vecnormalize_beside(model: Path, cfg: Path | None) -> Path | None:
+    """VecNormalize statistics for a model: beside it, beside its config, or where rl-zoo3 puts them
+    (``<run>/<env-id>/vecnormalize.pkl`` beside ``<run>/<env-id>.zip``)."""
+    cands = [model.parent / "vecnormalize.pkl", model.parent / model.stem / "vecnormalize.pkl"]
+    if cfg is not None:
+        cands.append(cfg.parent / "vecnormalize.pkl")
+    return next((c for c in cands if c.exists()), None)
+
+
+def _find(path: Path) -> tuple[Path, Path | None, Path | None]:
+    """(model zip, config.yml of ``balarm train`` or None, vecnormalize.pkl or None) for a run directory of
+    ``balarm train`` or rl-zoo3, or a model file (any stable-baselines3 ``.zip``)."""
     if path.is_dir():
-        for cand in (path / "model.zip", path / "best" / "best_model.zip", path / "best_model.zip"):
+        zoo = sorted(p for p in path.glob("*.zip") if (path / p.stem).is_dir())   # rl-zoo3: <env-id>.zip + <env-id>/
+        for cand in (path / "model.zip", path / "best" / "best_model.zip", *zoo, path / "best_model.zip"):
             if cand.exists():
                 return _find(cand)
-        raise FileNotFoundError(f"no model.zip or best/best_model.zip in {path}")
+        raise FileNotFoundError(f"no model in {path}: expected model.zip or best/best_model.zip (balarm train), "
+                                "<env-id>.zip (rl-zoo3) or best_model.zip")
     if not path.exists():
         raise FileNotFoundError(f"model file {path} does not exist")
-    for d in (path.parent, path.parent.parent):
-        if (d / "config.yml").exists():
-            cfg = d / "config.yml"
-            break
-    else:
-        raise FileNotFoundError(f"no config.yml beside {path} (or one directory up); a saved agent needs "
-                                "the config written by `balarm train`")
-    vn = None
-    for cand in (path.parent / "vecnormalize.pkl", cfg.parent / "vecnormalize.pkl"):
-        if cand.exists():
-            vn = cand
-            break
-    return path, cfg, vn
+    cfg = next((d / "config.yml" for d in (path.parent, path.parent.parent) if _is_train_config(d / "config.yml")),
+               None)
+    return path, cfg, _vecnormalize_beside(path, cfg)
 
 
-def load_policy(path: str | Path, env_id: str | None = None) -> SB3Policy:
-    """A :class:`SB3Policy` from a saved agent; errors name the problem and the file."""
+def _is_train_config(path: Path) -> bool:
+    """True for a ``config.yml`` written by ``balarm train`` (rl-zoo3's has Python tags and other keys)."""
+    if not path.exists():
+        return False
+    try:
+        cfg = yaml.safe_load(path.read_text())
+    except yaml.YAMLError:
+        return False
+    return isinstance(cfg, dict) and "algo" in cfg and "env_id" in cfg
+
+
+def algo_of_zip(path: Path) -> str:
+    """The algorithm of a stable-baselines3 ``.zip``, from its own data: its policy class (and, for an
+    actor-critic policy, PPO's ``clip_range``). ValueError when it cannot tell (give ``--algo``)."""
+    import base64
+    import json
+
+    import cloudpickle
+    from .experiment import ALGOS
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        cls = cloudpickle.loads(base64.b64decode(data["policy_class"][":serialized:"]))
+    except Exception as e:
+        raise ValueError(f"cannot read the policy class of {path} ({type(e).__name__}: {e}); give --algo") from None
+    for c in cls.__mro__:
+        parts = c.__module__.split(".")
+        if parts[0] in ("stable_baselines3", "sb3_contrib") and len(parts) > 1 and parts[1] in ALGOS:
+            return parts[1]
+        if c.__module__ == "stable_baselines3.common.policies" and c.__name__ == "ActorCriticPolicy":
+            if "clip_range" in data:
+                return "ppo"
+            break
+    raise ValueError(f"cannot tell the algorithm of {path} from its policy class {cls.__name__}; give --algo "
+                     f"(one of {', '.join(ALGOS)})")
+
+
+def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = None) -> SB3Policy:
+    """A :class:`SB3Policy` from a saved agent: a run directory of ``balarm train`` or rl-zoo3, or any
+    stable-baselines3 ``.zip`` (the algorithm from ``algo``, the run's config or the zip's own data; the
+    VecNormalize statistics from beside it). Errors name the problem and the file."""
     from agents.experiment import algo_class
     import balarm_env
     import gymnasium as gym
 
     model_path, cfg_path, vn_path = _find(Path(path))
-    try:
-        cfg = yaml.safe_load(cfg_path.read_text())
-        algo = cfg["algo"]
-        trained_on = cfg["env_id"]
-    except (yaml.YAMLError, KeyError, TypeError) as e:
-        raise ValueError(f"{cfg_path} is not a valid training config (needs 'algo' and 'env_id'): {e}") from None
+    cfg: dict = {}
+    if cfg_path is not None:
+        try:
+            cfg = yaml.safe_load(cfg_path.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"{cfg_path} is not a valid training config: {e}") from None
     if not zipfile.is_zipfile(model_path):
         raise ValueError(f"{model_path} is not a stable-baselines3 model (not a zip archive; corrupt or truncated?)")
+    algo = algo or cfg.get("algo") or algo_of_zip(model_path)
+    # rl-zoo3 names its model after the env: logs/sac/BalArm-v0_1/BalArm-v0.zip
+    trained_on = cfg.get("env_id") or (model_path.stem if model_path.stem in balarm_env.ENV_IDS else None)
     cls = algo_class(algo)
     try:
         model = cls.load(model_path, device="cpu")
     except Exception as e:  # SB3 raises many types for a broken archive
         raise ValueError(f"cannot load {model_path} as a {algo.upper()} model: {type(e).__name__}: {e}") from None
-    target = env_id or trained_on
+    target = env_id or trained_on or "BalArm-v0"
     if target in balarm_env.ENV_IDS:
         env = gym.make(target)
         if model.observation_space.shape != env.observation_space.shape or \
                 model.action_space.shape != env.action_space.shape:
-            raise ValueError(f"{model_path} was trained on {trained_on} (obs {model.observation_space.shape}, "
-                             f"actions {model.action_space.shape}) and does not fit {target} (obs "
-                             f"{env.observation_space.shape}, actions {env.action_space.shape})")
+            raise ValueError(f"{model_path} was trained on {trained_on or 'another env'} (obs "
+                             f"{model.observation_space.shape}, actions {model.action_space.shape}) and does not "
+                             f"fit {target} (obs {env.observation_space.shape}, actions {env.action_space.shape})")
         env.close()
     obs_rms, clip = None, 10.0
     if vn_path is not None:
         try:
             with open(vn_path, "rb") as fh:
                 vn = pickle.load(fh)
-            obs_rms, clip = vn.obs_rms, vn.clip_obs
+            obs_rms, clip = (vn.obs_rms if vn.norm_obs else None), vn.clip_obs
         except Exception as e:
             raise ValueError(f"cannot read the normalisation statistics {vn_path}: {type(e).__name__}: {e}") from None
     elif cfg.get("normalize"):
@@ -143,15 +199,15 @@ class RLlibPolicy:
         return (act[0] if single else act), None
 
 
-def load_any(path: str | Path, env_id: str | None = None):
+def load_any(path: str | Path, env_id: str | None = None, algo: str | None = None):
     """A saved stable-baselines3 agent or an RLlib checkpoint (``rllib_checkpoint.json``) as a policy."""
     path = Path(path)
     if path.is_dir() and (path / "rllib_checkpoint.json").exists():
         return RLlibPolicy(path)
-    return load_policy(path, env_id)
+    return load_policy(path, env_id, algo)
 
 
-def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None):
+def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None, algo: str | None = None):
     """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), or a saved
     stable-baselines3 agent or RLlib checkpoint by path (``gains`` must then be empty)."""
     from baselines import CONTROLLERS, make_controller
@@ -163,6 +219,6 @@ def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None):
                          f"not to {name_or_path!r}")
     path = Path(name_or_path)
     if path.exists():
-        return load_any(path, env_id)
+        return load_any(path, env_id, algo)
     raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({sorted(CONTROLLERS)}) and no such "
                      "file or directory (give the path of a saved stable-baselines3 model)")

@@ -47,3 +47,128 @@ class ResidualVecEnv(VecEnvWrapper):
         self._obs = obs
         self._starts = np.asarray(dones, dtype=bool).copy()
         return obs, rewards, dones, infos
+
+
+# ---------------- the prior inside the saved model ----------------
+#
+# Training keeps SB3's own policy classes (the prior lives in ResidualVecEnv, so the replay buffer and the
+# rollouts hold the learned residual). The models a run *saves for use* (model.zip, best/best_model.zip,
+# the shipped agents) are re-saved with one of the classes below in the zip's ``policy_class``, and the
+# prior's settings in its ``policy_kwargs``: ``SAC.load(...)`` then returns a policy whose ``predict``
+# is base(obs) + scale * learned, so plain stable-baselines3 (``evaluate_policy``) scores what the harness
+# scores. The network's weights are untouched.
+
+class ResidualPolicyMixin:
+    """``predict`` = clip(prior(raw obs) + scale * the learned action, -1, 1).
+
+    ``prior``: ``{"controller": name in baselines.CONTROLLERS, "scale": float, "env_id": str, "obs_mean",
+    "obs_var" (the VecNormalize statistics the network was trained on, or None), "epsilon", "clip_obs"}``.
+    The network sees normalised observations (those of ``VecNormalize``, as in training); the controller
+    acts on raw ones, which ``predict`` recovers from the normalised ones with the stored statistics (exact
+    up to float32 rounding unless VecNormalize clipped an entry at ``clip_obs``). Such a policy serves
+    evaluation only: training it (``learn``) raises, because the learned part must be trained through
+    :class:`ResidualVecEnv` (``balarm train --residual``).
+    """
+
+    def __init__(self, *args, prior: dict | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        if not prior or "controller" not in prior:
+            raise ValueError(f"{type(self).__name__} needs prior={{'controller': ..., 'scale': ..., 'env_id': ...}}")
+        from baselines import make_controller
+        self.prior = dict(prior)
+        self.prior_controller = make_controller(prior["controller"], prior.get("env_id", "BalArm-v0"))
+        self.prior_scale = float(prior.get("scale", 1.0))
+        mean, var = prior.get("obs_mean"), prior.get("obs_var")
+        self._mean = None if mean is None else np.asarray(mean, dtype=np.float64)
+        self._std = None if var is None else np.sqrt(np.asarray(var, dtype=np.float64) + float(prior.get("epsilon", 1e-8)))
+
+    def raw_observation(self, observation) -> np.ndarray:
+        """The raw observation behind a VecNormalize-normalised one (itself when there are no statistics)."""
+        obs = np.asarray(observation, dtype=np.float64)
+        if self._mean is None:
+            return obs.astype(np.float32)
+        return (obs * self._std + self._mean).astype(np.float32)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+        return self.predict_with_raw(observation, self.raw_observation(observation), state, episode_start,
+                                     deterministic)
+
+    def predict_with_raw(self, observation, raw, state=None, episode_start=None, deterministic: bool = False):
+        """As ``predict``, with the raw observation given (the harness has it): no reconstruction."""
+        learned, _ = super().predict(observation, None, episode_start, deterministic)
+        base, state = self.prior_controller.predict(raw, state=state, episode_start=episode_start)
+        return combine(base, learned, self.prior_scale), state
+
+    def set_training_mode(self, mode: bool) -> None:
+        if mode:
+            raise RuntimeError(f"this saved policy includes its prior ({self.prior['controller']!r}) and serves "
+                               "evaluation only; continue training with `balarm train --resume RUN_DIR`, or "
+                               "train a new residual agent with `balarm train --residual ...`")
+        super().set_training_mode(mode)
+
+
+def _residual_classes() -> dict:
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.sac.policies import SACPolicy
+    from stable_baselines3.td3.policies import TD3Policy
+    classes = {ActorCriticPolicy: ResidualActorCriticPolicy, SACPolicy: ResidualSACPolicy, TD3Policy: ResidualTD3Policy}
+    if ResidualTQCPolicy is not None:
+        from sb3_contrib.tqc.policies import TQCPolicy
+        classes[TQCPolicy] = ResidualTQCPolicy
+    return classes
+
+
+from stable_baselines3.common.policies import ActorCriticPolicy as _ACP  # noqa: E402
+from stable_baselines3.sac.policies import SACPolicy as _SACP  # noqa: E402
+from stable_baselines3.td3.policies import TD3Policy as _TD3P  # noqa: E402
+
+
+class ResidualActorCriticPolicy(ResidualPolicyMixin, _ACP):
+    """PPO's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
+
+
+class ResidualSACPolicy(ResidualPolicyMixin, _SACP):
+    """SAC's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
+
+
+class ResidualTD3Policy(ResidualPolicyMixin, _TD3P):
+    """TD3's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
+
+
+try:
+    from sb3_contrib.tqc.policies import TQCPolicy as _TQCP
+
+    class ResidualTQCPolicy(ResidualPolicyMixin, _TQCP):
+        """TQC's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
+except ImportError:   # sb3-contrib is optional
+    ResidualTQCPolicy = None
+
+
+def prior_settings(controller: str, scale: float, env_id: str, vecnormalize=None) -> dict:
+    """The ``prior`` keyword of the classes above; ``vecnormalize``: a VecNormalize, or the path of its pickle."""
+    prior = {"controller": controller, "scale": float(scale), "env_id": env_id, "obs_mean": None, "obs_var": None,
+             "epsilon": 1e-8, "clip_obs": 10.0}
+    if vecnormalize is not None:
+        if not hasattr(vecnormalize, "obs_rms"):
+            import pickle
+            with open(vecnormalize, "rb") as fh:
+                vecnormalize = pickle.load(fh)
+        if vecnormalize.norm_obs:
+            prior.update(obs_mean=[float(x) for x in vecnormalize.obs_rms.mean],
+                         obs_var=[float(x) for x in vecnormalize.obs_rms.var], epsilon=float(vecnormalize.epsilon),
+                         clip_obs=float(vecnormalize.clip_obs))
+    return prior
+
+
+def embed_prior(model_zip, prior: dict, out_zip=None) -> None:
+    """Re-save ``model_zip`` (to ``out_zip``, default in place) with its policy class swapped for the
+    residual one carrying ``prior``; the weights and every other entry stay as they are."""
+    from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
+    data, params, variables = load_from_zip_file(model_zip, device="cpu")
+    cls = data["policy_class"]
+    base = next((c for c in cls.__mro__ if c in _residual_classes()), None)
+    if base is None:
+        raise ValueError(f"{model_zip}: no residual version of its policy class {cls.__name__}")
+    data["policy_class"] = _residual_classes()[base]
+    data["policy_kwargs"] = {**data.get("policy_kwargs", {}), "prior": prior}
+    save_to_zip_file(out_zip or model_zip, data=data, params=params, pytorch_variables=variables)

@@ -3,7 +3,10 @@
     python -m agents.ship runs/sac_balarm [--name sac] [--final]
 
 Ships EvalCallback's best model (chosen on the evaluation seeds) unless ``--final``, with its
-VecNormalize statistics, the run's config, learning curve, timing and the exact command lines.
+VecNormalize statistics, the run's config, learning curve, timing and the exact command lines. A residual
+agent's prior is embedded in the shipped ``model.zip`` (``agents.residual.embed_prior``):
+
+    python -m agents.ship --embed-prior agents/trained/BalArm-v0/sac_residual   # an agent shipped before
 """
 from __future__ import annotations
 
@@ -29,18 +32,37 @@ def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
     for f in ("config.yml", "learning_curve.png", "command.txt", "timing.json"):
         if (run / f).exists():
             shutil.copy(run / f, dest / f)
+    embed_shipped_prior(dest)
     size = sum(p.stat().st_size for p in dest.iterdir())
     if size > LIMIT:
         raise SystemExit(f"{dest} is {size / 2**20:.1f} MB, over the 5 MB limit")
     return dest
 
 
+def embed_shipped_prior(dest: Path) -> bool:
+    """Embed a shipped residual agent's prior (its config.yml's ``residual``) in its ``model.zip``, so that
+    plain ``SAC.load``/``PPO.load`` returns base + residual; the weights are not touched. False if not residual."""
+    from .residual import embed_prior, prior_settings
+    cfg = yaml.safe_load((dest / "config.yml").read_text())
+    if not cfg.get("residual"):
+        return False
+    vn = dest / "vecnormalize.pkl"
+    embed_prior(dest / "model.zip", prior_settings(cfg["residual"], cfg.get("residual_scale", 1.0), cfg["env_id"],
+                                                   vn if vn.exists() else None))
+    return True
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.ship", description=__doc__)
+    ap.add_argument("--embed-prior", action="store_true",
+                    help="RUN is a shipped agent's directory: only embed its residual prior in its model.zip")
     ap.add_argument("run")
     ap.add_argument("--name", default=None, help="directory name under agents/trained/<env>/ (default: algo)")
     ap.add_argument("--final", action="store_true", help="ship the final model instead of the best one")
     a = ap.parse_args(argv)
+    if a.embed_prior:
+        print(f"{a.run}: prior {'embedded' if embed_shipped_prior(Path(a.run)) else 'none (not a residual agent)'}")
+        return 0
     print(ship(Path(a.run), a.name, a.final))
     return 0
 

@@ -207,7 +207,8 @@ def make_callbacks(rc: RunConfig, setup, eval_env):
     norm = setup.normalize is not None
     per_env = max(1, setup.n_envs)
     sch = rc.schedule
-    on_best = SaveVecNormalize(rc.run / "best" / "vecnormalize.pkl") if norm else None
+    residual = (rc.residual, rc.residual_scale, rc.env_id) if rc.residual else None
+    on_best = SaveVecNormalize(rc.run / "best" / "vecnormalize.pkl", residual) if norm or residual else None
     eval_cb = SeededEvalCallback(eval_env, EVAL_SEED0, callback_on_new_best=on_best, resume=rc.resume,
                                  best_model_save_path=str(rc.run / "best"), log_path=str(rc.run / "best"),
                                  eval_freq=max(1, sch["eval_freq"] // per_env), n_eval_episodes=sch["eval_episodes"],
@@ -265,6 +266,10 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
         model.save(rc.run / "model.zip")
         if setup.normalize is not None:
             model.get_vec_normalize_env().save(str(rc.run / "vecnormalize.pkl"))
+        if rc.residual:   # the prior travels inside model.zip (plain SB3 loads base + residual)
+            from .residual import embed_prior, prior_settings
+            embed_prior(rc.run / "model.zip", prior_settings(rc.residual, rc.residual_scale, rc.env_id,
+                                                             model.get_vec_normalize_env()))
     with (rc.run / "timing.json").open("a") as fh:
         fh.write(json.dumps({"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
                              "interrupted": interrupted}) + "\n")

@@ -89,9 +89,13 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None, on
 
 
 def check_env_id(env_id: str) -> str:
-    """``env_id`` if Gymnasium knows it, else a ValueError listing the BalArm ids."""
+    """``env_id`` if it is a BalArm env (the harness reads BalArm's info), else a ValueError listing the ids."""
     if env_id not in gym.registry:
         raise ValueError(f"unknown env id {env_id!r}; BalArm ids: {list(balarm_env.ENV_IDS)}")
+    entry = gym.spec(env_id).entry_point
+    if not (isinstance(entry, str) and entry.startswith("balarm_env.")):
+        raise ValueError(f"{env_id} is not a BalArm env; the harness scores BalArm ids only "
+                         f"({', '.join(balarm_env.ENV_IDS)}), whose info carries the physical quantities it measures")
     return env_id
 
 

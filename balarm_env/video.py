@@ -4,7 +4,19 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["record", "save"]
+__all__ = ["FORMATS", "check_video_path", "record", "save"]
+
+FORMATS = (".gif", ".mp4")
+
+
+def check_video_path(out: str | Path) -> Path:
+    """``out`` as a Path if its suffix is a format :func:`save` writes, else a ValueError saying which."""
+    out = Path(out)
+    if out.suffix.lower() not in FORMATS:
+        got = repr(out.suffix) if out.suffix else "no suffix"
+        raise ValueError(f"cannot write {out}: the video formats are {', '.join(FORMATS)} (mp4 needs "
+                         f"imageio-ffmpeg), got {got}")
+    return out
 
 
 def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
@@ -32,7 +44,7 @@ def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
 def save(frames: list, out: str | Path, fps: float) -> Path:
     """Write frames to ``out``: ``.gif``, or ``.mp4`` (needs imageio-ffmpeg)."""
     import imageio.v2 as imageio
-    out = Path(out)
+    out = check_video_path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix == ".gif":
         imageio.mimsave(out, frames, duration=1000 / fps, loop=0)

@@ -2,8 +2,16 @@
 controller. ``make_controller(name, env)`` builds one with the tuned gains of ``gains.json``.
 
 Layer: ``baselines`` builds on ``balarm_env`` (its physics, observation layout and harness) and imports
-nothing from ``agents``."""
+nothing from ``agents``.
+
+``baselines`` is also OpenAI Baselines' name: ``agents`` (and the ``balarm`` command) check that this is
+the one Python finds, and this module warns if its folder also holds OpenAI Baselines' files (README,
+"Package names")."""
 from __future__ import annotations
+
+from ._clash import warn_if_mixed
+
+warn_if_mixed()
 
 import json
 from pathlib import Path

@@ -230,8 +230,21 @@ def test_residual_agent_round_trip(tmp_path):
     from balarm_env.evaluation import evaluate
     pol = load_policy(run)
     assert pol.residual == "passive" and pol.residual_scale == 0.5
+    assert pol.embedded   # the prior travels inside model.zip
     res = evaluate(pol, "BalArm-v0", 1, 0)
     assert res["per_episode"][0]["return"] < 0
+    # plain SB3 loads base + residual: the same actions as the harness's policy, on normalised observations
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+    model = SAC.load(run / "model.zip")
+    obs, _ = gym.make("BalArm-v0").reset(seed=0)
+    a_harness, _ = pol.predict(obs)
+    a_plain, _ = model.predict(pol.normalize(obs), deterministic=True)
+    assert np.allclose(a_plain, a_harness, atol=1e-5)
+    with pytest.raises(RuntimeError, match="serves evaluation only"):
+        model.set_env(gym.make("BalArm-v0"))
+        model.learning_starts = 0   # it raises at the first gradient step
+        model.learn(10)
 
 
 def test_loading_bad_models_gives_clear_errors(tmp_path):
@@ -246,8 +259,8 @@ def test_loading_bad_models_gives_clear_errors(tmp_path):
         load_policy(bad)
     nocfg = tmp_path / "nocfg"
     nocfg.mkdir()
-    (nocfg / "model.zip").write_bytes(b"PK\x05\x06" + b"\0" * 18)
-    with pytest.raises(FileNotFoundError, match="config.yml"):
+    (nocfg / "model.zip").write_bytes(b"PK\x05\x06" + b"\0" * 18)   # an empty zip: no config, no SB3 data
+    with pytest.raises(ValueError, match="cannot read the policy class.*give --algo"):
         load_policy(nocfg)
     # a real model, trained on the fixed-mass env (1 action), does not fit BalArm-v0 (2 actions)
     run = tmp_path / "fm"
