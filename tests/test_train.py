@@ -299,6 +299,17 @@ def test_rl_zoo3_train_entry_point(tmp_path):
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
     saved = list((tmp_path / "logs").rglob("BalArm-v0.zip"))
     assert saved, list((tmp_path / "logs").rglob("*"))
+    # `balarm evaluate` takes the zoo's run directory (algorithm from the zip, statistics from BalArm-v0/)
+    from agents.policy import load_policy
+    run = saved[0].parent
+    assert (run / "BalArm-v0" / "vecnormalize.pkl").exists()
+    pol = load_policy(run)
+    assert pol.name.startswith("sac:") and pol.obs_rms is not None
+    out = tmp_path / "zoo.json"
+    r = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", str(run), "--episodes", "1",
+                        "--json", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(out.read_text())["per_episode"][0]["rms_pitch"] > 0
 
 
 def test_hyperparams_files_parse_for_every_env():

@@ -1,0 +1,267 @@
+"""Clients nobody here wrote: Gymnasium's generic env tests (written here), plain stable-baselines3 on the
+shipped agents, the README's CleanRL / torchrl / RLlib / SB3 snippets, the CLI's one-line errors and the
+package-name checks (issue 14)."""
+from __future__ import annotations
+
+import copy
+import importlib.util
+import os
+import pickle
+import re
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.envs.registration import EnvSpec
+from gymnasium.utils.env_checker import check_env, data_equivalence
+from gymnasium.utils.env_match import check_environments_match
+
+import balarm_env
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+IDS = balarm_env.ENV_IDS
+HAVE_TORCHRL = importlib.util.find_spec("torchrl") is not None
+HAVE_RAY = importlib.util.find_spec("ray") is not None
+
+
+def snippet(name: str) -> str:
+    """The README's python block after ``<!-- snippet: name -->``."""
+    m = re.search(rf"<!-- snippet: {re.escape(name)} -->\n```python\n(.*?)```", README, re.S)
+    assert m, f"README has no snippet {name!r}"
+    return m.group(1)
+
+
+# ---------------- Gymnasium's generic env tests, on every id ----------------
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_determinism_rollout(env_id):
+    """Two envs, the same seed, random actions: identical observations, rewards, flags and infos."""
+    a, b = gym.make(env_id), gym.make(env_id)
+    check_environments_match(a, b, num_steps=300, seed=7, info_comparison="equivalence")
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_pickle_and_deepcopy_continue_the_episode(env_id):
+    env = gym.make(env_id)
+    env.action_space.seed(1)
+    env.reset(seed=1)
+    for _ in range(10):
+        env.step(0.1 * env.action_space.sample())
+    clones = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    for _ in range(30):
+        a = 0.1 * env.action_space.sample()
+        ref = env.step(a)
+        for c in clones:
+            assert data_equivalence(c.step(a), ref, exact=True)
+        if ref[2] or ref[3]:
+            break
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_render_modes(env_id, monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    env = gym.make(env_id)
+    meta = env.metadata
+    assert set(meta["render_modes"]) == {"human", "rgb_array"} and meta["render_fps"] > 0
+    for mode in meta["render_modes"]:
+        e = gym.make(env_id, render_mode=mode)
+        assert e.render_mode == mode
+        e.reset(seed=0)
+        e.step(np.zeros(e.action_space.shape, np.float32))
+        frame = e.render()
+        if mode == "rgb_array":
+            assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.ndim == 3
+        else:
+            assert frame is None
+        e.close()
+    with pytest.raises(ValueError, match="render_mode"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # gym.make warns first, then the env refuses
+        gym.make(env_id, render_mode="ansi")
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_checker_with_rendering_and_the_passive_checker(env_id):
+    """Gymnasium's check_env (rendering included) and its passive checker over a rollout: no warning."""
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(gym.make(env_id, render_mode="rgb_array").unwrapped)
+        env = gym.make(env_id)   # wrapped in PassiveEnvChecker, OrderEnforcing, TimeLimit
+        env.action_space.seed(0)
+        env.reset(seed=0)
+        for _ in range(200):
+            _, _, te, tr, _ = env.step(env.action_space.sample())
+            if te or tr:
+                env.reset()
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_spec_round_trip(env_id):
+    env = gym.make(env_id, pitch_weight=2.0)
+    spec = env.spec
+    assert spec.id == env_id and spec.max_episode_steps == 1000 and spec.kwargs["pitch_weight"] == 2.0
+    again = EnvSpec.from_json(spec.to_json())
+    assert again == spec
+    remade = gym.make(again)
+    assert remade.unwrapped.config == env.unwrapped.config
+    check_environments_match(env, remade, num_steps=50, seed=0)
+    assert gym.spec(env_id).vector_entry_point.startswith("balarm_env.envs.vector:")
+
+
+def test_module_prefixed_id_imports_the_package():
+    """`gym.make("balarm_env:BalArm-v0")` works in a fresh interpreter (no `import balarm_env`)."""
+    code = "import gymnasium as gym; e = gym.make('balarm_env:BalArm-v0'); print(e.reset(seed=0)[0].shape)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0 and "(24,)" in r.stdout, r.stderr[-2000:]
+
+
+# ---------------- the shipped agents in plain stable-baselines3 ----------------
+
+SHIPPED = [("sac_residual", "BalArm-v0", "SAC", 0), ("ppo_residual", "BalArmRandom-v0", "PPO", 3)]
+
+
+@pytest.mark.parametrize("name, env_id, algo, seed", SHIPPED)
+def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id, algo, seed, monkeypatch, capsys):
+    """The README's recipe, as written (the PPO agent: its algorithm, directory, env and a seed swapped in):
+    one episode, the return within 1 % of the harness's."""
+    from agents.policy import resolve_policy
+    from balarm_env.evaluation import evaluate
+    d = f"agents/trained/{env_id}/{name}"
+    code = snippet("sb3-load")
+    assert "SAC.load" in code and "VecNormalize.load" in code and "evaluate_policy" in code
+    if algo != "SAC":
+        code = (code.replace("SAC", algo).replace("agents/trained/BalArm-v0/sac_residual", d)
+                .replace('gym.make("BalArm-v0")', f'gym.make("{env_id}")'))
+    code = code.replace("print(evaluate_policy(", f"env.seed({seed})\nresult = (evaluate_policy(")
+    monkeypatch.chdir(ROOT)
+    ns: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        exec(compile(code, "README:sb3-load", "exec"), ns)
+    plain = ns["result"][0]
+    assert type(ns["model"].policy).__name__.startswith("Residual")
+    harness = evaluate(resolve_policy(d, env_id), env_id, 1, seed)["per_episode"][0]["return"]
+    assert abs(plain - harness) <= 0.01 * abs(harness), (plain, harness)
+    if name == "sac_residual":
+        assert abs(harness - -81.419) < 5e-3   # the README's benchmark row
+
+
+def test_a_bare_sb3_zip_is_evaluated_with_its_prior(tmp_path):
+    """A shipped model.zip copied alone (no config.yml, no statistics beside it would be wrong: copy both)."""
+    import shutil
+
+    from agents.policy import load_policy
+    from balarm_env.evaluation import evaluate
+    src = ROOT / "agents/trained/BalArm-v0/sac_residual"
+    shutil.copy(src / "model.zip", tmp_path / "agent.zip")
+    shutil.copy(src / "vecnormalize.pkl", tmp_path / "vecnormalize.pkl")
+    pol = load_policy(tmp_path / "agent.zip")
+    assert pol.embedded and pol.residual == "passive" and pol.name.startswith("sac:")
+    res = evaluate(pol, "BalArm-v0", 1, 0)
+    assert abs(res["per_episode"][0]["return"] - -81.419) < 5e-3
+
+
+# ---------------- the README's snippets ----------------
+
+def test_readme_sb3_training_snippet():
+    ns: dict = {}
+    exec(compile(snippet("sb3-train"), "README:sb3-train", "exec"), ns)
+    assert ns["model"].num_timesteps >= 2048
+
+
+def test_readme_cleanrl_snippet(capsys):
+    ns: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)   # Gymnasium's wrappers say nothing
+        exec(compile(snippet("cleanrl"), "README:cleanrl", "exec"), ns)
+    out = capsys.readouterr().out
+    assert len(re.findall(r"episodic_return=-?\d", out)) >= 2, out[-2000:]
+
+
+@pytest.mark.skipif(not HAVE_TORCHRL, reason="torchrl is not installed")
+def test_readme_torchrl_snippet_batched_check_env_specs(tmp_path):
+    script = tmp_path / "torchrl_snippet.py"
+    script.write_text(snippet("torchrl"))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    assert "torch.Size([2, 100])" in r.stdout, r.stdout[-2000:]
+
+
+@pytest.mark.skipif(not HAVE_RAY, reason="ray[rllib] is not installed")
+def test_readme_rllib_snippet(tmp_path):
+    script = tmp_path / "rllib_snippet.py"
+    script.write_text(snippet("rllib"))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=900, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+
+
+# ---------------- one-line errors (exit status 2) ----------------
+
+@pytest.mark.parametrize("args", [
+    ["evaluate", "--policy", "passive", "--env", "CartPole-v1"],
+    ["evaluate", "--policy", "passive", "--env", "Pendulum-v1", "--episodes", "1"],
+    ["evaluate", "--policy", "passive", "--episodes", "1", "--env-kwargs", '{"pitch_wieght": 2}'],
+    ["video", "--policy", "passive", "--out", "ep.webm"],
+    ["video", "--policy", "passive", "--env", "Pendulum-v1", "--out", "ep.gif"],
+])
+def test_cli_errors_are_one_line_with_exit_status_2(args, capsys, tmp_path, monkeypatch):
+    from agents.cli import main
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"balarm {args[0]}: error: "), err
+    if "--env-kwargs" in args:
+        assert "valid keywords" in err and "pitch_weight" in err
+    assert not list(tmp_path.iterdir())   # nothing written
+
+
+def test_nan_action_is_reported_as_sent_by_a_single_env():
+    env = gym.make("BalArm-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError) as e:
+        env.step(np.array([np.nan, 0.0], np.float32))
+    assert "[nan, 0.0]" in str(e.value) and "env(s)" not in str(e.value)
+
+
+# ---------------- package names ----------------
+
+def _run_with_first_on_path(tmp_path, package, code):
+    fake = tmp_path / "other" / package
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("NAME = 'another project'\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "other"), str(ROOT)])}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path, env=env)
+
+
+@pytest.mark.parametrize("package", ["baselines", "agents"])
+def test_a_foreign_package_of_the_same_name_is_named_in_one_line(tmp_path, package):
+    r = _run_with_first_on_path(tmp_path, package,
+                                "import balarm_cli; raise SystemExit(balarm_cli.main(['evaluate', '--help']))")
+    err = r.stderr.strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1, (r.stdout, err)
+    assert str(tmp_path / "other" / package) in err and "virtual environment" in err
+
+
+def test_importing_agents_with_a_foreign_baselines_raises_a_package_clash(tmp_path):
+    r = _run_with_first_on_path(tmp_path, "baselines", "import agents")
+    assert r.returncode != 0 and "PackageClash" in r.stderr and "OpenAI Baselines" in r.stderr
+
+
+def test_baselines_warns_when_its_folder_holds_openai_baselines_files(tmp_path):
+    import shutil
+    pkg = tmp_path / "baselines"
+    shutil.copytree(ROOT / "baselines", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    (pkg / "common").mkdir()
+    (pkg / "run.py").write_text("")
+    code = "import warnings; warnings.simplefilter('always'); import baselines"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])})
+    assert r.returncode == 0 and "OpenAI Baselines" in r.stderr, r.stderr[-2000:]
