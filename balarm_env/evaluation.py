@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 import balarm_env  # noqa: F401  (registers the ids)
+from balarm_env.envs.core import failure_name
 from balarm_env.physics import DEFAULT_DT as DT
 
 __all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "check_env_id", "format_table", "save_json"]
@@ -89,16 +90,20 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None, on
         for k in _TRACE_KEYS:
             trace[k].append(float(info[k]))
         if terminated or truncated:
-            trace["failed"] = bool(terminated and info.get("failure"))
-            trace["failure"] = info.get("failure", "")
+            trace["failed"] = bool(terminated and info.get("failure_code"))
+            trace["failure"] = failure_name(info.get("failure_code", 0))
             break
     return trace
 
 
 def check_env_id(env_id: str) -> str:
-    """``env_id`` if Gymnasium knows it, else a ValueError listing the BalArm ids."""
+    """``env_id`` if it is a BalArm env (the harness reads BalArm's info), else a ValueError listing the ids."""
     if env_id not in gym.registry:
         raise ValueError(f"unknown env id {env_id!r}; BalArm ids: {list(balarm_env.ENV_IDS)}")
+    entry = gym.spec(env_id).entry_point
+    if not (isinstance(entry, str) and entry.startswith("balarm_env.")):
+        raise ValueError(f"{env_id} is not a BalArm env; the harness scores BalArm ids only "
+                         f"({', '.join(balarm_env.ENV_IDS)}), whose info carries the physical quantities it measures")
     return env_id
 
 

@@ -4,8 +4,16 @@ bound that reads the true task from its env). ``make_controller(name, env)`` bui
 gains of ``gains.json``.
 
 Layer: ``baselines`` builds on ``balarm_env`` (its physics, observation layout and harness) and imports
-nothing from ``agents``."""
+nothing from ``agents``.
+
+``baselines`` is also OpenAI Baselines' name: ``agents`` (and the ``balarm`` command) check that this is
+the one Python finds, and this module warns if its folder also holds OpenAI Baselines' files (README,
+"Package names")."""
 from __future__ import annotations
+
+from ._clash import warn_if_mixed
+
+warn_if_mixed()
 
 import json
 from pathlib import Path
