@@ -8,18 +8,28 @@ from __future__ import annotations
 import sys
 
 
-def main(argv=None) -> int:
+def _clash_module():
+    """BalArm's ``agents/_clash.py``, loaded by its path beside this file (importing it through the name
+    ``agents`` would import whichever ``agents`` comes first, which is what is to be checked)."""
     import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent / "agents" / "_clash.py"
+    spec = importlib.util.spec_from_file_location("_balarm_clash", path)
+    if spec is None or not path.exists():
+        return None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv=None) -> int:
+    clash = _clash_module()
     try:
-        spec = importlib.util.find_spec("agents._clash")   # BalArm's agents has this module; others do not
-    except ImportError as e:   # agents is a plain module, or BalArm's agents found a foreign baselines
+        if clash is not None:
+            clash.check_package("agents")
+            clash.check_package("baselines")
+    except ImportError as e:   # PackageClash: another project's agents or baselines comes first
         print(f"balarm: error: {e}", file=sys.stderr)
-        return 2
-    if spec is None:
-        found = importlib.util.find_spec("agents")
-        where = "no package" if found is None else (found.submodule_search_locations or [found.origin])[0]
-        print(f"balarm: error: BalArm's package 'agents' is shadowed by {where}; use a virtual environment "
-              "without that package, or uninstall it and reinstall BalArm", file=sys.stderr)
         return 2
     try:
         from agents.cli import main as cli_main
