@@ -24,6 +24,9 @@ from .observation import (NOBS, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL, O_
 __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
            "FAILURES", "failure_name", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
 
+# compiled helpers called only from compiled code: no Python wrapper to build (a faster cold compile)
+_internal = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+
 # the reward's named parts (they sum to the reward); the compiled step writes them by these indices
 REWARD_PARTS = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve", "reward_failure")
 RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE, RW_FAILURE = range(len(REWARD_PARTS))
@@ -157,7 +160,7 @@ NR = R_OBS + NOBS
  I_ARM_FORCE, I_TIME) = range(NRW, len(INFO_KEYS))
 
 
-@njit(cache=True)
+@_internal
 def _observe(row, plan, p, C, lo, hi):
     """Write row's observation: each physical reading at its O_* index, then / OBS_SCALES, clipped."""
     x = row[R_X:R_X + K.NX]
@@ -187,7 +190,7 @@ def _observe(row, plan, p, C, lo, hi):
         o[j] = min(max(o[j] / OBS_SCALES[j], lo[j]), hi[j])
 
 
-@njit(cache=True)
+@_internal
 def _info(row):
     x = row[R_X:R_X + K.NX]
     s = row[R_S:R_S + K.NS]
@@ -208,7 +211,7 @@ def _info(row):
     f[I_TIME] = row[R_T]
 
 
-@njit(cache=True)
+@_internal
 def _reward(row, u, C):
     """Status, the reward's parts (RW_*) and their sum, from the row's state after a step."""
     terms = row[R_INFO:R_INFO + NRW]
@@ -226,7 +229,7 @@ def _reward(row, u, C):
     _sum_reward(row)
 
 
-@njit(cache=True)
+@_internal
 def _sum_reward(row):
     total = 0.0
     for j in range(NRW):
