@@ -137,6 +137,16 @@ def _bounds(cfg, j):
 
 
 @njit(cache=True)
+def _batch(n, plan):
+    """Buffers of a step_batch call on n copies of one system: states, times, torques, valve commands,
+    sensors, and the plan repeated n times."""
+    plans = np.empty((n,) + plan.shape)
+    for i in range(n):
+        plans[i] = plan
+    return np.empty((n, K.NX)), np.empty(n), np.empty(n), np.empty(n), np.empty((n, K.NS)), plans
+
+
+@njit(cache=True)
 def _linearize(x0, t0, plan, P, U, cfg, Xn, A, B):
     """Nominal rollout of U from x0 and its Jacobians (scaled states), one step_batch call per MPC step.
 
@@ -144,14 +154,7 @@ def _linearize(x0, t0, plan, P, U, cfg, Xn, A, B):
     H = U.shape[0]
     nx = K.NX
     nb = 1 + 2 * (nx + NU)
-    Xb = np.empty((nb, nx))
-    Tb = np.empty(nb)
-    tau = np.empty(nb)
-    uv = np.empty(nb)
-    Sb = np.empty((nb, K.NS))
-    plans = np.empty((nb,) + plan.shape)
-    for i in range(nb):
-        plans[i] = plan
+    Xb, Tb, tau, uv, Sb, plans = _batch(nb, plan)
     tmax = P[0, K.P_TAUMAX]
     Xn[0] = x0
     cost = 0.0
@@ -314,14 +317,8 @@ def _line_search(x0, t0, plan, P, U, Xn, dvec, Kg, cfg, Unew):
     H = U.shape[0]
     na = _ALPHAS.shape[0]
     nx = K.NX
-    Xb = np.empty((na, nx))
-    Tb = np.empty(na)
-    tau = np.empty(na)
-    uv = np.empty(na)
-    Sb = np.empty((na, K.NS))
-    plans = np.empty((na,) + plan.shape)
+    Xb, Tb, tau, uv, Sb, plans = _batch(na, plan)
     for i in range(na):
-        plans[i] = plan
         Xb[i] = x0
     cost = np.zeros(na)
     tmax = P[0, K.P_TAUMAX]

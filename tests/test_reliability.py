@@ -91,7 +91,7 @@ def test_user_spring_settings_are_honoured():
 # ---------------- clear errors ----------------
 
 @pytest.mark.parametrize("make, reset, match", [
-    ({}, {"payload_mass": "abc"}, "reset option payload_mass must be a number"),
+    ({}, {"payload_mass": "abc"}, r"reset option payload_mass \[kg\] must be a real number"),
     ({}, {"stiffness_scale": [1, 2, 3]}, "stiffness_scale must be one positive factor or a pair"),
     ({}, {"stiffness_scale": -1}, "stiffness_scale must be one positive factor"),
     ({"params": {"payload_mass": 1e9}}, None, "springs .* cannot carry"),

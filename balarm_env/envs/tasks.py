@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..physics import MotionPlan, Params, Segment, paper_motion, static_equilibrium
+from ..physics.model import as_scalar
 from ..physics import kernel as K
 from .core import Task
 
@@ -101,15 +102,7 @@ def check_options(options: dict | None, allowed=TASK_OPTIONS) -> dict:
 
 
 def _number_option(name: str, value, unit: str) -> float:
-    if isinstance(value, bool):
-        value = "a bool"
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"reset option {name} must be a number [{unit}], got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"reset option {name} must be finite, got {v}")
-    return v
+    return as_scalar(f"reset option {name} [{unit}]", "a bool" if isinstance(value, bool) else value)
 
 
 def _scale_pair(value) -> tuple[float, float]:

@@ -20,7 +20,7 @@ from .params import Params
 
 __all__ = [
     "mass_matrix", "bias_forces", "arm_moments", "mechanical_energy", "body_points", "static_equilibrium",
-    "Equilibrium", "Sensors", "Simulator", "as_vector", "DEFAULT_DT", "DEFAULT_SUBSTEP", "stiffest_modes",
+    "Equilibrium", "Sensors", "Simulator", "as_vector", "as_scalar", "DEFAULT_DT", "DEFAULT_SUBSTEP", "stiffest_modes",
     "check_substep",
 ]
 
@@ -49,7 +49,8 @@ def as_vector(name: str, value, size: int) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def _as_scalar(name: str, value) -> float:
+def as_scalar(name: str, value) -> float:
+    """``value`` as a finite float, or a ValueError that names it and says what is wrong."""
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -60,7 +61,7 @@ def _as_scalar(name: str, value) -> float:
 
 
 def _fluid(fluid_mass, params_array) -> float:
-    mf = _as_scalar("fluid_mass", fluid_mass)
+    mf = as_scalar("fluid_mass", fluid_mass)
     if not 0.0 <= mf <= params_array[K.P_MFMAX]:
         raise ValueError(f"fluid_mass must lie in [0, {params_array[K.P_MFMAX]}] kg (bellows capacity and "
                          f"inventory), got {mf}")
@@ -156,7 +157,7 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     Solves the y and theta rows of ``b_gravity(q) = Q_springs(q)`` by Newton's method to machine precision.
     """
     p = _check_params(params)
-    q1, q2, q3 = (_as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
+    q1, q2, q3 = (as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
     mf = _fluid(fluid_mass, p)
     zero = np.zeros(5)
     M = np.empty((5, 5))
@@ -239,8 +240,8 @@ class Simulator:
                  substep: float = DEFAULT_SUBSTEP) -> None:
         self.params = Params() if params is None else params
         p = _check_params(self.params)
-        dt = _as_scalar("dt", dt)
-        substep = _as_scalar("substep", substep)
+        dt = as_scalar("dt", dt)
+        substep = as_scalar("substep", substep)
         if dt <= 0 or substep <= 0:
             raise ValueError(f"dt and substep must be > 0, got dt={dt}, substep={substep}")
         n = round(dt / substep)
@@ -302,10 +303,10 @@ class Simulator:
             if not isinstance(plan, MotionPlan):
                 raise TypeError(f"plan must be a MotionPlan, got {type(plan).__name__}")
             self.plan = plan
-        valve_opening = _as_scalar("valve_opening", valve_opening)
+        valve_opening = as_scalar("valve_opening", valve_opening)
         if abs(valve_opening) > 1.0:
             raise ValueError(f"valve_opening must lie in [-1, 1], got {valve_opening}")
-        t = _as_scalar("t", t)
+        t = as_scalar("t", t)
         qm, _, _ = self.plan.evaluate(t)
         eq = static_equilibrium(qm[0], qm[1], q3, fluid_mass, self.params)
         check_substep([eq.y, eq.theta, qm[0], qm[1], q3], fluid_mass, self.params, self.dt / self.n_substeps,
@@ -328,12 +329,12 @@ class Simulator:
             raise ValueError(f"state valve_opening must lie in [-1, 1], got {x[K.X_OPEN]}")
         self._b.X[0] = x
         if t is not None:
-            self._b.T[0] = _as_scalar("t", t)
+            self._b.T[0] = as_scalar("t", t)
 
     def step(self, tau3: float, valve: float = 0.0) -> Sensors:
         """Advance one control step holding joint torque ``tau3`` [N m] and valve command ``valve``."""
-        tau3 = _as_scalar("tau3", tau3)
-        valve = _as_scalar("valve", valve)
+        tau3 = as_scalar("tau3", tau3)
+        valve = as_scalar("valve", valve)
         if abs(tau3) > self.params.tau_max:
             raise ValueError(f"tau3={tau3} N m exceeds tau_max={self.params.tau_max} N m; "
                              "saturate the command before stepping")
