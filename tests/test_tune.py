@@ -32,6 +32,25 @@ def _trials(url, study):
     return optuna.load_study(study_name=study, storage=url).get_trials(deepcopy=False)
 
 
+def _kill_b_mid_trial(a, b, both_running, running, timeout):
+    """Watch the study (an event the test can see) until ``both_running(running())``, then SIGKILL worker b."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and a.poll() is None:
+        if both_running(running()):
+            b.send_signal(signal.SIGKILL)
+            b.wait()
+            return
+        time.sleep(0.2)
+    raise AssertionError("never saw both workers running a trial")
+
+
+def _reap(*procs):
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path):
     import optuna
     from optuna.trial import TrialState
@@ -47,21 +66,16 @@ def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path)
     b = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
     # kill worker b in the middle of a trial: wait until two trials run at once, then SIGKILL b
-    deadline = time.time() + 120
-    killed = False
-    while time.time() < deadline and a.poll() is None:
-        try:
-            running = [t for t in _trials(pg_url, study) if t.state == TrialState.RUNNING]
-        except KeyError:
-            running = []
-        if len(running) >= 2 and any(t.number >= 1 for t in running):
-            b.send_signal(signal.SIGKILL)
-            b.wait()
-            killed = True
-            break
-        time.sleep(0.2)
-    assert killed, "never saw both workers running a trial"
-    output, _ = a.communicate(timeout=300)
+    try:
+        def running():
+            try:
+                return [t for t in _trials(pg_url, study) if t.state == TrialState.RUNNING]
+            except KeyError:        # the study is not created yet
+                return []
+        _kill_b_mid_trial(a, b, lambda rs: len(rs) >= 2 and any(t.number >= 1 for t in rs), running, 120)
+        output, _ = a.communicate(timeout=300)
+    finally:
+        _reap(a, b)
     assert a.returncode == 0, output
     trials = _trials(pg_url, study)
     numbers = [t.number for t in trials]
@@ -141,24 +155,13 @@ def test_two_workers_share_a_journal_and_survive_a_kill(tmp_path):
             return []
 
     try:
-        deadline = time.time() + 180
-        killed = False
-        while time.time() < deadline and a.poll() is None:
-            running = [t for t in trials() if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
-            b_running = [t for t in running if t.user_attrs["worker"]["pid"] == b.pid]
-            if b_running and len(running) >= 2:
-                b.send_signal(signal.SIGKILL)
-                b.wait()
-                killed = True
-                break
-            time.sleep(0.2)
-        assert killed, "never saw both workers running a trial"
+        def running():
+            return [t for t in trials() if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
+        _kill_b_mid_trial(a, b, lambda rs: len(rs) >= 2 and any(t.user_attrs["worker"]["pid"] == b.pid for t in rs),
+                          running, 180)
         output, _ = a.communicate(timeout=600)
     finally:
-        for p in (a, b):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        _reap(a, b)
     assert a.returncode == 0, output
     assert "its worker (pid" in output and "queued for a retry" in output, output
     final = trials()
