@@ -183,23 +183,25 @@ def test_readme_cleanrl_snippet(capsys):
     assert len(re.findall(r"episodic_return=-?\d", out)) >= 2, out[-2000:]
 
 
+def _run_snippet(tmp_path, name: str, timeout: int):
+    """Run the README's ``name`` snippet as a script in a fresh process; it must exit 0."""
+    script = tmp_path / f"{name}_snippet.py"
+    script.write_text(snippet(name))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=timeout,
+                       cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    return r
+
+
 @pytest.mark.skipif(not HAVE_TORCHRL, reason="torchrl is not installed")
 def test_readme_torchrl_snippet_batched_check_env_specs(tmp_path):
-    script = tmp_path / "torchrl_snippet.py"
-    script.write_text(snippet("torchrl"))
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)})
-    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    r = _run_snippet(tmp_path, "torchrl", timeout=600)
     assert "torch.Size([2, 100])" in r.stdout, r.stdout[-2000:]
 
 
 @pytest.mark.skipif(not HAVE_RAY, reason="ray[rllib] is not installed")
 def test_readme_rllib_snippet(tmp_path):
-    script = tmp_path / "rllib_snippet.py"
-    script.write_text(snippet("rllib"))
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=900, cwd=tmp_path,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)})
-    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    _run_snippet(tmp_path, "rllib", timeout=900)
 
 
 # ---------------- one-line errors (exit status 2) ----------------
