@@ -405,8 +405,8 @@ def _fit_candidate(unit, pos, vel, t0, T, w, wv, coef):
     n = pos.shape[1]
     F = np.empty(n)
     for i in range(n):
-        F[i] = K.plan_eval(unit, 0, (_PREVIEW_T[i] - t0) / T)[0]
-    G = K.plan_eval(unit, 0, -t0 / T)[1] / T
+        F[i] = K.plan_eval(unit, np.int64(0), (_PREVIEW_T[i] - t0) / T)[0]
+    G = K.plan_eval(unit, np.int64(0), -t0 / T)[1] / T
     res = 0.0
     for j in range(2):
         s0 = s1 = s2 = r0 = r1 = 0.0

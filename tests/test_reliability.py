@@ -36,7 +36,7 @@ def test_a_corrupt_numba_cache_entry_is_recompiled_not_fatal(tmp_path):
                                  timeout=300, cwd=ROOT)
     first = run()
     assert first.returncode == 0, first.stderr[-2000:]
-    entries = sorted((tmp_path / "cache").rglob("core.env_step-*.nbc"))   # the step the env calls
+    entries = sorted((tmp_path / "cache").rglob("core.env_step_rows-*.nbc"))   # the step the env calls
     assert entries, sorted(p.name for p in (tmp_path / "cache").rglob("*"))
     entries[0].write_bytes(entries[0].read_bytes()[:10])      # a truncated cache file (a killed writer)
     second = run()

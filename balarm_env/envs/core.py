@@ -1,8 +1,8 @@
 """What every BalArm environment shares: its configuration, its tasks, and one batched engine.
 
 :class:`BatchEngine` holds N systems as arrays and advances them with one call of
-:func:`env_step`, which runs the physics kernel's :func:`~balarm_env.physics.kernel.step_batch` and then
-builds observations and reward parts in the same compiled call. The single environment is a batch of
+:func:`env_step_rows`, which runs the physics kernel's :func:`~balarm_env.physics.kernel.step_system` on
+each row and then builds its observation and reward parts in the same compiled call. The single environment is a batch of
 one; the vector environment is a batch of N. Neither has physics of its own.
 """
 from __future__ import annotations
@@ -165,8 +165,8 @@ def _observe(row, plan, p, C, lo, hi):
     """Write row's observation: each physical reading at its O_* index, then / OBS_SCALES, clipped."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
-    q1, q1d, _ = K.plan_eval(plan, 0, t)
-    q2, q2d, _ = K.plan_eval(plan, 1, t)
+    q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
+    q2, q2d, _ = K.plan_eval(plan, np.int64(1), t)
     o = row[R_OBS:R_OBS + NOBS]
     o[O_BOUNCE] = x[K.X_Y] - row[R_Y0]
     o[O_PITCH] = x[K.X_TH]
@@ -184,8 +184,8 @@ def _observe(row, plan, p, C, lo, hi):
     o[O_ARM_FORCE] = row[R_S + K.S_FARM]
     for k in range(NC - _C_PREV):
         h = C[_C_PREV + k]
-        o[O_PREVIEW_Q1 + k] = K.plan_eval(plan, 0, t + h)[0] - q1
-        o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, 1, t + h)[0] - q2
+        o[O_PREVIEW_Q1 + k] = K.plan_eval(plan, np.int64(0), t + h)[0] - q1
+        o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, np.int64(1), t + h)[0] - q2
     for j in range(NOBS):
         o[j] = min(max(o[j] / OBS_SCALES[j], lo[j]), hi[j])
 
@@ -304,19 +304,6 @@ def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
         _reward(row, u, C)
         _observe(row, plans[i], p, C, lo, hi)
         _info(row)
-
-
-@njit(cache=True)
-def env_step(B, plans, P, C, lo, hi, dt, n_sub):
-    """One control step of every row of B (see :func:`env_step_rows`).
-
-    The actions (row[R_ACT:R_ACT+2]) are checked here: if any is not finite, nothing is stepped and the
-    function returns False (the caller raises).
-    """
-    if not actions_finite(B):
-        return False
-    env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, 0, B.shape[0])
-    return True
 
 
 class BatchEngine:
@@ -441,7 +428,10 @@ class BatchEngine:
         k = min(self.num_threads, self.n)
         if k > 1:
             return self._step_threaded(k)
-        return env_step(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
+        if not actions_finite(self.B):
+            return False
+        env_step_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub, 0, self.n)
+        return True
 
     def info_row(self, i: int) -> dict:
         """The physical quantities users plot, and the reward parts, for row i."""

@@ -220,16 +220,16 @@ def _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p):
 @_internal
 def _plan_point(plan, t, p):
     """The main arm's planned motion and base-frame directions at time t."""
-    q1, q1d, q1dd = plan_eval(plan, 0, t)
-    q2, q2d, q2dd = plan_eval(plan, 1, t)
+    q1, q1d, q1dd = plan_eval(plan, np.int64(0), t)
+    q2, q2d, q2dd = plan_eval(plan, np.int64(1), t)
     return _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p)
 
 
 @_internal
 def _next_plan_point(plan, t, prev, p):
     """As :func:`_plan_point`, reusing ``prev``'s directions when the joints have not moved since."""
-    q1, q1d, q1dd = plan_eval(plan, 0, t)
-    q2, q2d, q2dd = plan_eval(plan, 1, t)
+    q1, q1d, q1dd = plan_eval(plan, np.int64(0), t)
+    q2, q2d, q2dd = plan_eval(plan, np.int64(1), t)
     if q1 == prev.q1 and q2 == prev.q2:   # the same angles give the same cos and sin, bit for bit
         return PlanPoint(q1, q1d, q1dd, q2, q2d, q2dd, prev.c1, prev.s1, prev.c2, prev.s2)
     return _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p)
@@ -334,6 +334,14 @@ def _arms(th, q3, thd, q3d, mf, pp, fr, p):
 
 
 @_internal
+def _arms_shared(th, q3, thd, q3d, mf, pp, fr, p):
+    """:func:`_arms` as one compiled function shared by the callers off the RK4 hot path (sensors, M and
+    b, static loads): the arm terms are compiled twice in all (here and inlined in the stepper's stages),
+    which keeps the cold compile short."""
+    return _arms(th, q3, thd, q3d, mf, pp, fr, p)
+
+
+@_internal
 def _base_mass(mf, p):
     """Translational mass of the base: dry plate + the sump's fluid [kg]."""
     return p[P_MB] + (p[P_INV] - mf)
@@ -389,12 +397,6 @@ def _suspension_forces(y, th, yd, thd, p):
 
 
 @_internal
-def _suspension(x, p):
-    """(Q_y, Q_theta) of the suspension at state x."""
-    return _suspension_forces(x[X_Y], x[X_TH], x[X_YD], x[X_THD], p)
-
-
-@_internal
 def _hydraulics(mf, opening, target, p):
     """(fluid flow into the bellows, rate of the valve opening): first-order valve lag; the flow stops at
     the bellows' and the sump's limits."""
@@ -421,13 +423,12 @@ def _solve_spd3(a00, a01, a02, a11, a12, a22, r0, r1, r2):
 
 
 @_inlined
-def _dynamics(y, th, q3, yd, thd, q3d, mf, pp, fr, tau3, p):
+def _dynamics(y, th, q3, yd, thd, q3d, mf, pp, main, comp, tau3, p):
     """The free coordinates' accelerations from the y, theta and q3 rows of M q'' + b = Q, the main joints
-    following their plan point pp.
+    following their plan point pp, the arms' terms being main and comp (:func:`_arms`).
 
-    Returns (y'', theta'', q3'', end-stop torque, applied torque, Q_theta, main ArmTerms, comp ArmTerms).
+    Returns (y'', theta'', q3'', end-stop torque, applied torque, Q_theta).
     """
-    main, comp = _arms(th, q3, thd, q3d, mf, pp, fr, p)
     Qy, Qth = _suspension_forces(y, th, yd, thd, p)
     tmax = p[P_TAUMAX]
     tau = min(max(tau3, -tmax), tmax)
@@ -439,14 +440,15 @@ def _dynamics(y, th, q3, yd, thd, q3d, mf, pp, fr, tau3, p):
     r2 = tau + tstop - comp.b_a
     ydd, thdd, q3dd = _solve_spd3(mb + main.m + comp.m, main.m_yth + comp.m_yth, comp.m_ya,
                                   p[P_IB] + main.m_thth + comp.m_thth, comp.m_tha, comp.m_aa, r0, r1, r2)
-    return ydd, thdd, q3dd, tstop, tau, Qth, main, comp
+    return ydd, thdd, q3dd, tstop, tau, Qth
 
 
 @_inlined
 def _rhs(x, pp, fr, tau3, target, p):
     """dx/dt of the state tuple x (layout X_*) with the main arm at plan point pp."""
-    ydd, thdd, q3dd, _, _, _, _, _ = _dynamics(x[X_Y], x[X_TH], x[X_Q3], x[X_YD], x[X_THD], x[X_Q3D],
-                                               x[X_MF], pp, fr, tau3, p)
+    main, comp = _arms(x[X_TH], x[X_Q3], x[X_THD], x[X_Q3D], x[X_MF], pp, fr, p)
+    ydd, thdd, q3dd, _, _, _ = _dynamics(x[X_Y], x[X_TH], x[X_Q3], x[X_YD], x[X_THD], x[X_Q3D],
+                                         x[X_MF], pp, main, comp, tau3, p)
     flow, dopen = _hydraulics(x[X_MF], x[X_OPEN], target, p)
     return (x[X_YD], x[X_THD], x[X_Q3D], ydd, thdd, q3dd, flow, dopen)
 
@@ -472,7 +474,8 @@ def _clamped_fluid(mf, p):
 def _write_sensors(xs, pp, fr, tau3, p, out):
     """The sensor row (layout S_*) at state tuple xs with the main arm at plan point pp."""
     y, th, q3, yd, thd, q3d, mf, opening = xs
-    ydd, thdd, q3dd, tstop, tau, Qth, main, comp = _dynamics(y, th, q3, yd, thd, q3d, mf, pp, fr, tau3, p)
+    main, comp = _arms_shared(th, q3, thd, q3d, mf, pp, fr, p)
+    ydd, thdd, q3dd, tstop, tau, Qth = _dynamics(y, th, q3, yd, thd, q3d, mf, pp, main, comp, tau3, p)
     flow, _ = _hydraulics(mf, opening, 0.0, p)
     t_main = -_theta_row(main, ydd, thdd, pp.q1dd, pp.q2dd)
     t_comp = -_theta_row(comp, ydd, thdd, q3dd, 0.0)
@@ -513,7 +516,7 @@ def sensors(t, x, tau3, u, plan, p, out):
 @_internal
 def _arms_at(q, qd, mf, p):
     pp = _joint_point(q[Q_1], qd[Q_1], 0.0, q[Q_2], qd[Q_2], 0.0, p)
-    return _arms(q[Q_TH], q[Q_3], qd[Q_TH], qd[Q_3], mf, pp, _frame(p), p)
+    return _arms_shared(q[Q_TH], q[Q_3], qd[Q_TH], qd[Q_3], mf, pp, _frame(p), p)
 
 
 @njit(cache=True)
@@ -585,6 +588,19 @@ def static_loads(Q, MF, p, out):
 
 
 @njit(cache=True)
+def static_residual(q, mf, p):
+    """At rest in configuration q = (y, theta, q1, q2, q3) with mf in the bellows: the y and theta rows of
+    Q_springs - b_gravity (both 0 at the static equilibrium) and the compensating joint's holding torque
+    (its row of b, less the end-stop torque). One call for :func:`balarm_env.physics.model.static_equilibrium`."""
+    pp = _joint_point(q[Q_1], 0.0, 0.0, q[Q_2], 0.0, 0.0, p)
+    main, comp = _arms_shared(q[Q_TH], q[Q_3], 0.0, 0.0, mf, pp, _frame(p), p)
+    Qy, Qth = _suspension_forces(q[Q_Y], q[Q_TH], 0.0, 0.0, p)
+    b_y = _base_mass(mf, p) * p[P_G] + main.b_y + comp.b_y
+    b_th = main.b_th + comp.b_th
+    return Qy - b_y, Qth - b_th, comp.b_a - _stop_torque(q[Q_3], 0.0, p)
+
+
+@njit(cache=True)
 def step_system(x, t, tau3, u, plan, p, dt, n_sub, s):
     """Advance one system by one control step of length dt (n_sub RK4 substeps) from time t.
 
@@ -640,15 +656,3 @@ def step_batch(X, T, tau3, u, plans, P, dt, n_sub, S):
     shared = P.shape[0] == 1
     for i in range(X.shape[0]):
         T[i] = step_system(X[i], T[i], tau3[i], u[i], plans[i], P[0] if shared else P[i], dt, n_sub, S[i])
-
-
-@njit(cache=True)
-def suspension(x, p):
-    """(Q_y, Q_theta) of the suspension at state x (for callers outside the kernel)."""
-    return _suspension(x, p)
-
-
-@njit(cache=True)
-def stop_torque(q3, q3d, p):
-    """End-stop torque on the compensating joint (for callers outside the kernel)."""
-    return _stop_torque(q3, q3d, p)

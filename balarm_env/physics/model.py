@@ -159,14 +159,10 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     p = _check_params(params)
     q1, q2, q3 = (as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
     mf = _fluid(fluid_mass, p)
-    zero = np.zeros(5)
-    M = np.empty((5, 5))
-    b = np.empty(5)
 
     def residual(y, th):
-        K.mass_bias(np.array([y, th, q1, q2, q3]), zero, mf, p, M, b)
-        Qy, Qth = K.suspension(np.array([y, th, q3, 0.0, 0.0, 0.0, mf, 0.0]), p)  # the kernel's spring law
-        return np.array([Qy - b[K.Q_Y], Qth - b[K.Q_TH]])
+        ry, rth, _ = K.static_residual(np.array([y, th, q1, q2, q3]), mf, p)   # the kernel's terms
+        return np.array([ry, rth])
 
     x = np.zeros(2)
     for _ in range(50):
@@ -188,9 +184,7 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     plan = MotionPlan(q1, q2).array
     S = np.empty(K.NS)
     # Holding torque: the compensating-joint row of b (end stops included if q3 is outside its travel).
-    K.mass_bias(np.array([x[0], x[1], q1, q2, q3]), zero, mf, p, M, b)
-    tstop = K.stop_torque(q3, 0.0, p)
-    tau3 = b[K.Q_3] - tstop
+    _, _, tau3 = K.static_residual(np.array([x[0], x[1], q1, q2, q3]), mf, p)
     K.sensors(0.0, xs, tau3, 0.0, plan, p, S)
     return Equilibrium(float(x[0]), float(x[1]), float(tau3), float(S[K.S_TAU1]), float(S[K.S_TAU2]),
                        float(S[K.S_TMAIN]), float(S[K.S_TCOMP]))
