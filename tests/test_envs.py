@@ -240,3 +240,50 @@ def test_video_command_writes_a_gif(tmp_path, monkeypatch):
     assert cmd_video(["--policy", "passive", "--env", "BalArm-v0", "--every", "100", "--out", str(out)]) == 0
     frames = imageio.mimread(out)
     assert len(frames) == 11 and frames[0].shape[:2] == (480, 640)
+
+
+@pytest.mark.parametrize("env_id", ["BalArmRandom-v0", "BalArmFixedMass-v0"])
+def test_observe_action_appends_the_applied_action_and_changes_nothing_else(env_id):
+    from balarm_env.envs.observation import NOBS, NOBS_ALL, decode
+    plain, wide = gym.make(env_id), gym.make(env_id, observe_action=True)
+    assert plain.observation_space.shape == (NOBS,) and wide.observation_space.shape == (NOBS_ALL,)
+    o0, i0 = plain.reset(seed=3)
+    o1, i1 = wide.reset(seed=3)
+    assert np.array_equal(o0, o1[:NOBS]) and i0 == i1
+    # at reset: the holding torque the task starts with, valve 0
+    assert o1[NOBS] == pytest.approx(np.clip(i1["tau3"] / wide.unwrapped.task.params.tau_max, -1, 1), abs=1e-6)
+    assert o1[NOBS + 1] == 0.0
+    rng = np.random.default_rng(0)
+    n_act = plain.action_space.shape[0]
+    for _ in range(50):
+        a = rng.uniform(-1.5, 1.5, n_act).astype(np.float32)     # clipped, and the clipped value is observed
+        s0, s1 = plain.step(a), wide.step(a)
+        assert np.array_equal(s0[0], s1[0][:NOBS]) and s0[1:4] == s1[1:4]
+        applied = np.zeros(2, np.float32)
+        applied[:n_act] = np.clip(a, -1, 1)
+        assert np.array_equal(s1[0][NOBS:], applied)
+        assert wide.observation_space.contains(s1[0])
+    r = decode(s1[0], 6.0)
+    assert r.prev_torque[0] == pytest.approx(applied[0]) and r.pitch[0] == pytest.approx(s1[4]["pitch"], rel=1e-5)
+    with pytest.raises(TypeError, match="observe_action must be True or False"):
+        gym.make(env_id, observe_action="yes")
+
+
+def test_observe_action_vector_env_equals_single_envs():
+    v = gym.make_vec("BalArmRandom-v0", num_envs=3, vectorization_mode="vector_entry_point", observe_action=True)
+    envs = [gym.make("BalArmRandom-v0", observe_action=True) for _ in range(3)]
+    ov, _ = v.reset(seed=7)
+    assert ov.shape == (3, 26) and v.single_observation_space.shape == (26,)
+    assert np.array_equal(ov, np.stack([e.reset(seed=7 + i)[0] for i, e in enumerate(envs)]))
+    a = np.random.default_rng(1).uniform(-1, 1, (3, 2)).astype(np.float32)
+    ov = v.step(a)[0]
+    assert np.array_equal(ov, np.stack([e.step(a[i])[0] for i, e in enumerate(envs)]))
+
+
+def test_env_checkers_pass_with_observe_action():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(gym.make("BalArm-v0", observe_action=True).unwrapped)
+        sb3_check_env(gym.make("BalArm-v0", observe_action=True), warn=True)

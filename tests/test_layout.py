@@ -91,7 +91,9 @@ def test_env_keyword_defaults_live_in_env_config_and_the_docs_show_them():
     cfg = EnvConfig()
     for name in fields:
         default = getattr(cfg, name)
-        if isinstance(default, float):
+        if isinstance(default, bool):
+            assert rows[name] == str(default), name
+        elif isinstance(default, float):
             assert float(rows[name]) == default, name
         elif isinstance(default, str):
             assert rows[name].strip('"') == default, name

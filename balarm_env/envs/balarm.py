@@ -15,7 +15,7 @@ from gymnasium import spaces
 
 from ..physics import Params
 from .core import BatchEngine, EnvConfig, Task
-from .observation import OBS_HIGH, OBS_LOW, markdown_table
+from .observation import ALL_HIGH, ALL_LOW, markdown_table, obs_size
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
 
 __all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "check_action"]
@@ -54,7 +54,8 @@ class BalArmBaseEnv(gym.Env):
         self.config = self.config.replace(params=self._adapt_params(self.config.params))
         n_act = 2 if self.hydraulics else 1
         self.action_space = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
-        self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
+        n_obs = obs_size(self.config.observe_action)
+        self.observation_space = spaces.Box(ALL_LOW[:n_obs], ALL_HIGH[:n_obs], dtype=np.float32)
         self._engine = BatchEngine(1, self.config)
         self._renderer = None
         self.task: Task | None = None
@@ -146,7 +147,8 @@ class BalArmEnv(BalArmBaseEnv):
 
     ## Observation Space
     `Box(low, high, (24,), float32)`: each entry is a sensor reading divided by its scale, kept inside
-    [Min, Max] (a safety net: the pitch limit terminates at 5).
+    [Min, Max] (a safety net: the pitch limit terminates at 5). With `observe_action=True`, 26 entries:
+    the controller's own last command follows (what a memoryless policy needs to act smoothly).
 
     <observation table>
 
@@ -198,6 +200,7 @@ class BalArmEnv(BalArmBaseEnv):
     | `pitch_limit` | float | 0.05 | termination threshold on |θ| [rad] |
     | `failure_penalty` | float | 100.0 | reward subtracted on a failure |
     | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
+    | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
 
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
 
@@ -207,7 +210,8 @@ class BalArmEnv(BalArmBaseEnv):
       reward (before: a reward of about −1e11); tasks that the integrator cannot run stably are refused
       at reset; `info["failure"]` (a string) became `info["failure_code"]` (an int, names in
       `balarm_env.envs.FAILURES`); the native vector env's infos follow Gymnasium's (masks, same-step
-      `final_info`, truncation also on a terminating last step).
+      `final_info`, truncation also on a terminating last step); the `observe_action` keyword (off by
+      default: the 24 entries are unchanged).
     """
 
     def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
@@ -226,7 +230,7 @@ class BalArmFixedMassEnv(BalArmBaseEnv):
     `Box(-1, 1, (1,), float32)`: [τ3 / τ_max]. Clipping and errors as in `BalArm-v0`.
 
     ## Observation Space
-    As `BalArm-v0` (the same NOBS = 24 entries).
+    As `BalArm-v0` (the same NOBS = 24 entries; 26 with `observe_action=True`, the valve entry then 0).
 
     ## Rewards
     As `BalArm-v0`; `reward_valve` is always 0.

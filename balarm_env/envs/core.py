@@ -17,9 +17,10 @@ from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_mot
 from ..physics.model import check_substep
 from .._jit import njit
 from ..physics import kernel as K
-from .observation import (NOBS, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL, O_OPENING, O_PITCH, O_PITCH_RATE,
-                          O_PREVIEW_Q1, O_PREVIEW_Q2, O_Q1, O_Q1_RATE, O_Q2, O_Q2_RATE, O_Q3, O_Q3_RATE, O_T_ARMS,
-                          OBS_HIGH, OBS_INDEX, OBS_LOW, OBS_NAMES, OBS_SCALES, PREVIEW_TIMES)
+from .observation import (ALL_HIGH, ALL_LOW, ALL_SCALES, NOBS_ALL, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL,
+                          O_OPENING, O_PITCH, O_PITCH_RATE, O_PREV_TORQUE, O_PREV_VALVE, O_PREVIEW_Q1, O_PREVIEW_Q2,
+                          O_Q1, O_Q1_RATE, O_Q2, O_Q2_RATE, O_Q3, O_Q3_RATE, O_T_ARMS, OBS_HIGH, OBS_INDEX, OBS_LOW,
+                          OBS_NAMES, OBS_SCALES, PREVIEW_TIMES, obs_size)
 
 __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
            "FAILURES", "failure_name", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
@@ -76,6 +77,7 @@ class EnvConfig:
     pitch_limit: float = 0.05
     failure_penalty: float = 100.0
     substep: float = DEFAULT_SUBSTEP
+    observe_action: bool = False
 
     @classmethod
     def from_kwargs(cls, env_name: str, kwargs: dict) -> "EnvConfig":
@@ -103,6 +105,8 @@ class EnvConfig:
             _nonneg(name, getattr(self, name))
         for name in ("pitch_scale", "bounce_scale", "pitch_limit", "substep"):
             _positive(name, getattr(self, name))
+        if not isinstance(self.observe_action, (bool, np.bool_)):
+            raise TypeError(f"observe_action must be True or False, got {self.observe_action!r}")
         n = round(DEFAULT_DT / self.substep)
         if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
             raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
@@ -152,8 +156,8 @@ R_S = R_ACT + 2                           # sensors (kernel layout), NS
 R_STATUS = R_S + K.NS                     # index into FAILURES: 0 ok, 1 pitch limit, 2 non-finite state
 R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
 R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
-R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.OBS_FIELDS), NOBS
-NR = R_OBS + NOBS
+R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows NOBS of them
+NR = R_OBS + NOBS_ALL                     # unless observe_action)
 
 # info block entries after the reward parts, by name
 (I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
@@ -162,12 +166,12 @@ NR = R_OBS + NOBS
 
 @_internal
 def _observe(row, plan, p, C, lo, hi):
-    """Write row's observation: each physical reading at its O_* index, then / OBS_SCALES, clipped."""
+    """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
     q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
     q2, q2d, _ = K.plan_eval(plan, np.int64(1), t)
-    o = row[R_OBS:R_OBS + NOBS]
+    o = row[R_OBS:R_OBS + NOBS_ALL]
     o[O_BOUNCE] = x[K.X_Y] - row[R_Y0]
     o[O_PITCH] = x[K.X_TH]
     o[O_BOUNCE_RATE] = x[K.X_YD]
@@ -186,8 +190,10 @@ def _observe(row, plan, p, C, lo, hi):
         h = C[_C_PREV + k]
         o[O_PREVIEW_Q1 + k] = K.plan_eval(plan, np.int64(0), t + h)[0] - q1
         o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, np.int64(1), t + h)[0] - q2
-    for j in range(NOBS):
-        o[j] = min(max(o[j] / OBS_SCALES[j], lo[j]), hi[j])
+    o[O_PREV_TORQUE] = row[R_ACT]
+    o[O_PREV_VALVE] = row[R_ACT + 1]
+    for j in range(NOBS_ALL):
+        o[j] = min(max(o[j] / ALL_SCALES[j], lo[j]), hi[j])
 
 
 @_internal
@@ -313,8 +319,8 @@ class BatchEngine:
     observation (``R_*`` offsets); ``X``, ``S``, ``obs``, ``act``... are views into it.
     """
 
-    _LO = OBS_LOW.astype(np.float64)
-    _HI = OBS_HIGH.astype(np.float64)
+    _LO = ALL_LOW.astype(np.float64)
+    _HI = ALL_HIGH.astype(np.float64)
 
     def __init__(self, n: int, config: EnvConfig, max_segments: int = 4, num_threads: int = 1) -> None:
         if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
@@ -345,7 +351,7 @@ class BatchEngine:
         self.info = B[:, R_INFO:R_INFO + len(INFO_KEYS)]
         self.terms = B[:, R_INFO:R_INFO + NRW]
         self.reward = B[:, R_REWARD]
-        self.obs = B[:, R_OBS:R_OBS + NOBS]
+        self.obs = B[:, R_OBS:R_OBS + obs_size(self.config.observe_action)]
 
     def __getstate__(self):
         state = self.__dict__.copy()

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ObsField", "OBS_FIELDS", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH", "NOBS",
+__all__ = ["ObsField", "OBS_FIELDS", "ACTION_FIELDS", "ALL_FIELDS", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES",
+           "OBS_LOW", "OBS_HIGH", "NOBS", "NOBS_ALL", "ALL_SCALES", "ALL_LOW", "ALL_HIGH", "obs_size",
            "PREVIEW_TIMES", "PREVIEW_SCALE", "Readings", "decode", "markdown_table"]
 
 PREVIEW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5)   # planned-motion preview horizons [s]
@@ -59,13 +60,31 @@ OBS_FIELDS: tuple[ObsField, ...] = (
     ObsField("arm_force", 250.0, -10.0, 10.0, "vertical arm force on the base", "250 N"),
 ) + tuple(_preview(1, h) for h in PREVIEW_TIMES) + tuple(_preview(2, h) for h in PREVIEW_TIMES)
 
+# Optional entries after the 24 (``observe_action=True``): the controller's own last command, which a
+# memoryless policy needs to act smoothly (and to imitate teachers that penalise changes of the action).
+ACTION_FIELDS: tuple[ObsField, ...] = (
+    ObsField("prev_torque", 1.0, -1.0, 1.0, "torque command applied in the last step, τ3/τ_max (at reset: the "
+             "task's holding torque)", "τ_max"),
+    ObsField("prev_valve", 1.0, -1.0, 1.0, "valve command applied in the last step (0 at reset)", "1"),
+)
+ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS
+
 OBS_NAMES = tuple(f.name for f in OBS_FIELDS)
 OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
 OBS_SCALES = np.array([f.scale for f in OBS_FIELDS], dtype=np.float64)
 OBS_LOW = np.array([f.low for f in OBS_FIELDS], dtype=np.float32)
 OBS_HIGH = np.array([f.high for f in OBS_FIELDS], dtype=np.float32)
 NOBS = len(OBS_FIELDS)
+NOBS_ALL = len(ALL_FIELDS)   # with the action entries (what the compiled encoder always writes)
+ALL_SCALES = np.array([f.scale for f in ALL_FIELDS], dtype=np.float64)
+ALL_LOW = np.array([f.low for f in ALL_FIELDS], dtype=np.float32)
+ALL_HIGH = np.array([f.high for f in ALL_FIELDS], dtype=np.float32)
 NPREVIEW = len(PREVIEW_TIMES)
+
+
+def obs_size(observe_action: bool) -> int:
+    """Entries of the observation: NOBS, or NOBS_ALL with ``observe_action``."""
+    return NOBS_ALL if observe_action else NOBS
 
 # indices the compiled encoder writes by (one per physical reading; previews start at O_PREVIEW_Q*)
 O_BOUNCE = OBS_INDEX["bounce_dev"]
@@ -84,6 +103,8 @@ O_T_ARMS = OBS_INDEX["error_torque"]
 O_ARM_FORCE = OBS_INDEX["arm_force"]
 O_PREVIEW_Q1 = OBS_INDEX[f"q1_plan_{PREVIEW_TIMES[0]:.1f}s"]
 O_PREVIEW_Q2 = OBS_INDEX[f"q2_plan_{PREVIEW_TIMES[0]:.1f}s"]
+O_PREV_TORQUE = NOBS          # with observe_action=True
+O_PREV_VALVE = NOBS + 1
 
 
 class Readings:
@@ -102,13 +123,15 @@ class Readings:
 def decode(obs, fluid_max: float) -> Readings:
     """Physical readings of observations of shape (NOBS,) or (N, NOBS); ``fluid_max`` [kg] of the env's params.
 
-    The inverse of the encoder for every value inside its [low, high] bounds.
+    Observations with the action entries (NOBS_ALL wide, ``observe_action=True``) also give ``prev_torque``
+    and ``prev_valve``. The inverse of the encoder for every value inside its [low, high] bounds.
     """
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
-    if o.ndim != 2 or o.shape[1] != NOBS:
-        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}), got {np.shape(obs)}")
-    phys = o * OBS_SCALES
-    values = {name: phys[:, i] for i, name in enumerate(OBS_NAMES)}
+    if o.ndim != 2 or o.shape[1] not in (NOBS, NOBS_ALL):
+        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}) (or {NOBS_ALL} entries with "
+                         f"observe_action=True), got {np.shape(obs)}")
+    phys = o * ALL_SCALES[:o.shape[1]]
+    values = {f.name: phys[:, i] for i, f in enumerate(ALL_FIELDS[:o.shape[1]])}
     values["fluid_mass"] = phys[:, O_FILL] * fluid_max
     values["preview_q1"] = values["q1"][:, None] + phys[:, O_PREVIEW_Q1:O_PREVIEW_Q1 + NPREVIEW]
     values["preview_q2"] = values["q2"][:, None] + phys[:, O_PREVIEW_Q2:O_PREVIEW_Q2 + NPREVIEW]
@@ -129,4 +152,7 @@ def markdown_table() -> str:
         hs = f"h = {PREVIEW_TIMES[0]:.1f} … {PREVIEW_TIMES[-1]:.1f} s"
         rows.append(f"| {start}–{start + NPREVIEW - 1} | planned q{j}(t + h) − q{j}(t), {hs} | {f.scale_unit} | "
                     f"{_num(f.low)} | {_num(f.high)} |")
+    for i, f in enumerate(ACTION_FIELDS, NOBS):
+        rows.append(f"| {i} | only with `observe_action=True`: {f.description} | {f.scale_unit} | {_num(f.low)} | "
+                    f"{_num(f.high)} |")
     return "\n".join(rows)
