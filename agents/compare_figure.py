@@ -14,7 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from balarm_env.evaluation import episode_metrics, run_episode
+from balarm_env.evaluation import episode_metrics, run_episode, with_observation_kwargs
 
 from .policy import resolve_policy
 
@@ -24,8 +24,9 @@ DEFAULT = ("mpc-oracle", "mpc", "agents/trained/BalArmRandom-v0/ppo_residual", "
 def traces(policies, env_id: str, seed: int) -> dict:
     out = {}
     for name in policies:
-        env = gym.make(env_id)
-        tr = run_episode(env, resolve_policy(name, env_id), seed)
+        policy = resolve_policy(name, env_id)
+        env = gym.make(env_id, **with_observation_kwargs(policy, None))
+        tr = run_episode(env, policy, seed)
         out[Path(name).name if "/" in name else name] = tr
         env.close()
     return out

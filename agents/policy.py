@@ -15,11 +15,62 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ["SB3Policy", "load_policy", "load_any", "resolve_policy"]
+__all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy"]
+
+
+class MlpActor:
+    """The deterministic action of a stable-baselines3 ``ActorCriticPolicy`` with an MLP (PPO, A2C) in
+    numpy: the same layers, the same float32 weights and the same clipping to the action space as
+    ``model.predict(obs, deterministic=True)``, without torch's per-call overhead (about 10 µs per action
+    instead of about 100–200 µs). :meth:`of` gives None for any other policy (those use ``model.predict``).
+    """
+
+    def __init__(self, layers, low, high) -> None:
+        self.layers = layers          # [(W (out, in), b (out,), activation name or None), ...]
+        self.low, self.high = low, high
+
+    @classmethod
+    def of(cls, model) -> "MlpActor | None":
+        import torch.nn as nn
+        from gymnasium import spaces
+        from stable_baselines3.common.distributions import DiagGaussianDistribution
+        from stable_baselines3.common.policies import ActorCriticPolicy
+        from stable_baselines3.common.torch_layers import FlattenExtractor
+        pol = model.policy
+        if type(pol) is not ActorCriticPolicy or not isinstance(pol.action_space, spaces.Box) \
+                or not isinstance(pol.observation_space, spaces.Box) or len(pol.observation_space.shape) != 1 \
+                or pol.squash_output or not isinstance(pol.action_dist, DiagGaussianDistribution) \
+                or not isinstance(pol.pi_features_extractor, FlattenExtractor):
+            return None
+        acts = {nn.Tanh: "tanh", nn.ReLU: "relu"}
+        layers = []
+        for m in list(pol.mlp_extractor.policy_net) + [pol.action_net]:
+            if isinstance(m, nn.Linear):
+                layers.append([m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy(), None])
+            elif type(m) in acts and layers and layers[-1][2] is None:
+                layers[-1][2] = acts[type(m)]
+            else:
+                return None
+        if layers[-1][2] is not None:
+            return None
+        return cls([tuple(x) for x in layers], pol.action_space.low.astype(np.float32),
+                   pol.action_space.high.astype(np.float32))
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """Actions for observations (already normalised): (obs_dim,) -> (act_dim,), (n, obs_dim) -> (n, act_dim)."""
+        x = np.asarray(obs, dtype=np.float32)
+        for W, b, act in self.layers:
+            x = x @ W.T + b
+            if act == "tanh":
+                x = np.tanh(x)
+            elif act == "relu":
+                x = np.maximum(x, 0.0)
+        return np.clip(x, self.low, self.high)
 
 
 class SB3Policy:
-    """predict() of a saved model, with its VecNormalize observation statistics applied."""
+    """predict() of a saved model, with its VecNormalize observation statistics applied (plain MLP
+    actor-critic policies through :class:`MlpActor`, the rest through ``model.predict``)."""
 
     def __init__(self, model, obs_rms=None, clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "sb3",
                  residual: str | None = None, residual_scale: float = 1.0, env_id: str = "BalArm-v0"):
@@ -38,6 +89,11 @@ class SB3Policy:
         if residual and not self.embedded:
             from baselines import make_controller
             self.base = make_controller(residual, env_id)
+        self.actor = None if (self.embedded or self.base is not None) else MlpActor.of(model)
+        # the env keywords its observations need (the harness applies them): the 26-entry observation
+        from balarm_env.envs.observation import NOBS_ALL
+        shape = getattr(model.observation_space, "shape", None)
+        self.observation_kwargs = {"observe_action": True} if shape == (NOBS_ALL,) else {}
         self.obs_rms = obs_rms
         self.clip_obs = clip_obs
         self.epsilon = epsilon
@@ -54,6 +110,8 @@ class SB3Policy:
         obs = np.asarray(observation, dtype=np.float32)
         if self.embedded:   # the prior travels in the model: give it the raw observation we have
             return self.model.policy.predict_with_raw(self.normalize(obs), obs, state, episode_start, deterministic)
+        if self.actor is not None and deterministic:
+            return self.actor(self.normalize(obs)), None
         action, _ = self.model.predict(self.normalize(obs), deterministic=deterministic)
         if self.base is None:
             return action, None
@@ -152,7 +210,9 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
         raise ValueError(f"cannot load {model_path} as a {algo.upper()} model: {type(e).__name__}: {e}") from None
     target = env_id or trained_on or "BalArm-v0"
     if target in balarm_env.ENV_IDS:
-        env = gym.make(target)
+        from balarm_env.envs.observation import NOBS_ALL
+        wide = getattr(model.observation_space, "shape", None) == (NOBS_ALL,)
+        env = gym.make(target, **({"observe_action": True} if wide else {}))
         if model.observation_space.shape != env.observation_space.shape or \
                 model.action_space.shape != env.action_space.shape:
             raise ValueError(f"{model_path} was trained on {trained_on or 'another env'} (obs "

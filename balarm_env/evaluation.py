@@ -9,6 +9,8 @@ observation goes to ``policy.predict(obs, state, episode_start, deterministic=Tr
 """
 from __future__ import annotations
 
+import time
+
 import json
 from pathlib import Path
 from typing import Any
@@ -20,7 +22,8 @@ import balarm_env  # noqa: F401  (registers the ids)
 from balarm_env.envs.core import failure_name
 from balarm_env.physics import DEFAULT_DT as DT
 
-__all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "check_env_id", "format_table", "save_json"]
+__all__ = ["METRICS", "episode_metrics", "run_episode", "evaluate", "check_env_id", "format_table", "save_json",
+           "with_observation_kwargs"]
 
 METRICS = ("return", "rms_pitch", "rms_pitch_after_1s", "max_abs_pitch", "rms_bounce", "max_abs_bounce",
            "initial_error_torque", "error_torque_settle_s", "comp_energy_j", "fluid_moved_kg", "failures")
@@ -80,8 +83,11 @@ def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None, on
     trace.update(reward=[], t_arms0=float(info["t_arms"]), fluid0=float(info["fluid_mass"]), failed=False,
                  info0=info)
     state, start = None, np.ones((1,), dtype=bool)
+    predict_s = trace["predict_s"] = []
     while True:
+        t0 = time.perf_counter()
         action, state = policy.predict(obs, state=state, episode_start=start, deterministic=True)
+        predict_s.append(time.perf_counter() - t0)
         start = np.zeros((1,), dtype=bool)
         obs, reward, terminated, truncated, info = env.step(action)
         trace["reward"].append(reward)
@@ -107,6 +113,19 @@ def check_env_id(env_id: str) -> str:
     return env_id
 
 
+def with_observation_kwargs(policy, env_kwargs: dict | None) -> dict:
+    """``env_kwargs`` plus the env keywords that ``policy``'s observations need (its ``observation_kwargs``,
+    e.g. ``observe_action=True`` for an agent trained on the 26-entry observation); a contradiction is a
+    ValueError."""
+    out = dict(env_kwargs or {})
+    for k, v in (getattr(policy, "observation_kwargs", None) or {}).items():
+        if k in out and out[k] != v:
+            raise ValueError(f"the policy needs the env keyword {k}={v!r} (its observation), but {k}={out[k]!r} "
+                             "was given; drop it from env_kwargs")
+        out[k] = v
+    return out
+
+
 def _make_env(env_id: str, env_kwargs: dict | None) -> gym.Env:
     return gym.make(check_env_id(env_id), **(env_kwargs or {}))
 
@@ -119,10 +138,11 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | N
     if not callable(getattr(policy, "predict", None)):
         raise TypeError(f"policy must have a predict(obs, state, episode_start, deterministic) method, got "
                         f"{type(policy).__name__}; resolve names and paths with agents.policy.resolve_policy")
-    env = _make_env(env_id, env_kwargs)
-    per, traces = [], []
+    env = _make_env(env_id, with_observation_kwargs(policy, env_kwargs))
+    per, traces, times = [], [], []
     for k in range(episodes):
         tr = run_episode(env, policy, seed + k)
+        times.append(tr["predict_s"])
         m = episode_metrics(tr)
         m["seed"] = seed + k
         per.append(m)
@@ -132,7 +152,9 @@ def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | N
     agg = {key: {"mean": float(np.mean([m[key] for m in per])), "std": float(np.std([m[key] for m in per]))}
            for key in METRICS}
     out = {"policy": policy_name or getattr(policy, "name", type(policy).__name__), "env": env_id, "episodes": episodes, "seed": seed,
-           "env_kwargs": env_kwargs or {}, "aggregate": agg, "per_episode": per}
+           "env_kwargs": env_kwargs or {}, "aggregate": agg, "per_episode": per,
+           # the policy's decision time (wall clock, median over every step: a benchmark figure, not a metric)
+           "us_per_action": 1e6 * float(np.median(np.concatenate(times)))}
     if keep_traces:
         out["traces"] = traces
     return out
@@ -150,9 +172,11 @@ def _fmt(v: float) -> str:
 
 
 def format_table(results: list[dict]) -> str:
-    """A Markdown table: one row per result, mean ± std of every metric."""
-    head = "| policy | env | " + " | ".join(f"{k} [{_UNITS[k]}]" if _UNITS[k] else k for k in METRICS) + " |"
-    sep = "|" + "---|" * (len(METRICS) + 2)
+    """A Markdown table: one row per result, mean ± std of every metric (and the median decision time)."""
+    timed = all("us_per_action" in r for r in results)
+    head = "| policy | env | " + " | ".join(f"{k} [{_UNITS[k]}]" if _UNITS[k] else k for k in METRICS) + \
+        (" | µs per action |" if timed else " |")
+    sep = "|" + "---|" * (len(METRICS) + 2 + timed)
     rows = [head, sep]
     for r in results:
         cells = []
@@ -160,6 +184,8 @@ def format_table(results: list[dict]) -> str:
             mean, std = r["aggregate"][k]["mean"], r["aggregate"][k]["std"]
             std = 0.0 if std <= 1e-9 * max(abs(mean), 1e-300) else std   # rounding noise of identical episodes
             cells.append(f"{_fmt(mean)} ± {_fmt(std)}")
+        if timed:
+            cells.append(f"{r['us_per_action']:.0f}")
         rows.append(f"| {r['policy']} | {r['env']} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 

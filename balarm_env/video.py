@@ -24,10 +24,10 @@ def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     import gymnasium as gym
 
-    from .evaluation import run_episode
+    from .evaluation import run_episode, with_observation_kwargs
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
-    env = gym.make(env_id, render_mode="rgb_array")
+    env = gym.make(env_id, render_mode="rgb_array", **with_observation_kwargs(policy, None))
     frames: list = []
 
     def grab(e, k):

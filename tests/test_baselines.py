@@ -329,3 +329,17 @@ def test_sensitivity_sweep_small_grid(tmp_path):
     paths = S.figures(res, {"soft": anchor}, tmp_path)
     assert all(p.stat().st_size > 1000 for p in paths)
     assert "sooner" in S.summary_markdown(S.summarize(res))
+
+
+def test_harness_applies_the_policys_observation_keywords_and_times_decisions():
+    class Wide:
+        observation_kwargs = {"observe_action": True}
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            assert obs.shape == (26,)          # the env was made with observe_action=True
+            return np.array([-obs[25] * 0.0 + 0.1, 0.0], np.float32), None
+
+    res = evaluate(Wide(), "BalArmRandom-v0", 1, 0)
+    assert res["us_per_action"] > 0 and res["env_kwargs"] == {}
+    with pytest.raises(ValueError, match="observe_action=True"):
+        evaluate(Wide(), "BalArmRandom-v0", 1, 0, env_kwargs={"observe_action": False})

@@ -267,3 +267,27 @@ def test_baselines_warns_when_its_folder_holds_openai_baselines_files(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path,
                        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])})
     assert r.returncode == 0 and "OpenAI Baselines" in r.stderr, r.stderr[-2000:]
+
+
+def test_mlp_actor_acts_as_model_predict_without_torch():
+    """The harness's numpy forward pass of a plain PPO MLP policy gives model.predict's actions."""
+    import torch as th
+    import torch.nn as nn
+    from stable_baselines3 import PPO, SAC
+
+    from agents.policy import MlpActor, SB3Policy
+    env = gym.make("BalArmRandom-v0", observe_action=True)
+    X = (np.random.default_rng(0).normal(size=(300, 26)) * 3).astype(np.float32)
+    for act in (nn.Tanh, nn.ReLU):
+        m = PPO("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=dict(activation_fn=act, net_arch=[32, 16]))
+        with th.no_grad():
+            m.policy.action_net.weight.mul_(300.0)   # actions on both sides of the clip at ±1
+        actor = MlpActor.of(m)
+        assert actor is not None
+        ref = m.predict(X, deterministic=True)[0]
+        assert 0.05 < np.mean(np.abs(ref) == 1.0) < 0.95
+        np.testing.assert_allclose(actor(X), ref, atol=2e-6)
+        pol = SB3Policy(m)
+        np.testing.assert_allclose(pol.predict(X[0])[0], ref[0], atol=2e-6)
+        assert pol.observation_kwargs == {"observe_action": True}
+    assert MlpActor.of(SAC("MlpPolicy", env, device="cpu")) is None     # others go through model.predict
