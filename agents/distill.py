@@ -33,7 +33,7 @@ from ._args import nonneg_int, pos_int
 from .checkpoints import _atomic_write
 from .experiment import EVAL_SEED0, TRAIN_SEED0
 
-__all__ = ["collect", "fit", "make_student", "main"]
+__all__ = ["collect", "collect_parallel", "fit", "make_student", "main"]
 
 
 def make_student(env, net_width: int = 128, seed: int = 0, log_std_init: float = -2.0):
@@ -45,11 +45,11 @@ def make_student(env, net_width: int = 128, seed: int = 0, log_std_init: float =
                                   activation_fn=nn.Tanh, log_std_init=log_std_init, ortho_init=False))
 
 
-def _normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0):
+def _normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0, env_kwargs: dict | None = None):
     """VecNormalize with statistics fixed from ``obs`` (observations only; rewards are not normalised)."""
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-    vn = VecNormalize(DummyVecEnv([lambda: gym.make(env_id)]), norm_obs=True, norm_reward=False,
+    vn = VecNormalize(DummyVecEnv([lambda: gym.make(env_id, **(env_kwargs or {}))]), norm_obs=True, norm_reward=False,
                       clip_obs=clip_obs)
     vn.obs_rms.mean = obs.mean(axis=0).astype(np.float64)
     vn.obs_rms.var = obs.var(axis=0).astype(np.float64) + 1e-8
@@ -58,22 +58,27 @@ def _normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0):
     return vn
 
 
-def collect(env_id: str, seeds, beta: float, rng: np.random.Generator, student=None, normalize=None,
+def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=None,
             teacher_kwargs: dict | None = None, max_steps: int | None = None, log=print,
-            teacher: str = "mpc-oracle"):
+            teacher: str = "mpc-oracle", noise: float = 0.0, env_kwargs: dict | None = None):
     """Roll out one episode per seed and label every visited state with the teacher's action.
 
     The executed action is the teacher's with probability ``beta`` (each step), else the student's
-    (deterministic, on normalised observations). Returns (observations, teacher actions, per-episode
-    returns of the executed mixture).
+    (deterministic, on normalised observations). A teacher's executed action gets Gaussian noise of a
+    standard deviation drawn per episode from [0, ``noise``] (DART: the teacher shows how it recovers
+    from the perturbed states a student will reach; the label stays its clean action). Random draws come
+    from ``np.random.default_rng([*rng_key, seed])``, so an episode is the same whichever worker runs it.
+    Returns (observations, teacher actions, per-episode returns of the executed mixture).
     """
     import gymnasium as gym
 
     import balarm_env  # noqa: F401
     from baselines import make_controller
-    env = gym.make(env_id)
+    env = gym.make(env_id, **(env_kwargs or {}))
     obs_l, act_l, rets = [], [], []
     for seed in seeds:
+        rng = np.random.default_rng([*rng_key, int(seed)])
+        sigma = noise * rng.random()
         expert = make_controller(teacher, env_id, **(teacher_kwargs or {}))
         if callable(getattr(expert, "bind", None)):
             expert.bind(env)
@@ -84,10 +89,11 @@ def collect(env_id: str, seeds, beta: float, rng: np.random.Generator, student=N
             start = False
             obs_l.append(obs)
             act_l.append(np.asarray(a_t, np.float32))
-            a = a_t
             if student is not None and rng.random() >= beta:
                 a, _ = student.predict(normalize.normalize_obs(obs[None]), deterministic=True)
                 a = a[0]
+            else:
+                a = np.clip(a_t + sigma * rng.standard_normal(a_t.shape), -1.0, 1.0).astype(np.float32)
             obs, r, te, tr, _ = env.step(a)
             ret += r
             n += 1
@@ -97,6 +103,55 @@ def collect(env_id: str, seeds, beta: float, rng: np.random.Generator, student=N
         log(f"  seed {seed}: {n} steps, return {ret:.1f}" + (" (terminated)" if te else ""))
     env.close()
     return np.array(obs_l, np.float32), np.array(act_l, np.float32), rets
+
+
+def _collect_worker(job: dict):
+    """One worker process's share of a round (spawned: it loads the student from the run directory)."""
+    import torch
+    torch.set_num_threads(1)
+    student = normalize = None
+    if job["run"] is not None:
+        import gymnasium as gym
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+        import balarm_env  # noqa: F401
+        run = Path(job["run"])
+        student = PPO.load(run / "model.zip", device="cpu")
+        normalize = VecNormalize.load(str(run / "vecnormalize.pkl"),
+                                      DummyVecEnv([lambda: gym.make(job["env_id"], **job["env_kwargs"])]))
+        normalize.training = False
+    lines = []
+    out = collect(job["env_id"], job["seeds"], job["beta"], job["rng_key"], student, normalize,
+                  job["teacher_kwargs"], job["max_steps"], lines.append, job["teacher"], job["noise"],
+                  job["env_kwargs"])
+    return out, lines
+
+
+def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run: Path | None, model, normalize,
+                     teacher_kwargs: dict, max_steps, teacher: str, noise: float, env_kwargs: dict | None = None):
+    """:func:`collect` over ``seeds``, split across ``workers`` spawned processes (one: in this process).
+    The student (if any) is the one saved in ``run``; results come back in the order of ``seeds``."""
+    seeds = [int(s) for s in seeds]
+    if workers <= 1 or len(seeds) < 2:
+        return collect(env_id, seeds, beta, rng_key, model, normalize, teacher_kwargs, max_steps,
+                       teacher=teacher, noise=noise, env_kwargs=env_kwargs)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    chunks = [c.tolist() for c in np.array_split(np.array(seeds), min(workers, len(seeds)))]
+    jobs = [dict(env_id=env_id, seeds=c, beta=beta, rng_key=list(rng_key), run=None if model is None else str(run),
+                 teacher_kwargs=teacher_kwargs, max_steps=max_steps, teacher=teacher, noise=noise,
+                 env_kwargs=dict(env_kwargs or {})) for c in chunks]
+    with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn")) as pool:
+        results = list(pool.map(_collect_worker, jobs))
+    obs, acts, rets = [], [], []
+    for (o, a, r), lines in results:
+        obs.append(o)
+        acts.append(a)
+        rets += r
+        for ln in lines:
+            print(ln)
+    return np.concatenate(obs), np.concatenate(acts), rets
 
 
 def fit(model, normalize, obs: np.ndarray, acts: np.ndarray, epochs: int = 30, batch: int = 256,
@@ -145,6 +200,63 @@ def _save(run: Path, model, normalize, obs, acts, config: dict) -> None:
     _atomic_write(run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
 
 
+def references(env_id: str, episodes: int, env_kwargs: dict | None = None) -> dict:
+    """RMS pitch and return of pi-hydraulic and the mpc-oracle teacher on the rounds' evaluation seeds."""
+    from balarm_env.evaluation import evaluate
+
+    from .policy import resolve_policy
+    out = {}
+    for name in ("pi-hydraulic", "mpc-oracle"):
+        res = evaluate(resolve_policy(name, env_id), env_id, episodes, EVAL_SEED0, env_kwargs)
+        out[name] = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch")}
+    return out
+
+
+def plot_progress(run: Path) -> Path | None:
+    """``learning_curve.png``: the student's held-out return and RMS pitch after each round, against the
+    teacher labels so far (environment steps) and against wall time, with pi-hydraulic and the teacher."""
+    lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines() if x.strip()]
+    lines = [ln for ln in lines if ln.get("eval")]
+    if not lines:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    ref_path = run / "reference.json"
+    refs = json.loads(ref_path.read_text()) if ref_path.exists() else {}
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharey="row")
+    xs = {"teacher labels (environment steps)": [ln["labels"] for ln in lines],
+          "wall time [min]": [ln["wall_s"] / 60 for ln in lines]}
+    ys = {"held-out return": [ln["eval"]["return"] for ln in lines],
+          "held-out RMS pitch [mrad]": [1e3 * ln["eval"]["rms_pitch"] for ln in lines]}
+    for j, (xl, x) in enumerate(xs.items()):
+        for i, (yl, y) in enumerate(ys.items()):
+            ax = axes[i, j]
+            ax.plot(x, y, "o-", label="student (after each round)")
+            for (name, r), c in zip(refs.items(), ("tab:red", "tab:green")):
+                v = r["return"] if i == 0 else 1e3 * r["rms_pitch"]
+                ax.axhline(v, color=c, ls="--", lw=1, label=name)
+            ax.set_xlabel(xl)
+            ax.set_ylabel(yl)
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_yscale("symlog")
+    axes[0, 0].legend(fontsize=7)
+    n = lines[-1].get("eval_episodes", "")
+    fig.suptitle(f"DAgger into a PPO MLP policy: {run.name} (held-out seeds {EVAL_SEED0}…{' ' + str(n) if n else ''})",
+                 fontsize=10)
+    fig.tight_layout()
+    out = run / "learning_curve.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def _last_wall(progress: Path) -> float:
+    """Wall time of the last complete round (a resumed run's clock goes on from there)."""
+    lines = [x for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
+    return float(json.loads(lines[-1])["wall_s"]) if lines else 0.0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m agents.distill", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -161,9 +273,22 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--teacher", default="mpc-oracle", choices=("mpc-oracle", "mpc"),
                     help="the expert: the MPC that knows the task (default) or the sensor-only one")
     ap.add_argument("--teacher-kwargs", default="{}", help="JSON object of the teacher's options (e.g. horizon)")
+    ap.add_argument("--env-kwargs", default="{}",
+                    help='JSON object of env keywords, e.g. \'{"observe_action": true}\' (the student then sees its '
+                         'own last action)')
+    ap.add_argument("--noise", type=float, default=0.0,
+                    help="DART: the teacher's executed actions get Gaussian noise, its std drawn per episode from "
+                         "[0, NOISE] (labels stay clean)")
+    ap.add_argument("--label-iterations", type=pos_int, default=None,
+                    help="the teacher's iLQR iterations per step in the DAgger rounds (the student's states are "
+                         "off the teacher's warm start; default: the teacher's own setting)")
+    ap.add_argument("--workers", type=pos_int, default=1, help="processes that collect a round's episodes")
+    ap.add_argument("--batch-size", type=pos_int, default=256)
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--threads", type=pos_int, default=1)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out after its last round")
+    ap.add_argument("--plot-only", action="store_true",
+                    help="only (re)draw --out's learning_curve.png (computing reference.json if missing)")
     return ap
 
 
@@ -181,58 +306,82 @@ def main(argv=None) -> int:
 
     from .policy import load_policy
     teacher_kwargs = json.loads(args.teacher_kwargs)
+    if not isinstance(teacher_kwargs, dict):
+        raise SystemExit(f"--teacher-kwargs must be a JSON object, got {args.teacher_kwargs!r}")
+    env_kwargs = json.loads(args.env_kwargs)
+    if not isinstance(env_kwargs, dict):
+        raise SystemExit(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+    if not 0.0 <= args.noise <= 1.0:
+        raise SystemExit(f"--noise must be in [0, 1] (a std of normalised actions), got {args.noise}")
     run = Path(args.out).expanduser()
+    if args.plot_only:
+        if not (run / "progress.json").exists():
+            raise SystemExit(f"{run} has no progress.json (not a distill run directory)")
+        if not (run / "reference.json").exists():
+            _atomic_write(run / "reference.json", lambda p: Path(p).write_text(json.dumps(
+                references(args.env, args.eval_episodes or 5), indent=1)))
+        print(plot_progress(run))
+        return 0
     run.mkdir(parents=True, exist_ok=True)
     with (run / "command.txt").open("a") as fh:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.distill {shlex.join(argv)}\n")
-    rng = np.random.default_rng(args.seed)
-    env = gym.make(args.env)
+    env = gym.make(args.env, **env_kwargs)
     seed0 = TRAIN_SEED0 + 1000 * args.seed
     progress = run / "progress.json"
     if args.resume and (run / "config.yml").exists():
         cfg = yaml.safe_load((run / "config.yml").read_text())
         d = np.load(run / "data.npz")
         obs, acts = d["obs"], d["acts"]
-        normalize = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make(args.env)]))
+        normalize = VecNormalize.load(str(run / "vecnormalize.pkl"),
+                                      DummyVecEnv([lambda: gym.make(args.env, **env_kwargs)]))
         normalize.training = False
         model = PPO.load(run / "model.zip", env=env, device="cpu")
         first = int(cfg["distill"]["rounds_done"])
-        rng = np.random.default_rng([args.seed, first])
         print(f"resuming {run} after round {first - 1} ({len(obs)} labels)")
     else:
         first = 0
         obs = acts = normalize = None
         model = None
-    wall0 = time.perf_counter()
+    if args.eval_episodes and not (run / "reference.json").exists():
+        _atomic_write(run / "reference.json", lambda p: Path(p).write_text(json.dumps(
+            references(args.env, args.eval_episodes), indent=1)))
+    wall0 = time.perf_counter() - (_last_wall(progress) if first else 0.0)
     for k in range(first, args.rounds + 1):
         t0 = time.perf_counter()
         n_ep = args.bc_episodes if k == 0 else args.episodes
         beta = 1.0 if k == 0 else args.beta0 * 0.5 ** (k - 1)
-        seeds = seed0 + 100 * k + np.arange(n_ep)
+        seeds = seed0 + 10_000 * k + np.arange(n_ep)
+        label_kwargs = dict(teacher_kwargs)
+        if k > 0 and args.label_iterations is not None:
+            label_kwargs["iterations"] = args.label_iterations
         print(f"round {k}: {n_ep} episodes, teacher share beta = {beta:.3g}", flush=True)
-        o, a, rets = collect(args.env, seeds, beta, rng, model, normalize, teacher_kwargs, args.max_steps,
-                             teacher=args.teacher)
+        o, a, rets = collect_parallel(args.workers, args.env, seeds, beta, (args.seed, k), run, model, normalize,
+                                      label_kwargs, args.max_steps, args.teacher, args.noise, env_kwargs)
         obs = o if obs is None else np.concatenate([obs, o])
         acts = a if acts is None else np.concatenate([acts, a])
         if k == 0:
-            normalize = _normalizer(args.env, obs)
+            normalize = _normalizer(args.env, obs, env_kwargs=env_kwargs)
             model = make_student(env, args.net_width, args.seed)
-        loss = fit(model, normalize, obs, acts, epochs=args.epochs, seed=args.seed + k)
-        config = {"algo": "ppo", "env_id": args.env, "env_kwargs": {}, "seed": args.seed, "normalize": True,
+        loss = fit(model, normalize, obs, acts, epochs=args.epochs, batch=args.batch_size, seed=args.seed + k)
+        config = {"algo": "ppo", "env_id": args.env, "env_kwargs": env_kwargs, "seed": args.seed, "normalize": True,
                   "residual": None, "distill": {"teacher": args.teacher, "teacher_kwargs": teacher_kwargs,
                                                 "rounds_done": k + 1, "labels": int(len(obs)),
-                                                "train_seed0": seed0, "net_width": args.net_width}}
+                                                "train_seed0": seed0, "net_width": args.net_width,
+                                                "noise": args.noise, "label_iterations": args.label_iterations}}
         _save(run, model, normalize, obs, acts, config)
         score = None
         if args.eval_episodes:
             res = evaluate(load_policy(run), args.env, args.eval_episodes, EVAL_SEED0)
             score = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
-        line = {"round": k, "beta": beta, "labels": int(len(obs)), "fit_mse": loss,
+        line = {"round": k, "beta": beta, "labels": int(len(obs)), "fit_mse": loss, "eval_episodes": args.eval_episodes,
                 "rollout_return_mean": float(np.mean(rets)), "eval": score, "round_s": round(time.perf_counter() - t0, 1),
                 "wall_s": round(time.perf_counter() - wall0, 1)}
         with progress.open("a") as fh:
             fh.write(json.dumps(line) + "\n")
         print(json.dumps(line), flush=True)
+        plot_progress(run)
+        _atomic_write(run / "timing.json", lambda p: Path(p).write_text(json.dumps(
+            {"labels": int(len(obs)), "rounds_done": k + 1, "wall_s": line["wall_s"]})))
     env.close()
     return 0
 

@@ -7,7 +7,8 @@ import numpy as np
 import yaml
 
 TINY = ["--env", "BalArmRandom-v0", "--bc-episodes", "2", "--episodes", "1", "--max-steps", "40", "--epochs", "20",
-        "--eval-episodes", "0", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}']
+        "--eval-episodes", "0", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',
+        "--env-kwargs", '{"observe_action": true}', "--noise", "0.1", "--label-iterations", "2"]
 
 
 def test_dagger_labels_fits_saves_and_resumes(tmp_path):
@@ -18,17 +19,18 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     from agents.distill import make_student, main
     from agents.policy import load_policy
     run = tmp_path / "dagger"
-    assert main(TINY + ["--rounds", "1", "--out", str(run)]) == 0
+    assert main(TINY + ["--rounds", "1", "--out", str(run), "--workers", "2"]) == 0
     lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1] and [ln["labels"] for ln in lines] == [80, 120]
     assert lines[0]["beta"] == 1.0 and lines[1]["beta"] == 0.5
     data = np.load(run / "data.npz")
-    assert data["obs"].shape == (120, 24) and data["acts"].shape == (120, 2)
+    assert data["obs"].shape == (120, 26) and data["acts"].shape == (120, 2)   # observe_action: 26 entries
     assert np.all(np.abs(data["acts"]) <= 1.0)                       # the teacher's labels are actions
     # a plain SB3 model with its normalisation: it imitates the teacher far better than an untrained one
-    env = gym.make("BalArmRandom-v0")
+    env = gym.make("BalArmRandom-v0", observe_action=True)
     model = PPO.load(run / "model.zip", device="cpu")
-    vn = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make("BalArmRandom-v0")]))
+    vn = VecNormalize.load(str(run / "vecnormalize.pkl"),
+                           DummyVecEnv([lambda: gym.make("BalArmRandom-v0", observe_action=True)]))
     x = vn.normalize_obs(data["obs"])
     fitted = np.mean((model.predict(x, deterministic=True)[0] - data["acts"]) ** 2)
     fresh = np.mean((make_student(env).predict(x, deterministic=True)[0] - data["acts"]) ** 2)
@@ -36,7 +38,19 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     assert load_policy(run).predict(data["obs"][0])[0].shape == (2,)   # and the harness loads it
     cfg = yaml.safe_load((run / "config.yml").read_text())
     assert cfg["distill"]["rounds_done"] == 2 and cfg["residual"] is None
+    assert cfg["env_kwargs"] == {"observe_action": True} and cfg["distill"]["label_iterations"] == 2
     # resume: one more round, appended to the same data and progress
     assert main(TINY + ["--rounds", "2", "--out", str(run), "--resume"]) == 0
     lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1, 2] and lines[-1]["labels"] == 160
+
+
+def test_an_episode_is_the_same_whichever_worker_collects_it():
+    from agents.distill import collect, collect_parallel
+    kw = {"horizon": 20, "reset_iterations": 5}
+    seeds = [11, 12, 13]
+    one = collect("BalArmRandom-v0", seeds, 1.0, (0, 0), None, None, kw, 30, log=lambda s: None, noise=0.2)
+    two = collect_parallel(2, "BalArmRandom-v0", seeds, 1.0, (0, 0), None, None, None, kw, 30, "mpc-oracle", 0.2)
+    assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1]) and one[2] == two[2]
+    clean = collect("BalArmRandom-v0", seeds[:1], 1.0, (0, 0), None, None, kw, 30, log=lambda s: None)
+    assert not np.array_equal(clean[0], one[0][:30])        # the noise moved the states (labels stay clean)
