@@ -26,7 +26,10 @@ TRAINED = Path(__file__).with_name("trained")
 BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based", "mpc", "mpc-oracle")
 MPCS = ("mpc", "mpc-oracle")
 MPC_DETERMINISTIC_EPISODES = 2
-TARGETS = {"BalArm-v0": 0.8, "BalArmRandom-v0": 0.7}
+# the learned policies' targets against pi-hydraulic (rms_pitch, max_abs_bounce), and their decision time
+TARGETS = {"BalArm-v0": 0.6, "BalArmRandom-v0": 0.5}
+BOUNCE_TARGETS = {"BalArm-v0": 3.0, "BalArmRandom-v0": 2.0}
+US_PER_ACTION_MAX = 100.0
 MPC_TARGETS = {"BalArm-v0": 0.7, "BalArmRandom-v0": 0.6}   # the sensor-only mpc's rms_pitch vs pi-hydraulic
 
 
@@ -53,7 +56,7 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
 
 
 def ratios(results: list[dict]) -> list[str]:
-    """Lines comparing each agent with pi-hydraulic and model-based on its env."""
+    """Lines comparing each MPC and agent with pi-hydraulic (and the agents with the mpc-oracle floor)."""
     lines = []
     by = {(r["env"], r["policy"]): r for r in results}
     for r in results:
@@ -74,17 +77,19 @@ def ratios(results: list[dict]) -> list[str]:
             continue
         env = r["env"]
         ref = by[(env, "pi-hydraulic")]["aggregate"]
-        mb = by[(env, "model-based")]["aggregate"]
+        floor = by.get((env, "mpc-oracle"))
         a = r["aggregate"]
         rp = a["rms_pitch"]["mean"] / ref["rms_pitch"]["mean"]
         mp = a["max_abs_pitch"]["mean"] / ref["max_abs_pitch"]["mean"]
-        mb_r = a["rms_pitch"]["mean"] / mb["rms_pitch"]["mean"]
         bb = a["max_abs_bounce"]["mean"] / ref["max_abs_bounce"]["mean"]
-        target = TARGETS.get(env)
-        ok = rp <= target and bb <= 1.5 and (env != "BalArm-v0" or mp <= 1.0)
-        lines.append(f"- {r['policy']} on {env}: rms_pitch {rp:.2f}× pi-hydraulic (target ≤ {target}), "
-                     f"max_abs_pitch {mp:.2f}×, max_abs_bounce {bb:.2f}× (target ≤ 1.5), "
-                     f"rms_pitch {mb_r:.2f}× model-based — {'meets' if ok else 'misses'} the targets")
+        fl = f", {a['rms_pitch']['mean'] / floor['aggregate']['rms_pitch']['mean']:.2f}× mpc-oracle" if floor else ""
+        us = r.get("us_per_action", float("nan"))
+        ok = (rp <= TARGETS[env] and bb <= BOUNCE_TARGETS[env] and a["failures"]["mean"] == 0
+              and us <= US_PER_ACTION_MAX)
+        lines.append(f"- {r['policy']} on {env}: rms_pitch {rp:.2f}× pi-hydraulic (target ≤ {TARGETS[env]}){fl}; "
+                     f"max_abs_bounce {bb:.2f}× (target ≤ {BOUNCE_TARGETS[env]}), max_abs_pitch {mp:.2f}×, "
+                     f"failures {a['failures']['mean']:.2f}, {us:.0f} µs per action (target ≤ {US_PER_ACTION_MAX:.0f}) — "
+                     f"{'meets' if ok else 'misses'} the targets")
     return lines
 
 
@@ -108,15 +113,15 @@ def bar_chart(results: list[dict], path: Path) -> None:
         ax.axhline(TARGETS[env] * ref, color="k", ls="--", lw=1,
                    label=f"target: {TARGETS[env]}× pi-hydraulic RMS")
         floor = next((r for r in rs if r["policy"] == "mpc-oracle"), None)
-        if floor is not None:   # each policy's RMS pitch as a multiple of the oracle's (the floor)
-            f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"]
-            for xi, v, e in zip(x, rms, rms_e):
-                ax.annotate(f"{v / f:.1f}×", (xi - 0.2, v + e), textcoords="offset points", xytext=(0, 3),
-                            ha="center", fontsize=6)
+        f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"] if floor is not None else float("nan")
+        for xi, v, e in zip(x, rms, rms_e):   # RMS pitch as a multiple of the floor's and of pi-hydraulic's
+            ax.annotate(f"{v / f:.2f}×\n{v / ref:.2f}×", (xi - 0.2, v + e), textcoords="offset points",
+                        xytext=(0, 2), ha="center", fontsize=6)
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")
         n = rs[0]["episodes"]
-        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / mpc-oracle's)", fontsize=9)
+        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / mpc-oracle's, / pi-hydraulic's)",
+                     fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -146,6 +151,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-agents", action="store_true", help="baselines only")
     a = ap.parse_args(argv)
+    import torch
+    torch.set_num_threads(1)   # decision times on one core
     res = run({"BalArm-v0": a.balarm_episodes, "BalArmRandom-v0": a.random_episodes}, a.seed, not a.no_agents)
     print(write(res, Path(a.out)))
     print(f"wrote {a.out}/benchmark.md, benchmark.json, benchmark.png")

@@ -241,9 +241,9 @@ def plot_progress(run: Path) -> Path | None:
             ax.grid(alpha=0.3)
     axes[0, 0].set_yscale("symlog")
     axes[0, 0].legend(fontsize=7)
-    n = lines[-1].get("eval_episodes", "")
-    fig.suptitle(f"DAgger into a PPO MLP policy: {run.name} (held-out seeds {EVAL_SEED0}…{' ' + str(n) if n else ''})",
-                 fontsize=10)
+    n = lines[-1].get("eval_episodes")
+    seeds = f"{n} held-out episodes, seeds {EVAL_SEED0}…" if n else f"held-out seeds {EVAL_SEED0}…"
+    fig.suptitle(f"DAgger from the mpc-oracle into a PPO MLP policy: {run.name} ({seeds})", fontsize=10)
     fig.tight_layout()
     out = run / "learning_curve.png"
     fig.savefig(out, dpi=100)

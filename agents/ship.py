@@ -6,12 +6,15 @@ Ships EvalCallback's best model (chosen on the evaluation seeds) unless ``--fina
 VecNormalize statistics, the run's config, learning curve, timing and the exact command lines. A residual
 agent's prior is embedded in the shipped ``model.zip`` (``agents.residual.embed_prior``):
 
-    python -m agents.ship --embed-prior agents/trained/BalArm-v0/sac_residual   # an agent shipped before
+    python -m agents.ship --embed-prior agents/trained/<env-id>/<name>   # a residual agent shipped before
 """
 from __future__ import annotations
 
 import argparse
+import shlex
 import shutil
+import sys
+import time
 from pathlib import Path
 
 import yaml
@@ -63,7 +66,10 @@ def main(argv=None) -> int:
     if a.embed_prior:
         print(f"{a.run}: prior {'embedded' if embed_shipped_prior(Path(a.run)) else 'none (not a residual agent)'}")
         return 0
-    print(ship(Path(a.run), a.name, a.final))
+    dest = ship(Path(a.run), a.name, a.final)
+    with (dest / "command.txt").open("a") as fh:   # the exact commands: the run's, then this one
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.ship {shlex.join(argv or sys.argv[1:])}\n")
+    print(dest)
     return 0
 
 

@@ -122,21 +122,23 @@ def test_module_prefixed_id_imports_the_package():
 
 # ---------------- the shipped agents in plain stable-baselines3 ----------------
 
-SHIPPED = [("sac_residual", "BalArm-v0", "SAC", 0), ("ppo_residual", "BalArmRandom-v0", "PPO", 3)]
+SHIPPED = [("dagger_mpc", "BalArm-v0", 0), ("dagger_mpc", "BalArmRandom-v0", 3)]
 
 
-@pytest.mark.parametrize("name, env_id, algo, seed", SHIPPED)
-def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id, algo, seed, monkeypatch, capsys):
-    """The README's recipe, as written (the PPO agent: its algorithm, directory, env and a seed swapped in):
-    one episode, the return within 1 % of the harness's."""
+@pytest.mark.parametrize("name, env_id, seed", SHIPPED)
+def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id, seed, monkeypatch, capsys):
+    """The README's recipe, as written (the random-task agent: its directory, env and a seed swapped in):
+    one episode, the return within 0.1 % of the harness's (which acts through MlpActor, in numpy)."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
     from agents.policy import resolve_policy
     from balarm_env.evaluation import evaluate
     d = f"agents/trained/{env_id}/{name}"
     code = snippet("sb3-load")
-    assert "SAC.load" in code and "VecNormalize.load" in code and "evaluate_policy" in code
-    if algo != "SAC":
-        code = (code.replace("SAC", algo).replace("agents/trained/BalArm-v0/sac_residual", d)
-                .replace('gym.make("BalArm-v0")', f'gym.make("{env_id}")'))
+    assert "PPO.load" in code and "VecNormalize.load" in code and "evaluate_policy" in code
+    assert "observe_action=True" in code
+    code = (code.replace("agents/trained/BalArm-v0/dagger_mpc", d)
+            .replace('gym.make("BalArm-v0"', f'gym.make("{env_id}"'))
     code = code.replace("print(evaluate_policy(", f"env.seed({seed})\nresult = (evaluate_policy(")
     monkeypatch.chdir(ROOT)
     ns: dict = {}
@@ -144,26 +146,29 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
         warnings.simplefilter("ignore")
         exec(compile(code, "README:sb3-load", "exec"), ns)
     plain = ns["result"][0]
-    assert type(ns["model"].policy).__name__.startswith("Residual")
-    harness = evaluate(resolve_policy(d, env_id), env_id, 1, seed)["per_episode"][0]["return"]
-    assert abs(plain - harness) <= 0.01 * abs(harness), (plain, harness)
-    if name == "sac_residual":
-        assert abs(harness - -81.419) < 5e-3   # the README's benchmark row
+    assert type(ns["model"].policy) is ActorCriticPolicy     # a plain MlpPolicy: nothing of BalArm's inside
+    pol = resolve_policy(d, env_id)
+    assert pol.actor is not None and pol.observation_kwargs == {"observe_action": True}
+    harness = evaluate(pol, env_id, 1, seed)["per_episode"][0]["return"]
+    assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
+    if env_id == "BalArm-v0":
+        assert abs(harness - -65.940) < 5e-3   # the README's benchmark row
 
 
-def test_a_bare_sb3_zip_is_evaluated_with_its_prior(tmp_path):
-    """A shipped model.zip copied alone (no config.yml, no statistics beside it would be wrong: copy both)."""
+def test_a_bare_sb3_zip_is_evaluated_with_its_observation(tmp_path):
+    """A shipped model.zip copied with its statistics (no config.yml): the harness reads the 26-entry
+    observation off the model and makes the env with observe_action=True."""
     import shutil
 
     from agents.policy import load_policy
     from balarm_env.evaluation import evaluate
-    src = ROOT / "agents/trained/BalArm-v0/sac_residual"
+    src = ROOT / "agents/trained/BalArm-v0/dagger_mpc"
     shutil.copy(src / "model.zip", tmp_path / "agent.zip")
     shutil.copy(src / "vecnormalize.pkl", tmp_path / "vecnormalize.pkl")
     pol = load_policy(tmp_path / "agent.zip")
-    assert pol.embedded and pol.residual == "passive" and pol.name.startswith("sac:")
+    assert not pol.embedded and pol.name.startswith("ppo:") and pol.observation_kwargs == {"observe_action": True}
     res = evaluate(pol, "BalArm-v0", 1, 0)
-    assert abs(res["per_episode"][0]["return"] - -81.419) < 5e-3
+    assert abs(res["per_episode"][0]["return"] - -65.940) < 5e-3
 
 
 # ---------------- the README's snippets ----------------

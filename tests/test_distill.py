@@ -54,3 +54,19 @@ def test_an_episode_is_the_same_whichever_worker_collects_it():
     assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1]) and one[2] == two[2]
     clean = collect("BalArmRandom-v0", seeds[:1], 1.0, (0, 0), None, None, kw, 30, log=lambda s: None)
     assert not np.array_equal(clean[0], one[0][:30])        # the noise moved the states (labels stay clean)
+
+
+def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path):
+    from agents.distill import main, plot_progress
+    lines = [{"round": k, "labels": 1000 * (k + 1), "wall_s": 60.0 * (k + 1), "eval_episodes": 5,
+              "eval": {"return": -100.0 / (k + 1), "rms_pitch": 1e-3 / (k + 1)}} for k in range(3)]
+    (tmp_path / "progress.json").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    (tmp_path / "reference.json").write_text(json.dumps({"pi-hydraulic": {"return": -150.0, "rms_pitch": 8e-4},
+                                                          "mpc-oracle": {"return": -60.0, "rms_pitch": 4e-4}}))
+    out = plot_progress(tmp_path)
+    assert out == tmp_path / "learning_curve.png" and out.stat().st_size > 10_000
+    out.unlink()
+    assert main(["--out", str(tmp_path), "--plot-only"]) == 0 and out.exists()
+    import pytest
+    with pytest.raises(SystemExit, match="no progress.json"):
+        main(["--out", str(tmp_path / "empty"), "--plot-only"])

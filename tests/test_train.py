@@ -231,6 +231,10 @@ def test_residual_agent_round_trip(tmp_path):
     pol = load_policy(run)
     assert pol.residual == "passive" and pol.residual_scale == 0.5
     assert pol.embedded   # the prior travels inside model.zip
+    import shutil
+    shutil.copy(run / "model.zip", tmp_path / "alone.zip")   # a bare zip: the prior still comes with it
+    alone = load_policy(tmp_path / "alone.zip")
+    assert alone.embedded and alone.residual == "passive" and alone.residual_scale == 0.5
     res = evaluate(pol, "BalArm-v0", 1, 0)
     assert res["per_episode"][0]["return"] < 0
     # plain SB3 loads base + residual: the same actions as the harness's policy, on normalised observations
