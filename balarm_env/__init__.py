@@ -31,10 +31,30 @@ def _use_source_keyed_numba_cache() -> None:
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "balarm_env" / f"numba-{h.hexdigest()[:16]}"
     try:
         cache.mkdir(parents=True, exist_ok=True)
+        os.utime(cache)   # "last used": what the pruning below reads
     except OSError:
         return
+    _prune_stale_caches(cache.parent, keep=cache)
     import numba
     numba.config.CACHE_DIR = str(cache)
+
+
+STALE_CACHE_DAYS = 14
+
+
+def _prune_stale_caches(root: Path, keep: Path, days: float = STALE_CACHE_DAYS) -> None:
+    """Delete ``numba-*`` cache directories under ``root`` (one per version of the sources) that no import
+    has used for ``days`` days. A directory still in use by another checkout is touched at its every import,
+    so it is never that old; errors (a concurrent delete, permissions) are ignored."""
+    import shutil
+    import time
+    cutoff = time.time() - days * 86400
+    try:
+        stale = [d for d in root.glob("numba-*") if d != keep and d.is_dir() and d.stat().st_mtime < cutoff]
+    except OSError:
+        return
+    for d in stale:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 _use_source_keyed_numba_cache()

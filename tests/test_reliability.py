@@ -160,3 +160,22 @@ def test_evaluate_checks_its_json_path_before_running(tmp_path):
     r = subprocess.run(CLI + ["evaluate", "--policy", "passive", "--json", str(tmp_path)], capture_output=True,
                        text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "is a directory" in r.stderr
+
+
+def test_numba_caches_unused_for_two_weeks_are_pruned(tmp_path):
+    import time
+
+    from balarm_env import STALE_CACHE_DAYS, _prune_stale_caches
+    now = time.time()
+    dirs = {name: tmp_path / f"numba-{name}" for name in ("current", "recent", "old")}
+    for d in dirs.values():
+        (d / "sub").mkdir(parents=True)
+        (d / "sub" / "x.nbi").write_bytes(b"0")
+    os.utime(dirs["recent"], (now, now - (STALE_CACHE_DAYS - 1) * 86400))
+    os.utime(dirs["old"], (now, now - (STALE_CACHE_DAYS + 1) * 86400))
+    os.utime(dirs["current"], (now, now - 100 * 86400))        # the one in use is kept whatever its age
+    (tmp_path / "other").mkdir()
+    os.utime(tmp_path / "other", (now, now - 100 * 86400))     # not a cache of ours: untouched
+    _prune_stale_caches(tmp_path, keep=dirs["current"])
+    assert dirs["current"].exists() and dirs["recent"].exists() and not dirs["old"].exists()
+    assert (tmp_path / "other").exists()
