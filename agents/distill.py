@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ._args import nonneg_int, pos_int
+from ._args import json_object, nonneg_int, pos_int
 from .checkpoints import _atomic_write
 from .experiment import EVAL_SEED0, TRAIN_SEED0
 
@@ -105,22 +105,25 @@ def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=No
     return np.array(obs_l, np.float32), np.array(act_l, np.float32), rets
 
 
+def _load_student(run: Path, env_id: str, env_kwargs: dict, env=None):
+    """The student saved in ``run`` and its frozen VecNormalize statistics (``env``: the model's env, if any)."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    import balarm_env  # noqa: F401
+    normalize = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make(env_id, **env_kwargs)]))
+    normalize.training = False
+    return PPO.load(run / "model.zip", env=env, device="cpu"), normalize
+
+
 def _collect_worker(job: dict):
     """One worker process's share of a round (spawned: it loads the student from the run directory)."""
     import torch
     torch.set_num_threads(1)
     student = normalize = None
     if job["run"] is not None:
-        import gymnasium as gym
-        from stable_baselines3 import PPO
-        from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-        import balarm_env  # noqa: F401
-        run = Path(job["run"])
-        student = PPO.load(run / "model.zip", device="cpu")
-        normalize = VecNormalize.load(str(run / "vecnormalize.pkl"),
-                                      DummyVecEnv([lambda: gym.make(job["env_id"], **job["env_kwargs"])]))
-        normalize.training = False
+        student, normalize = _load_student(Path(job["run"]), job["env_id"], job["env_kwargs"])
     lines = []
     out = collect(job["env_id"], job["seeds"], job["beta"], job["rng_key"], student, normalize,
                   job["teacher_kwargs"], job["max_steps"], lines.append, job["teacher"], job["noise"],
@@ -212,6 +215,13 @@ def references(env_id: str, episodes: int, env_kwargs: dict | None = None) -> di
     return out
 
 
+def _write_references(run: Path, env_id: str, episodes: int) -> None:
+    """``reference.json`` (:func:`references`), once per run directory."""
+    if not (run / "reference.json").exists():
+        _atomic_write(run / "reference.json", lambda p: Path(p).write_text(json.dumps(
+            references(env_id, episodes), indent=1)))
+
+
 def plot_progress(run: Path) -> Path | None:
     """``learning_curve.png``: the student's held-out return and RMS pitch after each round, against the
     teacher labels so far (environment steps) and against wall time, with pi-hydraulic and the teacher."""
@@ -272,8 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--eval-episodes", type=nonneg_int, default=5, help="held-out evaluation episodes per round")
     ap.add_argument("--teacher", default="mpc-oracle", choices=("mpc-oracle", "mpc"),
                     help="the expert: the MPC that knows the task (default) or the sensor-only one")
-    ap.add_argument("--teacher-kwargs", default="{}", help="JSON object of the teacher's options (e.g. horizon)")
-    ap.add_argument("--env-kwargs", default="{}",
+    ap.add_argument("--teacher-kwargs", type=json_object, default="{}",
+                    help="JSON object of the teacher's options (e.g. horizon)")
+    ap.add_argument("--env-kwargs", type=json_object, default="{}",
                     help='JSON object of env keywords, e.g. \'{"observe_action": true}\' (the student then sees its '
                          'own last action)')
     ap.add_argument("--noise", type=float, default=0.0,
@@ -298,28 +309,19 @@ def main(argv=None) -> int:
     import gymnasium as gym
     import torch
     torch.set_num_threads(args.threads)
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     import balarm_env  # noqa: F401
     from balarm_env.evaluation import evaluate
 
     from .policy import load_policy
-    teacher_kwargs = json.loads(args.teacher_kwargs)
-    if not isinstance(teacher_kwargs, dict):
-        raise SystemExit(f"--teacher-kwargs must be a JSON object, got {args.teacher_kwargs!r}")
-    env_kwargs = json.loads(args.env_kwargs)
-    if not isinstance(env_kwargs, dict):
-        raise SystemExit(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+    teacher_kwargs, env_kwargs = args.teacher_kwargs, args.env_kwargs
     if not 0.0 <= args.noise <= 1.0:
         raise SystemExit(f"--noise must be in [0, 1] (a std of normalised actions), got {args.noise}")
     run = Path(args.out).expanduser()
     if args.plot_only:
         if not (run / "progress.json").exists():
             raise SystemExit(f"{run} has no progress.json (not a distill run directory)")
-        if not (run / "reference.json").exists():
-            _atomic_write(run / "reference.json", lambda p: Path(p).write_text(json.dumps(
-                references(args.env, args.eval_episodes or 5), indent=1)))
+        _write_references(run, args.env, args.eval_episodes or 5)
         print(plot_progress(run))
         return 0
     run.mkdir(parents=True, exist_ok=True)
@@ -332,19 +334,15 @@ def main(argv=None) -> int:
         cfg = yaml.safe_load((run / "config.yml").read_text())
         d = np.load(run / "data.npz")
         obs, acts = d["obs"], d["acts"]
-        normalize = VecNormalize.load(str(run / "vecnormalize.pkl"),
-                                      DummyVecEnv([lambda: gym.make(args.env, **env_kwargs)]))
-        normalize.training = False
-        model = PPO.load(run / "model.zip", env=env, device="cpu")
+        model, normalize = _load_student(run, args.env, env_kwargs, env)
         first = int(cfg["distill"]["rounds_done"])
         print(f"resuming {run} after round {first - 1} ({len(obs)} labels)")
     else:
         first = 0
         obs = acts = normalize = None
         model = None
-    if args.eval_episodes and not (run / "reference.json").exists():
-        _atomic_write(run / "reference.json", lambda p: Path(p).write_text(json.dumps(
-            references(args.env, args.eval_episodes), indent=1)))
+    if args.eval_episodes:
+        _write_references(run, args.env, args.eval_episodes)
     wall0 = time.perf_counter() - (_last_wall(progress) if first else 0.0)
     for k in range(first, args.rounds + 1):
         t0 = time.perf_counter()

@@ -18,6 +18,12 @@ import yaml
 __all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy"]
 
 
+def observation_kwargs_of(model) -> dict:
+    """The env keywords a model's observation needs: ``observe_action=True`` for the 26-entry one."""
+    from balarm_env.envs.observation import NOBS_ALL
+    return {"observe_action": True} if getattr(model.observation_space, "shape", None) == (NOBS_ALL,) else {}
+
+
 class MlpActor:
     """The deterministic action of a stable-baselines3 ``ActorCriticPolicy`` with an MLP (PPO, A2C) in
     numpy: the same layers, the same float32 weights and the same clipping to the action space as
@@ -90,10 +96,7 @@ class SB3Policy:
             from baselines import make_controller
             self.base = make_controller(residual, env_id)
         self.actor = None if (self.embedded or self.base is not None) else MlpActor.of(model)
-        # the env keywords its observations need (the harness applies them): the 26-entry observation
-        from balarm_env.envs.observation import NOBS_ALL
-        shape = getattr(model.observation_space, "shape", None)
-        self.observation_kwargs = {"observe_action": True} if shape == (NOBS_ALL,) else {}
+        self.observation_kwargs = observation_kwargs_of(model)   # the harness makes its env with these
         self.obs_rms = obs_rms
         self.clip_obs = clip_obs
         self.epsilon = epsilon
@@ -210,9 +213,7 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
         raise ValueError(f"cannot load {model_path} as a {algo.upper()} model: {type(e).__name__}: {e}") from None
     target = env_id or trained_on or "BalArm-v0"
     if target in balarm_env.ENV_IDS:
-        from balarm_env.envs.observation import NOBS_ALL
-        wide = getattr(model.observation_space, "shape", None) == (NOBS_ALL,)
-        env = gym.make(target, **({"observe_action": True} if wide else {}))
+        env = gym.make(target, **observation_kwargs_of(model))
         if model.observation_space.shape != env.observation_space.shape or \
                 model.action_space.shape != env.action_space.shape:
             raise ValueError(f"{model_path} was trained on {trained_on or 'another env'} (obs "

@@ -9,9 +9,8 @@ observation goes to ``policy.predict(obs, state, episode_start, deterministic=Tr
 """
 from __future__ import annotations
 
-import time
-
 import json
+import time
 from pathlib import Path
 from typing import Any
 

@@ -71,14 +71,12 @@ ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS
 
 OBS_NAMES = tuple(f.name for f in OBS_FIELDS)
 OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
-OBS_SCALES = np.array([f.scale for f in OBS_FIELDS], dtype=np.float64)
-OBS_LOW = np.array([f.low for f in OBS_FIELDS], dtype=np.float32)
-OBS_HIGH = np.array([f.high for f in OBS_FIELDS], dtype=np.float32)
 NOBS = len(OBS_FIELDS)
 NOBS_ALL = len(ALL_FIELDS)   # with the action entries (what the compiled encoder always writes)
 ALL_SCALES = np.array([f.scale for f in ALL_FIELDS], dtype=np.float64)
 ALL_LOW = np.array([f.low for f in ALL_FIELDS], dtype=np.float32)
 ALL_HIGH = np.array([f.high for f in ALL_FIELDS], dtype=np.float32)
+OBS_SCALES, OBS_LOW, OBS_HIGH = ALL_SCALES[:NOBS].copy(), ALL_LOW[:NOBS].copy(), ALL_HIGH[:NOBS].copy()
 NPREVIEW = len(PREVIEW_TIMES)
 
 

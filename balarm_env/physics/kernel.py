@@ -592,8 +592,7 @@ def static_residual(q, mf, p):
     """At rest in configuration q = (y, theta, q1, q2, q3) with mf in the bellows: the y and theta rows of
     Q_springs - b_gravity (both 0 at the static equilibrium) and the compensating joint's holding torque
     (its row of b, less the end-stop torque). One call for :func:`balarm_env.physics.model.static_equilibrium`."""
-    pp = _joint_point(q[Q_1], 0.0, 0.0, q[Q_2], 0.0, 0.0, p)
-    main, comp = _arms_shared(q[Q_TH], q[Q_3], 0.0, 0.0, mf, pp, _frame(p), p)
+    main, comp = _arms_at(q, np.zeros(NQ), mf, p)
     Qy, Qth = _suspension_forces(q[Q_Y], q[Q_TH], 0.0, 0.0, p)
     b_y = _base_mass(mf, p) * p[P_G] + main.b_y + comp.b_y
     b_th = main.b_th + comp.b_th
