@@ -51,15 +51,16 @@ def action_dim_of(env) -> int:
 
 
 def static_loads(params_array: np.ndarray, theta, q1, q2, q3, fluid) -> np.ndarray:
-    """(N, 5) static loads (T_main, T_comp, holding torque, servo torques) from the physics kernel."""
+    """(N, kernel.NST) statics rows from the physics kernel (columns ``ST_*``: T_main, T_comp, the
+    compensating arm's gravity torque, the servo torques, ...), the base at rest at pitch ``theta``."""
     n = len(q3)
     Q = np.zeros((n, 5))
     Q[:, 1] = theta
     Q[:, 2] = q1
     Q[:, 3] = q2
     Q[:, 4] = q3
-    out = np.empty((n, 5))
-    K.static_loads(Q, np.ascontiguousarray(np.broadcast_to(fluid, (n,)), dtype=np.float64), params_array, out)
+    out = np.empty((n, K.NST))
+    K.statics(Q, np.ascontiguousarray(np.broadcast_to(fluid, (n,)), dtype=np.float64), params_array, out)
     return out
 
 
@@ -116,7 +117,7 @@ class Controller:
 
     def _hold(self, r: Readings, q3_ref: np.ndarray, n: int) -> np.ndarray:
         """Inner loop: PD on q3 plus the gravity feed-forward of the compensating arm [N m]."""
-        grav = static_loads(self._p, r.pitch, r.q1, r.q2, r.q3, r.fluid_mass)[:, 2]
+        grav = static_loads(self._p, r.pitch, r.q1, r.q2, r.q3, r.fluid_mass)[:, K.ST_HOLD]
         return grav + self.g("kp", n) * (q3_ref - r.q3) - self.g("kd", n) * r.q3_rate
 
     def _act(self, r: Readings, state: np.ndarray):
@@ -330,21 +331,21 @@ class ModelBased(Controller):
         """(q3*, m*, tau3*) of the balanced equilibrium (level base) for main-arm angles q1, q2."""
         fmax = p[K.P_MFMAX]
         one = lambda q3, mf: static_loads(p, 0.0, [q1], [q2], [q3], mf)[0]  # noqa: E731
-        t_main = one(q3_start, 0.0)[0]
-        c0 = one(q3_start, 0.0)[1]
-        c1 = one(q3_start, fmax)[1]
+        t_main = one(q3_start, 0.0)[K.ST_TMAIN]
+        c0 = one(q3_start, 0.0)[K.ST_TCOMP]
+        c1 = one(q3_start, fmax)[K.ST_TCOMP]
         m = (-t_main - c0) / (c1 - c0) * fmax if c1 != c0 else 0.0
         q3 = q3_start
         if not 0.0 <= m <= fmax:
             m = min(max(m, 0.0), fmax)
             for _ in range(8):  # Newton on q3 with the fill at its limit
-                a = one(q3, m)[1]
-                b = one(q3 + 1e-5, m)[1]
+                a = one(q3, m)[K.ST_TCOMP]
+                b = one(q3 + 1e-5, m)[K.ST_TCOMP]
                 slope = (b - a) / 1e-5
                 if abs(slope) < 1e-6:
                     break
                 q3 = float(np.clip(q3 + (-t_main - a) / slope, p[K.P_Q3MIN] + 0.05, p[K.P_Q3MAX] - 0.05))
-        tau = one(q3, m)[2]
+        tau = one(q3, m)[K.ST_HOLD]
         return q3, m, tau
 
     def _lqr(self, p, q1, q2, x_eq, tau_eq, gw):
@@ -407,7 +408,7 @@ class ModelBased(Controller):
             flow = self.g("fill_rate", n)[i] * p[K.P_QMAX] * DT
             state[i, 4] += np.clip(ms - state[i, 4], -flow, flow)
             q3s, ms = state[i, 3], state[i, 4]
-            taus = static_loads(p, 0.0, [q1l], [q2l], [q3s], ms)[0, 2]
+            taus = static_loads(p, 0.0, [q1l], [q2l], [q3s], ms)[0, K.ST_HOLD]
             y_s = 0.0  # the observation's bounce is already the deviation from static equilibrium
             x = np.array([r.bounce_dev[i], r.pitch[i], r.q3[i], r.bounce_rate[i], r.pitch_rate[i], r.q3_rate[i],
                           r.fluid_mass[i], r.valve_opening[i]])

@@ -131,6 +131,64 @@ def test_static_equilibrium_is_at_rest():
     assert abs(sim.state[K.X_Y] - eq.y) < 1e-12
 
 
+def test_statics_rows_match_the_model_api():
+    """kernel.statics (the equilibrium's residual, the holding torques, the free block of M, in one call)
+    against mass_matrix, bias_forces and arm_moments at rest, and the springs written out here."""
+    states = list(random_states(30, seed=11))
+    Q = np.array([q for q, _, _ in states])
+    MF = np.array([mf for _, _, mf in states])
+    out = np.empty((len(Q), K.NST))
+    K.statics(Q, MF, P.to_array(), out)
+    free = [K.Q_Y, K.Q_TH, K.Q_3]
+    for (q, _, mf), s in zip(states, out):
+        M, b = mass_matrix(q, mf, P), bias_forces(q, np.zeros(5), mf, P)
+        blk = np.array([[s[K.ST_MYY], s[K.ST_MYTH], s[K.ST_MY3]], [s[K.ST_MYTH], s[K.ST_MTHTH], s[K.ST_MTH3]],
+                        [s[K.ST_MY3], s[K.ST_MTH3], s[K.ST_M33]]])
+        np.testing.assert_allclose(blk, M[np.ix_(free, free)], rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose([s[K.ST_TAU1], s[K.ST_TAU2], s[K.ST_HOLD]], b[2:], rtol=1e-13, atol=1e-12)
+        tm, tc, _ = arm_moments(q, fluid_mass=mf, params=P)
+        np.testing.assert_allclose([s[K.ST_TMAIN], s[K.ST_TCOMP]], [tm, tc], rtol=1e-13, atol=1e-12)
+        y, th = q[0], q[1]
+        f1 = P.spring_k1 * (y + P.spring_h1 * th)
+        f2 = P.spring_k2 * (y - P.spring_h2 * th)
+        np.testing.assert_allclose([s[K.ST_RY], s[K.ST_RTH]],
+                                   [-(f1 + f2) - b[0], -(P.spring_h1 * f1 - P.spring_h2 * f2) - b[1]],
+                                   rtol=1e-12, atol=1e-9)
+        beyond = max(q[4] - P.q3_max, P.q3_min - q[4], 0.0)
+        assert s[K.ST_STOP] == pytest.approx(-math.copysign(P.stop_stiffness * beyond, q[4]), abs=1e-12)
+
+
+def test_equilibrium_torques_equal_the_sensors_at_rest():
+    sim = Simulator(P)
+    eq = sim.reset(MotionPlan(35 * DEG, -70 * DEG), q3=-0.4, fluid_mass=2.5)
+    s = sim.sensors
+    for a, b in ((eq.tau1, s.tau1), (eq.tau2, s.tau2), (eq.t_main, s.t_main), (eq.t_comp, s.t_comp)):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-12)
+
+
+def test_stiffest_modes_solve_the_generalised_eigenproblem():
+    """The Cholesky form of stiffest_modes against scipy's generalised solver on the full model's M."""
+    from scipy.linalg import eigvals
+
+    from balarm_env.physics.model import stiffest_modes
+    for k, (q, _, mf) in enumerate(random_states(5, seed=12)):
+        prm = P.replace(spring_k1=P.spring_k1 * 10 ** k, spring_k2=P.spring_k2 * 10 ** k)
+        free = [K.Q_Y, K.Q_TH, K.Q_3]
+        M = mass_matrix(q, mf, prm)[np.ix_(free, free)]
+        k1, k2, h1, h2 = prm.spring_k1, prm.spring_k2, prm.spring_h1, prm.spring_h2
+        c1, c2 = prm.damper_c1, prm.damper_c2
+        Kf = np.array([[k1 + k2, k1 * h1 - k2 * h2, 0], [k1 * h1 - k2 * h2, k1 * h1 ** 2 + k2 * h2 ** 2, 0],
+                       [0, 0, prm.stop_stiffness]])
+        Cf = np.array([[c1 + c2, c1 * h1 - c2 * h2, 0], [c1 * h1 - c2 * h2, c1 * h1 ** 2 + c2 * h2 ** 2, 0],
+                       [0, 0, prm.stop_damping]])
+        ref = eigvals(np.block([[np.zeros((3, 3)), np.eye(3)], [-Kf, -Cf]]),
+                      np.block([[np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M]]))
+        got = stiffest_modes(q, mf, prm)
+        key = lambda z: (round(z.real, 3), round(z.imag, 3))  # noqa: E731
+        # (the two differ in the 9th digit for the stiffest springs here, 10^4 x the defaults)
+        np.testing.assert_allclose(sorted(got, key=key), sorted(ref, key=key), rtol=1e-7)
+
+
 # ---------------- energy and power ----------------
 
 def test_energy_conserved_without_dampers():

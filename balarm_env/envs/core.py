@@ -244,22 +244,6 @@ def _sum_reward(row):
 
 
 @njit(cache=True)
-def refresh_rows(B, plans, P, C, lo, hi, first, last):
-    """Recompute sensors, observation and info of rows first..last-1 from their state (after a reset)."""
-    for i in range(first, last):
-        row = B[i]
-        p = P[0] if P.shape[0] == 1 else P[i]
-        K.sensors(row[R_T], row[R_X:R_X + K.NX], row[R_ACT] * p[K.P_TAUMAX], 0.0, plans[i], p,
-                  row[R_S:R_S + K.NS])
-        for j in range(NRW):
-            row[R_INFO + j] = 0.0
-        row[R_REWARD] = 0.0
-        row[R_STATUS] = 0.0
-        _observe(row, plans[i], p, C, lo, hi)
-        _info(row)
-
-
-@njit(cache=True)
 def actions_finite(B):
     """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
     for i in range(B.shape[0]):
@@ -277,17 +261,32 @@ def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
 
     Finite actions are clipped to [-1, 1]. A row whose state turns non-finite, or leaves the model's
     physical range (DIVERGED_*), keeps its previous observation, and its reward is only the failure penalty.
+
+    With n_sub = 0 (after a reset) nothing moves: sensors, observation and info are recomputed from each
+    row's state, with zero reward. One compiled function for both keeps the cold start short.
     """
     for i in range(first, last):
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
-        a0 = min(max(row[R_ACT], -1.0), 1.0)
-        a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
-        row[R_ACT] = a0
-        row[R_ACT + 1] = a1
-        u = K.valve_target(a1, p)
-        row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], a0 * p[K.P_TAUMAX], u, plans[i], p, dt, n_sub,
-                                 row[R_S:R_S + K.NS])
+        refresh = n_sub == 0   # after a reset: sensors at the state as it is, under the held torque
+        if refresh:
+            tau, u = row[R_ACT] * p[K.P_TAUMAX], 0.0
+        else:
+            a0 = min(max(row[R_ACT], -1.0), 1.0)
+            a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
+            row[R_ACT] = a0
+            row[R_ACT + 1] = a1
+            tau, u = a0 * p[K.P_TAUMAX], K.valve_target(a1, p)
+        # (one call site: each would be a copy of the whole stepper in the compiled code)
+        row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], tau, u, plans[i], p, dt, n_sub, row[R_S:R_S + K.NS])
+        if refresh:
+            for j in range(NRW):
+                row[R_INFO + j] = 0.0
+            row[R_REWARD] = 0.0
+            row[R_STATUS] = 0.0
+            _observe(row, plans[i], p, C, lo, hi)
+            _info(row)
+            continue
         status = 0.0
         for j in range(K.NX):
             if not math.isfinite(row[R_X + j]):
@@ -402,7 +401,7 @@ class BatchEngine:
         self.B[i] = row
         self.plans[i] = plan
         self.P[i] = p
-        refresh_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, i, i + 1)
+        env_step_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, 0, i, i + 1)   # no step
 
     def _step_threaded(self, k: int) -> bool:
         """Split the rows into k contiguous ranges: k - 1 run on a persistent thread pool, one here.

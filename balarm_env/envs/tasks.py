@@ -161,18 +161,18 @@ def balance_margin(params: Params, plan: MotionPlan, horizon: float = 10.0) -> f
     for mf in (0.0, params.fluid_max):
         Q = np.zeros((len(q3), 5))
         Q[:, 4] = q3
-        out = np.empty((len(q3), 5))
-        K.static_loads(Q, np.full(len(q3), mf), p, out)
-        ok = np.abs(out[:, 2]) <= params.tau_max
+        out = np.empty((len(q3), K.NST))
+        K.statics(Q, np.full(len(q3), mf), p, out)
+        ok = np.abs(out[:, K.ST_HOLD]) <= params.tau_max
         if ok.any():
-            best_lo = min(best_lo, out[ok, 1].min())
-            best_hi = max(best_hi, out[ok, 1].max())
+            best_lo = min(best_lo, out[ok, K.ST_TCOMP].min())
+            best_hi = max(best_hi, out[ok, K.ST_TCOMP].max())
     times = _plan_times(plan, horizon)
     Q = np.zeros((len(times), 5))
     Q[:, 2:4] = plan.sample(times)
-    out = np.empty((len(times), 5))
-    K.static_loads(Q, np.zeros(len(times)), p, out)
-    need = -out[:, 0]
+    out = np.empty((len(times), K.NST))
+    K.statics(Q, np.zeros(len(times)), p, out)
+    need = -out[:, K.ST_TMAIN]
     return float(min((need - best_lo).min(), (best_hi - need).min()))
 
 

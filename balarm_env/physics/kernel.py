@@ -56,7 +56,8 @@ from .._jit import njit
 
 # Compiled helpers called only from compiled code: no Python wrapper (it cuts the cold compile by about a third).
 # ``_inlined`` ones are inlined into their callers by numba: used for the right-hand side's pieces, each
-# at one or two call sites only, so that an RK4 stage is one straight run of scalar code.
+# at one or two call sites only, so that an RK4 stage is one straight run of scalar code, and for the thin
+# wrappers whose own compilation would only repeat their callees' machine code.
 _internal = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 _inlined = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 
@@ -336,8 +337,10 @@ def _arms(th, q3, thd, q3d, mf, pp, fr, p):
 @_internal
 def _arms_shared(th, q3, thd, q3d, mf, pp, fr, p):
     """:func:`_arms` as one compiled function shared by the callers off the RK4 hot path (sensors, M and
-    b, static loads): the arm terms are compiled twice in all (here and inlined in the stepper's stages),
-    which keeps the cold compile short."""
+    b, statics): the arm terms are compiled twice in all (here and inlined in the stepper's stages), which
+    keeps the cold compile short. (Every compiled function also emits machine code for whatever it calls,
+    so the env's cold start compiles as few functions as possible: :func:`statics` for the reset, and the
+    env's one step function, into which :func:`step_system` and the sensors are inlined.)"""
     return _arms(th, q3, thd, q3d, mf, pp, fr, p)
 
 
@@ -513,7 +516,7 @@ def sensors(t, x, tau3, u, plan, p, out):
     _write_sensors(_state(x), _plan_point(plan, t, p), _frame(p), tau3, p, out)
 
 
-@_internal
+@_inlined
 def _arms_at(q, qd, mf, p):
     pp = _joint_point(q[Q_1], qd[Q_1], 0.0, q[Q_2], qd[Q_2], 0.0, p)
     return _arms_shared(q[Q_TH], q[Q_3], qd[Q_TH], qd[Q_3], mf, pp, _frame(p), p)
@@ -573,49 +576,77 @@ def gravity_potential(q, mf, p):
     return g * ((_base_mass(mf, p) + main.m + comp.m) * q[Q_Y] + main.m_height + comp.m_height)
 
 
+# ---- statics row layout (:func:`statics`): the system at rest in one configuration ----
+ST_TMAIN = 0     # main arm's moment on the base about its COM (gravity only) [N m]
+ST_TCOMP = 1     # compensating arm's moment on the base [N m]
+ST_HOLD = 2      # the compensating arm's gravity torque about its joint (its row of b) [N m]
+ST_TAU1 = 3      # main-arm servo torque that holds joint 1 [N m]
+ST_TAU2 = 4      # main-arm servo torque that holds joint 2 [N m]
+ST_STOP = 5      # end-stop torque on the compensating joint at rest (0 within its travel) [N m]
+ST_RY = 6        # y row of Q_springs - b: zero at the static equilibrium [N]
+ST_RTH = 7       # theta row of Q_springs - b [N m]
+ST_MYY = 8       # the free (y, theta, q3) block of M: M_yy [kg]
+ST_MYTH = 9      # M_y,theta [kg m]
+ST_MY3 = 10      # M_y,q3 [kg m]
+ST_MTHTH = 11    # M_theta,theta [kg m^2]
+ST_MTH3 = 12     # M_theta,q3 [kg m^2]
+ST_M33 = 13      # M_q3,q3 [kg m^2]
+NST = 14
+
+
 @njit(cache=True)
-def static_loads(Q, MF, p, out):
-    """Static gravity loads of many configurations (rows of Q, bellows fluid MF[i], base at rest):
-    out[i] = (T_main, T_comp, holding torque of the compensating joint, servo torque 1, servo torque 2)."""
-    zero = np.zeros(NQ)
+def statics(Q, MF, p, out):
+    """The system at rest (q' = 0) in many configurations: row i of ``out`` (layout ``ST_*``) for
+    configuration ``Q[i]`` = (y, theta, q1, q2, q3) with ``MF[i]`` in the bellows. One compiled call
+    serves the static equilibrium (its residual and holding torques), the RK4 stability check (the free
+    block of M) and the baselines' gravity feed-forward."""
+    fr = _frame(p)
     for i in range(Q.shape[0]):
-        main, comp = _arms_at(Q[i], zero, MF[i], p)
-        out[i, 0] = -main.b_th
-        out[i, 1] = -comp.b_th
-        out[i, 2] = comp.b_a
-        out[i, 3] = main.b_a
-        out[i, 4] = main.b_b
+        q = Q[i]
+        mf = MF[i]
+        pp = _joint_point(q[Q_1], 0.0, 0.0, q[Q_2], 0.0, 0.0, p)
+        main, comp = _arms_shared(q[Q_TH], q[Q_3], 0.0, 0.0, mf, pp, fr, p)
+        mb = _base_mass(mf, p)
+        Qy, Qth = _suspension_forces(q[Q_Y], q[Q_TH], 0.0, 0.0, p)
+        o = out[i]
+        o[ST_TMAIN] = -main.b_th
+        o[ST_TCOMP] = -comp.b_th
+        o[ST_HOLD] = comp.b_a
+        o[ST_TAU1] = main.b_a
+        o[ST_TAU2] = main.b_b
+        o[ST_STOP] = _stop_torque(q[Q_3], 0.0, p)
+        o[ST_RY] = Qy - (mb * p[P_G] + main.b_y + comp.b_y)
+        o[ST_RTH] = Qth - (main.b_th + comp.b_th)
+        o[ST_MYY] = mb + main.m + comp.m
+        o[ST_MYTH] = main.m_yth + comp.m_yth
+        o[ST_MY3] = comp.m_ya
+        o[ST_MTHTH] = p[P_IB] + main.m_thth + comp.m_thth
+        o[ST_MTH3] = comp.m_tha
+        o[ST_M33] = comp.m_aa
 
 
-@njit(cache=True)
-def static_residual(q, mf, p):
-    """At rest in configuration q = (y, theta, q1, q2, q3) with mf in the bellows: the y and theta rows of
-    Q_springs - b_gravity (both 0 at the static equilibrium) and the compensating joint's holding torque
-    (its row of b, less the end-stop torque). One call for :func:`balarm_env.physics.model.static_equilibrium`."""
-    main, comp = _arms_at(q, np.zeros(NQ), mf, p)
-    Qy, Qth = _suspension_forces(q[Q_Y], q[Q_TH], 0.0, 0.0, p)
-    b_y = _base_mass(mf, p) * p[P_G] + main.b_y + comp.b_y
-    b_th = main.b_th + comp.b_th
-    return Qy - b_y, Qth - b_th, comp.b_a - _stop_torque(q[Q_3], 0.0, p)
-
-
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def step_system(x, t, tau3, u, plan, p, dt, n_sub, s):
     """Advance one system by one control step of length dt (n_sub RK4 substeps) from time t.
 
     x: its state (NX,), updated in place; s: its sensor row (NS,), written at the end. The plan is
     evaluated once per distinct stage time; a state that turns non-finite stops integrating for the rest
-    of the step. Returns the new time t + dt.
+    of the step. Returns the new time t + dt. With n_sub = 0 nothing moves: only the sensor row at time t
+    is written (what :func:`sensors` does; the env's reset uses it so that its one compiled call serves both).
+    Inlined by numba into its callers (:func:`step_batch`, the env's step), which it has one call site in
+    each: compiled on its own and then linked, its machine code would be emitted twice.
     """
     fr = _frame(p)
     target = valve_target(u, p)
-    if p[P_TAUV] == 0.0:   # instantaneous valves: the opening is the command
+    if p[P_TAUV] == 0.0 and n_sub > 0:   # instantaneous valves: the opening is the command
         x[X_OPEN] = target
     xs = _state(x)
-    h = dt / n_sub
+    # (n_sub = 0 runs no substep and reaches the one sensor call below: each call site here is a copy of
+    # the arm terms in the compiled code)
+    h = dt / n_sub if n_sub > 0 else 0.0
     hh = 0.5 * h
     h6 = h / 6.0
-    t_end = t + dt
+    t_end = t + dt if n_sub > 0 else t
     pp0 = _plan_point(plan, t, p)
     finite = True
     for k in range(n_sub):

@@ -160,18 +160,19 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     q1, q2, q3 = (as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
     mf = _fluid(fluid_mass, p)
 
-    def residual(y, th):
-        ry, rth, _ = K.static_residual(np.array([y, th, q1, q2, q3]), mf, p)   # the kernel's terms
-        return np.array([ry, rth])
-
+    # one compiled call per Newton iteration: the residual at x and at x +- d along y and theta
+    Q = np.zeros((5, 5))
+    Q[:, K.Q_1], Q[:, K.Q_2], Q[:, K.Q_3] = q1, q2, q3
+    MF = np.full(5, mf)
+    out = np.empty((5, K.NST))
+    step = 1e-6 * np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    res = [K.ST_RY, K.ST_RTH]
     x = np.zeros(2)
     for _ in range(50):
-        r = residual(*x)
-        J = np.empty((2, 2))
-        for j in range(2):
-            d = np.zeros(2)
-            d[j] = 1e-6
-            J[:, j] = (residual(*(x + d)) - residual(*(x - d))) / 2e-6
+        Q[:, :2] = x + step
+        K.statics(Q, MF, p, out)
+        r = out[0, res]
+        J = np.column_stack([(out[1, res] - out[2, res]) / 2e-6, (out[3, res] - out[4, res]) / 2e-6])
         dx = np.linalg.solve(J, -r)
         x = x + dx
         if np.max(np.abs(dx)) < 1e-15 or np.all(np.abs(dx) <= 1e-13 * np.abs(x)):   # (relative: huge loads)
@@ -180,14 +181,12 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
         raise ValueError(f"no static equilibrium found for q = ({q1:.4g}, {q2:.4g}, {q3:.4g}) rad with "
                          f"{mf:.4g} kg in the bellows (last y = {x[0]:.4g} m, pitch = {x[1]:.4g} rad): check that the "
                          "springs (spring_k1, spring_k2) can carry the masses")
-    xs = np.array([x[0], x[1], q3, 0.0, 0.0, 0.0, mf, 0.0])
-    plan = MotionPlan(q1, q2).array
-    S = np.empty(K.NS)
-    # Holding torque: the compensating-joint row of b (end stops included if q3 is outside its travel).
-    _, _, tau3 = K.static_residual(np.array([x[0], x[1], q1, q2, q3]), mf, p)
-    K.sensors(0.0, xs, tau3, 0.0, plan, p, S)
-    return Equilibrium(float(x[0]), float(x[1]), float(tau3), float(S[K.S_TAU1]), float(S[K.S_TAU2]),
-                       float(S[K.S_TMAIN]), float(S[K.S_TCOMP]))
+    Q[0, :2] = x
+    K.statics(Q[:1], MF[:1], p, out[:1])
+    s = out[0]
+    # Holding torque: the compensating joint's gravity torque, less the end stops' if q3 is outside its travel.
+    return Equilibrium(float(x[0]), float(x[1]), float(s[K.ST_HOLD] - s[K.ST_STOP]), float(s[K.ST_TAU1]),
+                       float(s[K.ST_TAU2]), float(s[K.ST_TMAIN]), float(s[K.ST_TCOMP]))
 
 
 class Sensors(NamedTuple):
@@ -359,8 +358,13 @@ def stiffest_modes(q, fluid_mass: float, params: Params | None = None) -> np.nda
     the mass matrix's free block against the suspension's springs and dampers and the end stops' (taken as
     engaged, the stiffest case). Gravity's small geometric stiffness is left out."""
     params = Params() if params is None else params
-    free = [K.Q_Y, K.Q_TH, K.Q_3]
-    M = mass_matrix(q, fluid_mass, params)[np.ix_(free, free)]
+    p = _check_params(params)
+    out = np.empty((1, K.NST))
+    K.statics(as_vector("q", q, 5)[None].copy(), np.array([_fluid(fluid_mass, p)]), p, out)
+    s = out[0]
+    M = np.array([[s[K.ST_MYY], s[K.ST_MYTH], s[K.ST_MY3]],
+                  [s[K.ST_MYTH], s[K.ST_MTHTH], s[K.ST_MTH3]],
+                  [s[K.ST_MY3], s[K.ST_MTH3], s[K.ST_M33]]])   # M's free block, as the stepper solves it
     k1, k2, c1, c2 = params.spring_k1, params.spring_k2, params.damper_c1, params.damper_c2
     h1, h2 = params.spring_h1, params.spring_h2
     Kf = np.array([[k1 + k2, k1 * h1 - k2 * h2, 0.0],
@@ -369,11 +373,17 @@ def stiffest_modes(q, fluid_mass: float, params: Params | None = None) -> np.nda
     Cf = np.array([[c1 + c2, c1 * h1 - c2 * h2, 0.0],
                    [c1 * h1 - c2 * h2, c1 * h1 ** 2 + c2 * h2 ** 2, 0.0],
                    [0.0, 0.0, params.stop_damping]])
-    from scipy.linalg import eigvals
-    # det(λ² M + λ C + K) = 0 as a generalised eigenproblem (no inverse of a possibly ill-conditioned M)
-    A = np.block([[np.zeros((3, 3)), np.eye(3)], [-Kf, -Cf]])
-    B = np.block([[np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M]])
-    lam = eigvals(A, B)
+    # det(λ² M + λ C + K) = 0. M = L L^T (symmetric positive definite): with z = L^T x the problem is the
+    # standard one of the companion matrix of (L^-1 K L^-T, L^-1 C L^-T), no inverse of M itself.
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(M))
+    except np.linalg.LinAlgError:   # not positive definite (degenerate masses): the generalised problem
+        from scipy.linalg import eigvals
+        lam = eigvals(np.block([[np.zeros((3, 3)), np.eye(3)], [-Kf, -Cf]]),
+                      np.block([[np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M]]))
+        return lam[np.isfinite(lam)]
+    A = np.block([[np.zeros((3, 3)), np.eye(3)], [-(Li @ Kf @ Li.T), -(Li @ Cf @ Li.T)]])
+    lam = np.linalg.eigvals(A)
     return lam[np.isfinite(lam)]
 
 
