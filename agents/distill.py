@@ -11,7 +11,9 @@ labels so far (mean squared error of its Gaussian's mean to the teacher's action
 A run directory (outside the work tree, e.g. ``~/runs/dagger_random``) holds ``data.npz`` (every label),
 ``model.zip`` + ``vecnormalize.pkl`` + ``config.yml`` (loadable by ``PPO.load`` / ``VecNormalize.load``,
 the harness, and ``balarm train --resume``-free fine-tuning), ``progress.json`` (one line per round:
-labels, the student's fit, its held-out evaluation score) and ``command.txt``. Every file is written
+labels, the student's fit, its held-out evaluation score) and ``command.txt``. ``best/`` holds the round
+with the best held-out score (``--best-by``; SB3 EvalCallback's layout, which ``agents.ship`` ships; the
+evaluation seeds are the harness's EVAL_SEED0 + k, disjoint from the benchmark's). Every file is written
 atomically after each round; ``--resume`` continues after the last complete round.
 
     python -m agents.distill --env BalArmRandom-v0 --rounds 8 --episodes 10 --out ~/runs/dagger_random
@@ -261,6 +263,27 @@ def plot_progress(run: Path) -> Path | None:
     return out
 
 
+def _best_score(progress: Path, key: str) -> float | None:
+    """The best held-out score so far (lower rms_pitch or higher return, as ``key`` says), or None."""
+    lines = [json.loads(x) for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
+    vals = [ln["eval"][key] for ln in lines if ln.get("eval")]
+    if not vals:
+        return None
+    return min(vals) if key == "rms_pitch" else max(vals)
+
+
+def _is_better(score: float, best: float | None, key: str) -> bool:
+    return best is None or (score < best if key == "rms_pitch" else score > best)
+
+
+def _save_best(run: Path) -> None:
+    """Copy the round just saved to ``best/`` (the layout of SB3's EvalCallback, which agents.ship reads)."""
+    import shutil
+    (run / "best").mkdir(exist_ok=True)
+    for src, dst in (("model.zip", "best_model.zip"), ("vecnormalize.pkl", "vecnormalize.pkl")):
+        _atomic_write(run / "best" / dst, lambda p, src=src: shutil.copyfile(run / src, p))
+
+
 def _last_wall(progress: Path) -> float:
     """Wall time of the last complete round (a resumed run's clock goes on from there)."""
     lines = [x for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
@@ -280,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--epochs", type=pos_int, default=30)
     ap.add_argument("--net-width", type=pos_int, default=128)
     ap.add_argument("--eval-episodes", type=nonneg_int, default=5, help="held-out evaluation episodes per round")
+    ap.add_argument("--best-by", choices=("return", "rms_pitch"), default="return",
+                    help="the held-out score that picks the round kept in best/ (what agents.ship ships)")
     ap.add_argument("--teacher", default="mpc-oracle", choices=("mpc-oracle", "mpc"),
                     help="the expert: the MPC that knows the task (default) or the sensor-only one")
     ap.add_argument("--teacher-kwargs", type=json_object, default="{}",
@@ -344,6 +369,7 @@ def main(argv=None) -> int:
     if args.eval_episodes:
         _write_references(run, args.env, args.eval_episodes)
     wall0 = time.perf_counter() - (_last_wall(progress) if first else 0.0)
+    best = _best_score(progress, args.best_by) if first else None
     for k in range(first, args.rounds + 1):
         t0 = time.perf_counter()
         n_ep = args.bc_episodes if k == 0 else args.episodes
@@ -371,8 +397,12 @@ def main(argv=None) -> int:
         if args.eval_episodes:
             res = evaluate(load_policy(run), args.env, args.eval_episodes, EVAL_SEED0)
             score = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
+            if _is_better(score[args.best_by], best, args.best_by):
+                best = score[args.best_by]
+                _save_best(run)
         line = {"round": k, "beta": beta, "labels": int(len(obs)), "fit_mse": loss, "eval_episodes": args.eval_episodes,
-                "rollout_return_mean": float(np.mean(rets)), "eval": score, "round_s": round(time.perf_counter() - t0, 1),
+                "rollout_return_mean": float(np.mean(rets)), "eval": score,
+                "best": bool(score is not None and score[args.best_by] == best), "round_s": round(time.perf_counter() - t0, 1),
                 "wall_s": round(time.perf_counter() - wall0, 1)}
         with progress.open("a") as fh:
             fh.write(json.dumps(line) + "\n")
