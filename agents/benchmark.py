@@ -9,6 +9,8 @@ pitch, with the targets against pi-hydraulic marked, and each policy's RMS pitch
 ``mpc-oracle``'s, the floor).
 
 ``mpc-oracle`` knows the true task (an upper bound, not a fair baseline); ``mpc`` acts from the sensors.
+A distilled agent whose teacher ran with other options (its config.yml's ``distill.teacher_kwargs``) gets
+that teacher as a row of its own, ``mpc-oracle key=value``, and its ratio to it.
 On the deterministic ``BalArm-v0`` every seed gives the same episode, so the two MPCs (much slower than
 the other baselines) run ``MPC_DETERMINISTIC_EPISODES`` episodes there.
 """
@@ -38,8 +40,22 @@ def shipped_agents(env_id: str) -> list[Path]:
     return sorted(p for p in root.glob("*") if (p / "config.yml").exists()) if root.exists() else []
 
 
+def teacher_of(agent: Path) -> tuple[str, dict] | None:
+    """(teacher name, its options) of a distilled agent whose teacher ran with non-default options, from
+    its config.yml; None otherwise (the default teacher is already a benchmark row)."""
+    import yaml
+    d = (yaml.safe_load((agent / "config.yml").read_text()) or {}).get("distill") or {}
+    return (d["teacher"], dict(d["teacher_kwargs"])) if d.get("teacher_kwargs") else None
+
+
+def teacher_name(teacher: str, kwargs: dict) -> str:
+    return f"{teacher} " + ",".join(f"{k}={v}" for k, v in sorted(kwargs.items()))
+
+
 def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
         include_mpc: bool = True) -> list[dict]:
+    """Every baseline, then (``include_agents``) every shipped agent, and the teacher of a distilled agent
+    where it ran with other options than the ``mpc-oracle`` row's (named ``mpc-oracle key=value``)."""
     results = []
     for env_id, n in episodes.items():
         for name in BASELINES:
@@ -48,11 +64,23 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
             k = min(n, MPC_DETERMINISTIC_EPISODES) if name in MPCS and env_id == "BalArm-v0" else n
             results.append(evaluate(resolve_policy(name, env_id), env_id, k, seed, policy_name=name))
         if include_agents:
+            teachers = []
             for path in shipped_agents(env_id):
                 r = evaluate(resolve_policy(str(path), env_id), env_id, n, seed)
                 r["policy"] = f"{path.name} (agents/trained/{env_id}/{path.name})"
                 results.append(r)
+                t = teacher_of(path)
+                if t is not None and include_mpc and t not in teachers:
+                    teachers.append(t)
+            for name, kw in teachers:
+                k = min(n, MPC_DETERMINISTIC_EPISODES) if env_id == "BalArm-v0" else n
+                results.append(evaluate(resolve_policy(name, env_id, kw), env_id, k, seed,
+                                        policy_name=teacher_name(name, kw)))
     return results
+
+
+def _is_mpc(policy: str) -> bool:
+    return policy.split(" ")[0] in MPCS and "(" not in policy
 
 
 def ratios(results: list[dict]) -> list[str]:
@@ -60,7 +88,7 @@ def ratios(results: list[dict]) -> list[str]:
     lines = []
     by = {(r["env"], r["policy"]): r for r in results}
     for r in results:
-        if r["policy"] in MPCS and (r["env"], "pi-hydraulic") in by:
+        if _is_mpc(r["policy"]) and (r["env"], "pi-hydraulic") in by:
             ref = by[(r["env"], "pi-hydraulic")]["aggregate"]
             a = r["aggregate"]
             q = {k: a[k]["mean"] / ref[k]["mean"] for k in ("rms_pitch", "max_abs_bounce", "rms_pitch_after_1s")}
@@ -83,6 +111,11 @@ def ratios(results: list[dict]) -> list[str]:
         mp = a["max_abs_pitch"]["mean"] / ref["max_abs_pitch"]["mean"]
         bb = a["max_abs_bounce"]["mean"] / ref["max_abs_bounce"]["mean"]
         fl = f", {a['rms_pitch']['mean'] / floor['aggregate']['rms_pitch']['mean']:.2f}× mpc-oracle" if floor else ""
+        path = TRAINED / env / r["policy"].split(" ")[0]
+        t = teacher_of(path) if (path / "config.yml").exists() else None
+        if t is not None and (env, teacher_name(*t)) in by:
+            fl += (f", {a['rms_pitch']['mean'] / by[(env, teacher_name(*t))]['aggregate']['rms_pitch']['mean']:.2f}× "
+                   f"its teacher ({teacher_name(*t)})")
         us = r.get("us_per_action", float("nan"))
         ok = (rp <= TARGETS[env] and bb <= BOUNCE_TARGETS[env] and a["failures"]["mean"] == 0
               and us <= US_PER_ACTION_MAX)

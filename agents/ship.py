@@ -35,11 +35,30 @@ def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
     for f in ("config.yml", "learning_curve.png", "command.txt", "timing.json"):
         if (run / f).exists():
             shutil.copy(run / f, dest / f)
+    if not final:
+        _record_best_round(run, dest)
     embed_shipped_prior(dest)
     size = sum(p.stat().st_size for p in dest.iterdir())
     if size > LIMIT:
         raise SystemExit(f"{dest} is {size / 2**20:.1f} MB, over the 5 MB limit")
     return dest
+
+
+def _record_best_round(run: Path, dest: Path) -> None:
+    """A distill run's best/ model is one round's (progress.json flags it): the shipped config.yml says which
+    round and how many teacher labels that model was fitted on."""
+    import json
+    progress = run / "progress.json"
+    if not progress.exists():
+        return
+    lines = [json.loads(x) for x in progress.read_text().splitlines() if x.strip()]
+    best = [ln for ln in lines if ln.get("best")]
+    if not best:
+        return
+    cfg = yaml.safe_load((dest / "config.yml").read_text())
+    cfg.setdefault("distill", {}).update(shipped_round=int(best[-1]["round"]), shipped_labels=int(best[-1]["labels"]),
+                                         shipped_eval=best[-1].get("eval"))
+    (dest / "config.yml").write_text(yaml.safe_dump(cfg, sort_keys=False))
 
 
 def embed_shipped_prior(dest: Path) -> bool:

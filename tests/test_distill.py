@@ -45,8 +45,12 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     assert [ln["round"] for ln in lines] == [0, 1, 2] and lines[-1]["labels"] == 160
 
 
-def test_the_best_round_on_held_out_seeds_is_kept_for_shipping(tmp_path):
+def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypatch):
+    import agents.ship
     from agents.distill import main
+    from agents.experiment import EVAL_SEED0
+    from agents.policy import load_policy
+    from balarm_env.evaluation import evaluate
     run = tmp_path / "dagger"
     args = [a if a != "0" else "1" for a in TINY] + ["--rounds", "1", "--out", str(run), "--best-by", "rms_pitch"]
     assert args[args.index("--eval-episodes") + 1] == "1"
@@ -54,19 +58,14 @@ def test_the_best_round_on_held_out_seeds_is_kept_for_shipping(tmp_path):
     lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
     scores = [ln["eval"]["rms_pitch"] for ln in lines]
     k = int(np.argmin(scores))
-    assert [ln["best"] for ln in lines][k] and lines[0]["best"]      # round 0 is the first best
-    # best/ holds that round's model: its held-out score is the one recorded
-    from agents.policy import load_policy
-    from balarm_env.evaluation import evaluate
-    from agents.experiment import EVAL_SEED0
+    assert lines[0]["best"] and lines[1]["best"] == (scores[1] < scores[0])   # round 0 is the first best
     assert (run / "best" / "best_model.zip").exists() and (run / "best" / "vecnormalize.pkl").exists()
-    import shutil
-    probe = tmp_path / "probe"
-    probe.mkdir()
-    shutil.copy(run / "best" / "best_model.zip", probe / "model.zip")
-    for f in ("vecnormalize.pkl", "config.yml"):
-        shutil.copy(run / f, probe / f)
-    got = evaluate(load_policy(probe), "BalArmRandom-v0", 1, EVAL_SEED0)["aggregate"]["rms_pitch"]["mean"]
+    # agents.ship ships best/ and records its round; the shipped model scores what that round scored
+    monkeypatch.setattr(agents.ship, "TRAINED", tmp_path / "trained")
+    dest = agents.ship.ship(run, "dagger_mpc")
+    cfg = yaml.safe_load((dest / "config.yml").read_text())
+    assert cfg["distill"]["shipped_round"] == k and cfg["distill"]["shipped_labels"] == lines[k]["labels"]
+    got = evaluate(load_policy(dest), "BalArmRandom-v0", 1, EVAL_SEED0)["aggregate"]["rms_pitch"]["mean"]
     assert got == scores[k]
 
 

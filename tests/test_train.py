@@ -354,3 +354,19 @@ def test_shipped_agents_load_and_benchmark_writes_its_files(tmp_path):
     for f in ("benchmark.md", "benchmark.json", "benchmark.png"):
         assert (tmp_path / f).stat().st_size > 100
     assert TRAINED.exists()
+
+
+def test_benchmark_names_a_distilled_agents_teacher(tmp_path):
+    import yaml
+
+    from agents.benchmark import teacher_name, teacher_of
+    (tmp_path / "config.yml").write_text(yaml.safe_dump(
+        {"algo": "ppo", "distill": {"teacher": "mpc-oracle", "teacher_kwargs": {"pitch_weight": 3.0, "horizon": 80}}}))
+    t = teacher_of(tmp_path)
+    assert t == ("mpc-oracle", {"pitch_weight": 3.0, "horizon": 80})
+    assert teacher_name(*t) == "mpc-oracle horizon=80,pitch_weight=3.0"
+    (tmp_path / "config.yml").write_text(yaml.safe_dump({"algo": "ppo", "distill": {"teacher": "mpc-oracle",
+                                                                                      "teacher_kwargs": {}}}))
+    assert teacher_of(tmp_path) is None      # the default teacher is the mpc-oracle row already
+    (tmp_path / "config.yml").write_text(yaml.safe_dump({"algo": "sac"}))
+    assert teacher_of(tmp_path) is None
