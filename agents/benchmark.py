@@ -56,12 +56,15 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
         include_mpc: bool = True) -> list[dict]:
     """Every baseline, then (``include_agents``) every shipped agent, and the teacher of a distilled agent
     where it ran with other options than the ``mpc-oracle`` row's (named ``mpc-oracle key=value``)."""
+    def mpc_episodes(env_id: str, n: int) -> int:   # the slow MPCs on the deterministic task
+        return min(n, MPC_DETERMINISTIC_EPISODES) if env_id == "BalArm-v0" else n
+
     results = []
     for env_id, n in episodes.items():
         for name in BASELINES:
             if name in MPCS and not include_mpc:
                 continue
-            k = min(n, MPC_DETERMINISTIC_EPISODES) if name in MPCS and env_id == "BalArm-v0" else n
+            k = mpc_episodes(env_id, n) if name in MPCS else n
             results.append(evaluate(resolve_policy(name, env_id), env_id, k, seed, policy_name=name))
         if include_agents:
             teachers = []
@@ -70,11 +73,12 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
                 r["policy"] = f"{path.name} (agents/trained/{env_id}/{path.name})"
                 results.append(r)
                 t = teacher_of(path)
-                if t is not None and include_mpc and t not in teachers:
-                    teachers.append(t)
+                if t is not None and include_mpc:
+                    r["teacher"] = teacher_name(*t)   # its row's name (ratios compares the agent with it)
+                    if t not in teachers:
+                        teachers.append(t)
             for name, kw in teachers:
-                k = min(n, MPC_DETERMINISTIC_EPISODES) if env_id == "BalArm-v0" else n
-                results.append(evaluate(resolve_policy(name, env_id, kw), env_id, k, seed,
+                results.append(evaluate(resolve_policy(name, env_id, kw), env_id, mpc_episodes(env_id, n), seed,
                                         policy_name=teacher_name(name, kw)))
     return results
 
@@ -111,11 +115,10 @@ def ratios(results: list[dict]) -> list[str]:
         mp = a["max_abs_pitch"]["mean"] / ref["max_abs_pitch"]["mean"]
         bb = a["max_abs_bounce"]["mean"] / ref["max_abs_bounce"]["mean"]
         fl = f", {a['rms_pitch']['mean'] / floor['aggregate']['rms_pitch']['mean']:.2f}× mpc-oracle" if floor else ""
-        path = TRAINED / env / r["policy"].split(" ")[0]
-        t = teacher_of(path) if (path / "config.yml").exists() else None
-        if t is not None and (env, teacher_name(*t)) in by:
-            fl += (f", {a['rms_pitch']['mean'] / by[(env, teacher_name(*t))]['aggregate']['rms_pitch']['mean']:.2f}× "
-                   f"its teacher ({teacher_name(*t)})")
+        teacher = by.get((env, r.get("teacher")))
+        if teacher is not None:
+            fl += (f", {a['rms_pitch']['mean'] / teacher['aggregate']['rms_pitch']['mean']:.2f}× "
+                   f"its teacher ({r['teacher']})")
         us = r.get("us_per_action", float("nan"))
         ok = (rp <= TARGETS[env] and bb <= BOUNCE_TARGETS[env] and a["failures"]["mean"] == 0
               and us <= US_PER_ACTION_MAX)

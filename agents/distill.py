@@ -224,11 +224,15 @@ def _write_references(run: Path, env_id: str, episodes: int) -> None:
             references(env_id, episodes), indent=1)))
 
 
+def read_progress(progress: Path) -> list[dict]:
+    """The rounds recorded in a run's ``progress.json`` (one JSON object per line; none if it is missing)."""
+    return [json.loads(x) for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
+
+
 def plot_progress(run: Path) -> Path | None:
     """``learning_curve.png``: the student's held-out return and RMS pitch after each round, against the
     teacher labels so far (environment steps) and against wall time, with pi-hydraulic and the teacher."""
-    lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines() if x.strip()]
-    lines = [ln for ln in lines if ln.get("eval")]
+    lines = [ln for ln in read_progress(run / "progress.json") if ln.get("eval")]
     if not lines:
         return None
     import matplotlib
@@ -265,8 +269,7 @@ def plot_progress(run: Path) -> Path | None:
 
 def _best_score(progress: Path, key: str) -> float | None:
     """The best held-out score so far (lower rms_pitch or higher return, as ``key`` says), or None."""
-    lines = [json.loads(x) for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
-    vals = [ln["eval"][key] for ln in lines if ln.get("eval")]
+    vals = [ln["eval"][key] for ln in read_progress(progress) if ln.get("eval")]
     if not vals:
         return None
     return min(vals) if key == "rms_pitch" else max(vals)
@@ -286,8 +289,8 @@ def _save_best(run: Path) -> None:
 
 def _last_wall(progress: Path) -> float:
     """Wall time of the last complete round (a resumed run's clock goes on from there)."""
-    lines = [x for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
-    return float(json.loads(lines[-1])["wall_s"]) if lines else 0.0
+    lines = read_progress(progress)
+    return float(lines[-1]["wall_s"]) if lines else 0.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -397,12 +400,13 @@ def main(argv=None) -> int:
         if args.eval_episodes:
             res = evaluate(load_policy(run), args.env, args.eval_episodes, EVAL_SEED0)
             score = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
-            if _is_better(score[args.best_by], best, args.best_by):
-                best = score[args.best_by]
-                _save_best(run)
+        is_best = score is not None and _is_better(score[args.best_by], best, args.best_by)
+        if is_best:
+            best = score[args.best_by]
+            _save_best(run)
         line = {"round": k, "beta": beta, "labels": int(len(obs)), "fit_mse": loss, "eval_episodes": args.eval_episodes,
                 "rollout_return_mean": float(np.mean(rets)), "eval": score,
-                "best": bool(score is not None and score[args.best_by] == best), "round_s": round(time.perf_counter() - t0, 1),
+                "best": is_best, "round_s": round(time.perf_counter() - t0, 1),
                 "wall_s": round(time.perf_counter() - wall0, 1)}
         with progress.open("a") as fh:
             fh.write(json.dumps(line) + "\n")

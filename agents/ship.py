@@ -47,12 +47,8 @@ def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
 def _record_best_round(run: Path, dest: Path) -> None:
     """A distill run's best/ model is one round's (progress.json flags it): the shipped config.yml says which
     round and how many teacher labels that model was fitted on."""
-    import json
-    progress = run / "progress.json"
-    if not progress.exists():
-        return
-    lines = [json.loads(x) for x in progress.read_text().splitlines() if x.strip()]
-    best = [ln for ln in lines if ln.get("best")]
+    from .distill import read_progress
+    best = [ln for ln in read_progress(run / "progress.json") if ln.get("best")]
     if not best:
         return
     cfg = yaml.safe_load((dest / "config.yml").read_text())

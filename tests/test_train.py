@@ -370,3 +370,20 @@ def test_benchmark_names_a_distilled_agents_teacher(tmp_path):
     assert teacher_of(tmp_path) is None      # the default teacher is the mpc-oracle row already
     (tmp_path / "config.yml").write_text(yaml.safe_dump({"algo": "sac"}))
     assert teacher_of(tmp_path) is None
+
+
+def test_benchmark_ratios_compare_an_agent_with_its_teacher_row():
+    from agents.benchmark import ratios
+
+    def row(policy, rms, **extra):
+        agg = {k: {"mean": v, "std": 0.0} for k, v in dict(rms_pitch=rms, rms_pitch_after_1s=rms, max_abs_pitch=2 * rms,
+                                                             max_abs_bounce=1e-4, failures=0.0).items()}
+        return {"policy": policy, "env": "BalArmRandom-v0", "aggregate": agg, "us_per_action": 20.0, **extra}
+    res = [row("pi-hydraulic", 4e-3), row("mpc-oracle", 2e-3), row("mpc-oracle pitch_weight=3.0", 1.6e-3),
+           row("dagger_mpc (agents/trained/BalArmRandom-v0/dagger_mpc)", 1.8e-3, teacher="mpc-oracle pitch_weight=3.0")]
+    lines = ratios(res)
+    teacher_line = next(ln for ln in lines if ln.startswith("- mpc-oracle pitch_weight=3.0"))
+    assert "0.40× pi-hydraulic" in teacher_line
+    agent_line = next(ln for ln in lines if ln.startswith("- dagger_mpc"))
+    assert "0.45× pi-hydraulic" in agent_line and "0.90× mpc-oracle" in agent_line
+    assert "1.12× its teacher (mpc-oracle pitch_weight=3.0)" in agent_line and "meets the targets" in agent_line
