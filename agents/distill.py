@@ -267,9 +267,11 @@ def plot_progress(run: Path) -> Path | None:
     return out
 
 
-def _best_score(progress: Path, key: str) -> float | None:
-    """The best held-out score so far (lower rms_pitch or higher return, as ``key`` says), or None."""
-    vals = [ln["eval"][key] for ln in read_progress(progress) if ln.get("eval")]
+def _best_score(progress: Path, key: str, episodes: int) -> float | None:
+    """The best held-out score so far (lower rms_pitch or higher return, as ``key`` says) over rounds scored on
+    the same ``episodes`` evaluation episodes (a resumed run with another ``--eval-episodes`` starts its best
+    afresh: means over different seed sets do not compare), or None."""
+    vals = [ln["eval"][key] for ln in read_progress(progress) if ln.get("eval") and ln.get("eval_episodes") == episodes]
     if not vals:
         return None
     return min(vals) if key == "rms_pitch" else max(vals)
@@ -372,7 +374,7 @@ def main(argv=None) -> int:
     if args.eval_episodes:
         _write_references(run, args.env, args.eval_episodes)
     wall0 = time.perf_counter() - (_last_wall(progress) if first else 0.0)
-    best = _best_score(progress, args.best_by) if first else None
+    best = _best_score(progress, args.best_by, args.eval_episodes) if first else None
     for k in range(first, args.rounds + 1):
         t0 = time.perf_counter()
         n_ep = args.bc_episodes if k == 0 else args.episodes

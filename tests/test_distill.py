@@ -69,6 +69,17 @@ def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypa
     assert got == scores[k]
 
 
+def test_the_best_score_so_far_compares_only_rounds_scored_on_as_many_episodes(tmp_path):
+    from agents.distill import _best_score
+    lines = [{"round": 0}, {"round": 1, "eval_episodes": 5, "eval": {"rms_pitch": 1e-3, "return": -10.0}},
+             {"round": 2, "eval_episodes": 30, "eval": {"rms_pitch": 3e-3, "return": -50.0}},
+             {"round": 3, "eval_episodes": 30, "eval": {"rms_pitch": 2e-3, "return": -60.0}}]
+    p = tmp_path / "progress.json"
+    p.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    assert _best_score(p, "rms_pitch", 30) == 2e-3 and _best_score(p, "return", 30) == -50.0
+    assert _best_score(p, "rms_pitch", 5) == 1e-3 and _best_score(p, "rms_pitch", 10) is None
+
+
 def test_an_episode_is_the_same_whichever_worker_collects_it():
     from agents.distill import collect, collect_parallel
     kw = {"horizon": 20, "reset_iterations": 5}
