@@ -105,3 +105,33 @@ def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path):
     import pytest
     with pytest.raises(SystemExit, match="no progress.json"):
         main(["--out", str(tmp_path / "empty"), "--plot-only"])
+
+
+def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_path):
+    from agents.diagnose import Hybrid, diagnose, main
+    from agents.policy import load_policy
+    from baselines import make_controller
+    from balarm_env.evaluation import evaluate
+    student, kw = "agents/trained/BalArmRandom-v0/dagger_mpc", {"horizon": 20, "reset_iterations": 5}
+    rows = diagnose(student, "BalArmRandom-v0", 1, 600_000, kw)
+    by = {r["policy"]: r for r in rows}
+    ek = {"observe_action": True}
+    alone = evaluate(make_controller("mpc-oracle", "BalArmRandom-v0", **kw), "BalArmRandom-v0", 1, 600_000, ek)
+    assert by["teacher (mpc-oracle)"]["per_episode_rms_pitch"] == [alone["per_episode"][0]["rms_pitch"]]
+    stu = evaluate(load_policy(student), "BalArmRandom-v0", 1, 600_000)
+    assert by["student"]["per_episode_rms_pitch"] == [stu["per_episode"][0]["rms_pitch"]]
+    for hybrid in ("student torque, teacher valve", "teacher torque, student valve"):
+        v = by[hybrid]["rms_pitch"]
+        assert v not in (by["student"]["rms_pitch"], by["teacher (mpc-oracle)"]["rms_pitch"]), hybrid
+    # the hybrid's executed action: the teacher's component where asked, the student's elsewhere
+    import gymnasium as gym
+    env = gym.make("BalArmRandom-v0", observe_action=True)
+    s = load_policy(student)
+    h = Hybrid(s, make_controller("mpc-oracle", "BalArmRandom-v0", **kw), (1,))
+    h.bind(env)
+    obs, _ = env.reset(seed=3)
+    a, _ = h.predict(obs, episode_start=np.array([True]))
+    assert a[0] == np.float32(s.predict(obs)[0][0]) and a.shape == (2,)
+    out = tmp_path / "d.json"
+    assert main([student, "--episodes", "1", "--teacher-kwargs", json.dumps(kw), "--json", str(out)]) == 0
+    assert [r["policy"] for r in json.loads(out.read_text())] == [r["policy"] for r in rows]
