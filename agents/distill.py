@@ -119,6 +119,20 @@ def _load_student(run: Path, env_id: str, env_kwargs: dict, env=None):
     return PPO.load(run / "model.zip", env=env, device="cpu"), normalize
 
 
+def _exit_with_parent(parent: int) -> None:
+    """In a collecting worker: exit as soon as the distill process ``parent`` that spawned it is gone (a
+    SIGTERM or a kill of that process alone would otherwise leave the workers labelling a round nobody will
+    save). ``parent`` comes from that process, not from ``os.getppid()`` here: the worker may start after it
+    has died."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(1)
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _collect_worker(job: dict):
     """One worker process's share of a round (spawned: it loads the student from the run directory)."""
     import torch
@@ -147,7 +161,8 @@ def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run
     jobs = [dict(env_id=env_id, seeds=c, beta=beta, rng_key=list(rng_key), run=None if model is None else str(run),
                  teacher_kwargs=teacher_kwargs, max_steps=max_steps, teacher=teacher, noise=noise,
                  env_kwargs=dict(env_kwargs or {})) for c in chunks]
-    with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         results = list(pool.map(_collect_worker, jobs))
     obs, acts, rets = [], [], []
     for (o, a, r), lines in results:

@@ -135,3 +135,68 @@ def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_pat
     out = tmp_path / "d.json"
     assert main([student, "--episodes", "1", "--teacher-kwargs", json.dumps(kw), "--json", str(out)]) == 0
     assert [r["policy"] for r in json.loads(out.read_text())] == [r["policy"] for r in rows]
+
+
+def _children(pid: int) -> list[int]:
+    from pathlib import Path
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
+    """A SIGTERM to the distill process alone (a scheduler's) must not leave its spawned workers running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+    from pathlib import Path
+
+    import pytest
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("reads the process table from /proc")
+    root = Path(__file__).resolve().parents[1]
+    args = [a for a in TINY if a != "--max-steps" and a != "40"]
+    args[args.index("--bc-episodes") + 1] = "40"           # a round 0 that outlasts the test
+    p = subprocess.Popen([sys.executable, "-m", "agents.distill", *args, "--rounds", "1", "--workers", "2",
+                          "--out", str(tmp_path / "run")], cwd=root, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(p.stdout), daemon=True).start()
+    try:
+        deadline = time.time() + 120
+        workers: list[int] = []
+        while time.time() < deadline and p.poll() is None:
+            # wait until both spawned workers exist (the test kills the parent while they start up)
+            kids = _children(p.pid)
+            if sum(b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes() for c in kids) == 2:
+                workers = kids           # the two workers and multiprocessing's resource tracker
+                break
+            time.sleep(0.1)
+        assert workers, f"the two workers never appeared:\n{''.join(lines)[-3000:]}"
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=60)
+        deadline = time.time() + 30
+        while time.time() < deadline and any(Path(f"/proc/{w}").exists() and
+                                             Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+                                             for w in workers):
+            time.sleep(0.1)
+        alive = [w for w in workers if Path(f"/proc/{w}").exists()
+                 and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+        assert not alive, f"workers {alive} outlived the distill process:\n{''.join(lines)[-3000:]}"
+    finally:
+        if p.poll() is None:
+            p.kill()
+        for w in _children(p.pid):
+            try:
+                os.kill(w, signal.SIGKILL)
+            except OSError:
+                pass
