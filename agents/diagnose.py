@@ -43,13 +43,13 @@ class Hybrid:
         self._state = None
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        fresh = episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0])
-        a_t, self._state = self.teacher.predict(observation, state=None if fresh else self._state,
-                                                episode_start=episode_start, deterministic=True)
+        # the teacher keeps its own state (its warm start); episode_start tells it when an episode begins
+        a_t, self._state = self.teacher.predict(observation, state=self._state, episode_start=episode_start,
+                                                deterministic=True)
         a_s, _ = self.student.predict(observation, deterministic=True)
         a = np.array(a_s, dtype=np.float32).reshape(-1)
-        for i in self.from_teacher:
-            a[i] = np.asarray(a_t, dtype=np.float32).reshape(-1)[i]
+        take = list(self.from_teacher)
+        a[take] = np.asarray(a_t, dtype=np.float32).reshape(-1)[take]
         return a, None
 
 
@@ -62,13 +62,12 @@ def diagnose(student_path: str, env_id: str = "BalArmRandom-v0", episodes: int =
 
     from .policy import load_policy
     student = load_policy(student_path, env_id)
-    env_kwargs = dict(getattr(student, "observation_kwargs", None) or {})
     rows = []
     for label, take in (("student", None), ("teacher (mpc-oracle)", (0, 1)),
                         ("student torque, teacher valve", (1,)), ("teacher torque, student valve", (0,))):
         policy = student if take is None else Hybrid(student, make_controller("mpc-oracle", env_id,
                                                                               **(teacher_kwargs or {})), take)
-        res = evaluate(policy, env_id, episodes, seed, env_kwargs)
+        res = evaluate(policy, env_id, episodes, seed)   # with the student's observation keywords
         agg = res["aggregate"]
         rows.append({"policy": label, "rms_pitch": agg["rms_pitch"]["mean"],
                      "rms_pitch_after_1s": agg["rms_pitch_after_1s"]["mean"], "return": agg["return"]["mean"],
