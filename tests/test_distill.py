@@ -143,11 +143,28 @@ def _children(pid: int) -> list[int]:
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
+        except OSError:           # it exited meanwhile
             continue
         if int(fields[1]) == pid:
             out.append(int(stat.parent.name))
     return out
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie (one left unreaped by a container's init counts as gone)."""
+    from pathlib import Path
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _is_spawned_worker(pid: int) -> bool:
+    from pathlib import Path
+    try:
+        return b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
 
 
 def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
@@ -171,13 +188,13 @@ def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
                          stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(p.stdout), daemon=True).start()
+    workers: list[int] = []
     try:
         deadline = time.time() + 120
-        workers: list[int] = []
         while time.time() < deadline and p.poll() is None:
             # wait until both spawned workers exist (the test kills the parent while they start up)
             kids = _children(p.pid)
-            if sum(b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes() for c in kids) == 2:
+            if sum(map(_is_spawned_worker, kids)) == 2:
                 workers = kids           # the two workers and multiprocessing's resource tracker
                 break
             time.sleep(0.1)
@@ -185,17 +202,15 @@ def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
         p.send_signal(signal.SIGTERM)
         p.wait(timeout=60)
         deadline = time.time() + 30
-        while time.time() < deadline and any(Path(f"/proc/{w}").exists() and
-                                             Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-                                             for w in workers):
+        while time.time() < deadline and any(map(_running, workers)):
             time.sleep(0.1)
-        alive = [w for w in workers if Path(f"/proc/{w}").exists()
-                 and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+        alive = [w for w in workers if _running(w)]
         assert not alive, f"workers {alive} outlived the distill process:\n{''.join(lines)[-3000:]}"
     finally:
         if p.poll() is None:
             p.kill()
-        for w in _children(p.pid):
+            p.wait()
+        for w in [w for w in workers + _children(p.pid) if _running(w)]:   # orphans of a failed run
             try:
                 os.kill(w, signal.SIGKILL)
             except OSError:
