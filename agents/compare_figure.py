@@ -3,7 +3,7 @@
     python -m agents.compare_figure [--env BalArmRandom-v0] [--seed 0] [--out docs/img/mpc_compare.png]
 
 Default policies: ``mpc-oracle`` (knows the true task: the floor), ``mpc`` (sensors only), the best shipped
-agent for the env (``agents/trained/BalArmRandom-v0/dagger_mpc``) and ``pi-hydraulic``; every one runs
+agent for the env (``agents/trained/BalArmRandom-v0/dagger_ensemble``) and ``pi-hydraulic``; every one runs
 through the evaluation harness on the same seed.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from balarm_env.evaluation import episode_metrics, run_episode, with_observation
 
 from .policy import resolve_policy
 
-DEFAULT = ("mpc-oracle", "mpc", "agents/trained/BalArmRandom-v0/dagger_mpc", "pi-hydraulic")
+DEFAULT = ("mpc-oracle", "mpc", "agents/trained/BalArmRandom-v0/dagger_ensemble", "pi-hydraulic")
 
 
 def traces(policies, env_id: str, seed: int) -> dict:

@@ -6,7 +6,7 @@ teacher's torque with the student's valve. The teacher solves at every step of e
 warm start follows the executed actions, as when it labels DAgger data), so a hybrid differs from the
 student in one action component only. The hybrid that closes the gap names the component to work on.
 
-    python -m agents.diagnose agents/trained/BalArmRandom-v0/dagger_mpc --episodes 30 --seed 600000
+    python -m agents.diagnose agents/trained/BalArmRandom-v0/dagger_ensemble --episodes 30 --seed 600000
 
 The seeds should be neither the benchmark's (0 …) nor those a model was selected on (500 000 …).
 """

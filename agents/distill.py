@@ -228,7 +228,7 @@ def references(env_id: str, episodes: int, env_kwargs: dict | None = None) -> di
     out = {}
     for name in ("pi-hydraulic", "mpc-oracle"):
         res = evaluate(resolve_policy(name, env_id), env_id, episodes, EVAL_SEED0, env_kwargs)
-        out[name] = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch")}
+        out[name] = {**{m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch")}, "episodes": episodes}
     return out
 
 
@@ -244,9 +244,11 @@ def read_progress(progress: Path) -> list[dict]:
     return [json.loads(x) for x in progress.read_text().splitlines() if x.strip()] if progress.exists() else []
 
 
-def plot_progress(run: Path) -> Path | None:
+def plot_progress(run: Path, extra: dict | None = None, title: str | None = None) -> Path | None:
     """``learning_curve.png``: the student's held-out return and RMS pitch after each round, against the
-    teacher labels so far (environment steps) and against wall time, with pi-hydraulic and the teacher."""
+    teacher labels so far (environment steps) and against wall time, with pi-hydraulic and the teacher.
+    ``extra`` (``label``, ``labels``, ``wall_s``, ``eval``) adds one more policy's point, e.g. an ensemble;
+    ``title`` names the run (default: its directory's name)."""
     lines = [ln for ln in read_progress(run / "progress.json") if ln.get("eval")]
     if not lines:
         return None
@@ -256,25 +258,30 @@ def plot_progress(run: Path) -> Path | None:
     ref_path = run / "reference.json"
     refs = json.loads(ref_path.read_text()) if ref_path.exists() else {}
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharey="row")
-    xs = {"teacher labels (environment steps)": [ln["labels"] for ln in lines],
-          "wall time [min]": [ln["wall_s"] / 60 for ln in lines]}
-    ys = {"held-out return": [ln["eval"]["return"] for ln in lines],
-          "held-out RMS pitch [mrad]": [1e3 * ln["eval"]["rms_pitch"] for ln in lines]}
-    for j, (xl, x) in enumerate(xs.items()):
-        for i, (yl, y) in enumerate(ys.items()):
+    # rounds scored on different numbers of held-out episodes (a resumed run) are separate series
+    groups = {}
+    for ln in lines:
+        groups.setdefault(ln.get("eval_episodes"), []).append(ln)
+    xs = {"teacher labels (environment steps)": lambda ln: ln["labels"], "wall time [min]": lambda ln: ln["wall_s"] / 60}
+    ys = {"held-out return": lambda ev: ev["return"], "held-out RMS pitch [mrad]": lambda ev: 1e3 * ev["rms_pitch"]}
+    for j, (xl, fx) in enumerate(xs.items()):
+        for i, (yl, fy) in enumerate(ys.items()):
             ax = axes[i, j]
-            ax.plot(x, y, "o-", label="student (after each round)")
+            for n, g in groups.items():
+                ax.plot([fx(ln) for ln in g], [fy(ln["eval"]) for ln in g], "o-", ms=4,
+                        label="student after each round" + (f" ({n} episodes)" if n else ""))
+            if extra is not None:
+                ax.plot([fx(extra)], [fy(extra["eval"])], "*", ms=13, color="tab:purple", label=extra["label"])
             for (name, r), c in zip(refs.items(), ("tab:red", "tab:green")):
-                v = r["return"] if i == 0 else 1e3 * r["rms_pitch"]
-                ax.axhline(v, color=c, ls="--", lw=1, label=name)
+                ax.axhline(fy(r), color=c, ls="--", lw=1,
+                           label=name + (f" ({r['episodes']} episodes)" if r.get("episodes") else ""))
             ax.set_xlabel(xl)
             ax.set_ylabel(yl)
             ax.grid(alpha=0.3)
     axes[0, 0].set_yscale("symlog")
     axes[0, 0].legend(fontsize=7)
-    n = lines[-1].get("eval_episodes")
-    seeds = f"{n} held-out episodes, seeds {EVAL_SEED0}…" if n else f"held-out seeds {EVAL_SEED0}…"
-    fig.suptitle(f"DAgger from the mpc-oracle into a PPO MLP policy: {run.name} ({seeds})", fontsize=10)
+    fig.suptitle(f"DAgger from the mpc-oracle into a PPO MLP policy: {title or run.name} (held-out seeds "
+                 f"{EVAL_SEED0}…)", fontsize=10)
     fig.tight_layout()
     out = run / "learning_curve.png"
     fig.savefig(out, dpi=100)

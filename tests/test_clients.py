@@ -122,7 +122,7 @@ def test_module_prefixed_id_imports_the_package():
 
 # ---------------- the shipped agents in plain stable-baselines3 ----------------
 
-SHIPPED = [("dagger_mpc", "BalArm-v0", 0), ("dagger_mpc", "BalArmRandom-v0", 3)]
+SHIPPED = [("dagger_mpc", "BalArm-v0", 0), ("dagger_ensemble", "BalArmRandom-v0", 3)]
 
 
 @pytest.mark.parametrize("name, env_id, seed", SHIPPED)

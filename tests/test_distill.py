@@ -91,7 +91,7 @@ def test_an_episode_is_the_same_whichever_worker_collects_it():
     assert not np.array_equal(clean[0], one[0][:30])        # the noise moved the states (labels stay clean)
 
 
-def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path):
+def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch):
     from agents.distill import main, plot_progress
     lines = [{"round": k, "labels": 1000 * (k + 1), "wall_s": 60.0 * (k + 1), "eval_episodes": 5,
               "eval": {"return": -100.0 / (k + 1), "rms_pitch": 1e-3 / (k + 1)}} for k in range(3)]
@@ -100,6 +100,18 @@ def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path):
                                                           "mpc-oracle": {"return": -60.0, "rms_pitch": 4e-4}}))
     out = plot_progress(tmp_path)
     assert out == tmp_path / "learning_curve.png" and out.stat().st_size > 10_000
+    # a resumed run scored on more episodes is a second series; an ensemble's score one more point
+    with (tmp_path / "progress.json").open("a") as fh:
+        fh.write(json.dumps({"round": 3, "labels": 4000, "wall_s": 240.0, "eval_episodes": 30,
+                             "eval": {"return": -30.0, "rms_pitch": 3e-4}}) + "\n")
+    from matplotlib.figure import Figure
+    figs, save = [], Figure.savefig
+    monkeypatch.setattr(Figure, "savefig", lambda self, *a, **k: (figs.append(self), save(self, *a, **k))[1])
+    plot_progress(tmp_path, extra={"label": "ensemble of 3", "labels": 4000, "wall_s": 300.0,
+                                   "eval": {"return": -20.0, "rms_pitch": 2e-4}}, title="t")
+    labels = figs[0].axes[0].get_legend_handles_labels()[1]
+    assert labels[:3] == ["student after each round (5 episodes)", "student after each round (30 episodes)",
+                          "ensemble of 3"], labels
     out.unlink()
     assert main(["--out", str(tmp_path), "--plot-only"]) == 0 and out.exists()
     import pytest
@@ -112,7 +124,7 @@ def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_pat
     from agents.policy import load_policy
     from baselines import make_controller
     from balarm_env.evaluation import evaluate
-    student, kw = "agents/trained/BalArmRandom-v0/dagger_mpc", {"horizon": 20, "reset_iterations": 5}
+    student, kw = "agents/trained/BalArmRandom-v0/dagger_ensemble", {"horizon": 20, "reset_iterations": 5}
     rows = diagnose(student, "BalArmRandom-v0", 1, 600_000, kw)
     by = {r["policy"]: r for r in rows}
     ek = {"observe_action": True}

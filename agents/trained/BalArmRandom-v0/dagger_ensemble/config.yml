@@ -8,9 +8,20 @@ residual: null
 distill:
   teacher: mpc-oracle
   teacher_kwargs: {}
-  rounds_done: 12
-  labels: 590000
+  rounds_done: 15
+  labels: 650000
   train_seed0: 200000
   net_width: 256
   noise: 0.1
-  label_iterations: 3
+  label_iterations: 10
+ensemble:
+  members: 3
+  dagger_student: round 12 (best/)
+  fit_seeds:
+  - 1
+  - 2
+  epochs: 32
+  batch_size: 512
+  net_arch_pi:
+  - 768
+  - 768

@@ -1,0 +1,289 @@
+"""``python -m agents.ensemble RUN``: an ensemble of students of a finished distill run, as one plain PPO model.
+
+A distilled student's error on tasks it was not trained on is mostly variance: students fitted to the same
+teacher labels from different initialisations err differently there, and their average errs less. This
+command fits ``--fits`` fresh students to every label of the distill run ``RUN`` (its ``data.npz``, its
+frozen observation statistics), each from its own seed, and merges them with the run's DAgger student
+(``best/``, or the last round's with ``--no-best``) into *one* SB3 ``PPO`` ``MlpPolicy``: its hidden layers
+are the members' layers side by side (the first stacked, the deeper ones block-diagonal, so no member reads
+another's units) and its action mean is the average of theirs. ``PPO.load`` and ``VecNormalize.load`` read
+it like any other model; its net is ``K`` times as wide.
+
+Output, ``RUN/ensemble/`` (``--out`` to change): ``fit_<seed>.zip`` (each member as it finishes; a rerun
+reuses the members fitted with the same labels, epochs and batch size, so a stopped run resumes),
+``fits.json``, ``invocations.json`` (each invocation's wall time), then ``model.zip`` + ``vecnormalize.pkl`` + ``config.yml`` (what ``agents.ship OUT --final``
+ships), ``ensemble.json`` (the members and the merged model's held-out score), ``command.txt`` and
+``timing.json`` (the distill run's and this stage's, summed) and ``learning_curve.png`` (the run's rounds and
+the ensemble).
+
+    python -m agents.ensemble ~/runs/dagger_random --fits 2 --workers 2
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ._args import nonneg_int, pos_int
+from .checkpoints import _atomic_write
+from .distill import _exit_with_parent, _last_wall, fit, make_student, plot_progress, read_progress, references
+from .experiment import EVAL_SEED0
+
+__all__ = ["fit_member", "merge", "main"]
+
+_LRS = (1e-3, 3e-4, 1e-4)   # a fresh member's learning rate over its epochs' halves, quarter, and the rest
+
+
+def _stages(epochs: int) -> list[tuple[int, float]]:
+    e = [epochs // 2, epochs // 4]
+    return [(n, lr) for n, lr in zip(e + [epochs - sum(e)], _LRS) if n > 0]
+
+
+def fit_member(env, normalize, obs: np.ndarray, acts: np.ndarray, seed: int, net_width: int, epochs: int,
+               batch: int):
+    """A fresh student (``make_student``, seed ``seed``) fitted to all labels with a stepped learning rate;
+    returns (model, final fit MSE)."""
+    model = make_student(env, net_width, seed)
+    loss = float("nan")
+    for k, (n, lr) in enumerate(_stages(epochs)):
+        loss = fit(model, normalize, obs, acts, epochs=n, batch=batch, lr=lr, seed=seed * 10 + k)
+    return model, loss
+
+
+def _policy_layers(model) -> tuple[list, list[int], type]:
+    """The Linear layers of a tanh/ReLU MLP policy's actor, its widths and its activation."""
+    import torch.nn as nn
+    pol = model.policy
+    linears = [m for m in pol.mlp_extractor.policy_net if isinstance(m, nn.Linear)]
+    return linears, [m.out_features for m in linears], pol.activation_fn
+
+
+def merge(models, env):
+    """One PPO whose action mean is the average of ``models``' (all the same MLP architecture, on ``env``'s
+    spaces): hidden layers side by side, the first stacked, the deeper ones block-diagonal."""
+    import torch as th
+    from stable_baselines3 import PPO
+    if not models:
+        raise ValueError("merge needs at least one model")
+    arch = [(_policy_layers(m)[1], _policy_layers(m)[2], m.observation_space.shape, m.action_space.shape)
+            for m in models]
+    if any(a != arch[0] for a in arch[1:]):
+        raise ValueError(f"the members' policies differ (widths, activation, observation and action shapes): {arch}; "
+                         "merge only students of the same run")
+    K = len(models)
+    widths, act_fn, _, _ = arch[0]
+    kw = dict(models[0].policy_kwargs)
+    kw["net_arch"] = {"pi": [w * K for w in widths], "vf": list(kw["net_arch"]["vf"])}
+    new = PPO("MlpPolicy", env, seed=0, device="cpu", verbose=0, n_steps=models[0].n_steps,
+              batch_size=models[0].batch_size, policy_kwargs=kw)
+    layers = [_policy_layers(m)[0] for m in models]
+    target = _policy_layers(new)[0]
+    with th.no_grad():
+        for i, lin in enumerate(target):
+            ws = [ls[i].weight for ls in layers]
+            lin.weight.copy_(th.cat(ws, 0) if i == 0 else th.block_diag(*ws))
+            lin.bias.copy_(th.cat([ls[i].bias for ls in layers], 0))
+        new.policy.action_net.weight.copy_(th.cat([m.policy.action_net.weight for m in models], 1) / K)
+        new.policy.action_net.bias.copy_(sum(m.policy.action_net.bias for m in models) / K)
+        src = models[0].policy
+        new.policy.value_net.load_state_dict(src.value_net.state_dict())
+        new.policy.mlp_extractor.value_net.load_state_dict(src.mlp_extractor.value_net.state_dict())
+        new.policy.log_std.copy_(src.log_std)
+    return new
+
+
+def _load_normalize(run: Path, env_id: str, env_kwargs: dict):
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    vn = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make(env_id, **env_kwargs)]))
+    vn.training = False
+    return vn
+
+
+def _fit_worker(job: dict) -> dict:
+    """Fit one member in a spawned process and save it atomically; returns its fits.json line."""
+    import gymnasium as gym
+    import torch
+    torch.set_num_threads(1)
+
+    import balarm_env  # noqa: F401
+    run = Path(job["run"])
+    d = np.load(run / "data.npz")
+    env = gym.make(job["env_id"], **job["env_kwargs"])
+    t0 = time.perf_counter()
+    model, loss = fit_member(env, _load_normalize(run, job["env_id"], job["env_kwargs"]), d["obs"], d["acts"],
+                             job["seed"], job["net_width"], job["epochs"], job["batch"])
+
+    def save(p):
+        with open(p, "wb") as fh:
+            model.save(fh)
+    _atomic_write(Path(job["path"]), save)
+    return {"seed": job["seed"], "labels": job["labels"], "epochs": job["epochs"], "batch": job["batch"],
+            "net_width": job["net_width"], "fit_mse": loss, "fit_s": round(time.perf_counter() - t0, 1)}
+
+
+def _fits_done(out: Path) -> dict[int, dict]:
+    p = out / "fits.json"
+    lines = [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
+    return {int(ln["seed"]): ln for ln in lines if (out / f"fit_{ln['seed']}.zip").exists()}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m agents.ensemble", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", help="a distill run directory (agents.distill --out)")
+    ap.add_argument("--fits", type=nonneg_int, default=2, help="fresh students fitted to all the run's labels")
+    ap.add_argument("--seed0", type=pos_int, default=1, help="the first fresh student's seed (then +1 each)")
+    ap.add_argument("--epochs", type=pos_int, default=32,
+                    help="each fresh student's epochs: half at lr 1e-3, a quarter at 3e-4, the rest at 1e-4")
+    ap.add_argument("--batch-size", type=pos_int, default=512)
+    ap.add_argument("--no-best", action="store_true",
+                    help="take the run's last round as the DAgger member instead of its best/ round")
+    ap.add_argument("--no-student", action="store_true", help="the fresh students only (no DAgger member)")
+    ap.add_argument("--workers", type=pos_int, default=1, help="processes that fit members at once")
+    ap.add_argument("--eval-episodes", type=nonneg_int, default=30,
+                    help="held-out episodes (seeds EVAL_SEED0 + k) that score the merged model")
+    ap.add_argument("--out", default=None, help="output directory (default RUN/ensemble)")
+    return ap
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    import gymnasium as gym
+    import torch
+    torch.set_num_threads(1)
+    from stable_baselines3 import PPO
+
+    import balarm_env  # noqa: F401
+    from balarm_env.evaluation import evaluate
+
+    from .policy import load_policy
+    run = Path(args.run).expanduser()
+    missing = [f for f in ("data.npz", "config.yml", "vecnormalize.pkl", "model.zip") if not (run / f).exists()]
+    if missing:
+        raise SystemExit(f"{run} is not a finished agents.distill run directory (no {', '.join(missing)}); "
+                         "give the --out of an agents.distill run")
+    cfg = yaml.safe_load((run / "config.yml").read_text())
+    if "distill" not in cfg:
+        raise SystemExit(f"{run}/config.yml has no distill section: agents.ensemble merges students of an "
+                         "agents.distill run")
+    env_id, env_kwargs = cfg["env_id"], dict(cfg.get("env_kwargs") or {})
+    width = int(cfg["distill"]["net_width"])
+    labels = int(cfg["distill"]["labels"])
+    student = None
+    if not args.no_student:
+        student = run / "model.zip" if args.no_best or not (run / "best" / "best_model.zip").exists() \
+            else run / "best" / "best_model.zip"
+    if student is None and args.fits == 0:
+        raise SystemExit("no members: give --fits >= 1 or drop --no-student")
+    out = Path(args.out).expanduser() if args.out else run / "ensemble"
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "command.txt").open("a") as fh:
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.ensemble {shlex.join(argv)}\n")
+
+    t0 = time.perf_counter()
+    seeds = [args.seed0 + i for i in range(args.fits)]
+    done = _fits_done(out)
+    want = {"labels": labels, "epochs": args.epochs, "batch": args.batch_size, "net_width": width}
+    for s in seeds:
+        if s in done and any(done[s][k] != v for k, v in want.items()):
+            raise SystemExit(f"{out}/fit_{s}.zip was fitted with {({k: done[s][k] for k in want})}, not {want}: "
+                             "delete it (and its fits.json line) or give another --out")
+    todo = [s for s in seeds if s not in done]
+    jobs = [dict(run=str(run), env_id=env_id, env_kwargs=env_kwargs, seed=s, net_width=width, epochs=args.epochs,
+                 batch=args.batch_size, labels=labels, path=str(out / f"fit_{s}.zip")) for s in todo]
+    if jobs:
+        print(f"fitting {len(jobs)} member(s) (seeds {todo}) on {labels} labels; reusing {sorted(set(seeds) - set(todo))}",
+              flush=True)
+
+    def record(line):
+        with (out / "fits.json").open("a") as fh:
+            fh.write(json.dumps(line) + "\n")
+        print(json.dumps(line), flush=True)
+    if args.workers <= 1 or len(jobs) < 2:
+        for j in jobs:
+            record(_fit_worker(j))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(min(args.workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                                 initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+            for f in as_completed([pool.submit(_fit_worker, j) for j in jobs]):
+                record(f.result())
+    done = _fits_done(out)
+
+    env = gym.make(env_id, **env_kwargs)
+    paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]
+    model = merge([PPO.load(p, device="cpu") for p in paths], env)
+
+    def save(p):
+        with open(p, "wb") as fh:
+            model.save(fh)
+    _atomic_write(out / "vecnormalize.pkl", lambda p: shutil.copyfile(run / "vecnormalize.pkl", p))
+    _atomic_write(out / "model.zip", save)
+    members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
+        [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
+    cfg_out = dict(cfg)
+    best_round = [ln["round"] for ln in read_progress(run / "progress.json") if ln.get("best")]
+    dagger = None if student is None else (f"round {best_round[-1]} (best/)" if student.parent.name == "best"
+                                           and best_round else "the last round")
+    cfg_out["ensemble"] = {"members": len(paths), "dagger_student": dagger,
+                           "fit_seeds": seeds, "epochs": args.epochs, "batch_size": args.batch_size,
+                           "net_arch_pi": model.policy_kwargs["net_arch"]["pi"]}
+    _atomic_write(out / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(cfg_out, sort_keys=False)))
+    score = None
+    if args.eval_episodes:
+        res = evaluate(load_policy(out), env_id, args.eval_episodes, EVAL_SEED0)
+        score = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
+    # this stage's wall time: every invocation's clock (a rerun that reuses members adds only its own)
+    with (out / "invocations.json").open("a") as fh:
+        fh.write(json.dumps({"wall_s": round(time.perf_counter() - t0, 1), "fitted": todo}) + "\n")
+    stage_s = round(sum(json.loads(x)["wall_s"] for x in (out / "invocations.json").read_text().splitlines()
+                        if x.strip()), 1)
+    distill_s = _last_wall(run / "progress.json")
+    summary = {"members": members, "eval_episodes": args.eval_episodes, "eval": score,
+               "ensemble_wall_s": stage_s, "distill_wall_s": distill_s, "wall_s": round(distill_s + stage_s, 1),
+               "labels": labels}
+    _atomic_write(out / "ensemble.json", lambda p: Path(p).write_text(json.dumps(summary, indent=1)))
+    _atomic_write(out / "timing.json", lambda p: Path(p).write_text(json.dumps(
+        {"labels": labels, "wall_s": summary["wall_s"], "distill_wall_s": distill_s, "ensemble_wall_s": stage_s})))
+    if (run / "command.txt").exists():
+        lines = (run / "command.txt").read_text() + (out / "command.txt").read_text()
+        _atomic_write(out / "command.txt", lambda p: Path(p).write_text(_dedupe(lines)))
+    if score is not None and read_progress(run / "progress.json"):
+        shutil.copyfile(run / "progress.json", out / "progress.json")
+        ref = out / "reference.json"
+        old = json.loads(ref.read_text()) if ref.exists() else {}
+        if any(r.get("episodes") != args.eval_episodes for r in old.values()) or not old:
+            refs = references(env_id, args.eval_episodes, env_kwargs)   # on the merged model's seeds
+            _atomic_write(ref, lambda p: Path(p).write_text(json.dumps(refs, indent=1)))
+        plot_progress(out, extra={"label": f"ensemble of {len(paths)}", "labels": labels,
+                                  "wall_s": summary["wall_s"], "eval": score},
+                      title=f"{run.name}, then an ensemble of {len(paths)} students")
+    print(json.dumps({"out": str(out), "eval": score, "wall_s": summary["wall_s"]}), flush=True)
+    env.close()
+    return 0
+
+
+def _dedupe(text: str) -> str:
+    """The run's command lines, then this directory's, each once and in order."""
+    seen, keep = set(), []
+    for ln in text.splitlines():
+        if ln not in seen:
+            seen.add(ln)
+            keep.append(ln)
+    return "\n".join(keep) + "\n"
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONHASHSEED", "0")
+    raise SystemExit(main())
