@@ -262,7 +262,8 @@ def plot_progress(run: Path, extra: dict | None = None, title: str | None = None
     groups = {}
     for ln in lines:
         groups.setdefault(ln.get("eval_episodes"), []).append(ln)
-    xs = {"teacher labels (environment steps)": lambda ln: ln["labels"], "wall time [min]": lambda ln: ln["wall_s"] / 60}
+    xs = {"teacher labels (environment steps)": lambda ln: ln["labels"],
+          "wall time [min]": lambda ln: ln["wall_s"] / 60}
     ys = {"held-out return": lambda ev: ev["return"], "held-out RMS pitch [mrad]": lambda ev: 1e3 * ev["rms_pitch"]}
     for j, (xl, fx) in enumerate(xs.items()):
         for i, (yl, fy) in enumerate(ys.items()):

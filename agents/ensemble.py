@@ -11,10 +11,10 @@ it like any other model; its net is ``K`` times as wide.
 
 Output, ``RUN/ensemble/`` (``--out`` to change): ``fit_<seed>.zip`` (each member as it finishes; a rerun
 reuses the members fitted with the same labels, epochs and batch size, so a stopped run resumes),
-``fits.json``, ``invocations.json`` (each invocation's wall time), then ``model.zip`` + ``vecnormalize.pkl`` + ``config.yml`` (what ``agents.ship OUT --final``
-ships), ``ensemble.json`` (the members and the merged model's held-out score), ``command.txt`` and
-``timing.json`` (the distill run's and this stage's, summed) and ``learning_curve.png`` (the run's rounds and
-the ensemble).
+``fits.json``, ``invocations.json`` (each invocation's wall time), then ``model.zip`` + ``vecnormalize.pkl``
++ ``config.yml`` (what ``agents.ship OUT --final`` ships), ``ensemble.json`` (the members and the merged
+model's held-out score), ``command.txt`` and ``timing.json`` (the distill run's and this stage's, summed)
+and ``learning_curve.png`` (the run's rounds and the ensemble).
 
     python -m agents.ensemble ~/runs/dagger_random --fits 2 --workers 2
 """
@@ -136,6 +136,40 @@ def _fits_done(out: Path) -> dict[int, dict]:
     return {int(ln["seed"]): ln for ln in lines if (out / f"fit_{ln['seed']}.zip").exists()}
 
 
+def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs: dict, width: int, labels: int,
+                 epochs: int, batch: int, workers: int) -> list[int]:
+    """Fit the fresh members of ``seeds`` not yet in ``out`` (``workers`` at once, each saved as it finishes
+    and recorded in fits.json); refuse a member that exists with other settings. Returns the seeds fitted."""
+    done = _fits_done(out)
+    want = {"labels": labels, "epochs": epochs, "batch": batch, "net_width": width}
+    for s in seeds:
+        if s in done and any(done[s][k] != v for k, v in want.items()):
+            raise SystemExit(f"{out}/fit_{s}.zip was fitted with {({k: done[s][k] for k in want})}, not {want}: "
+                             "delete it (and its fits.json line) or give another --out")
+    todo = [s for s in seeds if s not in done]
+    jobs = [dict(run=str(run), env_id=env_id, env_kwargs=env_kwargs, seed=s, net_width=width, epochs=epochs,
+                 batch=batch, labels=labels, path=str(out / f"fit_{s}.zip")) for s in todo]
+    if jobs:
+        print(f"fitting {len(jobs)} member(s) (seeds {todo}) on {labels} labels; reusing "
+              f"{sorted(set(seeds) - set(todo))}", flush=True)
+
+    def record(line):
+        with (out / "fits.json").open("a") as fh:
+            fh.write(json.dumps(line) + "\n")
+        print(json.dumps(line), flush=True)
+    if workers <= 1 or len(jobs) < 2:
+        for j in jobs:
+            record(_fit_worker(j))
+        return todo
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+        for f in as_completed([pool.submit(_fit_worker, j) for j in jobs]):
+            record(f.result())
+    return todo
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m agents.ensemble", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -192,33 +226,8 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     seeds = [args.seed0 + i for i in range(args.fits)]
-    done = _fits_done(out)
-    want = {"labels": labels, "epochs": args.epochs, "batch": args.batch_size, "net_width": width}
-    for s in seeds:
-        if s in done and any(done[s][k] != v for k, v in want.items()):
-            raise SystemExit(f"{out}/fit_{s}.zip was fitted with {({k: done[s][k] for k in want})}, not {want}: "
-                             "delete it (and its fits.json line) or give another --out")
-    todo = [s for s in seeds if s not in done]
-    jobs = [dict(run=str(run), env_id=env_id, env_kwargs=env_kwargs, seed=s, net_width=width, epochs=args.epochs,
-                 batch=args.batch_size, labels=labels, path=str(out / f"fit_{s}.zip")) for s in todo]
-    if jobs:
-        print(f"fitting {len(jobs)} member(s) (seeds {todo}) on {labels} labels; reusing {sorted(set(seeds) - set(todo))}",
-              flush=True)
-
-    def record(line):
-        with (out / "fits.json").open("a") as fh:
-            fh.write(json.dumps(line) + "\n")
-        print(json.dumps(line), flush=True)
-    if args.workers <= 1 or len(jobs) < 2:
-        for j in jobs:
-            record(_fit_worker(j))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-        with ProcessPoolExecutor(min(args.workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                                 initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
-            for f in as_completed([pool.submit(_fit_worker, j) for j in jobs]):
-                record(f.result())
+    todo = _fit_members(run, out, seeds, env_id, env_kwargs, width, labels, args.epochs, args.batch_size,
+                        args.workers)
     done = _fits_done(out)
 
     env = gym.make(env_id, **env_kwargs)

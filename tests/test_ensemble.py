@@ -37,7 +37,8 @@ def test_the_merged_model_averages_its_members_and_ships(run, tmp_path, monkeypa
     from balarm_env.evaluation import evaluate
     out = run / "ensemble"
     assert main([str(run), "--fits", "2", "--epochs", "3", "--eval-episodes", "1", "--workers", "2"]) == 0
-    members = [PPO.load(p, device="cpu") for p in (run / "best" / "best_model.zip", out / "fit_1.zip", out / "fit_2.zip")]
+    paths = (run / "best" / "best_model.zip", out / "fit_1.zip", out / "fit_2.zip")
+    members = [PPO.load(p, device="cpu") for p in paths]
     merged = PPO.load(out / "model.zip", device="cpu")
     assert merged.policy_kwargs["net_arch"]["pi"] == [3 * 128, 3 * 128]           # TINY's students are 128 wide
     env = gym.make("BalArmRandom-v0", observe_action=True)
