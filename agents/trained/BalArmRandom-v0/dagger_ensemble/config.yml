@@ -7,16 +7,17 @@ normalize: true
 residual: null
 distill:
   teacher: mpc-oracle
-  teacher_kwargs: {}
-  rounds_done: 15
-  labels: 650000
+  teacher_kwargs:
+    pitch_weight: 2.0
+  rounds_done: 12
+  labels: 590000
   train_seed0: 200000
   net_width: 256
   noise: 0.1
-  label_iterations: 10
+  label_iterations: 3
 ensemble:
   members: 3
-  dagger_student: round 12 (best/)
+  dagger_student: round 5 (best/)
   fit_seeds:
   - 1
   - 2
