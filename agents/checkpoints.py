@@ -46,6 +46,15 @@ def _atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
+def _atomic_save(path: Path, save) -> None:
+    """``save(fh)`` into a binary file, atomically (:func:`_atomic_write`): SB3's ``model.save``,
+    ``save_replay_buffer`` and ``np.savez`` take a file handle, so the temporary name needs no ``.zip``."""
+    def write(p):
+        with open(p, "wb") as fh:
+            save(fh)
+    _atomic_write(path, write)
+
+
 def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
     """Write a complete checkpoint of ``model`` atomically, then prune to the newest ``keep``."""
     ck_dir = run / "checkpoints"
@@ -55,15 +64,8 @@ def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
     if venv is not None:
         _atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
     if off_policy and getattr(model, "replay_buffer", None) is not None:
-        def write_buffer(p):
-            with open(p, "wb") as fh:
-                model.save_replay_buffer(fh)
-        _atomic_write(ck.replay_buffer, write_buffer)
-
-    def write_model(p):
-        with open(p, "wb") as fh:
-            model.save(fh)
-    _atomic_write(ck.model, write_model)
+        _atomic_save(ck.replay_buffer, model.save_replay_buffer)
+    _atomic_save(ck.model, model.save)
     prune_checkpoints(ck_dir, keep)
     return ck.model
 

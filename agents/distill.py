@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 
 from ._args import json_object, nonneg_int, pos_int
-from .checkpoints import _atomic_write
+from .checkpoints import _atomic_save, _atomic_write
 from .experiment import EVAL_SEED0, TRAIN_SEED0
 
 __all__ = ["collect", "collect_parallel", "fit", "make_student", "main"]
@@ -107,16 +107,30 @@ def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=No
     return np.array(obs_l, np.float32), np.array(act_l, np.float32), rets
 
 
-def _load_student(run: Path, env_id: str, env_kwargs: dict, env=None):
-    """The student saved in ``run`` and its frozen VecNormalize statistics (``env``: the model's env, if any)."""
+def load_normalize(run: Path, env_id: str, env_kwargs: dict):
+    """The frozen VecNormalize statistics saved in ``run``."""
     import gymnasium as gym
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     import balarm_env  # noqa: F401
     normalize = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make(env_id, **env_kwargs)]))
     normalize.training = False
-    return PPO.load(run / "model.zip", env=env, device="cpu"), normalize
+    return normalize
+
+
+def held_out_score(policy_dir: Path, env_id: str, episodes: int) -> dict:
+    """The saved policy's mean return, RMS pitch, max bounce and failures on the evaluation seeds EVAL_SEED0 + k."""
+    from balarm_env.evaluation import evaluate
+
+    from .policy import load_policy
+    res = evaluate(load_policy(policy_dir), env_id, episodes, EVAL_SEED0)
+    return {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
+
+
+def _load_student(run: Path, env_id: str, env_kwargs: dict, env=None):
+    """The student saved in ``run`` and its frozen VecNormalize statistics (``env``: the model's env, if any)."""
+    from stable_baselines3 import PPO
+    return PPO.load(run / "model.zip", env=env, device="cpu"), load_normalize(run, env_id, env_kwargs)
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -207,16 +221,9 @@ def fit(model, normalize, obs: np.ndarray, acts: np.ndarray, epochs: int = 30, b
 
 def _save(run: Path, model, normalize, obs, acts, config: dict) -> None:
     """Data, model, statistics and config, each written atomically (the model last but one, config last)."""
-    def npz(p):
-        with open(p, "wb") as fh:
-            np.savez(fh, obs=obs, acts=acts)
-    _atomic_write(run / "data.npz", npz)
+    _atomic_save(run / "data.npz", lambda fh: np.savez(fh, obs=obs, acts=acts))
     _atomic_write(run / "vecnormalize.pkl", lambda p: normalize.save(str(p)))
-
-    def save_model(p):
-        with open(p, "wb") as fh:
-            model.save(fh)
-    _atomic_write(run / "model.zip", save_model)
+    _atomic_save(run / "model.zip", model.save)
     _atomic_write(run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
 
 
@@ -364,9 +371,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     import balarm_env  # noqa: F401
-    from balarm_env.evaluation import evaluate
 
-    from .policy import load_policy
     teacher_kwargs, env_kwargs = args.teacher_kwargs, args.env_kwargs
     if not 0.0 <= args.noise <= 1.0:
         raise SystemExit(f"--noise must be in [0, 1] (a std of normalised actions), got {args.noise}")
@@ -423,8 +428,7 @@ def main(argv=None) -> int:
         _save(run, model, normalize, obs, acts, config)
         score = None
         if args.eval_episodes:
-            res = evaluate(load_policy(run), args.env, args.eval_episodes, EVAL_SEED0)
-            score = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
+            score = held_out_score(run, args.env, args.eval_episodes)
         is_best = score is not None and _is_better(score[args.best_by], best, args.best_by)
         if is_best:
             best = score[args.best_by]

@@ -33,9 +33,9 @@ import numpy as np
 import yaml
 
 from ._args import nonneg_int, pos_int
-from .checkpoints import _atomic_write
-from .distill import _exit_with_parent, _last_wall, fit, make_student, plot_progress, read_progress, references
-from .experiment import EVAL_SEED0
+from .checkpoints import _atomic_save, _atomic_write
+from .distill import (_exit_with_parent, _last_wall, fit, held_out_score, load_normalize, make_student, plot_progress,
+                      read_progress, references)
 
 __all__ = ["fit_member", "merge", "main"]
 
@@ -73,8 +73,9 @@ def merge(models, env):
     from stable_baselines3 import PPO
     if not models:
         raise ValueError("merge needs at least one model")
-    arch = [(_policy_layers(m)[1], _policy_layers(m)[2], m.observation_space.shape, m.action_space.shape)
-            for m in models]
+    layers = [_policy_layers(m) for m in models]
+    arch = [(widths, act, m.observation_space.shape, m.action_space.shape)
+            for (_, widths, act), m in zip(layers, models)]
     if any(a != arch[0] for a in arch[1:]):
         raise ValueError(f"the members' policies differ (widths, activation, observation and action shapes): {arch}; "
                          "merge only students of the same run")
@@ -84,13 +85,12 @@ def merge(models, env):
     kw["net_arch"] = {"pi": [w * K for w in widths], "vf": list(kw["net_arch"]["vf"])}
     new = PPO("MlpPolicy", env, seed=0, device="cpu", verbose=0, n_steps=models[0].n_steps,
               batch_size=models[0].batch_size, policy_kwargs=kw)
-    layers = [_policy_layers(m)[0] for m in models]
-    target = _policy_layers(new)[0]
+    linears = [ls for ls, _, _ in layers]
     with th.no_grad():
-        for i, lin in enumerate(target):
-            ws = [ls[i].weight for ls in layers]
+        for i, lin in enumerate(_policy_layers(new)[0]):
+            ws = [ls[i].weight for ls in linears]
             lin.weight.copy_(th.cat(ws, 0) if i == 0 else th.block_diag(*ws))
-            lin.bias.copy_(th.cat([ls[i].bias for ls in layers], 0))
+            lin.bias.copy_(th.cat([ls[i].bias for ls in linears], 0))
         new.policy.action_net.weight.copy_(th.cat([m.policy.action_net.weight for m in models], 1) / K)
         new.policy.action_net.bias.copy_(sum(m.policy.action_net.bias for m in models) / K)
         src = models[0].policy
@@ -98,14 +98,6 @@ def merge(models, env):
         new.policy.mlp_extractor.value_net.load_state_dict(src.mlp_extractor.value_net.state_dict())
         new.policy.log_std.copy_(src.log_std)
     return new
-
-
-def _load_normalize(run: Path, env_id: str, env_kwargs: dict):
-    import gymnasium as gym
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-    vn = VecNormalize.load(str(run / "vecnormalize.pkl"), DummyVecEnv([lambda: gym.make(env_id, **env_kwargs)]))
-    vn.training = False
-    return vn
 
 
 def _fit_worker(job: dict) -> dict:
@@ -119,13 +111,9 @@ def _fit_worker(job: dict) -> dict:
     d = np.load(run / "data.npz")
     env = gym.make(job["env_id"], **job["env_kwargs"])
     t0 = time.perf_counter()
-    model, loss = fit_member(env, _load_normalize(run, job["env_id"], job["env_kwargs"]), d["obs"], d["acts"],
+    model, loss = fit_member(env, load_normalize(run, job["env_id"], job["env_kwargs"]), d["obs"], d["acts"],
                              job["seed"], job["net_width"], job["epochs"], job["batch"])
-
-    def save(p):
-        with open(p, "wb") as fh:
-            model.save(fh)
-    _atomic_write(Path(job["path"]), save)
+    _atomic_save(Path(job["path"]), model.save)
     return {"seed": job["seed"], "labels": job["labels"], "epochs": job["epochs"], "batch": job["batch"],
             "net_width": job["net_width"], "fit_mse": loss, "fit_s": round(time.perf_counter() - t0, 1)}
 
@@ -198,9 +186,6 @@ def main(argv=None) -> int:
     from stable_baselines3 import PPO
 
     import balarm_env  # noqa: F401
-    from balarm_env.evaluation import evaluate
-
-    from .policy import load_policy
     run = Path(args.run).expanduser()
     missing = [f for f in ("data.npz", "config.yml", "vecnormalize.pkl", "model.zip") if not (run / f).exists()]
     if missing:
@@ -233,12 +218,8 @@ def main(argv=None) -> int:
     env = gym.make(env_id, **env_kwargs)
     paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]
     model = merge([PPO.load(p, device="cpu") for p in paths], env)
-
-    def save(p):
-        with open(p, "wb") as fh:
-            model.save(fh)
     _atomic_write(out / "vecnormalize.pkl", lambda p: shutil.copyfile(run / "vecnormalize.pkl", p))
-    _atomic_write(out / "model.zip", save)
+    _atomic_save(out / "model.zip", model.save)
     members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
         [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
     cfg_out = dict(cfg)
@@ -251,8 +232,7 @@ def main(argv=None) -> int:
     _atomic_write(out / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(cfg_out, sort_keys=False)))
     score = None
     if args.eval_episodes:
-        res = evaluate(load_policy(out), env_id, args.eval_episodes, EVAL_SEED0)
-        score = {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
+        score = held_out_score(out, env_id, args.eval_episodes)
     # this stage's wall time: every invocation's clock (a rerun that reuses members adds only its own)
     with (out / "invocations.json").open("a") as fh:
         fh.write(json.dumps({"wall_s": round(time.perf_counter() - t0, 1), "fitted": todo}) + "\n")
