@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all bench clean
+.PHONY: venv demo test test-fast test-all bench clean
 
 venv: $(STAMP)
 
@@ -21,6 +21,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The quick loop (about a minute): everything but the `slow` and `expensive` tests.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m 'not expensive and not slow'
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''

@@ -4,14 +4,12 @@ package-name checks (issue 14)."""
 from __future__ import annotations
 
 import copy
-import importlib.util
 import os
 import pickle
 import re
 import subprocess
 import sys
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -22,11 +20,9 @@ from gymnasium.utils.env_match import check_environments_match
 
 import balarm_env
 
-ROOT = Path(__file__).resolve().parents[1]
-README = (ROOT / "README.md").read_text()
+from conftest import HAVE_RAY, HAVE_TORCHRL, README, ROOT
+
 IDS = balarm_env.ENV_IDS
-HAVE_TORCHRL = importlib.util.find_spec("torchrl") is not None
-HAVE_RAY = importlib.util.find_spec("ray") is not None
 
 
 def snippet(name: str) -> str:

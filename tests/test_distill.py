@@ -6,9 +6,7 @@ import json
 import numpy as np
 import yaml
 
-TINY = ["--env", "BalArmRandom-v0", "--bc-episodes", "2", "--episodes", "1", "--max-steps", "40", "--epochs", "20",
-        "--eval-episodes", "0", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',
-        "--env-kwargs", '{"observe_action": true}', "--noise", "0.1", "--label-iterations", "2"]
+from conftest import ROOT, TINY
 
 
 def test_dagger_labels_fits_saves_and_resumes(tmp_path):
@@ -192,7 +190,7 @@ def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
     import pytest
     if not Path("/proc/self/stat").exists():
         pytest.skip("reads the process table from /proc")
-    root = Path(__file__).resolve().parents[1]
+    root = ROOT
     args = [a for a in TINY if a != "--max-steps" and a != "40"]
     args[args.index("--bc-episodes") + 1] = "40"           # a round 0 that outlasts the test
     p = subprocess.Popen([sys.executable, "-m", "agents.distill", *args, "--rounds", "1", "--workers", "2",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.test_distill import TINY
+from conftest import TINY
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ from balarm_env.envs.observation import (NOBS, OBS_FIELDS, OBS_INDEX, OBS_SCALES
                                          markdown_table)
 from balarm_env.physics import kernel as K
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 
 # observation field -> the info key that carries the same physical value
 _INFO_OF = {"bounce_dev": "bounce", "pitch": "pitch", "error_torque": "t_arms", "arm_force": "arm_force",

@@ -9,7 +9,6 @@ import os
 import subprocess
 import sys
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -18,7 +17,7 @@ import pytest
 import balarm_env  # noqa: F401
 from balarm_env.envs import FAILURES
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 CLI = [sys.executable, "-m", "agents.cli"]
 
 _STEP = """

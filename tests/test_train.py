@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 TRAIN = [sys.executable, "-m", "agents.train"]
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 
 
 def _train(tmp: Path, *args, timeout=600):
