@@ -47,20 +47,49 @@ class Server:
     def _run(self, *cmd: str) -> None:
         subprocess.run(self.prefix + list(cmd), check=True, capture_output=True, text=True, timeout=120)
 
-    def start(self) -> str:
-        self._run(_binary("initdb"), "-D", self.data, "-U", "balarm", "--auth=trust", "-E", "UTF8")
-        self._run(_binary("pg_ctl"), "-D", self.data, "-w", "-l", os.path.join(self.dir, "log"), "-o",
-                  f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.dir}", "start")
-        for _ in range(50):
-            try:
-                self._run(_binary("createdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "balarm", "optuna")
-                break
-            except subprocess.CalledProcessError:
-                time.sleep(0.2)
-        return f"postgresql://balarm@127.0.0.1:{self.port}/optuna"
-
-    def stop(self) -> None:
+    def _log(self) -> str:
         try:
-            self._run(_binary("pg_ctl"), "-D", self.data, "-m", "fast", "stop")
+            with open(os.path.join(self.dir, "log")) as f:
+                return f.read()[-4000:]
+        except OSError:
+            return "(no server log)"
+
+    def start(self) -> str:
+        """The URL of a fresh ``optuna`` database; raises with the server's log (and leaves no server and no
+        directory behind) when any step fails."""
+        started = False
+        try:
+            self._run(_binary("initdb"), "-D", self.data, "-U", "balarm", "--auth=trust", "-E", "UTF8")
+            self._run(_binary("pg_ctl"), "-D", self.data, "-w", "-l", os.path.join(self.dir, "log"), "-o",
+                      f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.dir}", "start")
+            last = None
+            for _ in range(50):
+                try:
+                    self._run(_binary("createdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "balarm",
+                              "optuna")
+                    break
+                except subprocess.CalledProcessError as e:
+                    last = e
+                    time.sleep(0.2)
+            else:
+                raise RuntimeError(f"createdb failed 50 times: {last.stderr.strip()}")
+            started = True
+            return f"postgresql://balarm@127.0.0.1:{self.port}/optuna"
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired, RuntimeError) as e:
+            detail = getattr(e, "stderr", None) or ""
+            raise RuntimeError(f"the test PostgreSQL server did not start: {e}\n{detail}\n"
+                               f"server log:\n{self._log()}") from e
+        finally:
+            if not started:
+                self.stop(quiet=True)
+
+    def stop(self, quiet: bool = False) -> None:
+        """Stop the server (if it runs) and remove its directory; ``quiet``: a failure to stop is not raised."""
+        try:
+            if os.path.exists(os.path.join(self.data, "postmaster.pid")) or not quiet:
+                self._run(_binary("pg_ctl"), "-D", self.data, "-m", "fast", "stop")
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired):
+            if not quiet:
+                raise
         finally:
             shutil.rmtree(self.dir, ignore_errors=True)

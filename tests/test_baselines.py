@@ -112,7 +112,7 @@ def test_harness_json_layout(tmp_path):
     out = tmp_path / "r.json"
     rc = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", "passive", "--env",
                          "BalArmRandom-v0", "--episodes", "2", "--seed", "7", "--json", str(out)],
-                        capture_output=True, text=True)
+                        capture_output=True, text=True, timeout=300)
     assert rc.returncode == 0, rc.stderr
     assert "rms_pitch" in rc.stdout
     data = json.loads(out.read_text())
@@ -133,7 +133,7 @@ def test_harness_json_layout(tmp_path):
 ])
 def test_evaluate_cli_errors(args, message):
     rc = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--episodes", "1", *args],
-                        capture_output=True, text=True)
+                        capture_output=True, text=True, timeout=300)
     assert rc.returncode == 2
     assert message in rc.stderr
 
@@ -183,7 +183,7 @@ def test_reproduce_end_to_end(tmp_path):
 
 def _cli_evaluate(*args):
     return subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--episodes", "1", *args],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.parametrize("kwargs,message", [

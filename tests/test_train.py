@@ -71,7 +71,8 @@ class _Child:
         pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None
         self.p = subprocess.Popen(TRAIN + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                   text=True, preexec_fn=pre)
-        threading.Thread(target=self._read, daemon=True).start()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
 
     def _read(self):
         for line in self.p.stdout:
@@ -81,6 +82,11 @@ class _Child:
 
     def output(self) -> str:
         return "".join(self.lines)
+
+    def drain(self, timeout=30):
+        """Wait until the reader thread has read the pipe to its end (the child exited and every line is in)."""
+        self._reader.join(timeout)
+        assert not self._reader.is_alive(), f"the child's output did not end:\n{self.output()[-3000:]}"
 
     def wait_for(self, predicate, what, timeout=180):
         import queue
@@ -120,7 +126,7 @@ def test_stop_signal_saves_a_checkpoint_then_resume(tmp_path, how):
         child.wait_for(lambda: _monitor_rows(run) >= 1, "the first finished episode in monitor.csv")
         child.p.send_signal(signal.SIGINT if how.startswith("sigint") else signal.SIGTERM)
         child.p.wait(timeout=120)
-        child.wait_for(lambda: child._q.empty() and child.p.poll() is not None, "the child's last output", 30)
+        child.drain()
     finally:
         child.kill()
     out = child.output()
@@ -289,7 +295,7 @@ def test_evaluate_cli_scores_a_saved_agent(tmp_path):
     out = tmp_path / "r.json"
     r = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", str(run), "--env",
                         "BalArm-v0", "--episodes", "1", "--json", str(out)], capture_output=True, text=True,
-                       cwd=ROOT)
+                       timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["per_episode"][0]["rms_pitch"] > 0
 
@@ -326,6 +332,7 @@ def test_hyperparams_files_parse_for_every_env():
 
 
 @pytest.mark.expensive
+@pytest.mark.timeout(5 * 3600)
 def test_full_training_reaches_target(tmp_path):
     """A full training run (about an hour); run with `make test-all`."""
     run = tmp_path / "full"

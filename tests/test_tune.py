@@ -22,9 +22,34 @@ def pg_url():
             pytest.fail("PostgreSQL binaries not found; .ci/run installs the postgresql package")
         pytest.skip("PostgreSQL is not installed (apt-get install postgresql)")
     server = pg_server.Server()
-    url = server.start()
-    yield url
-    server.stop()
+    url = server.start()        # raises with the server's log, and cleans up, when it fails
+    try:
+        yield url
+    finally:
+        server.stop()
+
+
+@pytest.mark.slow
+def test_a_failed_pg_start_raises_with_the_log_and_cleans_up(monkeypatch):
+    """createdb that always fails: start() raises with the server's log, stops the server, removes its dir."""
+    if not pg_server.available():
+        pytest.skip("PostgreSQL is not installed (apt-get install postgresql)")
+    real = pg_server._binary
+    monkeypatch.setattr(pg_server, "_binary", lambda name: "false" if name == "createdb" else real(name))
+    monkeypatch.setattr(pg_server.time, "sleep", lambda s: None)
+    server = pg_server.Server()
+    with pytest.raises(RuntimeError, match="(?s)createdb failed 50 times.*server log:"):
+        server.start()
+    assert not os.path.exists(server.dir)
+    deadline = time.time() + 30            # no server left listening on its port
+    while time.time() < deadline:
+        import socket
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", server.port)) != 0:
+                break
+        time.sleep(0.2)
+    else:
+        raise AssertionError(f"a server still listens on port {server.port}")
 
 
 def _trials(url, study):
@@ -93,7 +118,7 @@ def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path)
 
 def test_sqlite_is_refused_with_alternatives(tmp_path):
     r = subprocess.run(TUNE + ["--storage", f"sqlite:///{tmp_path}/o.db", "--study", "x", "--trials", "1"],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert "SQLite" in r.stderr and "journal:" in r.stderr and "postgresql://" in r.stderr
 
@@ -106,17 +131,41 @@ def test_unreachable_storage_gives_clear_error():
     assert "secret" not in r.stderr                                   # the password is not printed
 
 
-def test_journal_storage_single_machine(tmp_path):
+@pytest.mark.slow
+def test_journal_storage_single_machine_and_its_best_yml_trains(tmp_path):
+    """Two trials on a journal file; the best-trial yml it writes is what `balarm train --hyperparams` reads."""
+    import yaml
     log = tmp_path / "optuna.log"
+    best_yml = tmp_path / "best.yml"
     r = subprocess.run(TUNE + ["--storage", f"journal:{log}", "--study", "j", "--trials", "2", "--out",
-                               str(tmp_path / "best.yml")], capture_output=True, text=True, timeout=300)
+                               str(best_yml)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert log.exists() and (tmp_path / "best.yml").exists()
+    assert log.exists() and best_yml.exists()
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
     st = optuna.load_study(study_name="j", storage=JournalStorage(JournalFileBackend(str(log))))
     assert len(st.trials) == 2
+    best = yaml.safe_load(best_yml.read_text())
+    assert set(best) == {"BalArm-v0"}
+    p = st.best_trial.params                    # what Optuna stored for the best trial
+    hp = best["BalArm-v0"]
+    for name in ("learning_rate", "gamma", "batch_size", "tau"):
+        assert hp[name] == p[name], name
+    assert f"net_arch=[{p['net_width']}, {p['net_width']}]" in hp["policy_kwargs"]
+    # ... and a training run started from the file uses exactly its hyperparameters
+    run = tmp_path / "from_best"
+    r = subprocess.run([sys.executable, "-m", "agents.train", "--algo", "sac", "--env", "BalArm-v0",
+                        "--hyperparams", str(best_yml), "--timesteps", "120", "--eval-freq", "100000",
+                        "--out", str(run), "--no-progress"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    config = yaml.safe_load((run / "config.yml").read_text())
+    assert config["hyperparams"] == hp
+    from stable_baselines3 import SAC
+    model = SAC.load(run / "model.zip", device="cpu")      # the trained model carries the trial's values
+    assert (model.gamma, model.batch_size, model.tau) == (p["gamma"], p["batch_size"], p["tau"])
+    assert model.lr_schedule(1.0) == pytest.approx(p["learning_rate"])
+    assert model.policy.net_arch == [p["net_width"]] * 2
 
 
 def test_rl_zoo3_optimize_with_storage(tmp_path):
