@@ -10,6 +10,7 @@ Importing the package registers the environments with Gymnasium:
 """
 import hashlib
 import os
+import tempfile
 from pathlib import Path
 
 from gymnasium.envs.registration import register, registry
@@ -21,22 +22,55 @@ def _use_source_keyed_numba_cache() -> None:
     numba invalidates a cached function when its own file changes, but not when a function it calls (in
     another module) does: an edited physics kernel could otherwise run inside a stale compiled env step.
     A new hash for any source change gives a fresh cache. ``NUMBA_CACHE_DIR`` set by the user wins.
+
+    The cache never goes beside the sources (numba's default, which writes into ``site-packages`` for an
+    installed package, or fails when that is read-only): the first writable of ``NUMBA_CACHE_DIR``,
+    ``$XDG_CACHE_HOME/balarm_env`` (or ``~/.cache/balarm_env``) and a private per-user directory under the
+    system's temporary directory; with none writable (no HOME, a read-only disk) the functions are compiled
+    uncached, after one warning.
     """
-    if os.environ.get("NUMBA_CACHE_DIR"):
+    from . import _jit
+    user = os.environ.get("NUMBA_CACHE_DIR")
+    if user and _jit.usable_cache_dir(Path(user)):
         return
     h = hashlib.sha1()
     for f in sorted(Path(__file__).parent.rglob("*.py")):
         h.update(f.name.encode())
         h.update(f.read_bytes())
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "balarm_env" / f"numba-{h.hexdigest()[:16]}"
+    name = f"numba-{h.hexdigest()[:16]}"
+    for root, private in _cache_roots():
+        cache = root / name
+        if _jit.usable_cache_dir(cache, private=private):
+            break
+    else:
+        _jit.disable_cache("no writable cache directory (tried " + ", ".join(
+            str(r) for r in ([user] if user else []) + [root for root, _ in _cache_roots()]) + ")")
+        return
     try:
-        cache.mkdir(parents=True, exist_ok=True)
         os.utime(cache)   # "last used": what the pruning below reads
     except OSError:
-        return
+        pass
     _prune_stale_caches(cache.parent, keep=cache)
     import numba
     numba.config.CACHE_DIR = str(cache)
+
+
+def _cache_roots():
+    """(directory, private) pairs to try for the cache: the per-user cache, then ``<tmp>/balarm_env-numba-<uid>``
+    (private: created 0700 and used only if owned by this user and writable by no one else, since numba's
+    cache files are pickles)."""
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    try:
+        home = Path(xdg) if xdg else Path.home() / ".cache"
+        yield home / "balarm_env", False
+    except (RuntimeError, KeyError):   # no HOME and no passwd entry
+        pass
+    uid = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
+    try:
+        tmp = tempfile.gettempdir()
+    except OSError:   # no usable temporary directory at all
+        return
+    yield Path(tmp) / f"balarm_env-numba-{uid}", True
 
 
 STALE_CACHE_DAYS = 14
