@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-from pathlib import Path
 
-__all__ = ["nonneg_int", "pos_int", "json_object", "writable_path"]
+from balarm_env._paths import dir_arg, file_arg
+
+__all__ = ["nonneg_int", "pos_int", "json_object", "writable_path", "writable_dir"]
 
 
 def nonneg_int(text: str) -> int:
@@ -36,16 +36,7 @@ def json_object(text: str) -> dict:
     return value
 
 
-def writable_path(text: str) -> str:
-    """A file path the command can write at the end of its run: checked before the run starts."""
-    p = Path(text)
-    if p.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a directory; give a file name")
-    parent = p.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise argparse.ArgumentTypeError(f"cannot write {text}: {parent} is not a directory")
-    if not os.access(p if p.exists() else parent, os.W_OK):
-        raise argparse.ArgumentTypeError(f"cannot write {text}: permission denied")
-    return text
+# A file or directory the command writes at the end of its run, checked before the run starts (a
+# read-only filesystem, a missing permission or a directory that cannot be created, named in one line).
+writable_path = file_arg
+writable_dir = dir_arg

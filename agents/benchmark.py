@@ -179,6 +179,46 @@ def write(results: list[dict], out: Path) -> str:
     return md
 
 
+def agent_scores(results: list[dict], seed: int = 0) -> dict[str, dict]:
+    """Each shipped agent's numbers in ``results`` (its mean return, RMS pitch, max bounce, failures,
+    decision time, and the ratios to pi-hydraulic and mpc-oracle), by its name ``<env-id>/<name>``: what
+    ``scores.json`` beside the agent holds, and ``balarm agents`` prints."""
+    by = {(r["env"], r["policy"]): r for r in results}
+    out = {}
+    for r in results:
+        pol = r["policy"]
+        if "(agents/trained/" not in pol:
+            continue
+        name = pol.split("(agents/trained/")[1].rstrip(")")
+        a, env = r["aggregate"], r["env"]
+        ref = by.get((env, "pi-hydraulic"), {}).get("aggregate")
+        floor = by.get((env, "mpc-oracle"), {}).get("aggregate")
+        d = {"agent": name, "env": env, "episodes": r["episodes"], "seed": seed, "return": a["return"]["mean"],
+             "rms_pitch": a["rms_pitch"]["mean"], "max_abs_bounce": a["max_abs_bounce"]["mean"],
+             "max_abs_pitch": a["max_abs_pitch"]["mean"], "failures": a["failures"]["mean"],
+             "us_per_action": r.get("us_per_action")}
+        if ref:
+            d["rms_pitch_vs_pi_hydraulic"] = a["rms_pitch"]["mean"] / ref["rms_pitch"]["mean"]
+            d["max_abs_bounce_vs_pi_hydraulic"] = a["max_abs_bounce"]["mean"] / ref["max_abs_bounce"]["mean"]
+        if floor:
+            d["rms_pitch_vs_mpc_oracle"] = a["rms_pitch"]["mean"] / floor["rms_pitch"]["mean"]
+        d["source"] = "python -m agents.benchmark (means over the held-out seeds seed, seed + 1, ...)"
+        out[name] = d
+    return out
+
+
+def write_scores(results: list[dict], seed: int = 0, root: Path | None = None) -> list[Path]:
+    """``scores.json`` of every shipped agent in ``results``, beside its model."""
+    root = TRAINED if root is None else root
+    paths = []
+    for name, d in agent_scores(results, seed).items():
+        if (root / name).is_dir():
+            p = root / name / "scores.json"
+            p.write_text(json.dumps(d, indent=2) + "\n")
+            paths.append(p)
+    return paths
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.benchmark", description=__doc__)
     ap.add_argument("--out", default="results/benchmark")
@@ -192,6 +232,13 @@ def main(argv=None) -> int:
     res = run({"BalArm-v0": a.balarm_episodes, "BalArmRandom-v0": a.random_episodes}, a.seed, not a.no_agents)
     print(write(res, Path(a.out)))
     print(f"wrote {a.out}/benchmark.md, benchmark.json, benchmark.png")
+    defaults = (a.balarm_episodes, a.random_episodes, a.seed) == (ap.get_default("balarm_episodes"),
+                                                                   ap.get_default("random_episodes"), 0)
+    if defaults:   # the benchmark's own seeds and episodes: the shipped agents' recorded scores
+        for p in write_scores(res, a.seed):
+            print(f"wrote {p}")
+    elif not a.no_agents:
+        print("scores.json of the shipped agents not written (only the default episodes and seed 0 are recorded)")
     return 0
 
 

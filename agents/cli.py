@@ -5,20 +5,58 @@ saved agents (``agents``) into policies for the harness of ``balarm_env``, which
 
     balarm evaluate --policy NAME_OR_PATH --env ID --episodes N --seed S [--env-kwargs JSON]
                     [--policy-kwargs JSON] [--json FILE]
-    balarm reproduce [--out DIR] [--sensitivity]
+    balarm agents                        the shipped agents by name, with their benchmark scores
+    balarm reproduce [--out DIR] [--sensitivity]                     [plot]
     balarm tune-baselines [--controllers ...]
-    balarm video --policy NAME_OR_PATH --env ID [--seed S] [--out FILE.gif|.mp4]
+    balarm video --policy NAME_OR_PATH --env ID [--seed S] [--out FILE.gif|.mp4]   [render]
     balarm bench [--json FILE]
-    balarm train ... / balarm tune ...   (see agents/)
+    balarm train ... / balarm tune ...   (see agents/)                [train] / [train,tune]
+
+NAME_OR_PATH: a controller (passive, pi-fixed, pi-hydraulic, pi-hydraulic-lp, model-based, mpc,
+mpc-oracle), a shipped agent (BalArm-v0/dagger_mpc; `balarm agents`; needs the [train] extra) or the
+path of a saved agent. [extra]: the command needs pip install 'balarm_env[extra]'; the others need
+only the base install. `balarm COMMAND --help` for a command's options.
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 
 from ._args import json_object, nonneg_int, pos_int, writable_path
-from .experiment import ALGOS
+
+ALGOS = ("ppo", "sac", "td3", "tqc")   # agents.experiment.ALGOS (not imported here: it needs pyyaml, [train])
+
+# The optional modules, by the extra that installs them (pyproject's [project.optional-dependencies]).
+EXTRA_OF = {"yaml": "train", "torch": "train", "stable_baselines3": "train", "sb3_contrib": "train",
+            "tensorboard": "train", "tqdm": "train", "rich": "train", "cloudpickle": "train",
+            "matplotlib": "plot", "pygame": "render", "imageio": "render", "imageio_ffmpeg": "render",
+            "optuna": "tune", "psycopg": "tune", "rl_zoo3": "zoo", "pandas": "zoo", "ray": "ray"}
+# What each command needs before it starts (checked up front: no half-done run ends in a traceback).
+NEEDS = {"reproduce": ("matplotlib",), "video": ("pygame", "imageio"),
+         "train": ("yaml", "torch", "stable_baselines3"), "tune": ("yaml", "torch", "stable_baselines3", "optuna")}
+TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
+
+
+def needs_extra(cmd: str, module: str) -> str:
+    """The one line for a command that lacks an optional module: which extra, and the pip line."""
+    extras = list(dict.fromkeys([EXTRA_OF[module]] + [EXTRA_OF[m] for m in NEEDS.get(cmd, ())]))
+    line = (f"balarm {cmd}: needs the [{EXTRA_OF[module]}] extra (no module named {module!r}): "
+            f"pip install 'balarm_env[{','.join(extras)}]'")
+    if "train" in extras:
+        line += f" (for the CPU build of torch, first: {TORCH_CPU})"
+    return line
+
+
+def _missing(names) -> str | None:
+    for m in names:
+        try:
+            if importlib.util.find_spec(m) is None:
+                return m
+        except (ImportError, ValueError):
+            return m
+    return None
 
 
 def policy_kwargs(text: str | None) -> dict:
@@ -43,7 +81,8 @@ def cmd_evaluate(argv) -> int:
     from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
-                    "pi-hydraulic-lp, model-based, mpc, mpc-oracle) or path of a saved stable-baselines3 model: "
+                    "pi-hydraulic-lp, model-based, mpc, mpc-oracle), a shipped agent's name (BalArm-v0/dagger_mpc; "
+                    "`balarm agents` lists them) or path of a saved stable-baselines3 model: "
                     "a run directory of `balarm train` or rl-zoo3, or any SB3 .zip (VecNormalize statistics read "
                     "from beside it), or an RLlib checkpoint")
     ap.add_argument("--algo", default=None, choices=ALGOS,
@@ -98,6 +137,37 @@ def cmd_video(argv) -> int:
     return 0
 
 
+def cmd_agents(argv) -> int:
+    from .ship import shipped_agents
+    ap = argparse.ArgumentParser(prog="balarm agents", description="The shipped agents by name (give one to "
+                                 "--policy), with their scores on the benchmark's held-out seeds.")
+    ap.add_argument("--json", action="store_true", help="print the scores as JSON")
+    a = ap.parse_args(argv)
+    agents = shipped_agents()
+    if a.json:
+        print(json.dumps({x.name: dict(x.scores, path=str(x.path)) for x in agents}, indent=2))
+        return 0
+    head = ("name", "env", "episodes", "return", "rms_pitch [rad]", "vs pi-hydraulic", "vs mpc-oracle",
+            "max_abs_bounce vs pi-hydraulic", "failures", "µs per action")
+    rows = []
+    for x in agents:
+        sc = x.scores
+
+        def f(key, fmt):
+            return format(sc[key], fmt) if sc.get(key) is not None else "–"
+        rows.append((x.name, x.env_id, f("episodes", "d"), f("return", ".3f"), f("rms_pitch", ".3e"),
+                     f("rms_pitch_vs_pi_hydraulic", ".3f") + "×", f("rms_pitch_vs_mpc_oracle", ".3f") + "×",
+                     f("max_abs_bounce_vs_pi_hydraulic", ".2f") + "×", f("failures", ".2f"), f("us_per_action", ".0f")))
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for r in rows:
+        print("| " + " | ".join(r) + " |")
+    where = agents[0].path.parent.parent if agents else "(none shipped)"
+    print(f"\n{len(agents)} agents in {where} (scores: python -m agents.benchmark, held-out seeds 0, 1, ...); "
+          "use: balarm evaluate --policy NAME --env ENV (needs the [train] extra), "
+          "or agents.shipped_agent(NAME) in Python")
+    return 0
+
+
 def cmd_reproduce(argv) -> int:
     from baselines.reproduce import main
     return main(argv)
@@ -123,8 +193,9 @@ def cmd_tune(argv) -> int:
     return main(argv)
 
 
-COMMANDS = {"evaluate": cmd_evaluate, "reproduce": cmd_reproduce, "tune-baselines": cmd_tune_baselines,
-            "video": cmd_video, "bench": cmd_bench, "train": cmd_train, "tune": cmd_tune}
+COMMANDS = {"evaluate": cmd_evaluate, "agents": cmd_agents, "reproduce": cmd_reproduce,
+            "tune-baselines": cmd_tune_baselines, "video": cmd_video, "bench": cmd_bench, "train": cmd_train,
+            "tune": cmd_tune}
 
 
 def main(argv=None) -> int:
@@ -136,7 +207,20 @@ def main(argv=None) -> int:
     if cmd not in COMMANDS:
         print(f"balarm: unknown command {cmd!r}; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
-    return COMMANDS[cmd](argv[1:])
+    rest = argv[1:]
+    helping = "-h" in rest or "--help" in rest
+    missing = None if helping and cmd not in ("train", "tune") else _missing(NEEDS.get(cmd, ()))
+    if missing:
+        print(needs_extra(cmd, missing), file=sys.stderr)
+        return 2
+    try:
+        return COMMANDS[cmd](rest)
+    except ModuleNotFoundError as e:   # an optional module the command reached for (a shipped agent needs torch)
+        top = (e.name or "").split(".")[0]
+        if top not in EXTRA_OF:
+            raise
+        print(needs_extra(cmd, top), file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

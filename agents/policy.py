@@ -5,17 +5,25 @@ A saved agent is a run directory of ``balarm train`` (``model.zip`` or ``best/be
 directory of rl-zoo3 (``<env-id>.zip``, statistics in ``<env-id>/vecnormalize.pkl``), or the path of any
 stable-baselines3 ``.zip`` (the algorithm read from the zip itself unless given; ``vecnormalize.pkl``
 beside it if there is one). A residual agent's prior travels inside its zip (``agents.residual``).
+A shipped agent is found by its name, ``<env-id>/<name>`` (``agents.ship.shipped_agent``); its
+statistics are read from ``vecnormalize.npz``, which runs no code, where one is beside the model.
+
+``model.zip`` and ``vecnormalize.pkl`` are pickles: loading one can run any code its author put in it, so
+loading a model from outside the shipped agents prints one line saying so (load only files you trust).
 """
 from __future__ import annotations
 
 import pickle
+import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-__all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy"]
+__all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy", "PICKLE_WARNING"]
+
+PICKLE_WARNING = ("balarm: loading {path}: model.zip and vecnormalize.pkl are pickles and can run code; "
+                  "load only files you trust")
 
 
 def observation_kwargs_of(model) -> dict:
@@ -125,11 +133,20 @@ class SB3Policy:
 
 def _vecnormalize_beside(model: Path, cfg: Path | None) -> Path | None:
     """VecNormalize statistics for a model: beside it, beside its config, or where rl-zoo3 puts them
-    (``<run>/<env-id>/vecnormalize.pkl`` beside ``<run>/<env-id>.zip``)."""
-    cands = [model.parent / "vecnormalize.pkl", model.parent / model.stem / "vecnormalize.pkl"]
-    if cfg is not None:
-        cands.append(cfg.parent / "vecnormalize.pkl")
+    (``<run>/<env-id>/vecnormalize.pkl`` beside ``<run>/<env-id>.zip``); at each place a
+    ``vecnormalize.npz`` (no pickle: ``agents.ship.write_normalization``) before a ``vecnormalize.pkl``."""
+    dirs = [model.parent, model.parent / model.stem] + ([cfg.parent] if cfg is not None else [])
+    cands = [d / f for d in dirs for f in ("vecnormalize.npz", "vecnormalize.pkl")]
     return next((c for c in cands if c.exists()), None)
+
+
+def _packaged(path: Path) -> bool:
+    """True for a file of the agents shipped with this package (``agents/trained``)."""
+    from .ship import PACKAGED
+    try:
+        return path.resolve().is_relative_to(PACKAGED.resolve())
+    except OSError:
+        return False
 
 
 def _find(path: Path) -> tuple[Path, Path | None, Path | None]:
@@ -153,6 +170,7 @@ def _is_train_config(path: Path) -> bool:
     """True for a ``config.yml`` written by ``balarm train`` (rl-zoo3's has Python tags and other keys)."""
     if not path.exists():
         return False
+    import yaml
     try:
         cfg = yaml.safe_load(path.read_text())
     except yaml.YAMLError:
@@ -190,11 +208,15 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
     """A :class:`SB3Policy` from a saved agent: a run directory of ``balarm train`` or rl-zoo3, or any
     stable-baselines3 ``.zip`` (the algorithm from ``algo``, the run's config or the zip's own data; the
     VecNormalize statistics from beside it). Errors name the problem and the file."""
-    from agents.experiment import algo_class
-    import balarm_env
     import gymnasium as gym
+    import yaml
+
+    import balarm_env
+    from agents.experiment import algo_class
 
     model_path, cfg_path, vn_path = _find(Path(path))
+    if not _packaged(model_path):
+        print(PICKLE_WARNING.format(path=model_path.parent if Path(path).is_dir() else model_path), file=sys.stderr)
     cfg: dict = {}
     if cfg_path is not None:
         try:
@@ -220,19 +242,34 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
                              f"{model.observation_space.shape}, actions {model.action_space.shape}) and does not "
                              f"fit {target} (obs {env.observation_space.shape}, actions {env.action_space.shape})")
         env.close()
-    obs_rms, clip = None, 10.0
-    if vn_path is not None:
+    obs_rms, clip, eps = None, 10.0, 1e-8
+    if vn_path is not None and vn_path.suffix == ".npz":   # plain arrays: read without unpickling anything
+        from .ship import load_normalization
+        try:
+            s = load_normalization(vn_path)
+        except (OSError, ValueError, KeyError) as e:
+            raise ValueError(f"cannot read the normalisation statistics {vn_path}: {type(e).__name__}: {e}") from None
+        obs_rms = _Stats(s["obs_mean"], s["obs_var"], s["obs_count"]) if s["norm_obs"] else None
+        clip, eps = float(s["clip_obs"]), float(s["epsilon"])
+    elif vn_path is not None:
         try:
             with open(vn_path, "rb") as fh:
                 vn = pickle.load(fh)
-            obs_rms, clip = (vn.obs_rms if vn.norm_obs else None), vn.clip_obs
+            obs_rms, clip, eps = (vn.obs_rms if vn.norm_obs else None), vn.clip_obs, float(vn.epsilon)
         except Exception as e:
             raise ValueError(f"cannot read the normalisation statistics {vn_path}: {type(e).__name__}: {e}") from None
     elif cfg.get("normalize"):
         raise FileNotFoundError(f"{cfg_path} says the agent was trained with VecNormalize, but no "
                                 f"vecnormalize.pkl is beside {model_path}")
-    return SB3Policy(model, obs_rms, clip, name=f"{algo}:{model_path}", residual=cfg.get("residual"),
+    return SB3Policy(model, obs_rms, clip, eps, name=f"{algo}:{model_path}", residual=cfg.get("residual"),
                      residual_scale=float(cfg.get("residual_scale", 1.0)), env_id=target)
+
+
+class _Stats:
+    """Observation statistics read from a ``vecnormalize.npz`` (the attributes of SB3's RunningMeanStd)."""
+
+    def __init__(self, mean, var, count) -> None:
+        self.mean, self.var, self.count = mean, var, float(count)
 
 
 class RLlibPolicy:
@@ -268,10 +305,25 @@ def load_any(path: str | Path, env_id: str | None = None, algo: str | None = Non
     return load_policy(path, env_id, algo)
 
 
+def shipped_summary() -> str:
+    """The shipped agents by name with their benchmark score, for one line: ``BalArm-v0/dagger_mpc (0.56×
+    pi-hydraulic's RMS pitch), ...``."""
+    from .ship import shipped_agents
+    parts = []
+    for a in shipped_agents():
+        r = a.scores.get("rms_pitch_vs_pi_hydraulic")
+        parts.append(f"{a.name}" + (f" ({r:.2f}× pi-hydraulic's RMS pitch)" if r is not None else ""))
+    return ", ".join(parts) or "none"
+
+
 def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None, algo: str | None = None):
-    """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), or a saved
-    stable-baselines3 agent or RLlib checkpoint by path (``gains`` must then be empty)."""
+    """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), a saved
+    stable-baselines3 agent or RLlib checkpoint by path, or a shipped agent by name (``BalArm-v0/dagger_mpc``,
+    or ``dagger_mpc`` where only one env has it; ``gains`` must then be empty). An existing path wins
+    over a shipped agent's name."""
     from baselines import CONTROLLERS, make_controller
+
+    from .ship import shipped_agent
 
     if name_or_path in CONTROLLERS:
         return make_controller(name_or_path, env_id, **(gains or {}))
@@ -281,5 +333,13 @@ def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None, al
     path = Path(name_or_path)
     if path.exists():
         return load_any(path, env_id, algo)
-    raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({sorted(CONTROLLERS)}) and no such "
-                     "file or directory (give the path of a saved stable-baselines3 model)")
+    try:
+        agent = shipped_agent(name_or_path)
+    except KeyError as e:
+        if "ambiguous" in str(e.args[0]):
+            raise ValueError(f"policy {e.args[0]}") from None
+    else:
+        return load_policy(agent.path, env_id, algo)
+    raise ValueError(f"unknown policy {name_or_path!r}: not a controller ({', '.join(sorted(CONTROLLERS))}), not a "
+                     f"shipped agent ({shipped_summary()}; `balarm agents` lists them) and no such file or "
+                     "directory (or give the path of a saved stable-baselines3 model)")

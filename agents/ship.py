@@ -1,29 +1,173 @@
-"""Copy a finished run's agent into ``agents/trained/<env-id>/<algo>/`` (at most 5 MB).
+"""The shipped agents: find them by name (:func:`shipped_agent`), and copy a finished run's agent into
+``agents/trained/<env-id>/<name>/`` (at most 5 MB).
 
     python -m agents.ship runs/sac_balarm [--name sac] [--final]
 
 Ships EvalCallback's best model (chosen on the evaluation seeds) unless ``--final``, with its
-VecNormalize statistics, the run's config, learning curve, timing and the exact command lines. A residual
-agent's prior is embedded in the shipped ``model.zip`` (``agents.residual.embed_prior``):
+VecNormalize statistics (``vecnormalize.pkl`` for SB3's ``VecNormalize.load``, and the same numbers in
+``vecnormalize.npz``, which loads without running code), the run's config, learning curve, timing and the
+exact command lines. A residual agent's prior is embedded in the shipped ``model.zip``
+(``agents.residual.embed_prior``):
 
     python -m agents.ship --embed-prior agents/trained/<env-id>/<name>   # a residual agent shipped before
+    python -m agents.ship --write-npz agents/trained/<env-id>/<name>     # vecnormalize.npz from its .pkl
+
+A shipped agent is named ``<env-id>/<name>`` (``BalArm-v0/dagger_mpc``), or ``<name>`` alone where only
+one env has it; the names work wherever the package is installed (``balarm evaluate --policy NAME``,
+``balarm agents``, :func:`shipped_agent`).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
+import numpy as np
+
+__all__ = ["ShippedAgent", "shipped_agent", "shipped_agents", "load_normalization", "write_normalization",
+           "ship"]
 
 LIMIT = 5 * 1024 * 1024
 TRAINED = Path(__file__).with_name("trained")
+PACKAGED = TRAINED   # the agents that come with the package: loading them prints no warning (agents.policy)
+SCORES = "scores.json"   # the benchmark's numbers of a shipped agent (written by python -m agents.benchmark)
+
+
+def _yaml():
+    import yaml
+    return yaml
+
+
+@dataclass(frozen=True)
+class ShippedAgent:
+    """A shipped agent: its name (``<env-id>/<name>``), env id and directory, wherever the package is."""
+    name: str
+    env_id: str
+    path: Path
+
+    @property
+    def files(self) -> dict[str, Path]:
+        """Its files by name: ``model.zip``, ``vecnormalize.npz`` / ``.pkl``, ``config.yml``, ``scores.json`` ..."""
+        return {p.name: p for p in sorted(self.path.iterdir()) if p.is_file()}
+
+    @property
+    def model(self) -> Path:
+        return self.path / "model.zip"
+
+    @property
+    def config(self) -> dict:
+        """Its ``config.yml`` (needs pyyaml, in the [train] extra)."""
+        return _yaml().safe_load((self.path / "config.yml").read_text()) or {}
+
+    @property
+    def env_kwargs(self) -> dict:
+        """The env keywords it was trained with (``gym.make(agent.env_id, **agent.env_kwargs)``)."""
+        return dict(self.config.get("env_kwargs") or {})
+
+    @property
+    def scores(self) -> dict:
+        """The benchmark's numbers (``scores.json``), or {} if none were recorded."""
+        f = self.path / SCORES
+        return json.loads(f.read_text()) if f.exists() else {}
+
+    def load(self):
+        """(the stable-baselines3 model, its env keywords): ``model.predict`` wants observations normalised
+        by :meth:`vecnormalize` (or by ``agents.policy.load_policy(agent.path)``, which does both)."""
+        from .experiment import algo_class
+        algo = self.config.get("algo", "ppo")
+        return algo_class(algo).load(self.model, device="cpu"), self.env_kwargs
+
+    def vecnormalize(self, venv):
+        """``venv`` wrapped in SB3's ``VecNormalize`` with this agent's frozen statistics, read from
+        ``vecnormalize.npz`` (no pickle: nothing in the file runs code), not training, raw rewards."""
+        return vecnormalize_from(self.path / "vecnormalize.npz", venv)
+
+
+def shipped_agents(root: Path | None = None) -> list[ShippedAgent]:
+    """Every shipped agent, by env id then name."""
+    root = TRAINED if root is None else root
+    if not root.is_dir():
+        return []
+    return [ShippedAgent(f"{d.parent.name}/{d.name}", d.parent.name, d)
+            for d in sorted(root.glob("*/*")) if (d / "model.zip").exists()]
+
+
+def shipped_agent(name: str) -> ShippedAgent:
+    """The shipped agent ``<env-id>/<name>``, or ``<name>`` alone if only one env has one of that name.
+    KeyError (its message lists the names) for anything else."""
+    agents = shipped_agents()
+    hits = [a for a in agents if a.name == name.strip("/")] or [a for a in agents if a.path.name == name]
+    if len(hits) == 1:
+        return hits[0]
+    names = ", ".join(a.name for a in agents) or "none"
+    if hits:
+        raise KeyError(f"{name!r} is ambiguous: give one of {', '.join(a.name for a in hits)}")
+    raise KeyError(f"no shipped agent {name!r} (shipped: {names})")
+
+
+# ---------------- VecNormalize statistics without pickles ----------------
+
+_NPZ_FIELDS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count", "clip_obs", "clip_reward",
+               "gamma", "epsilon", "norm_obs", "norm_reward")
+
+
+def write_normalization(vn, path: Path) -> Path:
+    """The numbers of a ``VecNormalize`` (its statistics and settings) as a plain ``.npz`` (no objects)."""
+    if getattr(vn, "norm_obs_keys", None):
+        raise ValueError("dict observations (norm_obs_keys) have no .npz form here")
+    arrays = {"obs_mean": np.asarray(vn.obs_rms.mean, np.float64), "obs_var": np.asarray(vn.obs_rms.var, np.float64),
+              "obs_count": np.float64(vn.obs_rms.count), "ret_mean": np.asarray(vn.ret_rms.mean, np.float64),
+              "ret_var": np.asarray(vn.ret_rms.var, np.float64), "ret_count": np.float64(vn.ret_rms.count),
+              "clip_obs": np.float64(vn.clip_obs), "clip_reward": np.float64(vn.clip_reward),
+              "gamma": np.float64(vn.gamma), "epsilon": np.float64(vn.epsilon),
+              "norm_obs": np.bool_(vn.norm_obs), "norm_reward": np.bool_(vn.norm_reward)}
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def load_normalization(path: Path) -> dict:
+    """The numbers :func:`write_normalization` wrote, read with ``allow_pickle=False`` (runs no code)."""
+    with np.load(path, allow_pickle=False) as z:
+        missing = [k for k in _NPZ_FIELDS if k not in z.files]
+        if missing:
+            raise ValueError(f"{path} lacks {', '.join(missing)}")
+        return {k: (z[k].copy() if z[k].ndim else z[k][()]) for k in _NPZ_FIELDS}
+
+
+def vecnormalize_from(path: Path, venv):
+    """SB3's ``VecNormalize`` on ``venv`` with the frozen statistics of an ``.npz`` (not training)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+    s = load_normalization(path)
+    vn = VecNormalize(venv, training=False, norm_obs=bool(s["norm_obs"]), norm_reward=False,
+                      clip_obs=float(s["clip_obs"]), clip_reward=float(s["clip_reward"]), gamma=float(s["gamma"]),
+                      epsilon=float(s["epsilon"]))
+    if vn.obs_rms.mean.shape != s["obs_mean"].shape:
+        raise ValueError(f"{path}: statistics of {s['obs_mean'].shape} observations, the env gives "
+                         f"{vn.obs_rms.mean.shape}")
+    vn.obs_rms.mean, vn.obs_rms.var, vn.obs_rms.count = s["obs_mean"], s["obs_var"], float(s["obs_count"])
+    vn.ret_rms.mean, vn.ret_rms.var, vn.ret_rms.count = s["ret_mean"], s["ret_var"], float(s["ret_count"])
+    return vn
+
+
+def write_npz_beside(dest: Path) -> Path | None:
+    """``dest/vecnormalize.npz`` from ``dest/vecnormalize.pkl`` (a file this project wrote: unpickled)."""
+    import pickle
+    pkl = dest / "vecnormalize.pkl"
+    if not pkl.exists():
+        return None
+    with open(pkl, "rb") as fh:
+        vn = pickle.load(fh)
+    return write_normalization(vn, dest / "vecnormalize.npz")
 
 
 def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
+    yaml = _yaml()
     cfg = yaml.safe_load((run / "config.yml").read_text())
     dest = TRAINED / cfg["env_id"] / (name or cfg["algo"])
     dest.mkdir(parents=True, exist_ok=True)
@@ -32,6 +176,7 @@ def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
     shutil.copy(src_model, dest / "model.zip")
     if src_vn.exists():
         shutil.copy(src_vn, dest / "vecnormalize.pkl")
+        write_npz_beside(dest)
     for f in ("config.yml", "learning_curve.png", "command.txt", "timing.json"):
         if (run / f).exists():
             shutil.copy(run / f, dest / f)
@@ -51,6 +196,7 @@ def _record_best_round(run: Path, dest: Path) -> None:
     best = [ln for ln in read_progress(run / "progress.json") if ln.get("best")]
     if not best:
         return
+    yaml = _yaml()
     cfg = yaml.safe_load((dest / "config.yml").read_text())
     cfg.setdefault("distill", {}).update(shipped_round=int(best[-1]["round"]), shipped_labels=int(best[-1]["labels"]),
                                          shipped_eval=best[-1].get("eval"))
@@ -61,7 +207,7 @@ def embed_shipped_prior(dest: Path) -> bool:
     """Embed a shipped residual agent's prior (its config.yml's ``residual``) in its ``model.zip``, so that
     plain ``SAC.load``/``PPO.load`` returns base + residual; the weights are not touched. False if not residual."""
     from .residual import embed_prior, prior_settings
-    cfg = yaml.safe_load((dest / "config.yml").read_text())
+    cfg = _yaml().safe_load((dest / "config.yml").read_text())
     if not cfg.get("residual"):
         return False
     vn = dest / "vecnormalize.pkl"
@@ -74,12 +220,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.ship", description=__doc__)
     ap.add_argument("--embed-prior", action="store_true",
                     help="RUN is a shipped agent's directory: only embed its residual prior in its model.zip")
+    ap.add_argument("--write-npz", action="store_true",
+                    help="RUN is a shipped agent's directory: only write its vecnormalize.npz from its .pkl")
     ap.add_argument("run")
     ap.add_argument("--name", default=None, help="directory name under agents/trained/<env>/ (default: algo)")
     ap.add_argument("--final", action="store_true", help="ship the final model instead of the best one")
     a = ap.parse_args(argv)
     if a.embed_prior:
         print(f"{a.run}: prior {'embedded' if embed_shipped_prior(Path(a.run)) else 'none (not a residual agent)'}")
+        return 0
+    if a.write_npz:
+        print(write_npz_beside(Path(a.run)) or f"{a.run}: no vecnormalize.pkl")
         return 0
     dest = ship(Path(a.run), a.name, a.final)
     with (dest / "command.txt").open("a") as fh:   # the exact commands: the run's, then this one

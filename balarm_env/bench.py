@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from ._jit import njit
+from ._paths import file_arg
 
 _STARTUP = """
 import time, sys
@@ -196,7 +197,8 @@ def table(res: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="balarm bench", description=__doc__)
-    ap.add_argument("--json", default=None, help="write the numbers to this JSON file")
+    ap.add_argument("--json", default=None, type=file_arg,
+                    help="write the numbers to this JSON file (checked before the benchmark runs)")
     ap.add_argument("--quick", action="store_true", help="fewer steps (a smoke run; noisier)")
     a = ap.parse_args(argv)
     res = run(quick=a.quick)

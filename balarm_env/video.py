@@ -10,12 +10,23 @@ FORMATS = (".gif", ".mp4")
 
 
 def check_video_path(out: str | Path) -> Path:
-    """``out`` as a Path if its suffix is a format :func:`save` writes, else a ValueError saying which."""
+    """``out`` as a Path if its suffix is a format :func:`save` writes, it can be written, and the writer
+    for its format is installed; else a one-line ValueError saying which (checked before recording)."""
+    import importlib.util
+
+    from ._paths import output_problem
     out = Path(out)
     if out.suffix.lower() not in FORMATS:
         got = repr(out.suffix) if out.suffix else "no suffix"
         raise ValueError(f"cannot write {out}: the video formats are {', '.join(FORMATS)} (mp4 needs "
                          f"imageio-ffmpeg), got {got}")
+    for module, what in (("imageio", "imageio"), ("imageio_ffmpeg", "imageio-ffmpeg")):
+        if (module == "imageio" or out.suffix.lower() == ".mp4") and importlib.util.find_spec(module) is None:
+            raise ValueError(f"cannot write {out}: {out.suffix.lower()[1:].upper()} needs {what}, in the [render] "
+                             "extra: pip install 'balarm_env[render]'")
+    problem = output_problem(out, "file")
+    if problem:
+        raise ValueError(problem)
     return out
 
 

@@ -403,9 +403,12 @@ def sensitivity(out: Path, record: bool) -> dict:
 
 def main(argv=None) -> int:
     import argparse
+
+    from balarm_env._paths import dir_arg
     ap = argparse.ArgumentParser(prog="balarm reproduce", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="results/reproduce", help="output directory")
+    ap.add_argument("--out", default="results/reproduce", type=dir_arg,
+                    help="output directory (checked before the study runs)")
     ap.add_argument("--sensitivity", action="store_true",
                     help="also sweep the PI gains and the deadband for both cases (a few minutes)")
     ap.add_argument("--record-gains", action="store_true",
