@@ -5,6 +5,10 @@
 
 ``balarm evaluate`` scores the checkpoint through :class:`agents.policy.RLlibPolicy` (the RLModule's
 deterministic action), with the same harness and metrics as every other policy.
+
+By default Ray runs as a private instance on this machine, listening on 127.0.0.1 only, with no dashboard
+(``balarm_env.integrations.ray.init_ray``). ``--ray-address HOST:PORT`` (or ``auto``) joins an existing
+cluster instead, which should sit on a private network (README, "Scaling out").
 """
 from __future__ import annotations
 
@@ -33,10 +37,13 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=2000, help="train batch size per iteration")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/rllib_ppo")
+    ap.add_argument("--ray-address", default="local", metavar="local|auto|HOST:PORT",
+                    help="local (default): a private Ray instance on 127.0.0.1 only, no dashboard; auto or "
+                         "HOST:PORT: join that existing cluster (on a private network)")
     a = ap.parse_args(argv)
     import ray
-    from balarm_env.integrations.ray import register_envs
-    ray.init(num_cpus=max(2, a.env_runners + 1), include_dashboard=False, log_to_driver=False)
+    from balarm_env.integrations.ray import init_ray, register_envs
+    init_ray(a.ray_address, num_cpus=max(2, a.env_runners + 1), log_to_driver=False)
     try:
         register_envs()
         algo = build_config(a.env, a.env_runners, a.seed, a.batch).build_algo()

@@ -10,16 +10,26 @@ Each env is built from RLlib's ``EnvContext``: its keys are the env's keyword ar
 taken out), and its first reset without a seed uses ``seed + 1000 * worker_index + vector_index``, so
 every env of every env runner draws its own tasks, reproducibly. (When RLlib itself passes a seed to
 ``reset``, that seed is used.)
+
+:func:`init_ray` is the one place the project calls ``ray.init``: by default it starts a private Ray
+instance on this machine whose every listener is on 127.0.0.1 (no dashboard, no job API); with an address
+it joins an existing cluster::
+
+    from balarm_env.integrations.ray import init_ray
+    init_ray(num_cpus=3)                 # private, loopback only
+    init_ray("10.0.0.5:6379")            # or "auto": an existing cluster on a private network
 """
 from __future__ import annotations
 
+import contextlib
+import os
 from typing import Any
 
 import gymnasium as gym
 
 import balarm_env
 
-__all__ = ["make_env", "register_envs", "ContextSeeded", "env_seed"]
+__all__ = ["make_env", "register_envs", "ContextSeeded", "env_seed", "init_ray", "LOOPBACK"]
 
 SEED_STRIDE = 1000
 
@@ -63,3 +73,63 @@ def register_envs() -> list[str]:
     for env_id in balarm_env.ENV_IDS:
         register_env(env_id, lambda cfg, _id=env_id: make_env(_id, cfg))
     return list(balarm_env.ENV_IDS)
+
+
+LOOPBACK = "127.0.0.1"
+LOCAL = "local"
+# Ray's own switch (ray._private.ray_constants): off, a node takes the loopback address as its IP, as Ray
+# does by default on macOS and Windows; on Linux Ray takes the address of the default route instead.
+_CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+@contextlib.contextmanager
+def _node_ip_is_loopback():
+    """While Ray starts a node: the node's IP is 127.0.0.1, for this process and the ones it spawns.
+
+    ``ray.init(_node_ip_address="127.0.0.1")`` alone is not enough: Ray replaces a loopback address by the
+    machine's external one (``services.resolve_ip_for_localhost``), and then the GCS, the raylet, the object
+    manager and every worker listen on all interfaces and the runtime-env agent on the external address.
+    With the node IP 127.0.0.1 each of them (and the dashboard agent's gRPC, HTTP and metrics-export ports,
+    where ``ray[default]`` is installed) binds to loopback. Restored afterwards, so that a later
+    ``init_ray(address)`` in this process joins a cluster under the machine's real address.
+    """
+    from ray._private import ray_constants
+    before_env, before_flag = os.environ.get(_CLUSTER_SWITCH), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[_CLUSTER_SWITCH] = "0"            # for the processes Ray spawns (they read it at import)
+    ray_constants.ENABLE_RAY_CLUSTER = False     # for this one, which has read it already
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = before_flag
+        if before_env is None:
+            os.environ.pop(_CLUSTER_SWITCH, None)
+        else:
+            os.environ[_CLUSTER_SWITCH] = before_env
+
+
+def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwargs):
+    """Start or join Ray: the one place the project calls ``ray.init``; returns its ``RayContext``.
+
+    ``address`` None or ``"local"``: a new private instance on this machine (never one found through
+    ``RAY_ADDRESS`` or an earlier ``ray start``), with ``num_cpus`` CPUs, whose every listener -- GCS, raylet,
+    object manager, workers, runtime-env and dashboard agents, metrics export -- is on 127.0.0.1, with no
+    dashboard and so no job API. ``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"``: join that existing
+    cluster (``num_cpus`` is ignored: the cluster has its own); it should be on a private network (README,
+    "Scaling out"). Other keywords (``log_to_driver``, ...) go to ``ray.init``; the ones that decide where a
+    private instance listens are refused.
+    """
+    import ray
+    fixed = {"_node_ip_address", "include_dashboard", "dashboard_host", "address"} & set(kwargs)
+    if fixed:
+        raise ValueError(f"init_ray sets {sorted(fixed)} itself")
+    if address in (None, "", LOCAL):
+        with _node_ip_is_loopback():
+            ctx = ray.init(address=LOCAL, num_cpus=num_cpus, _node_ip_address=LOOPBACK, include_dashboard=False,
+                           dashboard_host=LOOPBACK, **kwargs)
+        node_ip = ctx.address_info.get("node_ip_address")
+        if node_ip != LOOPBACK:    # e.g. a host without IPv4 loopback: Ray's servers would bind every interface
+            ray.shutdown()
+            raise RuntimeError(f"the local Ray node took the address {node_ip!r}, not {LOOPBACK}; refusing to run "
+                               "a Ray instance that listens beyond loopback")
+        return ctx
+    return ray.init(address=address, **kwargs)
