@@ -100,3 +100,41 @@ def gravity_hessian(q, fluid_mass, p: Params, h=1e-4):
         d[j] = h
         H[:, j] = (-grad(q + 2 * d) + 8 * grad(q + d) - 8 * grad(q - d) + grad(q - 2 * d)) / (12 * h)
     return 0.5 * (H + H.T)
+
+
+def level_base_moments(p: Params, q1, q2, q3, fluid_mass):
+    """Static moments on a level base at rest, from the bodies' horizontal positions (arrays broadcast):
+    (gravity moment of the main arm about the base reference point, the same of the compensating arm, the
+    gravity torque joint 3 must hold).  A body of mass m at horizontal position x relative to a point
+    pulls with moment m g x about it (the sign convention is irrelevant to margins: all three share it)."""
+    q1, q2, q3, mf = np.broadcast_arrays(*(np.asarray(v, float) for v in (q1, q2, q3, fluid_mass)))
+    a1 = p.main_pivot_angle + q1
+    a2 = a1 + q2
+    a3 = p.comp_pivot_angle + q3
+    piv = p.main_pivot_radius * np.cos(p.main_pivot_angle)
+    cpiv = p.comp_pivot_radius * np.cos(p.comp_pivot_angle)
+    x_l1 = piv + p.link1_com * np.cos(a1)
+    x_l2 = piv + p.link1_length * np.cos(a1) + p.link2_com * np.cos(a2)
+    x_pay = piv + p.link1_length * np.cos(a1) + p.link2_length * np.cos(a2)
+    x_comp = cpiv + p.comp_com * np.cos(a3)
+    x_tip = cpiv + p.comp_length * np.cos(a3)
+    g = p.gravity
+    main = g * (p.link1_mass * x_l1 + p.link2_mass * x_l2 + p.payload_mass * x_pay)
+    m_tip = p.tip_dry_mass + mf
+    comp = g * (p.comp_mass * x_comp + m_tip * x_tip)
+    hold = g * (p.comp_mass * (x_comp - cpiv) + m_tip * (x_tip - cpiv))
+    return main, comp, hold
+
+
+def balance_margin_ref(p: Params, q1_t, q2_t, n_q3: int = 121):
+    """The documented balanceability margin [N m]: how far -T_main(t) along the plan stays inside the moments
+    the compensating arm can hold statically (q3 over its travel, n_q3 points; an empty or a full bellows;
+    holding torque within tau_max). Negative: some instant cannot be balanced."""
+    q3 = np.linspace(p.q3_min, p.q3_max, n_q3)
+    reach = []
+    for mf in (0.0, p.fluid_max):
+        _, comp, hold = level_base_moments(p, 0.0, 0.0, q3, mf)
+        reach.extend(comp[np.abs(hold) <= p.tau_max])
+    lo, hi = min(reach), max(reach)
+    need = -level_base_moments(p, q1_t, q2_t, 0.0, 0.0)[0]
+    return float(min((need - lo).min(), (hi - need).min()))

@@ -10,8 +10,9 @@ import pytest
 
 import balarm_env
 from balarm_env.envs import FAILURES
-from balarm_env.envs.tasks import balance_margin
 from balarm_env.physics import MotionPlan
+
+import independent as ind
 
 IDS = balarm_env.ENV_IDS
 
@@ -171,7 +172,10 @@ def test_random_tasks_are_balanceable_and_options_fix_them():
         assert 0 <= task.params.payload_mass <= 15
         assert 2 <= task.fluid_start <= 6
         assert 0.8 * 40e3 <= task.params.spring_k1 <= 1.2 * 40e3
-        assert balance_margin(task.params, task.plan) >= 0
+        assert 0.8 * 40e3 <= task.params.spring_k2 <= 1.2 * 40e3
+        # by the direct static-moment computation, not the sampler's own check (tests/test_tasks.py)
+        q = task.plan.sample(np.arange(0.0, max(10.0, task.plan.end_time) + 1e-9, 0.05))
+        assert ind.balance_margin_ref(task.params, q[:, 0], q[:, 1]) >= 0
     plan = {"times": [0, 1, 3], "q1": [0.2, 0.2, 0.4], "q2": [-1.0, -1.2, -1.2]}
     env.reset(seed=0, options={"payload_mass": 4.0, "fluid_start": 3.0, "stiffness_scale": 1.1, "plan": plan})
     task = env.unwrapped.task
