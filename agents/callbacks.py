@@ -35,7 +35,9 @@ class SeededEvalCallback(EvalCallback):
 
     With ``resume=True`` it carries on the run's history: the evaluations in ``evaluations.npz`` up to the
     resumed timestep are kept (so the learning curve continues), and the best mean score so far (the one
-    whose model is ``best_model.zip``) stays the bar a new best must clear.
+    whose model is ``best_model.zip``) stays the bar a new best must clear. Evaluations fall due at the same
+    timesteps as in an unbroken run (its call count starts from the resumed timestep), so one that was due
+    after the checkpoint and lost with a kill is done again.
     """
 
     def __init__(self, eval_env, seed: int, resume: bool = False, **kw):
@@ -45,6 +47,7 @@ class SeededEvalCallback(EvalCallback):
 
     def _init_callback(self) -> None:
         super()._init_callback()
+        self.n_calls = _calls_done(self)
         path = Path(self.log_path + ".npz") if self.log_path else None
         if self._resume and path is not None and path.exists():
             d = np.load(path)
@@ -62,12 +65,22 @@ class SeededEvalCallback(EvalCallback):
         return super()._on_step()
 
 
+def _calls_done(cb: BaseCallback) -> int:
+    """The calls a callback of this model had before (a resumed model's timesteps over its envs), so that a
+    schedule of every k calls falls on the same timesteps as in an unbroken run."""
+    return int(cb.model.num_timesteps) // max(1, cb.training_env.num_envs)
+
+
 class AtomicCheckpointCallback(BaseCallback):
-    """Every ``save_freq`` calls, a complete checkpoint written atomically, pruned to the newest ``keep``."""
+    """Every ``save_freq`` calls, a complete checkpoint written atomically, pruned to the newest ``keep``
+    (on the timesteps of an unbroken run, when resumed)."""
 
     def __init__(self, save_freq: int, run: Path, off_policy: bool, keep: int):
         super().__init__()
         self.save_freq, self.run, self.off_policy, self.keep = save_freq, run, off_policy, keep
+
+    def _init_callback(self) -> None:
+        self.n_calls = _calls_done(self)
 
     def _on_step(self) -> bool:
         if self.n_calls % self.save_freq == 0:

@@ -6,6 +6,10 @@ off-policy algorithms. Every file is written under a temporary name, flushed to 
 file that exists is complete, whatever interrupts the writer; the model is written last, so a checkpoint
 whose model exists has all its parts. Only the newest ``keep`` checkpoints are kept, and only the newest
 keeps its replay buffer (it is the largest file by far: 64 MB for SAC's 300 000 transitions).
+``ckpt_N_steps.json`` (written before the model) records how much of ``monitor.csv`` the checkpoint had
+seen, so that a resume cuts the episodes recorded after it (:func:`cut_monitor`). A checkpoint is written
+with SIGINT and SIGTERM held back (``runguard.critical``), and a write that fails (a full disk) removes
+the parts of that checkpoint it had written.
 """
 from __future__ import annotations
 
@@ -15,7 +19,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Checkpoint", "save_checkpoint", "list_checkpoints", "prune_checkpoints", "load_newest_complete"]
+__all__ = ["Checkpoint", "save_checkpoint", "list_checkpoints", "prune_checkpoints", "load_newest_complete",
+           "cut_monitor"]
 
 _NAME = re.compile(r"ckpt_(\d+)_steps\.zip$")
 
@@ -26,11 +31,12 @@ class Checkpoint:
     model: Path
     vecnormalize: Path
     replay_buffer: Path
+    meta: Path
 
 
 def _paths(ck_dir: Path, steps: int) -> Checkpoint:
     return Checkpoint(steps, ck_dir / f"ckpt_{steps}_steps.zip", ck_dir / f"ckpt_vecnormalize_{steps}_steps.pkl",
-                      ck_dir / f"ckpt_replay_buffer_{steps}_steps.pkl")
+                      ck_dir / f"ckpt_replay_buffer_{steps}_steps.pkl", ck_dir / f"ckpt_{steps}_steps.json")
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -56,18 +62,61 @@ def _atomic_save(path: Path, save) -> None:
 
 
 def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
-    """Write a complete checkpoint of ``model`` atomically, then prune to the newest ``keep``."""
+    """Write a complete checkpoint of ``model`` atomically (signals held back), then prune to the newest ``keep``."""
+    import json
+
+    from . import runguard
     ck_dir = run / "checkpoints"
     ck_dir.mkdir(parents=True, exist_ok=True)
     ck = _paths(ck_dir, int(model.num_timesteps))
     venv = model.get_vec_normalize_env()
-    if venv is not None:
-        _atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
-    if off_policy and getattr(model, "replay_buffer", None) is not None:
-        _atomic_save(ck.replay_buffer, model.save_replay_buffer)
-    _atomic_save(ck.model, model.save)
-    prune_checkpoints(ck_dir, keep)
+    monitor = run / "monitor.csv"
+    meta = {"timesteps": ck.steps, "monitor_bytes": monitor.stat().st_size if monitor.exists() else None}
+    with runguard.critical():
+        runguard.point("checkpoint")
+        try:
+            if venv is not None:
+                _atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
+            if off_policy and getattr(model, "replay_buffer", None) is not None:
+                _atomic_save(ck.replay_buffer, model.save_replay_buffer)
+            _atomic_write(ck.meta, lambda p: Path(p).write_text(json.dumps(meta)))
+            _atomic_save(ck.model, model.save)
+        except BaseException:
+            if not ck.model.exists():       # an incomplete checkpoint leaves none of its parts
+                for f in (ck.vecnormalize, ck.replay_buffer, ck.meta):
+                    f.unlink(missing_ok=True)
+            raise
+        prune_checkpoints(ck_dir, keep)
     return ck.model
+
+
+def cut_monitor(monitor: Path, ck: Checkpoint) -> int:
+    """Cut ``monitor.csv`` back to what checkpoint ``ck`` had seen (its recorded size; for an older checkpoint
+    without one, the episodes whose lengths sum to at most its timesteps). Returns the episodes dropped."""
+    import json
+    if not monitor.exists():
+        return 0
+    data = monitor.read_bytes()
+    size = None
+    if ck.meta.exists():
+        size = json.loads(ck.meta.read_text()).get("monitor_bytes")
+    if size is None:   # header lines (# and the column names), then one row per episode: r, l, t, ...
+        lines = data.splitlines(keepends=True)
+        size, steps = 0, 0
+        for i, ln in enumerate(lines):
+            if i < 2 or not ln.strip():
+                size += len(ln)
+                continue
+            steps += int(float(ln.split(b",")[1]))
+            if steps > ck.steps:
+                break
+            size += len(ln)
+    if size >= len(data):
+        return 0
+    dropped = sum(1 for ln in data[size:].splitlines() if ln.strip())
+    with open(monitor, "rb+") as fh:
+        fh.truncate(size)
+    return dropped
 
 
 def list_checkpoints(ck_dir: Path) -> list[Checkpoint]:
@@ -88,7 +137,7 @@ def prune_checkpoints(ck_dir: Path, keep: int) -> None:
     for i, ck in enumerate(cks):
         doomed = [ck.replay_buffer] if i else []
         if i >= keep:
-            doomed += [ck.model, ck.vecnormalize]
+            doomed += [ck.model, ck.vecnormalize, ck.meta]
         for f in doomed:
             if f.exists():
                 f.unlink()

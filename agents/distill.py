@@ -13,8 +13,12 @@ A run directory (outside the work tree, e.g. ``~/runs/dagger_random``) holds ``d
 the harness, and ``balarm train --resume``-free fine-tuning), ``progress.json`` (one line per round:
 labels, the student's fit, its held-out evaluation score) and ``command.txt``. ``best/`` holds the round
 with the best held-out score (``--best-by``; SB3 EvalCallback's layout, which ``agents.ship`` ships; the
-evaluation seeds are the harness's EVAL_SEED0 + k, disjoint from the benchmark's). Every file is written
-atomically after each round; ``--resume`` continues after the last complete round.
+evaluation seeds are the harness's EVAL_SEED0 + k, disjoint from the benchmark's). A round is committed as
+one step (``runguard.Commit``): a kill at any moment leaves it complete in every file or absent from all of
+them, so ``--resume`` continues after the last complete round and never duplicates labels or drops a round.
+The run directory is locked while in use; an existing one is refused without ``--resume`` (``--move-aside``
+renames it). SIGINT and SIGTERM stop the workers at once and exit 130 or 143 with one line saying which
+rounds are saved.
 
     python -m agents.distill --env BalArmRandom-v0 --rounds 8 --episodes 10 --out ~/runs/dagger_random
 """
@@ -31,8 +35,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from . import runguard
 from ._args import json_object, nonneg_int, pos_int
-from .checkpoints import _atomic_save, _atomic_write
+from .checkpoints import _atomic_write
+from .runguard import RunDirError, Stop, exit_code, os_error_line
 from .experiment import EVAL_SEED0, TRAIN_SEED0
 
 __all__ = ["collect", "collect_parallel", "fit", "make_student", "main"]
@@ -161,6 +167,32 @@ def _collect_worker(job: dict):
     return out, lines
 
 
+class worker_pool:
+    """A spawned ``ProcessPoolExecutor`` of ``n`` workers that exit with this process; leaving the block by
+    an exception (a stop, a failed job) terminates the workers at once instead of waiting for their jobs."""
+
+    def __init__(self, n: int) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        self.pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                                        initargs=(os.getpid(),))
+
+    def __enter__(self):
+        return self.pool
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is None:
+            self.pool.shutdown(wait=True)
+            return
+        procs = list(getattr(self.pool, "_processes", {}).values())
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.join(5)
+
+
 def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run: Path | None, model, normalize,
                      teacher_kwargs: dict, max_steps, teacher: str, noise: float, env_kwargs: dict | None = None):
     """:func:`collect` over ``seeds``, split across ``workers`` spawned processes (one: in this process).
@@ -169,14 +201,11 @@ def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run
     if workers <= 1 or len(seeds) < 2:
         return collect(env_id, seeds, beta, rng_key, model, normalize, teacher_kwargs, max_steps,
                        teacher=teacher, noise=noise, env_kwargs=env_kwargs)
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
     chunks = [c.tolist() for c in np.array_split(np.array(seeds), min(workers, len(seeds)))]
     jobs = [dict(env_id=env_id, seeds=c, beta=beta, rng_key=list(rng_key), run=None if model is None else str(run),
                  teacher_kwargs=teacher_kwargs, max_steps=max_steps, teacher=teacher, noise=noise,
                  env_kwargs=dict(env_kwargs or {})) for c in chunks]
-    with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
-                             initargs=(os.getpid(),)) as pool:
+    with worker_pool(len(jobs)) as pool:
         results = list(pool.map(_collect_worker, jobs))
     obs, acts, rets = [], [], []
     for (o, a, r), lines in results:
@@ -219,12 +248,14 @@ def fit(model, normalize, obs: np.ndarray, acts: np.ndarray, epochs: int = 30, b
     return loss_mean
 
 
-def _save(run: Path, model, normalize, obs, acts, config: dict) -> None:
-    """Data, model, statistics and config, each written atomically (the model last but one, config last)."""
-    _atomic_save(run / "data.npz", lambda fh: np.savez(fh, obs=obs, acts=acts))
-    _atomic_write(run / "vecnormalize.pkl", lambda p: normalize.save(str(p)))
-    _atomic_save(run / "model.zip", model.save)
-    _atomic_write(run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
+def _stage(commit: runguard.Commit, model, normalize, obs, acts, config: dict) -> None:
+    """Data, model, statistics and config of a round, written into the round's commit."""
+    with open(commit.path("data.npz"), "wb") as fh:
+        np.savez(fh, obs=obs, acts=acts)
+    normalize.save(str(commit.path("vecnormalize.pkl")))
+    with open(commit.path("model.zip"), "wb") as fh:
+        model.save(fh)
+    commit.write_text("config.yml", yaml.safe_dump(config, sort_keys=False))
 
 
 def references(env_id: str, episodes: int, env_kwargs: dict | None = None) -> dict:
@@ -292,7 +323,7 @@ def plot_progress(run: Path, extra: dict | None = None, title: str | None = None
                  f"{EVAL_SEED0}…)", fontsize=10)
     fig.tight_layout()
     out = run / "learning_curve.png"
-    fig.savefig(out, dpi=100)
+    _atomic_write(out, lambda p: fig.savefig(p, dpi=100, format="png"))
     plt.close(fig)
     return out
 
@@ -311,12 +342,11 @@ def _is_better(score: float, best: float | None, key: str) -> bool:
     return best is None or (score < best if key == "rms_pitch" else score > best)
 
 
-def _save_best(run: Path) -> None:
-    """Copy the round just saved to ``best/`` (the layout of SB3's EvalCallback, which agents.ship reads)."""
+def _stage_best(commit: runguard.Commit) -> None:
+    """The round being committed also becomes ``best/`` (the layout of SB3's EvalCallback, which agents.ship reads)."""
     import shutil
-    (run / "best").mkdir(exist_ok=True)
-    for src, dst in (("model.zip", "best_model.zip"), ("vecnormalize.pkl", "vecnormalize.pkl")):
-        _atomic_write(run / "best" / dst, lambda p, src=src: shutil.copyfile(run / src, p))
+    for src, dst in (("model.zip", "best/best_model.zip"), ("vecnormalize.pkl", "best/vecnormalize.pkl")):
+        shutil.copyfile(commit.path(src), commit.path(dst))
 
 
 def _last_wall(progress: Path) -> float:
@@ -358,31 +388,63 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--threads", type=pos_int, default=1)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out after its last round")
+    ap.add_argument("--move-aside", action="store_true",
+                    help="if --out already holds a run, rename it to <out>.old-<time> first (nothing is deleted)")
     ap.add_argument("--plot-only", action="store_true",
                     help="only (re)draw --out's learning_curve.png (computing reference.json if missing)")
     return ap
 
 
 def main(argv=None) -> int:
+    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
+    guard = runguard.install()
+    state = {"saved": "nothing was saved"}
+    try:
+        return _main(argv, state)
+    except Stop as e:
+        print(f"\n{e}: stopped; {state['saved']}", flush=True)
+        return exit_code(e.signum)
+    except (RunDirError, ValueError) as e:
+        print(f"agents.distill: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"agents.distill: error: {os_error_line(e)}", file=sys.stderr)
+        return 1
+    finally:
+        guard.restore()
+
+
+def _main(argv, state: dict) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    teacher_kwargs, env_kwargs = args.teacher_kwargs, args.env_kwargs
+    if not 0.0 <= args.noise <= 1.0:
+        raise ValueError(f"--noise must be in [0, 1] (a std of normalised actions), got {args.noise}")
+    run = Path(args.out).expanduser()
+    if args.plot_only:
+        if not (run / "progress.json").exists():
+            raise ValueError(f"{run} has no progress.json (not a distill run directory)")
     import gymnasium as gym
     import torch
     torch.set_num_threads(args.threads)
 
     import balarm_env  # noqa: F401
+    resume = args.resume or args.plot_only
+    lock = runguard.open_run_dir(run, resume=resume and run.exists(), move_aside=args.move_aside,
+                                 what="distill run", resume_hint="--resume")
+    try:
+        runguard.recover(run)
+        runguard.remove_stale_tmp(run)
+        if args.plot_only:
+            _write_references(run, args.env, args.eval_episodes or 5)
+            print(plot_progress(run))
+            return 0
+        return _rounds(args, argv, run, env_kwargs, teacher_kwargs, state, gym)
+    finally:
+        lock.release()
 
-    teacher_kwargs, env_kwargs = args.teacher_kwargs, args.env_kwargs
-    if not 0.0 <= args.noise <= 1.0:
-        raise SystemExit(f"--noise must be in [0, 1] (a std of normalised actions), got {args.noise}")
-    run = Path(args.out).expanduser()
-    if args.plot_only:
-        if not (run / "progress.json").exists():
-            raise SystemExit(f"{run} has no progress.json (not a distill run directory)")
-        _write_references(run, args.env, args.eval_episodes or 5)
-        print(plot_progress(run))
-        return 0
-    run.mkdir(parents=True, exist_ok=True)
+
+def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state: dict, gym) -> int:
     with (run / "command.txt").open("a") as fh:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.distill {shlex.join(argv)}\n")
     env = gym.make(args.env, **env_kwargs)
@@ -395,6 +457,7 @@ def main(argv=None) -> int:
         model, normalize = _load_student(run, args.env, env_kwargs, env)
         first = int(cfg["distill"]["rounds_done"])
         print(f"resuming {run} after round {first - 1} ({len(obs)} labels)")
+        state["saved"] = f"rounds 0-{first - 1} are saved in {run}; continue with --resume"
     else:
         first = 0
         obs = acts = normalize = None
@@ -412,37 +475,44 @@ def main(argv=None) -> int:
         if k > 0 and args.label_iterations is not None:
             label_kwargs["iterations"] = args.label_iterations
         print(f"round {k}: {n_ep} episodes, teacher share beta = {beta:.3g}", flush=True)
+        runguard.point("collect")
         o, a, rets = collect_parallel(args.workers, args.env, seeds, beta, (args.seed, k), run, model, normalize,
                                       label_kwargs, args.max_steps, args.teacher, args.noise, env_kwargs)
-        obs = o if obs is None else np.concatenate([obs, o])
-        acts = a if acts is None else np.concatenate([acts, a])
+        obs_k = o if obs is None else np.concatenate([obs, o])
+        acts_k = a if acts is None else np.concatenate([acts, a])
+        norm_k = normalize
         if k == 0:
-            normalize = _normalizer(args.env, obs, env_kwargs=env_kwargs)
+            norm_k = _normalizer(args.env, obs_k, env_kwargs=env_kwargs)
             model = make_student(env, args.net_width, args.seed)
-        loss = fit(model, normalize, obs, acts, epochs=args.epochs, batch=args.batch_size, seed=args.seed + k)
+        loss = fit(model, norm_k, obs_k, acts_k, epochs=args.epochs, batch=args.batch_size, seed=args.seed + k)
         config = {"algo": "ppo", "env_id": args.env, "env_kwargs": env_kwargs, "seed": args.seed, "normalize": True,
                   "residual": None, "distill": {"teacher": args.teacher, "teacher_kwargs": teacher_kwargs,
-                                                "rounds_done": k + 1, "labels": int(len(obs)),
+                                                "rounds_done": k + 1, "labels": int(len(obs_k)),
                                                 "train_seed0": seed0, "net_width": args.net_width,
                                                 "noise": args.noise, "label_iterations": args.label_iterations}}
-        _save(run, model, normalize, obs, acts, config)
+        commit = runguard.Commit(run)
+        _stage(commit, model, norm_k, obs_k, acts_k, config)
         score = None
         if args.eval_episodes:
-            score = held_out_score(run, args.env, args.eval_episodes)
+            score = held_out_score(commit.staging, args.env, args.eval_episodes)
         is_best = score is not None and _is_better(score[args.best_by], best, args.best_by)
         if is_best:
-            best = score[args.best_by]
-            _save_best(run)
-        line = {"round": k, "beta": beta, "labels": int(len(obs)), "fit_mse": loss, "eval_episodes": args.eval_episodes,
-                "rollout_return_mean": float(np.mean(rets)), "eval": score,
+            _stage_best(commit)
+        line = {"round": k, "beta": beta, "labels": int(len(obs_k)), "fit_mse": loss,
+                "eval_episodes": args.eval_episodes, "rollout_return_mean": float(np.mean(rets)), "eval": score,
                 "best": is_best, "round_s": round(time.perf_counter() - t0, 1),
                 "wall_s": round(time.perf_counter() - wall0, 1)}
-        with progress.open("a") as fh:
-            fh.write(json.dumps(line) + "\n")
+        commit.write_text("progress.json", (progress.read_text() if progress.exists() else "") + json.dumps(line) + "\n")
+        commit.write_text("timing.json", json.dumps({"labels": int(len(obs_k)), "rounds_done": k + 1,
+                                                     "wall_s": line["wall_s"]}))
+        with runguard.critical():
+            commit.apply()      # the round is saved in every file, or (a kill before this) in none
+            obs, acts, normalize = obs_k, acts_k, norm_k
+            if is_best:
+                best = score[args.best_by]
+            state["saved"] = f"rounds 0-{k} are saved in {run}; continue with --resume"
         print(json.dumps(line), flush=True)
         plot_progress(run)
-        _atomic_write(run / "timing.json", lambda p: Path(p).write_text(json.dumps(
-            {"labels": int(len(obs)), "rounds_done": k + 1, "wall_s": line["wall_s"]})))
     env.close()
     return 0
 

@@ -10,11 +10,13 @@ another's units) and its action mean is the average of theirs. ``PPO.load`` and 
 it like any other model; its net is ``K`` times as wide.
 
 Output, ``RUN/ensemble/`` (``--out`` to change): ``fit_<seed>.zip`` (each member as it finishes; a rerun
-reuses the members fitted with the same labels, epochs and batch size, so a stopped run resumes),
-``fits.json``, ``invocations.json`` (each invocation's wall time), then ``model.zip`` + ``vecnormalize.pkl``
-+ ``config.yml`` (what ``agents.ship OUT --final`` ships), ``ensemble.json`` (the members and the merged
-model's held-out score), ``command.txt`` and ``timing.json`` (the distill run's and this stage's, summed)
-and ``learning_curve.png`` (the run's rounds and the ensemble).
+with ``--resume`` reuses the members fitted with the same labels, epochs and batch size, so a stopped run
+resumes), ``fits.json``, ``invocations.json`` (every invocation's wall time, a stopped one's too), then
+``model.zip`` + ``vecnormalize.pkl`` + ``config.yml`` (what ``agents.ship OUT --final`` ships),
+``ensemble.json`` (the members and the merged model's held-out score) and ``timing.json`` (the distill
+run's and this stage's, summed), committed together as one step (``runguard.Commit``), then
+``command.txt`` and ``learning_curve.png`` (the run's rounds and the ensemble). The output directory is
+locked while in use; an existing one is refused without ``--resume`` (``--move-aside`` renames it).
 
     python -m agents.ensemble ~/runs/dagger_random --fits 2 --workers 2
 """
@@ -32,10 +34,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from . import runguard
 from ._args import nonneg_int, pos_int
 from .checkpoints import _atomic_save, _atomic_write
-from .distill import (_exit_with_parent, _last_wall, fit, held_out_score, load_normalize, make_student, plot_progress,
-                      read_progress, references)
+from .distill import (_last_wall, fit, held_out_score, load_normalize, make_student, plot_progress, read_progress,
+                      references, worker_pool)
+from .runguard import RunDirError, Stop, exit_code, os_error_line
 
 __all__ = ["fit_member", "merge", "main"]
 
@@ -125,14 +129,14 @@ def _fits_done(out: Path) -> dict[int, dict]:
 
 
 def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs: dict, width: int, labels: int,
-                 epochs: int, batch: int, workers: int) -> list[int]:
+                 epochs: int, batch: int, workers: int, on_member=lambda seed: None) -> list[int]:
     """Fit the fresh members of ``seeds`` not yet in ``out`` (``workers`` at once, each saved as it finishes
     and recorded in fits.json); refuse a member that exists with other settings. Returns the seeds fitted."""
     done = _fits_done(out)
     want = {"labels": labels, "epochs": epochs, "batch": batch, "net_width": width}
     for s in seeds:
         if s in done and any(done[s][k] != v for k, v in want.items()):
-            raise SystemExit(f"{out}/fit_{s}.zip was fitted with {({k: done[s][k] for k in want})}, not {want}: "
+            raise ValueError(f"{out}/fit_{s}.zip was fitted with {({k: done[s][k] for k in want})}, not {want}: "
                              "delete it (and its fits.json line) or give another --out")
     todo = [s for s in seeds if s not in done]
     jobs = [dict(run=str(run), env_id=env_id, env_kwargs=env_kwargs, seed=s, net_width=width, epochs=epochs,
@@ -142,17 +146,17 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
               f"{sorted(set(seeds) - set(todo))}", flush=True)
 
     def record(line):
-        with (out / "fits.json").open("a") as fh:
-            fh.write(json.dumps(line) + "\n")
+        with runguard.critical():
+            with (out / "fits.json").open("a") as fh:
+                fh.write(json.dumps(line) + "\n")
         print(json.dumps(line), flush=True)
+        on_member(line["seed"])
     if workers <= 1 or len(jobs) < 2:
         for j in jobs:
             record(_fit_worker(j))
         return todo
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                             initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+    from concurrent.futures import as_completed
+    with worker_pool(min(workers, len(jobs))) as pool:
         for f in as_completed([pool.submit(_fit_worker, j) for j in jobs]):
             record(f.result())
     return todo
@@ -174,82 +178,151 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--eval-episodes", type=nonneg_int, default=30,
                     help="held-out episodes (seeds EVAL_SEED0 + k) that score the merged model")
     ap.add_argument("--out", default=None, help="output directory (default RUN/ensemble)")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue in an existing output directory, reusing the members fitted alike")
+    ap.add_argument("--move-aside", action="store_true",
+                    help="if the output directory exists, rename it to <out>.old-<time> first (nothing is deleted)")
     return ap
 
 
+class _Invocation:
+    """This invocation's line of ``invocations.json`` (its wall time so far), rewritten after each member and at
+    the end, so a stopped invocation's time stays in the history."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / "invocations.json"
+        self.t0 = time.perf_counter()
+        self.id = f"{time.strftime('%Y-%m-%d %H:%M:%S')} pid {os.getpid()} {time.time_ns() % 10**9:09d}"
+        self.fitted: list[int] = []
+        self.complete = False
+
+    def lines(self) -> list[dict]:
+        return [json.loads(x) for x in self.path.read_text().splitlines() if x.strip()] if self.path.exists() else []
+
+    def record(self) -> None:
+        mine = {"id": self.id, "wall_s": round(time.perf_counter() - self.t0, 1), "fitted": self.fitted,
+                "complete": self.complete}
+        lines = [ln for ln in self.lines() if ln.get("id") != self.id] + [mine]
+        _atomic_write(self.path, lambda p: Path(p).write_text("".join(json.dumps(ln) + "\n" for ln in lines)))
+
+    def total_s(self) -> float:
+        return round(sum(ln["wall_s"] for ln in self.lines()), 1)
+
+
 def main(argv=None) -> int:
+    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
+    guard = runguard.install()
+    state = {"saved": "nothing was saved"}
+    try:
+        return _main(argv, state)
+    except Stop as e:
+        print(f"\n{e}: stopped; {state['saved']}", flush=True)
+        return exit_code(e.signum)
+    except (RunDirError, ValueError) as e:
+        print(f"agents.ensemble: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"agents.ensemble: error: {os_error_line(e)}", file=sys.stderr)
+        return 1
+    finally:
+        guard.restore()
+
+
+def _main(argv, state: dict) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    run = Path(args.run).expanduser()
+    missing = [f for f in ("data.npz", "config.yml", "vecnormalize.pkl", "model.zip") if not (run / f).exists()]
+    if missing:
+        raise ValueError(f"{run} is not a finished agents.distill run directory (no {', '.join(missing)}); "
+                         "give the --out of an agents.distill run")
+    cfg = yaml.safe_load((run / "config.yml").read_text())
+    if "distill" not in cfg:
+        raise ValueError(f"{run}/config.yml has no distill section: agents.ensemble merges students of an "
+                         "agents.distill run")
+    student = None
+    if not args.no_student:
+        student = run / "model.zip" if args.no_best or not (run / "best" / "best_model.zip").exists() \
+            else run / "best" / "best_model.zip"
+    if student is None and args.fits == 0:
+        raise ValueError("no members: give --fits >= 1 or drop --no-student")
+    out = Path(args.out).expanduser() if args.out else run / "ensemble"
+    lock = runguard.open_run_dir(out, resume=args.resume and out.exists(), move_aside=args.move_aside,
+                                 what="ensemble", resume_hint="--resume (reusing its members)")
+    try:
+        runguard.recover(out)
+        runguard.remove_stale_tmp(out)
+        return _ensemble(args, argv, run, out, cfg, student, state)
+    finally:
+        lock.release()
+
+
+def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None, state: dict) -> int:
     import gymnasium as gym
     import torch
     torch.set_num_threads(1)
     from stable_baselines3 import PPO
 
     import balarm_env  # noqa: F401
-    run = Path(args.run).expanduser()
-    missing = [f for f in ("data.npz", "config.yml", "vecnormalize.pkl", "model.zip") if not (run / f).exists()]
-    if missing:
-        raise SystemExit(f"{run} is not a finished agents.distill run directory (no {', '.join(missing)}); "
-                         "give the --out of an agents.distill run")
-    cfg = yaml.safe_load((run / "config.yml").read_text())
-    if "distill" not in cfg:
-        raise SystemExit(f"{run}/config.yml has no distill section: agents.ensemble merges students of an "
-                         "agents.distill run")
     env_id, env_kwargs = cfg["env_id"], dict(cfg.get("env_kwargs") or {})
     width = int(cfg["distill"]["net_width"])
     labels = int(cfg["distill"]["labels"])
-    student = None
-    if not args.no_student:
-        student = run / "model.zip" if args.no_best or not (run / "best" / "best_model.zip").exists() \
-            else run / "best" / "best_model.zip"
-    if student is None and args.fits == 0:
-        raise SystemExit("no members: give --fits >= 1 or drop --no-student")
-    out = Path(args.out).expanduser() if args.out else run / "ensemble"
-    out.mkdir(parents=True, exist_ok=True)
     with (out / "command.txt").open("a") as fh:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.ensemble {shlex.join(argv)}\n")
-
-    t0 = time.perf_counter()
+    inv = _Invocation(out)
+    inv.record()
     seeds = [args.seed0 + i for i in range(args.fits)]
-    todo = _fit_members(run, out, seeds, env_id, env_kwargs, width, labels, args.epochs, args.batch_size,
-                        args.workers)
-    done = _fits_done(out)
 
-    env = gym.make(env_id, **env_kwargs)
-    paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]
-    model = merge([PPO.load(p, device="cpu") for p in paths], env)
-    _atomic_write(out / "vecnormalize.pkl", lambda p: shutil.copyfile(run / "vecnormalize.pkl", p))
-    _atomic_save(out / "model.zip", model.save)
-    members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
-        [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
-    cfg_out = dict(cfg)
-    best_round = [ln["round"] for ln in read_progress(run / "progress.json") if ln.get("best")]
-    dagger = None if student is None else (f"round {best_round[-1]} (best/)" if student.parent.name == "best"
-                                           and best_round else "the last round")
-    cfg_out["ensemble"] = {"members": len(paths), "dagger_student": dagger,
-                           "fit_seeds": seeds, "epochs": args.epochs, "batch_size": args.batch_size,
-                           "net_arch_pi": model.policy_kwargs["net_arch"]["pi"]}
-    _atomic_write(out / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(cfg_out, sort_keys=False)))
-    score = None
-    if args.eval_episodes:
-        score = held_out_score(out, env_id, args.eval_episodes)
+    def member_done(seed: int):
+        inv.fitted.append(seed)
+        inv.record()
+        state["saved"] = f"members {sorted(_fits_done(out))} are saved in {out}; rerun with --resume to go on"
+    try:
+        todo = _fit_members(run, out, seeds, env_id, env_kwargs, width, labels, args.epochs, args.batch_size,
+                            args.workers, member_done)
+        done = _fits_done(out)
+        env = gym.make(env_id, **env_kwargs)
+        paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]
+        model = merge([PPO.load(p, device="cpu") for p in paths], env)
+        commit = runguard.Commit(out)
+        shutil.copyfile(run / "vecnormalize.pkl", commit.path("vecnormalize.pkl"))
+        with open(commit.path("model.zip"), "wb") as fh:
+            model.save(fh)
+        members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
+            [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
+        cfg_out = dict(cfg)
+        best_round = [ln["round"] for ln in read_progress(run / "progress.json") if ln.get("best")]
+        dagger = None if student is None else (f"round {best_round[-1]} (best/)" if student.parent.name == "best"
+                                               and best_round else "the last round")
+        cfg_out["ensemble"] = {"members": len(paths), "dagger_student": dagger,
+                               "fit_seeds": seeds, "epochs": args.epochs, "batch_size": args.batch_size,
+                               "net_arch_pi": model.policy_kwargs["net_arch"]["pi"]}
+        commit.write_text("config.yml", yaml.safe_dump(cfg_out, sort_keys=False))
+        score = None
+        if args.eval_episodes:
+            score = held_out_score(commit.staging, env_id, args.eval_episodes)
+        inv.fitted, inv.complete = todo, True
+        inv.record()
+    finally:
+        if not inv.complete:
+            inv.record()       # a stopped or failed invocation keeps its time in the history
     # this stage's wall time: every invocation's clock (a rerun that reuses members adds only its own)
-    with (out / "invocations.json").open("a") as fh:
-        fh.write(json.dumps({"wall_s": round(time.perf_counter() - t0, 1), "fitted": todo}) + "\n")
-    stage_s = round(sum(json.loads(x)["wall_s"] for x in (out / "invocations.json").read_text().splitlines()
-                        if x.strip()), 1)
+    stage_s = inv.total_s()
     distill_s = _last_wall(run / "progress.json")
     summary = {"members": members, "eval_episodes": args.eval_episodes, "eval": score,
                "ensemble_wall_s": stage_s, "distill_wall_s": distill_s, "wall_s": round(distill_s + stage_s, 1),
                "labels": labels}
-    _atomic_write(out / "ensemble.json", lambda p: Path(p).write_text(json.dumps(summary, indent=1)))
-    _atomic_write(out / "timing.json", lambda p: Path(p).write_text(json.dumps(
-        {"labels": labels, "wall_s": summary["wall_s"], "distill_wall_s": distill_s, "ensemble_wall_s": stage_s})))
+    commit.write_text("ensemble.json", json.dumps(summary, indent=1))
+    commit.write_text("timing.json", json.dumps(
+        {"labels": labels, "wall_s": summary["wall_s"], "distill_wall_s": distill_s, "ensemble_wall_s": stage_s}))
+    with runguard.critical():
+        commit.apply()      # model, statistics, config, score and timing: all of them, or none
+        state["saved"] = f"the ensemble is complete in {out}"
     if (run / "command.txt").exists():
         lines = (run / "command.txt").read_text() + (out / "command.txt").read_text()
         _atomic_write(out / "command.txt", lambda p: Path(p).write_text(_dedupe(lines)))
     if score is not None and read_progress(run / "progress.json"):
-        shutil.copyfile(run / "progress.json", out / "progress.json")
+        _atomic_write(out / "progress.json", lambda p: shutil.copyfile(run / "progress.json", p))
         ref = out / "reference.json"
         old = json.loads(ref.read_text()) if ref.exists() else {}
         if any(r.get("episodes") != args.eval_episodes for r in old.values()) or not old:

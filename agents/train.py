@@ -16,7 +16,14 @@ Each run directory holds:
 written atomically; a checkpoint that is incomplete or does not load is skipped, saying why): the timestep
 count, the learning-rate schedule, the TensorBoard curve, ``monitor.csv`` (appended), the evaluation
 history and best score (``best/evaluations.npz``), and the evaluation/checkpoint settings of
-``config.yml`` all carry on. SIGINT (Ctrl-C) and SIGTERM save a checkpoint before exiting.
+``config.yml`` all carry on; ``monitor.csv`` is cut back to the checkpoint (a kill after it replays
+nothing), and an evaluation that fell due after the checkpoint is done again.
+
+A stop at any moment (SIGINT, Ctrl-C, or SIGTERM, a scheduler's) exits promptly with 130 or 143 and one line
+saying what was saved: a checkpoint when it comes during training; a checkpoint or the final save under way
+is finished first. The run directory is locked while the run uses it, an existing one is refused without
+``--resume`` (``--move-aside`` renames it), and a filesystem fault (read-only, full) is one line naming the
+path (agents/runguard.py).
 """
 from __future__ import annotations
 
@@ -34,8 +41,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from . import runguard
 from ._args import nonneg_int, pos_int
-from .checkpoints import load_newest_complete, save_checkpoint
+from .checkpoints import _atomic_save, _atomic_write, cut_monitor, load_newest_complete, save_checkpoint
+from .runguard import RunDirError, Stop, exit_code, os_error_line
 from .experiment import (ALGOS, EVAL_SEED0, OFF_POLICY, TRAIN_SEED0, algo_class, load_hyperparams,  # noqa: F401
                          make_envs, make_model, resolve)
 
@@ -100,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default=None, help="run directory (default runs/<algo>/<env>_<seed>)")
     ap.add_argument("--resume", default=None, metavar="DIR",
                     help="continue the run in DIR from its newest complete checkpoint")
+    ap.add_argument("--move-aside", action="store_true",
+                    help="if --out already holds a run, rename it to <out>.old-<time> first (nothing is deleted)")
     ap.add_argument("--hyperparams", default=None, help="yml file (default agents/hyperparams/<algo>.yml)")
     d = SCHEDULE_DEFAULTS
     ap.add_argument("--eval-freq", type=pos_int, default=None,
@@ -153,7 +164,7 @@ def configure(args) -> RunConfig:
     if args.resume:
         run = Path(args.resume)
         if not (run / "config.yml").exists():
-            raise SystemExit(f"balarm train: --resume {run}: no config.yml there (not a run directory)")
+            raise RunDirError(f"--resume {run}: no config.yml there (not a run directory of balarm train)")
         cfg = yaml.safe_load((run / "config.yml").read_text())
         return RunConfig(cfg["algo"], cfg["env_id"], cfg["env_kwargs"], cfg["seed"],
                          int(args.timesteps or cfg["n_timesteps"]), cfg["hyperparams"], cfg["n_envs"], run,
@@ -162,9 +173,9 @@ def configure(args) -> RunConfig:
     try:
         env_kwargs = json.loads(args.env_kwargs)
     except json.JSONDecodeError as e:
-        raise SystemExit(f"balarm train: --env-kwargs is not valid JSON: {e}")
+        raise ValueError(f"--env-kwargs is not valid JSON: {e}") from None
     if args.env not in balarm_env.ENV_IDS:
-        raise SystemExit(f"balarm train: unknown env {args.env!r}; choose from {list(balarm_env.ENV_IDS)}")
+        raise ValueError(f"unknown env {args.env!r}; choose from {list(balarm_env.ENV_IDS)}")
     hp_raw = load_hyperparams(args.algo, args.env, args.hyperparams)
     total = int(args.timesteps or resolve(hp_raw).n_timesteps)
     return RunConfig(args.algo, args.env, env_kwargs, args.seed, total, hp_raw, args.n_envs,
@@ -186,7 +197,14 @@ def load_model(rc: RunConfig, setup, venv):
             model.load_replay_buffer(ck.replay_buffer)
         return model, env
 
-    ck, (model, venv) = load_newest_complete(rc.run / "checkpoints", load, normalize, off)
+    try:
+        ck, (model, venv) = load_newest_complete(rc.run / "checkpoints", load, normalize, off)
+    except FileNotFoundError as e:
+        raise RunDirError(f"{e}; the run stopped before its first checkpoint: start it afresh with "
+                          f"--out {rc.run} --move-aside") from None
+    cut = cut_monitor(rc.run / "monitor.csv", ck)
+    if cut:
+        print(f"monitor.csv: dropped {cut} episode(s) recorded after the checkpoint (they are trained again)")
     print(f"resuming {rc.run} from {ck.model.name} ({model.num_timesteps} of {rc.total} timesteps)")
     return model, venv
 
@@ -197,7 +215,7 @@ def write_config(rc: RunConfig, setup, threads: int) -> None:
               "normalize": setup.normalize is not None, "train_seed0": rc.train_seed, "eval_seed0": EVAL_SEED0,
               "threads": threads, "residual": rc.residual, "residual_scale": rc.residual_scale,
               "schedule": rc.schedule, "versions": _versions()}
-    (rc.run / "config.yml").write_text(yaml.safe_dump(config, sort_keys=False))
+    _atomic_write(rc.run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
 
 
 def make_callbacks(rc: RunConfig, setup, eval_env):
@@ -218,58 +236,50 @@ def make_callbacks(rc: RunConfig, setup, eval_env):
     return CallbackList([ck_cb, eval_cb])
 
 
-class Stop(Exception):
-    """Raised in the training loop by SIGINT (Ctrl-C) or SIGTERM (a scheduler's stop)."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _raise_stop(signum, frame):
-    raise Stop(signum)
-
-
-def learn(model, rc: RunConfig, callbacks, progress_bar: bool) -> tuple[bool, float]:
-    """Train up to ``rc.total`` timesteps. SIGINT and SIGTERM save a checkpoint and stop, whatever the
-    parent did with the signals (a background job of a non-interactive shell starts with SIGINT ignored);
-    further signals are ignored while that checkpoint is written. Returns (interrupted, wall seconds)."""
+def learn(model, rc: RunConfig, callbacks, progress_bar: bool) -> tuple[int | None, float]:
+    """Train up to ``rc.total`` timesteps. SIGINT and SIGTERM (:class:`runguard.Stop`) save a checkpoint and
+    stop; further signals are held back while that checkpoint is written. Returns (the stopping signal or
+    None, wall seconds)."""
     remaining = rc.total - model.num_timesteps
     t0 = time.perf_counter()
-    interrupted = False
-    old = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        if remaining > 0:
-            print(f"training {rc.run}: {model.num_timesteps} -> {rc.total} timesteps", flush=True)
-            try:
-                model.learn(remaining, callback=callbacks, reset_num_timesteps=not rc.resume, tb_log_name="run",
-                            progress_bar=progress_bar)
-            except (Stop, KeyboardInterrupt) as e:
-                for s in old:
-                    signal.signal(s, signal.SIG_IGN)
-                interrupted = True
+    stopped = None
+    if remaining > 0:
+        print(f"training {rc.run}: {model.num_timesteps} -> {rc.total} timesteps", flush=True)
+        runguard.point("learn")
+        try:
+            model.learn(remaining, callback=callbacks, reset_num_timesteps=not rc.resume, tb_log_name="run",
+                        progress_bar=progress_bar)
+        except (Stop, KeyboardInterrupt) as e:
+            stopped = getattr(e, "signum", signal.SIGINT)
+            with runguard.critical():
                 print(f"\n{e or 'interrupted'}: saving a checkpoint at {model.num_timesteps} timesteps ...",
                       flush=True)
                 path = save_checkpoint(model, rc.run, rc.algo in OFF_POLICY, rc.schedule["keep_checkpoints"])
                 print(f"interrupted at {model.num_timesteps} timesteps; checkpoint saved to {path}; "
                       f"continue with: balarm train --resume {rc.run}", flush=True)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-    return interrupted, time.perf_counter() - t0
+    return stopped, time.perf_counter() - t0
 
 
 def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> None:
-    """The final model and statistics (unless interrupted), timing and the learning curve."""
+    """The final model and statistics (unless interrupted), timing and the learning curve. The files are
+    written as checkpoints are (temporary names, renamed; the statistics first, the model last), with
+    signals held back until they are all in place."""
     if not interrupted:
-        save_checkpoint(model, rc.run, rc.algo in OFF_POLICY, rc.schedule["keep_checkpoints"])
-        model.save(rc.run / "model.zip")
-        if setup.normalize is not None:
-            model.get_vec_normalize_env().save(str(rc.run / "vecnormalize.pkl"))
-        if rc.residual:   # the prior travels inside model.zip (plain SB3 loads base + residual)
-            from .residual import embed_prior, prior_settings
-            embed_prior(rc.run / "model.zip", prior_settings(rc.residual, rc.residual_scale, rc.env_id,
-                                                             model.get_vec_normalize_env()))
+        with runguard.critical():
+            save_checkpoint(model, rc.run, rc.algo in OFF_POLICY, rc.schedule["keep_checkpoints"])
+            runguard.point("final-save")
+            if setup.normalize is not None:
+                vn = model.get_vec_normalize_env()
+                _atomic_write(rc.run / "vecnormalize.pkl", lambda p: vn.save(str(p)))
+
+            def write_model(fh):
+                model.save(fh)
+            if rc.residual:   # the prior travels inside model.zip (plain SB3 loads base + residual)
+                from .residual import embed_prior, prior_settings
+                prior = prior_settings(rc.residual, rc.residual_scale, rc.env_id, model.get_vec_normalize_env())
+                _atomic_write(rc.run / "model.zip", lambda p: (model.save(p), embed_prior(p, prior)))
+            else:
+                _atomic_save(rc.run / "model.zip", write_model)
     with (rc.run / "timing.json").open("a") as fh:
         fh.write(json.dumps({"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
                              "interrupted": interrupted}) + "\n")
@@ -277,31 +287,64 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
 
 
 def main(argv=None) -> int:
+    """``balarm train``: 0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
+    guard = runguard.install()
+    state = {"run": None, "saved": "nothing was saved"}
+    try:
+        return _main(argv, state)
+    except Stop as e:
+        print(f"\n{e}: stopped; {state['saved']}" + (f" ({state['run']})" if state["run"] else ""), flush=True)
+        return exit_code(e.signum)
+    except (RunDirError, ValueError) as e:
+        print(f"balarm train: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"balarm train: error: {os_error_line(e)}", file=sys.stderr)
+        return 1
+    finally:
+        guard.restore()
+
+
+def _main(argv, state: dict) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    runguard.point("parsed")
     import torch
     torch.set_num_threads(args.threads)
     from stable_baselines3.common.utils import set_random_seed
 
     rc = configure(args)
+    if args.move_aside and rc.resume:
+        raise ValueError("--move-aside is for a new run (--out), not for --resume")
     setup = resolve(rc.hp_raw, rc.n_envs_override)
-    rc.run.mkdir(parents=True, exist_ok=True)
-    set_random_seed(rc.seed)
-    venv, eval_env = make_envs(setup, rc.env_id, rc.env_kwargs, rc.train_seed, rc.schedule["eval_episodes"],
-                               rc.run / "monitor.csv", rc.residual, rc.residual_scale, append_monitor=rc.resume)
-    if rc.resume:
-        model, venv = load_model(rc, setup, venv)
-    else:
-        model = make_model(rc.algo, setup, venv, rc.total, rc.seed, tensorboard_log=str(rc.run / "tb"))
-        write_config(rc, setup, args.threads)
-    with (rc.run / "command.txt").open("a") as fh:
-        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm train {shlex.join(argv)}\n")
-    interrupted, wall = learn(model, rc, make_callbacks(rc, setup, eval_env), not args.no_progress)
-    save_run(model, rc, setup, interrupted, wall)
-    venv.close()
-    eval_env.close()
-    print(f"{'stopped' if interrupted else 'done'}: {model.num_timesteps} timesteps in {wall:.0f} s -> {rc.run}")
-    return 130 if interrupted else 0
+    lock = runguard.open_run_dir(rc.run, resume=rc.resume, move_aside=args.move_aside, what="training run",
+                                 resume_hint=f"--resume {rc.run}")
+    try:
+        state["run"] = rc.run
+        if rc.resume:
+            runguard.remove_stale_tmp(rc.run)
+            state["saved"] = "the run is as it was before this resume"
+        set_random_seed(rc.seed)
+        venv, eval_env = make_envs(setup, rc.env_id, rc.env_kwargs, rc.train_seed, rc.schedule["eval_episodes"],
+                                   rc.run / "monitor.csv", rc.residual, rc.residual_scale, append_monitor=rc.resume)
+        if rc.resume:
+            model, venv = load_model(rc, setup, venv)
+        else:
+            model = make_model(rc.algo, setup, venv, rc.total, rc.seed, tensorboard_log=str(rc.run / "tb"))
+            write_config(rc, setup, args.threads)
+            state["saved"] = "no checkpoint yet (config.yml only)"
+        with (rc.run / "command.txt").open("a") as fh:
+            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm train {shlex.join(argv)}\n")
+        stopped, wall = learn(model, rc, make_callbacks(rc, setup, eval_env), not args.no_progress)
+        state["saved"] = ("a checkpoint at the stop" if stopped else
+                          "the final save was complete (model.zip); the run had finished")
+        save_run(model, rc, setup, stopped is not None, wall)
+        venv.close()
+        eval_env.close()
+        print(f"{'stopped' if stopped else 'done'}: {model.num_timesteps} timesteps in {wall:.0f} s -> {rc.run}")
+        return exit_code(stopped) if stopped else 0
+    finally:
+        lock.release()
 
 
 def _versions() -> dict:

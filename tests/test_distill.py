@@ -89,7 +89,7 @@ def test_an_episode_is_the_same_whichever_worker_collects_it():
     assert not np.array_equal(clean[0], one[0][:30])        # the noise moved the states (labels stay clean)
 
 
-def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch):
+def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch, capsys):
     from agents.distill import main, plot_progress
     lines = [{"round": k, "labels": 1000 * (k + 1), "wall_s": 60.0 * (k + 1), "eval_episodes": 5,
               "eval": {"return": -100.0 / (k + 1), "rms_pitch": 1e-3 / (k + 1)}} for k in range(3)]
@@ -112,9 +112,8 @@ def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch)
                           "ensemble of 3"], labels
     out.unlink()
     assert main(["--out", str(tmp_path), "--plot-only"]) == 0 and out.exists()
-    import pytest
-    with pytest.raises(SystemExit, match="no progress.json"):
-        main(["--out", str(tmp_path / "empty"), "--plot-only"])
+    assert main(["--out", str(tmp_path / "empty"), "--plot-only"]) == 2    # one line on stderr, no traceback
+    assert "no progress.json" in capsys.readouterr().err
 
 
 def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_path):

@@ -67,29 +67,33 @@ def test_the_merged_model_averages_its_members_and_ships(run, tmp_path, monkeypa
     assert load_policy(dest).predict(obs[0])[0].tolist() == got[0].tolist()
 
 
-def test_a_rerun_reuses_the_members_fitted_alike_and_refuses_others(run, tmp_path):
+def test_a_rerun_reuses_the_members_fitted_alike_and_refuses_others(run, tmp_path, capsys):
     from agents.ensemble import main
     out = tmp_path / "e"
     base = [str(run), "--fits", "1", "--epochs", "2", "--eval-episodes", "0", "--out", str(out)]
     assert main(base) == 0
     blob = (out / "fit_1.zip").read_bytes()
-    assert main(base[:2] + ["2"] + base[3:]) == 0                                 # one more member: fit 1 reused
+    assert main(base[:2] + ["2"] + base[3:]) == 2                                 # an existing output: refused
+    assert "--resume" in capsys.readouterr().err
+    assert main(base[:2] + ["2"] + base[3:] + ["--resume"]) == 0                  # one more member: fit 1 reused
     assert (out / "fit_1.zip").read_bytes() == blob and (out / "fit_2.zip").exists()
     assert [json.loads(x)["seed"] for x in (out / "fits.json").read_text().splitlines()] == [1, 2]
-    with pytest.raises(SystemExit, match="fitted with"):
-        main(base[:4] + ["3"] + base[5:])
+    assert main(base[:4] + ["3"] + base[5:] + ["--resume"]) == 2
+    assert "fitted with" in capsys.readouterr().err
     assert (out / "fit_1.zip").read_bytes() == blob                              # nothing overwritten
+    inv = [json.loads(x) for x in (out / "invocations.json").read_text().splitlines()]
+    assert [i["fitted"] for i in inv] == [[1], [2], []] and [i["complete"] for i in inv] == [True, True, False]
 
 
-def test_bad_input_is_refused_with_the_fix(run, tmp_path):
+def test_bad_input_is_refused_with_the_fix(run, tmp_path, capsys):
     import gymnasium as gym
 
     from agents.distill import make_student
     from agents.ensemble import main, merge
-    with pytest.raises(SystemExit, match="not a finished agents.distill run"):
-        main([str(tmp_path)])
-    with pytest.raises(SystemExit, match="no members"):
-        main([str(run), "--fits", "0", "--no-student", "--out", str(tmp_path / "x")])
+    assert main([str(tmp_path)]) == 2
+    assert "not a finished agents.distill run" in capsys.readouterr().err
+    assert main([str(run), "--fits", "0", "--no-student", "--out", str(tmp_path / "x")]) == 2
+    assert "no members" in capsys.readouterr().err
     env = gym.make("BalArmRandom-v0", observe_action=True)
     with pytest.raises(ValueError, match="same run"):
         merge([make_student(env, 8), make_student(env, 16)], env)

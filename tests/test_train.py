@@ -130,7 +130,7 @@ def test_stop_signal_saves_a_checkpoint_then_resume(tmp_path, how):
     finally:
         child.kill()
     out = child.output()
-    assert child.p.returncode == 130, out
+    assert child.p.returncode == (130 if how.startswith("sigint") else 143), out   # 128 + the signal
     assert "checkpoint saved" in out and ("SIGINT" in out or "SIGTERM" in out), out
     ck = sorted((run / "checkpoints").glob("ckpt_*_steps.zip"))
     assert ck
@@ -205,7 +205,8 @@ def test_checkpoint_writes_are_atomic(tmp_path):
         save_checkpoint(model, tmp_path, off_policy=False)
     cks = list_checkpoints(tmp_path / "checkpoints")
     assert [c.steps for c in cks] == [64]
-    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["ckpt_64_steps.zip"]
+    # nothing of the failed checkpoint at 128 is left (its parts written before the model are removed)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["ckpt_64_steps.json", "ckpt_64_steps.zip"]
 
 
 def test_same_seed_gives_same_first_actions(tmp_path):
