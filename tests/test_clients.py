@@ -133,8 +133,7 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     code = snippet("sb3-load")
     assert "PPO.load" in code and "VecNormalize.load" in code and "evaluate_policy" in code
     assert "observe_action=True" in code
-    code = (code.replace("agents/trained/BalArm-v0/dagger_mpc", d)
-            .replace('gym.make("BalArm-v0"', f'gym.make("{env_id}"'))
+    code = code.replace('shipped_agent("BalArm-v0/dagger_mpc")', f'shipped_agent("{env_id}/{name}")')
     code = code.replace("print(evaluate_policy(", f"env.seed({seed})\nresult = (evaluate_policy(")
     monkeypatch.chdir(ROOT)
     ns: dict = {}
@@ -149,6 +148,28 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
     if env_id == "BalArm-v0":
         assert abs(harness - -65.940) < 5e-3   # the README's benchmark row
+
+
+def test_plain_sb3_seeded_per_episode_plays_the_harness_episodes(monkeypatch):
+    """The README's per-episode seeding (sb3-seeds, after sb3-load) on the random-task agent, seeds 3-7:
+    each episode is the harness's acting through model.predict (to Monitor's rounding), and the mean is
+    within 0.1 % of the harness's (through MlpActor: seed 6 alone differs by 0.43 %, float32 rounding)."""
+    from agents.policy import resolve_policy
+    from balarm_env.evaluation import evaluate
+    code = snippet("sb3-load").replace('"BalArm-v0/dagger_mpc"', '"BalArmRandom-v0/dagger_ensemble"')
+    code = code.replace("print(evaluate_policy(", "(evaluate_policy(") + snippet("sb3-seeds").replace("print(", "(")
+    monkeypatch.chdir(ROOT)
+    ns: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        exec(compile(code, "README:sb3-seeds", "exec"), ns)
+    plain = ns["returns"]
+    pol = resolve_policy("BalArmRandom-v0/dagger_ensemble", "BalArmRandom-v0")
+    harness = [e["return"] for e in evaluate(pol, "BalArmRandom-v0", 5, 3)["per_episode"]]
+    assert abs(np.mean(plain) - np.mean(harness)) <= 1e-3 * abs(np.mean(harness)), (plain, harness)
+    pol.actor = None   # act through model.predict, as SB3 does
+    same = [e["return"] for e in evaluate(pol, "BalArmRandom-v0", 5, 3)["per_episode"]]
+    assert np.allclose(plain, same, rtol=0, atol=1e-5), (plain, same)
 
 
 def test_a_bare_sb3_zip_is_evaluated_with_its_observation(tmp_path):
