@@ -324,3 +324,33 @@ def test_the_cli_does_not_import_the_extras_for_help():
     from agents.cli import ALGOS
     from agents.experiment import ALGOS as EXPERIMENT_ALGOS
     assert ALGOS == EXPERIMENT_ALGOS
+
+
+def test_an_mp4_without_imageio_ffmpeg_is_refused_in_one_line_naming_the_extra(monkeypatch, tmp_path):
+    import importlib.util
+
+    from balarm_env.video import check_video_path
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "imageio_ffmpeg" else real(name, *a))
+    with pytest.raises(ValueError) as e:
+        check_video_path(tmp_path / "ep.mp4")
+    assert "\n" not in str(e.value) and "imageio-ffmpeg" in str(e.value) and "balarm_env[render]" in str(e.value)
+    assert check_video_path(tmp_path / "ep.gif") == tmp_path / "ep.gif"
+
+
+def test_shipping_writes_the_statistics_without_pickles_too(tmp_path, monkeypatch):
+    import agents.ship
+    from agents import shipped_agent
+    from agents.policy import load_policy
+    a = shipped_agent("BalArm-v0/dagger_mpc")
+    run = tmp_path / "run"
+    run.mkdir()
+    for f in ("model.zip", "vecnormalize.pkl", "config.yml"):
+        shutil.copy(a.files[f], run / f)
+    monkeypatch.setattr(agents.ship, "TRAINED", tmp_path / "trained")
+    dest = agents.ship.ship(run, "copy", final=True)
+    assert (dest / "vecnormalize.npz").exists()
+    assert [x.name for x in agents.ship.shipped_agents()] == ["BalArm-v0/copy"]
+    ours, shipped = load_policy(dest), load_policy(a.path)
+    assert type(ours.obs_rms).__name__ == "_Stats"
+    assert (ours.obs_rms.mean == shipped.obs_rms.mean).all() and (ours.obs_rms.var == shipped.obs_rms.var).all()
