@@ -118,7 +118,8 @@ def cmd_video(argv) -> int:
 
     from .policy import resolve_policy
     ap = argparse.ArgumentParser(prog="balarm video", description="Write a GIF or MP4 of one episode of a policy.")
-    ap.add_argument("--policy", default="pi-hydraulic", help="controller name or saved-model path")
+    ap.add_argument("--policy", default="pi-hydraulic",
+                    help="controller name, shipped agent (BalArm-v0/dagger_mpc) or saved-model path")
     ap.add_argument("--env", default="BalArm-v0")
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--every", type=pos_int, default=4, help="keep every k-th step (100 Hz / k frames per s)")

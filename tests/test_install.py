@@ -331,7 +331,8 @@ def test_an_mp4_without_imageio_ffmpeg_is_refused_in_one_line_naming_the_extra(m
 
     from balarm_env.video import check_video_path
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "imageio_ffmpeg" else real(name, *a))
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "imageio_ffmpeg" else real(name, *a))
     with pytest.raises(ValueError) as e:
         check_video_path(tmp_path / "ep.mp4")
     assert "\n" not in str(e.value) and "imageio-ffmpeg" in str(e.value) and "balarm_env[render]" in str(e.value)
