@@ -132,6 +132,7 @@ def test_fit_plan_recovers_a_move_from_its_preview(shape, now):
         q_true, qd_true, _ = plan.evaluate(now + h)
         q_fit, qd_fit, _ = fitted.evaluate(h)
         np.testing.assert_allclose(q_fit, q_true, atol=2e-3 if h <= 0.5 else 2e-2)
+        np.testing.assert_allclose(qd_fit, qd_true, atol=1e-2 if h <= 0.5 else 5e-2)   # rad/s
 
 
 def test_rms_pitch_after_1s_metric():
@@ -144,3 +145,55 @@ def test_rms_pitch_after_1s_metric():
     m = episode_metrics(trace)
     assert m["rms_pitch_after_1s"] == pytest.approx(0.001)
     assert m["rms_pitch"] > 0.003
+
+
+# ---- the estimator of `mpc` against the true task ----
+
+def _estimates_over(env, ctl, steps, seed, options, perturb=None):
+    """(true task, static bounce, [(payload, delta, model bounce) after each step's estimate update])."""
+    from balarm_env.physics import kernel as K
+    from baselines import mpc as M
+    obs, info = env.reset(seed=seed, options=options)
+    y_static = env.unwrapped._engine.X[0, K.X_Y] - info["bounce"]    # the true static bounce of the start
+    state, out = None, []
+    for k in range(steps):
+        a, state = ctl.predict(obs, state)
+        s = state[0]
+        if k == 0 and perturb:
+            s[M._S_DELTA] += perturb[0]
+            s[M._S_YOFF] += perturb[1]
+        out.append((s[M._S_PAYLOAD], s[M._S_DELTA], s[M._S_Y0] + s[M._S_YOFF]))
+        obs, _, te, _, _ = env.step(a)
+        assert not te
+    return env.unwrapped.task, y_static, np.array(out)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_mpc_estimates_approach_the_true_task(seed):
+    """On random tasks whose springs keep the nominal total stiffness (the estimator's model class: only the
+    asymmetry k1 = k (1 + d), k2 = k (1 - d) is unknown): the payload read off the arm force equals the true
+    payload (1e-5 kg); the asymmetry fitted to the start's pitch equals the true d (2e-3) and the model's
+    absolute bounce the true static bounce (2 um); they stay so at rest and within 0.02 and 5 um over 3 s of
+    the task's moves (the preview-fitted plan's error leaks into the rate residuals there).  Then, on
+    the same task with the arm still, estimates knocked off by 0.1 and 300 um are tracked back by the
+    Gauss-Newton steps: within 1e-3 and 1 um after 1 s."""
+    from balarm_env.physics import MotionPlan
+    rng = np.random.default_rng(seed)
+    d = float(rng.uniform(-0.15, 0.15))
+    env = gym.make("BalArmRandom-v0")
+    ctl = make_controller("mpc", "BalArmRandom-v0", **SHORT)
+    task, y_static, est = _estimates_over(env, ctl, 300, seed, {"stiffness_scale": (1 + d, 1 - d)})
+    p = task.params
+    assert (p.spring_k1 - p.spring_k2) / (p.spring_k1 + p.spring_k2) == pytest.approx(d)
+    assert np.abs(est[:, 0] - p.payload_mass).max() < 1e-5
+    assert abs(est[0, 1] - d) < 2e-3 and abs(est[0, 2] - y_static) < 2e-6
+    rest = int(task.plan.segments[0][0].t_start / 0.01)          # steps before the first move
+    assert 20 <= rest < 200                                          # the arm moved within the 3 s
+    assert np.abs(est[:rest, 1] - d).max() < 2e-3                    # at rest: the fit holds
+    assert np.abs(est[:, 1] - d).max() < 2e-2 and np.abs(est[:, 2] - y_static).max() < 5e-6   # moving: close
+
+    still = {"stiffness_scale": (1 + d, 1 - d), "plan": MotionPlan(*task.plan.starts, [], []),
+             "payload_mass": p.payload_mass, "fluid_start": task.fluid_start}
+    _, y_static, est = _estimates_over(env, ctl, 100, seed, still, perturb=(0.1, 3e-4))
+    assert abs(est[0, 1] - d) > 0.09 and abs(est[0, 2] - y_static) > 2.9e-4   # knocked off ...
+    assert abs(est[-1, 1] - d) < 1e-3 and abs(est[-1, 2] - y_static) < 1e-6     # ... and tracked back
