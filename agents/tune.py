@@ -73,9 +73,9 @@ def make_storage(url: str):
             if type(e).__name__ in ("IntegrityError", "ProgrammingError") and attempt < 5:
                 time.sleep(0.5 * (attempt + 1))
                 continue
-            raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: "
-                               f"{str(e).splitlines()[0] if str(e) else ''} -- is the server running and "
-                               "reachable, and the database created?") from None
+            first = _scrub(str(e).splitlines()[0] if str(e) else "", url)
+            raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: {first} -- is the "
+                               "server running and reachable, and the database created?") from None
 
 
 def _stale_callback() -> dict:
@@ -90,11 +90,50 @@ def _connect_args(url: str) -> dict:
     return {"connect_timeout": 5} if url.startswith("postgresql") else {}
 
 
+def _secrets(url: str) -> list[str]:
+    """The secret parts of a database URL: everything after the user name up to the *last* '@' before the
+    query (a password may hold '@', ':' or '/'), the password as SQLAlchemy reads it (which stops at the
+    first '@'), their percent-decoded forms and their pieces."""
+    from urllib.parse import unquote
+    if "://" not in url:
+        return []
+    rest = url.split("://", 1)[1].split("?", 1)[0]
+    if "@" not in rest:
+        return []
+    userinfo = rest.rsplit("@", 1)[0]
+    out = [userinfo.split(":", 1)[1]] if ":" in userinfo else []
+    try:
+        from sqlalchemy.engine import make_url
+        pw = make_url(url).password
+        if pw:
+            out.append(str(pw))
+    except Exception:  # noqa: BLE001 - any URL SQLAlchemy cannot read: our own split above still applies
+        pass
+    import re
+    whole = {*out, *map(unquote, out)}
+    # and each piece between '@', ':' and '/': a driver that read the URL otherwise may print one as a host name
+    pieces = {p for w in whole for p in re.split(r"[@:/]", w) if len(p) >= 3}
+    return [s for s in whole | pieces if s]
+
+
 def _redact(url: str) -> str:
-    if "@" in url and "://" in url:
-        scheme, rest = url.split("://", 1)
-        return f"{scheme}://***@{rest.split('@', 1)[1]}"
-    return url
+    """``scheme://user:***@host/db``: the user info up to the last '@' is hidden, whatever it holds."""
+    if "://" not in url:
+        return url
+    scheme, rest = url.split("://", 1)
+    authority, sep, query = rest.partition("?")
+    if "@" not in authority:
+        return url
+    userinfo, host = authority.rsplit("@", 1)
+    user = userinfo.split(":", 1)[0]
+    return f"{scheme}://{user}:***@{host}{sep}{query}"
+
+
+def _scrub(text: str, url: str) -> str:
+    """``text`` (a driver's error message) with every secret of ``url`` replaced by ***."""
+    for s in sorted(_secrets(url), key=len, reverse=True):
+        text = text.replace(s, "***")
+    return text
 
 
 # ---- journal storage: a worker that dies leaves its trial RUNNING; live workers fail and retry it ----

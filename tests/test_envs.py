@@ -76,6 +76,8 @@ def test_pickle_round_trip(env_id):
         r1 = env.step(a)
         r2 = clone.step(a)
         assert np.array_equal(r1[0], r2[0]) and r1[1] == r2[1] and r1[2] == r2[2]
+        if r1[2]:      # terminated: a step would raise ResetNeeded in both
+            break
 
 
 @pytest.mark.parametrize("env_id", IDS)

@@ -121,22 +121,67 @@ def test_nan_action_is_reported_as_the_user_sent_it():
         v.step(np.array([[0.0], [np.inf], [0.0]], np.float32))
 
 
-def test_stepping_after_termination_warns_once_per_episode():
+def test_stepping_after_termination_is_an_error_until_reset():
+    """Before: a warning, then rewards of -2658 to -3317 from a state past the pitch limit."""
     env = gym.make("BalArm-v0")
     env.reset(seed=0)
     te = False
     while not te:
         _, _, te, _, _ = env.step(np.ones(2, np.float32))
-    with warnings.catch_warnings(record=True) as w:
-        warnings.simplefilter("always")
-        env.step(np.ones(2, np.float32))
-        env.step(np.ones(2, np.float32))
-    assert [str(x.message) for x in w if "after this episode terminated" in str(x.message)].__len__() == 1
+    for _ in range(2):
+        with pytest.raises(gym.error.ResetNeeded, match="terminated; call reset"):
+            env.step(np.ones(2, np.float32))
     env.reset(seed=0)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         env.step(np.zeros(2, np.float32))
     assert not [x for x in w if "terminated" in str(x.message)]
+
+
+@pytest.mark.parametrize("env_id", balarm_env.ENV_IDS)
+def test_a_closed_env_refuses_reset_step_and_render(env_id):
+    env = gym.make(env_id, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.close()
+    a = np.zeros(env.action_space.shape, np.float32)
+    for call in (lambda: env.reset(seed=0), lambda: env.step(a), env.render):
+        with pytest.raises(gym.error.ClosedEnvironmentError, match="after close"):
+            call()
+    v = gym.make_vec(env_id, num_envs=2, vectorization_mode="vector_entry_point")
+    v.reset(seed=0)
+    v.close()
+    for call in (lambda: v.reset(seed=0), lambda: v.step(np.zeros((2, *a.shape), np.float32))):
+        with pytest.raises(gym.error.ClosedEnvironmentError, match="after close"):
+            call()
+
+
+def test_numbers_given_as_strings_are_refused_alike():
+    env = gym.make("BalArmRandom-v0")
+    for name, value in (("stiffness_scale", "2"), ("stiffness_scale", ["1", "2"]), ("payload_mass", "3"),
+                        ("q3_start", "0.1"), ("stiffness_scale", True)):
+        with pytest.raises(ValueError, match=name):
+            env.reset(seed=0, options={name: value})
+    env.reset(seed=0, options={"stiffness_scale": 2, "payload_mass": 3.0})     # numbers are fine
+
+
+def test_max_episode_steps_follows_gymnasiums_rules():
+    """A positive limit truncates there; -1 is Gymnasium's "no limit"; 0 is refused naming the value."""
+    env = gym.make("BalArm-v0", max_episode_steps=3)
+    env.reset(seed=0)
+    tr = [env.step(np.zeros(2, np.float32))[3] for _ in range(3)]
+    assert tr == [False, False, True]
+    from baselines import make_controller
+    env = gym.make("BalArm-v0", max_episode_steps=-1)
+    pi = make_controller("pi-hydraulic", "BalArm-v0")
+    obs, _ = env.reset(seed=0)
+    state, start = None, True
+    for _ in range(1005):                                      # past the registered 1000: never truncated
+        a, state = pi.predict(obs, state=state, episode_start=np.array([start]))
+        start = False
+        obs, _, te, tr, _ = env.step(a)
+        assert not te and not tr
+    with pytest.raises(AssertionError, match="positive, actually: 0"):
+        gym.make("BalArm-v0", max_episode_steps=0)
 
 
 @pytest.mark.parametrize("args, match", [

@@ -59,7 +59,8 @@ class BalArmBaseEnv(gym.Env):
         self._engine = BatchEngine(1, self.config)
         self._renderer = None
         self.task: Task | None = None
-        self._ended = self._warned_ended = False   # terminated, and warned about stepping on
+        self._ended = False      # the episode terminated: step() needs a reset() first
+        self._closed = False
 
     # ---- what a task class provides ----
     def _adapt_params(self, params: Params) -> Params:
@@ -70,20 +71,30 @@ class BalArmBaseEnv(gym.Env):
         raise NotImplementedError
 
     # ---- Gymnasium API ----
+    def _check_open(self, what: str) -> None:
+        if self._closed:
+            raise gym.error.ClosedEnvironmentError(f"{what}() called after close(); make a new env "
+                                                   "(gym.make) to go on")
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._check_open("reset")
         super().reset(seed=seed)
         self.task = self._make_task(options, self.np_random)
         e = self._engine
         e.reset_row(0, self.task)
-        self._ended = self._warned_ended = False
+        self._ended = False
         info = e.info_row(0)
         if self.render_mode == "human":
             self.render()
         return e.obs[0].astype(np.float32), info
 
     def step(self, action):
+        self._check_open("step")
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before step()")
+        if self._ended:   # the base has left its limits (or diverged): what would follow has no meaning
+            raise gym.error.ResetNeeded("step() called after this episode terminated; call reset() to start "
+                                        "the next one")
         a = check_action(action, self.action_space.shape)
         e = self._engine
         if self.hydraulics:
@@ -91,10 +102,6 @@ class BalArmBaseEnv(gym.Env):
         else:
             e.act[0, 0] = a[0]
             e.act[0, 1] = 0.0
-        if self._ended and not self._warned_ended:
-            gym.logger.warn("step() called after this episode terminated; the results are undefined. Call "
-                            "reset() first (warned once per episode).")
-            self._warned_ended = True
         if not e.step():
             raise ValueError(f"action contains NaN or infinite values: {np.asarray(action).tolist()}; actions "
                              "must be finite (values outside [-1, 1] are clipped)")
@@ -107,6 +114,7 @@ class BalArmBaseEnv(gym.Env):
         return e.obs[0].astype(np.float32), reward, bool(terminated), False, info
 
     def render(self):
+        self._check_open("render")
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
@@ -117,9 +125,11 @@ class BalArmBaseEnv(gym.Env):
         return self._renderer.draw(self.task, e.X[0], e.S[0], e.T[0], e.act[0])
 
     def close(self):
+        """Release the renderer; the env cannot be used after it (reset, step and render raise)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        self._closed = True
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -170,6 +180,11 @@ class BalArmEnv(BalArmBaseEnv):
       physical range (`info["failure_code"]` is 1, 2 or 3, else 0). A non-finite or diverged state never
       reaches the observation (the last valid one is returned); its reward is the failure penalty alone.
     - Truncation: 1000 steps (10 s), by the `TimeLimit` wrapper of the registration.
+      `gym.make(id, max_episode_steps=N)` sets another limit: a positive integer (Gymnasium's
+      `TimeLimit` refuses 0 with an `AssertionError` naming the value), or −1, Gymnasium's rule for no
+      limit at all (episodes then end only by termination).
+    - After termination, `step()` raises `gymnasium.error.ResetNeeded`: call `reset()`. After
+      `close()`, `reset()`, `step()` and `render()` raise `gymnasium.error.ClosedEnvironmentError`.
 
     ## Info
     Every value is a number (so batched clients such as torchrl's can build specs from it), the same keys
@@ -211,7 +226,9 @@ class BalArmEnv(BalArmBaseEnv):
       at reset; `info["failure"]` (a string) became `info["failure_code"]` (an int, names in
       `balarm_env.envs.FAILURES`); the native vector env's infos follow Gymnasium's (masks, same-step
       `final_info`, truncation also on a terminating last step); the `observe_action` keyword (off by
-      default: the 24 entries are unchanged).
+      default: the 24 entries are unchanged); a step after termination raises `ResetNeeded` (before: a
+      warning, then rewards of about −3000), and a closed env raises `ClosedEnvironmentError`; a number
+      given as a string (`stiffness_scale='2'`) is refused like every other.
     """
 
     def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:

@@ -106,9 +106,11 @@ def _number_option(name: str, value, unit: str) -> float:
 
 
 def _scale_pair(value) -> tuple[float, float]:
-    """One positive factor for both springs, or a (k1, k2) pair."""
+    """One positive factor for both springs, or a (k1, k2) pair (numbers: a string or a bool is refused, as
+    for every numeric option)."""
     try:
-        s = np.asarray(value, dtype=float)
+        raw = np.asarray(value)
+        s = raw.astype(float) if raw.dtype.kind in "iuf" else np.array([np.nan])
     except (TypeError, ValueError):
         s = np.array([np.nan])
     if s.shape not in ((), (1,), (2,)) or not np.all(np.isfinite(s)) or not np.all(s > 0):

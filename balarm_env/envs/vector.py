@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -79,7 +80,13 @@ class BalArmVectorEnv(VectorEnv):
         self.engine.reset_row(i, task)
         self._elapsed[i] = 0
 
+    def _check_open(self, what: str) -> None:
+        if self.closed:
+            raise gym.error.ClosedEnvironmentError(f"{what}() called after close(); make a new vector env "
+                                                   "(gym.make_vec) to go on")
+
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | list[dict] | None = None):
+        self._check_open("reset")
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)):
@@ -117,6 +124,7 @@ class BalArmVectorEnv(VectorEnv):
         ``infos["final_info"]`` (a dict of arrays), each with its ``_`` mask. Every info key ``k`` comes with
         its boolean mask ``infos["_k"]``.
         """
+        self._check_open("step")
         if not self._ready:
             raise RuntimeError("call reset() before step()")
         a = self._check_actions(actions)

@@ -50,7 +50,10 @@ def as_vector(name: str, value, size: int) -> np.ndarray:
 
 
 def as_scalar(name: str, value) -> float:
-    """``value`` as a finite float, or a ValueError that names it and says what is wrong."""
+    """``value`` as a finite float, or a ValueError that names it and says what is wrong. A string is refused
+    (``'3'`` is not read as 3: a number given as text is more often a mistake than a convenience)."""
+    if isinstance(value, (str, bytes)):
+        raise ValueError(f"{name} must be a real number, got the string {value!r}; pass a number")
     try:
         v = float(value)
     except (TypeError, ValueError):
