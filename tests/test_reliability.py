@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -29,6 +30,7 @@ print("reward", e.step(np.zeros(2, np.float32))[1])
 """
 
 
+@pytest.mark.slow
 def test_a_corrupt_numba_cache_entry_is_recompiled_not_fatal(tmp_path):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
     run = lambda: subprocess.run([sys.executable, "-c", _STEP], env=env, capture_output=True, text=True,  # noqa: E731
@@ -223,3 +225,48 @@ def test_numba_caches_unused_for_two_weeks_are_pruned(tmp_path):
     _prune_stale_caches(tmp_path, keep=dirs["current"])
     assert dirs["current"].exists() and dirs["recent"].exists() and not dirs["old"].exists()
     assert (tmp_path / "other").exists()
+
+
+_CACHE_PROBE = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import numba, numpy as np, gymnasium as gym, balarm_env
+assert balarm_env.__file__.startswith(sys.argv[1]), balarm_env.__file__
+e = gym.make("BalArm-v0", params={"valve_tau": 0.0})
+e.reset(seed=0)
+print("opening", e.step(np.array([0.0, 1.0], np.float32))[4]["valve_opening"])
+print("cache", numba.config.CACHE_DIR)
+"""
+
+
+@pytest.mark.slow
+def test_the_numba_cache_is_keyed_by_a_hash_of_the_sources(tmp_path):
+    """A copy of the package: an unchanged copy reuses its cache directory (a warm start), and an edit to the
+    kernel, in a module the env's compiled step only calls into (numba's own cache would not see it), gets a
+    new cache directory, so the edited physics runs: here a valve that ignores its command."""
+    import shutil
+    pkg = tmp_path / "src"
+    shutil.copytree(ROOT / "balarm_env", pkg / "balarm_env", ignore=shutil.ignore_patterns("__pycache__"))
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+
+    def probe():
+        r = subprocess.run([sys.executable, "-c", _CACHE_PROBE, str(pkg)], env=env, capture_output=True,
+                           text=True, timeout=600, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr[-3000:]
+        out = dict(line.split(" ", 1) for line in r.stdout.splitlines())
+        return float(out["opening"]), Path(out["cache"])
+
+    opening, first = probe()
+    assert opening == 1.0                                    # an instantaneous valve opens fully
+    assert first.parent == tmp_path / "xdg" / "balarm_env" and first.name.startswith("numba-")
+    assert any(first.rglob("*.nbi"))                         # compiled into it
+    again, second = probe()
+    assert (again, second) == (opening, first)               # unchanged sources: the same cache
+    kernel = pkg / "balarm_env" / "physics" / "kernel.py"
+    src = kernel.read_text()
+    assert src.count("        return 0.0\n    return u\n") == 1
+    kernel.write_text(src.replace("        return 0.0\n    return u\n", "        return 0.0\n    return 0.0 * u\n"))
+    edited, third = probe()
+    assert third != first and third.parent == first.parent   # a new key for the edited sources ...
+    assert edited == 0.0                                     # ... so the edited kernel is what runs

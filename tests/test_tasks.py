@@ -140,7 +140,8 @@ def test_each_drawn_quantity_has_its_documented_uniform_law(free):
     if free != "plan":       # every value of the free quantity is accepted
         for v in np.linspace(0, 1, 7):
             pay = PAYLOAD[0] + v * (PAYLOAD[1] - PAYLOAD[0]) if free == "payload" else 7.5
-            ks = [K_NOMINAL * (K_SCALE[0] + v * (K_SCALE[1] - K_SCALE[0]))] * 2 if free == "springs" else [K_NOMINAL] * 2
+            k = K_NOMINAL * (K_SCALE[0] + v * (K_SCALE[1] - K_SCALE[0])) if free == "springs" else K_NOMINAL
+            ks = [k, k]
             for k2 in ({ks[1], K_NOMINAL * K_SCALE[0], K_NOMINAL * K_SCALE[1]} if free == "springs" else {ks[1]}):
                 fill = FILL[0] + v * (FILL[1] - FILL[0]) if free == "fill" else 4.0
                 p = base.replace(payload_mass=pay, spring_k1=ks[0], spring_k2=k2)

@@ -141,6 +141,57 @@ def test_stop_signal_saves_a_checkpoint_then_resume(tmp_path, how):
     assert PPO.load(run / "model.zip", device="cpu").num_timesteps >= done + 64
 
 
+def _tb_scalars(tb_dir: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of every ``tag`` event in every events file under ``tb_dir``."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    out = []
+    for f in sorted(tb_dir.rglob("events.out.tfevents*")):
+        acc = EventAccumulator(str(f), size_guidance={"scalars": 0})
+        acc.Reload()
+        if tag in acc.Tags()["scalars"]:
+            out += [(e.step, e.value) for e in acc.Scalars(tag)]
+    return out
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_resumes_its_learning_rate_schedule_and_tensorboard_steps(tmp_path):
+    """PPO with a linear schedule lr(t) = 1e-3 (1 - t / T), stopped part-way and resumed with the same
+    total T: every learning rate TensorBoard records, before and after the resume, is that formula at its
+    step (a schedule restarted at the resume would differ), and the steps go on from the
+    checkpoint in the same run directory instead of starting again from 0."""
+    total, n_steps = 12_800, 64
+    hp = tmp_path / "ppo_tiny.yml"
+    hp.write_text(yaml.safe_dump({"BalArm-v0": {
+        "policy": "MlpPolicy", "n_envs": 1, "n_steps": n_steps, "batch_size": 64, "n_epochs": 1,
+        "learning_rate": "lin_1e-3", "n_timesteps": total, "normalize": False,
+        "policy_kwargs": "dict(net_arch=[16])"}}))
+    run = tmp_path / "ppo"
+    child = _Child(["--algo", "ppo", "--env", "BalArm-v0", "--hyperparams", str(hp), "--out", str(run),
+                    "--eval-freq", "100000000", "--checkpoint-freq", "256", "--no-progress"])
+    try:
+        child.wait_for(lambda: any((run / "checkpoints").glob("ckpt_*_steps.zip")), "a first checkpoint")
+        child.p.send_signal(signal.SIGINT)
+        child.p.wait(timeout=120)
+        child.drain()
+    finally:
+        child.kill()
+    assert child.p.returncode == 130, child.output()
+    from stable_baselines3 import PPO
+    stopped = max(int(f.stem.split("_")[1]) for f in (run / "checkpoints").glob("ckpt_*_steps.zip"))
+    assert 0 < stopped < total, stopped
+    _train(tmp_path, "--resume", str(run))
+    assert PPO.load(run / "model.zip", device="cpu").num_timesteps == total
+    lr = _tb_scalars(run / "tb", "train/learning_rate")
+    steps = [s for s, _ in lr]
+    assert len(steps) == len(set(steps)), "a TensorBoard step was written twice (the curve restarted)"
+    assert min(steps) <= stopped < max(steps) and max(steps) >= total - 2 * n_steps, (stopped, steps[:3], steps[-3:])
+    # SB3 writes an update's learning rate with the next rollout's logs: the value at step s was used at the
+    # update after s - n_steps timesteps
+    for step, value in lr:
+        assert value == pytest.approx(1e-3 * (1 - (step - n_steps) / total), rel=1e-5, abs=1e-9), (step, value)
+    assert len(list((run / "tb").iterdir())) == 1                    # one TensorBoard run, carried on
+
+
 def test_resume_keeps_history_best_score_and_settings(tmp_path):
     """The issue's repro: nothing of the first part is lost or reset by --resume."""
     run = tmp_path / "sac"
