@@ -214,15 +214,32 @@ def test_controller_gain_errors_name_the_controller():
         make_controller("pi-hydraulic-lp", cutof_hz=1.0)
 
 
+def _settle_s(trace, threshold=0.5):
+    """The README's settling time, computed here from a trace: the time |T_arms| was last above 0.5 N m."""
+    over = np.flatnonzero(np.abs(np.asarray(trace["t_arms"])) > threshold)
+    return float(np.asarray(trace["time"])[over[-1]]) if len(over) else 0.0
+
+
+# Regression pins: settling times the code gave for the issue's PI rows on the paper's scenario (soft PI with
+# the hydraulics 5.70 s; stiff PI 10.0 s with them, i.e. never within the episode, and 7.60 s on the fixed
+# mass). Each test that pins one also recomputes it from an episode's trace by _settle_s.
+PIN_SOFT_HYDRAULIC_SETTLE_S, PIN_STIFF_HYDRAULIC_SETTLE_S, PIN_STIFF_FIXED_SETTLE_S = 5.70, 10.0, 7.60
+
+
 def test_evaluate_policy_kwargs_override_gains(tmp_path):
-    """The issue's soft PI row, rerun by hand: 5.70 s with the hydraulics on the paper's scenario."""
+    """The issue's soft PI row, rerun by hand: 5.70 s (a regression pin) with the hydraulics on the paper's
+    scenario, through the CLI, and the same from the trace of a harness episode with those gains."""
     out = tmp_path / "r.json"
     gains = {"kp": 100, "kd": 20, "kp_t": 0, "ki_t": 0.01, "deadband": 0.5}
     rc = _cli_evaluate("--policy", "pi-hydraulic", "--policy-kwargs", json.dumps(gains), "--json", str(out))
     assert rc.returncode == 0, rc.stderr
     data = json.loads(out.read_text())
     assert data["policy_kwargs"] == gains
-    assert data["per_episode"][0]["error_torque_settle_s"] == pytest.approx(5.70)
+    assert data["per_episode"][0]["error_torque_settle_s"] == pytest.approx(PIN_SOFT_HYDRAULIC_SETTLE_S)
+    from balarm_env.evaluation import run_episode
+    env = gym.make("BalArm-v0")
+    trace = run_episode(env, make_controller("pi-hydraulic", env, **gains), seed=0)
+    assert _settle_s(trace) == pytest.approx(data["per_episode"][0]["error_torque_settle_s"], abs=1e-9)
 
 
 def test_lowpass_passes_slow_drift_and_rejects_the_pitch_oscillation():
@@ -292,12 +309,15 @@ def test_batched_paper_runs_match_the_harness():
     from baselines.sensitivity import paper_batch
     gains = {"kp": [100.0, 800.0], "kd": [20.0, 160.0], "kp_t": 0.0, "ki_t": 0.01, "deadband": 0.5}
     batch = paper_batch(PIHydraulic, gains)
-    np.testing.assert_allclose(batch["settle_s"], [5.70, 10.0])          # the issue's table
+    np.testing.assert_allclose(batch["settle_s"], [PIN_SOFT_HYDRAULIC_SETTLE_S, PIN_STIFF_HYDRAULIC_SETTLE_S])
     env = gym.make("BalArm-v0")
-    m = episode_metrics(run_episode(env, make_controller("pi-hydraulic", env, kp=800.0, kd=160.0, kp_t=0.0,
-                                                         ki_t=0.01, deadband=0.5), seed=0))
+    trace = run_episode(env, make_controller("pi-hydraulic", env, kp=800.0, kd=160.0, kp_t=0.0, ki_t=0.01,
+                                             deadband=0.5), seed=0)
+    m = episode_metrics(trace)
     env.close()
     assert batch["settle_s"][1] == pytest.approx(m["error_torque_settle_s"], abs=1e-9)
+    assert batch["settle_s"][1] == pytest.approx(_settle_s(trace), abs=1e-9)     # never settles: the last step
+    assert abs(trace["t_arms"][-1]) > 0.5
     assert batch["rms_pitch"][1] == pytest.approx(m["rms_pitch"], rel=1e-12)
     assert batch["fluid_moved_kg"][1] == pytest.approx(m["fluid_moved_kg"], rel=1e-9)
 
@@ -316,8 +336,12 @@ def test_sensitivity_sweep_small_grid(tmp_path):
     res = S.sweep(grid, deadbands=[0.5, 1.0], cutoffs=(0.5,))
     assert len(res["fixed"]["settle_s"]) == 4 and np.shape(res["hydraulic"]["settle_s"]) == (2, 4)
     i = [k for k in range(4) if (res["pi"]["kp"][k], res["pi"]["kd"][k]) == (800.0, 160.0)][0]
-    assert res["fixed"]["settle_s"][i] == pytest.approx(7.60)            # the issue's table
-    assert res["hydraulic"]["settle_s"][0][i] == pytest.approx(10.0)
+    assert res["fixed"]["settle_s"][i] == pytest.approx(PIN_STIFF_FIXED_SETTLE_S)        # regression pins
+    assert res["hydraulic"]["settle_s"][0][i] == pytest.approx(PIN_STIFF_HYDRAULIC_SETTLE_S)
+    from balarm_env.evaluation import run_episode                     # the fixed case by the plain harness
+    env = gym.make("BalArmFixedMass-v0")
+    trace = run_episode(env, make_controller("pi-fixed", env, kp=800.0, kd=160.0, kp_t=0.0, ki_t=0.01), seed=0)
+    assert res["fixed"]["settle_s"][i] == pytest.approx(_settle_s(trace), abs=1e-9)
     s = S.summarize(res)["hydraulic"]["0.5"]
     for m in S.CLAIM_METRICS:
         assert sum(s[m].values()) == s["both_ran"]

@@ -23,6 +23,11 @@ import balarm_env
 from conftest import HAVE_RAY, HAVE_TORCHRL, README, ROOT
 
 IDS = balarm_env.ENV_IDS
+# Regression pin: the shipped BalArm-v0/dagger_mpc agent's return on the paper's scenario (seed 0), as the
+# code computed it when the agent was shipped and the README's benchmark row quotes it. The claims behind it
+# have independent checks: plain SB3 scores what the harness scores (the README's snippets, below), and the
+# reward's formula is checked from the state (tests/test_env_claims.py).
+PIN_DAGGER_MPC_RETURN = -65.940
 
 
 def snippet(name: str) -> str:
@@ -147,7 +152,8 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     harness = evaluate(pol, env_id, 1, seed)["per_episode"][0]["return"]
     assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
     if env_id == "BalArm-v0":
-        assert abs(harness - -65.940) < 5e-3   # the README's benchmark row
+        assert abs(harness - PIN_DAGGER_MPC_RETURN) < 5e-3   # regression pin (the README's benchmark row)
+        assert f"| BalArm-v0 | {PIN_DAGGER_MPC_RETURN:.3f} ± 0.000 |" in README
 
 
 def test_plain_sb3_seeded_per_episode_plays_the_harness_episodes(monkeypatch):
@@ -185,7 +191,7 @@ def test_a_bare_sb3_zip_is_evaluated_with_its_observation(tmp_path):
     pol = load_policy(tmp_path / "agent.zip")
     assert not pol.embedded and pol.name.startswith("ppo:") and pol.observation_kwargs == {"observe_action": True}
     res = evaluate(pol, "BalArm-v0", 1, 0)
-    assert abs(res["per_episode"][0]["return"] - -65.940) < 5e-3
+    assert abs(res["per_episode"][0]["return"] - PIN_DAGGER_MPC_RETURN) < 5e-3      # regression pin
 
 
 # ---------------- the README's snippets ----------------

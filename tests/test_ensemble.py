@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -15,8 +16,13 @@ def run(tmp_path_factory):
     from agents.distill import main
     run = tmp_path_factory.mktemp("ens") / "dagger"
     args = [a if a != "0" else "1" for a in TINY] + ["--rounds", "1", "--out", str(run), "--best-by", "rms_pitch"]
+    t0 = time.perf_counter()
     assert main(args) == 0
+    _ELAPSED["distill"] = time.perf_counter() - t0      # measured here, to check the run's own timing.json
     return run
+
+
+_ELAPSED: dict = {}
 
 
 def _means(model, x):
@@ -36,7 +42,9 @@ def test_the_merged_model_averages_its_members_and_ships(run, tmp_path, monkeypa
     from agents.policy import load_policy
     from balarm_env.evaluation import evaluate
     out = run / "ensemble"
+    t0 = time.perf_counter()
     assert main([str(run), "--fits", "2", "--epochs", "3", "--eval-episodes", "1", "--workers", "2"]) == 0
+    elapsed = time.perf_counter() - t0
     paths = (run / "best" / "best_model.zip", out / "fit_1.zip", out / "fit_2.zip")
     members = [PPO.load(p, device="cpu") for p in paths]
     merged = PPO.load(out / "model.zip", device="cpu")
@@ -57,6 +65,10 @@ def test_the_merged_model_averages_its_members_and_ships(run, tmp_path, monkeypa
     assert summary["eval"]["rms_pitch"] == res["rms_pitch"]["mean"] and len(summary["members"]) == 3
     timing = json.loads((out / "timing.json").read_text())
     assert timing["wall_s"] == pytest.approx(timing["distill_wall_s"] + timing["ensemble_wall_s"], abs=0.2)
+    # each part is bounded by the wall clock measured around its call here (not by the code's own sum; the
+    # parts leave out start-up, so only the upper bound is sharp)
+    assert 0 < timing["ensemble_wall_s"] <= elapsed + 0.05, (timing, elapsed)
+    assert 0 < timing["distill_wall_s"] <= _ELAPSED["distill"] + 0.05, (timing, _ELAPSED)
     # shipped with agents.ship --final: the model, its statistics, and every command that made it
     monkeypatch.setattr(agents.ship, "TRAINED", tmp_path / "trained")
     dest = agents.ship.ship(out, "dagger_ensemble", final=True)

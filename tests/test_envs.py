@@ -1,7 +1,6 @@
 """Environment tests over every registered id (Gymnasium's and SB3's checkers, determinism, pickling...)."""
 from __future__ import annotations
 
-import pickle
 import warnings
 
 import gymnasium as gym
@@ -35,28 +34,6 @@ def test_sb3_check_env_no_warnings(env_id):
         check_env(env, warn=True)
 
 
-def _rollout(env_id, seed, n=1000):
-    env = gym.make(env_id)
-    env.action_space.seed(seed)
-    obs, _ = env.reset(seed=seed)
-    out = [obs]
-    for _ in range(n):
-        a = 0.1 * env.action_space.sample()
-        obs, r, te, tr, info = env.step(a)
-        out.append(np.concatenate([obs, [r, te, tr, info["t_arms"], info["fluid_mass"]]]))
-        if te or tr:
-            obs, _ = env.reset()
-            out.append(obs)
-    return np.concatenate(out)
-
-
-@pytest.mark.parametrize("env_id", IDS)
-def test_seeded_rollout_reproduced_bit_for_bit(env_id):
-    a = _rollout(env_id, 123)
-    b = _rollout(env_id, 123)
-    assert a.tobytes() == b.tobytes()
-
-
 def test_random_env_seeds_change_the_task():
     env = gym.make("BalArmRandom-v0")
     o1, _ = env.reset(seed=1)
@@ -64,20 +41,7 @@ def test_random_env_seeds_change_the_task():
     assert not np.array_equal(o1, o2)
 
 
-@pytest.mark.parametrize("env_id", IDS)
-def test_pickle_round_trip(env_id):
-    env = gym.make(env_id)
-    env.reset(seed=3)
-    for _ in range(20):
-        env.step(0.05 * np.ones(env.action_space.shape, np.float32))
-    clone = pickle.loads(pickle.dumps(env))
-    for _ in range(50):
-        a = 0.1 * np.ones(env.action_space.shape, np.float32)
-        r1 = env.step(a)
-        r2 = clone.step(a)
-        assert np.array_equal(r1[0], r2[0]) and r1[1] == r2[1] and r1[2] == r2[2]
-        if r1[2]:      # terminated: a step would raise ResetNeeded in both
-            break
+# determinism and pickling: tests/test_clients.py (Gymnasium's check_environments_match, pickle and deepcopy)
 
 
 @pytest.mark.parametrize("env_id", IDS)

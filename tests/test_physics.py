@@ -391,6 +391,10 @@ def test_paper_motion():
 # ---------------- batch kernel ----------------
 
 def test_batch_equals_single_systems():
+    """Rows of one batch call do not interact: six different systems stepped together give, bit for bit, what
+    each gives stepped alone. (Simulator.step runs the same kernel function, so this checks the batching, not
+    the physics: the integration is checked against scipy's DOP853 in test_integration_accuracy.py and the
+    dynamics against tests/independent.py above.)"""
     rng = np.random.default_rng(5)
     sims, params = [], []
     for i in range(6):
