@@ -156,6 +156,7 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
         assert f"| BalArm-v0 | {PIN_DAGGER_MPC_RETURN:.3f} ± 0.000 |" in README
 
 
+@pytest.mark.slow
 def test_plain_sb3_seeded_per_episode_plays_the_harness_episodes(monkeypatch):
     """The README's per-episode seeding (sb3-seeds, after sb3-load) on the random-task agent, seeds 3-7:
     each episode is the harness's acting through model.predict (to Monitor's rounding), and the mean is
@@ -221,12 +222,14 @@ def _run_snippet(tmp_path, name: str, timeout: int):
     return r
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_TORCHRL, reason="torchrl is not installed")
 def test_readme_torchrl_snippet_batched_check_env_specs(tmp_path):
     r = _run_snippet(tmp_path, "torchrl", timeout=600)
     assert "torch.Size([2, 100])" in r.stdout, r.stdout[-2000:]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_RAY, reason="ray[rllib] is not installed")
 def test_readme_rllib_snippet(tmp_path):
     _run_snippet(tmp_path, "rllib", timeout=900)

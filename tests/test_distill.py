@@ -4,11 +4,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import yaml
 
 from conftest import ROOT, TINY
 
 
+@pytest.mark.slow
 def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     import gymnasium as gym
     from stable_baselines3 import PPO
@@ -43,6 +45,7 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     assert [ln["round"] for ln in lines] == [0, 1, 2] and lines[-1]["labels"] == 160
 
 
+@pytest.mark.slow
 def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypatch):
     import agents.ship
     from agents.distill import main
@@ -78,6 +81,7 @@ def test_the_best_score_so_far_compares_only_rounds_scored_on_as_many_episodes(t
     assert _best_score(p, "rms_pitch", 5) == 1e-3 and _best_score(p, "rms_pitch", 10) is None
 
 
+@pytest.mark.slow
 def test_an_episode_is_the_same_whichever_worker_collects_it():
     from agents.distill import collect, collect_parallel
     kw = {"horizon": 20, "reset_iterations": 5}
@@ -89,6 +93,7 @@ def test_an_episode_is_the_same_whichever_worker_collects_it():
     assert not np.array_equal(clean[0], one[0][:30])        # the noise moved the states (labels stay clean)
 
 
+@pytest.mark.slow
 def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch, capsys):
     from agents.distill import main, plot_progress
     lines = [{"round": k, "labels": 1000 * (k + 1), "wall_s": 60.0 * (k + 1), "eval_episodes": 5,
@@ -116,6 +121,7 @@ def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch,
     assert "no progress.json" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_path):
     from agents.diagnose import Hybrid, diagnose, main
     from agents.policy import load_policy
@@ -176,6 +182,7 @@ def _is_spawned_worker(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
     """A SIGTERM to the distill process alone (a scheduler's) must not leave its spawned workers running."""
     import os

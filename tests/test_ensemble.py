@@ -10,6 +10,8 @@ import yaml
 
 from conftest import TINY
 
+pytestmark = pytest.mark.slow     # every test here runs agents.distill (the module fixture) first
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):

@@ -44,6 +44,7 @@ def test_random_env_seeds_change_the_task():
 # determinism and pickling: tests/test_clients.py (Gymnasium's check_environments_match, pickle and deepcopy)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", IDS)
 def test_random_steps_stay_finite_and_inside_space(env_id):
     env = gym.make(env_id)

@@ -191,6 +191,7 @@ def test_each_drawn_quantity_has_its_documented_uniform_law(free):
         assert counts[2] > 0 and counts[3] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pitch_limit", [0.05, 0.02])
 def test_random_tasks_follow_the_documented_distribution(pitch_limit):
     """The env's draws and an independent sampler of the documented distribution agree, quantity by quantity

@@ -24,6 +24,7 @@ def _train(tmp: Path, *args, timeout=600):
     return r
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo", "sac", "td3", "tqc"])
 def test_smoke_train_each_algorithm(tmp_path, algo):
     run = tmp_path / algo
@@ -42,6 +43,7 @@ def test_smoke_train_each_algorithm(tmp_path, algo):
     assert cfg["algo"] == algo and cfg["env_id"] == "BalArm-v0" and cfg["n_timesteps"] == 256
 
 
+@pytest.mark.slow
 def test_resume_continues_timesteps_and_curve(tmp_path):
     run = tmp_path / "sac"
     common = ["--algo", "sac", "--env", "BalArm-v0", "--eval-freq", "100000", "--checkpoint-freq", "200"]
@@ -114,6 +116,7 @@ def _monitor_rows(run: Path) -> int:
     return sum(1 for ln in f.read_text().splitlines()[2:] if ln.strip())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["sigint-ignored-by-parent", "sigterm"])
 def test_stop_signal_saves_a_checkpoint_then_resume(tmp_path, how):
     """Ctrl-C works even when the parent started us with SIGINT ignored (a background job), and a
@@ -192,6 +195,7 @@ def test_an_interrupted_run_resumes_its_learning_rate_schedule_and_tensorboard_s
     assert len(list((run / "tb").iterdir())) == 1                    # one TensorBoard run, carried on
 
 
+@pytest.mark.slow
 def test_resume_keeps_history_best_score_and_settings(tmp_path):
     """The issue's repro: nothing of the first part is lost or reset by --resume."""
     run = tmp_path / "sac"
@@ -219,6 +223,7 @@ def test_resume_keeps_history_best_score_and_settings(tmp_path):
     assert [b.name for b in buffers] == ["ckpt_replay_buffer_800_steps.pkl"]   # only the newest keeps it
 
 
+@pytest.mark.slow
 def test_resume_skips_incomplete_checkpoints_and_says_why(tmp_path):
     run = tmp_path / "sac"
     _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "600", "--eval-freq", "100000",
@@ -235,6 +240,7 @@ def test_resume_skips_incomplete_checkpoints_and_says_why(tmp_path):
     assert "resuming" in r.stdout and "from ckpt_200_steps.zip" in r.stdout
 
 
+@pytest.mark.slow
 def test_checkpoint_writes_are_atomic(tmp_path):
     """A save that dies half-way leaves the previous checkpoint whole and no partial file under its name."""
     import gymnasium as gym
@@ -260,6 +266,7 @@ def test_checkpoint_writes_are_atomic(tmp_path):
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["ckpt_64_steps.json", "ckpt_64_steps.zip"]
 
 
+@pytest.mark.slow
 def test_same_seed_gives_same_first_actions(tmp_path):
     acts = []
     for k in range(2):
@@ -280,6 +287,7 @@ def test_same_seed_gives_same_first_actions(tmp_path):
     assert np.array_equal(acts[0], acts[1])
 
 
+@pytest.mark.slow
 def test_residual_agent_round_trip(tmp_path):
     run = tmp_path / "res"
     _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "200", "--out", str(run),
@@ -309,6 +317,7 @@ def test_residual_agent_round_trip(tmp_path):
         model.learn(10)
 
 
+@pytest.mark.slow
 def test_loading_bad_models_gives_clear_errors(tmp_path):
     from agents.policy import load_policy
     with pytest.raises(FileNotFoundError, match="does not exist"):
@@ -340,6 +349,7 @@ def test_loading_bad_models_gives_clear_errors(tmp_path):
         load_policy(broken)
 
 
+@pytest.mark.slow
 def test_evaluate_cli_scores_a_saved_agent(tmp_path):
     run = tmp_path / "agent"
     _train(tmp_path, "--algo", "sac", "--env", "BalArm-v0", "--timesteps", "100", "--out", str(run),
@@ -352,6 +362,7 @@ def test_evaluate_cli_scores_a_saved_agent(tmp_path):
     assert json.loads(out.read_text())["per_episode"][0]["rms_pitch"] > 0
 
 
+@pytest.mark.slow
 def test_rl_zoo3_train_entry_point(tmp_path):
     cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "BalArm-v0", "--gym-packages",
            "balarm_env", "--conf-file", str(ROOT / "agents/hyperparams/sac.yml"), "-n", "300",
@@ -397,6 +408,7 @@ def test_full_training_reaches_target(tmp_path):
     assert agent["aggregate"]["rms_pitch"]["mean"] <= 0.8 * base["aggregate"]["rms_pitch"]["mean"]
 
 
+@pytest.mark.slow
 def test_shipped_agents_load_and_benchmark_writes_its_files(tmp_path):
     from agents.benchmark import TRAINED, run, shipped_agents, write
     for env_id in ("BalArm-v0", "BalArmRandom-v0"):
@@ -415,6 +427,7 @@ def test_shipped_agents_load_and_benchmark_writes_its_files(tmp_path):
     assert TRAINED.exists()
 
 
+@pytest.mark.slow
 def test_benchmark_names_a_distilled_agents_teacher(tmp_path):
     import yaml
 

@@ -76,6 +76,7 @@ def _reap(*procs):
             p.wait()
 
 
+@pytest.mark.slow
 def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path):
     import optuna
     from optuna.trial import TrialState
@@ -168,6 +169,7 @@ def test_journal_storage_single_machine_and_its_best_yml_trains(tmp_path):
     assert model.policy.net_arch == [p["net_width"]] * 2
 
 
+@pytest.mark.slow
 def test_rl_zoo3_optimize_with_storage(tmp_path):
     log = tmp_path / "zoo.log"
     cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "sac", "--env", "BalArm-v0", "--gym-packages",
@@ -180,6 +182,7 @@ def test_rl_zoo3_optimize_with_storage(tmp_path):
     assert log.exists() and log.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_two_workers_share_a_journal_and_survive_a_kill(tmp_path):
     """A journal file has no heartbeats: the live worker fails and retries the dead worker's trial."""
     import optuna

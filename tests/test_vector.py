@@ -94,7 +94,8 @@ def _native_and_sync(env_id, n, mode, max_steps):
 
 
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
-@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("env_id", [i if i == "BalArmRandom-v0" else pytest.param(i, marks=pytest.mark.slow)
+                                    for i in IDS])   # the quick loop checks the random-task env, both modes
 def test_vector_env_matches_sync_vector_env_by_gymnasiums_check(env_id, mode):
     """Gymnasium's own check (one sub-env: it compares terminated as a truth value), random actions: many
     terminations, and truncations from a 40-step limit."""
