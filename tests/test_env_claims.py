@@ -56,9 +56,14 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
         kwargs["valve_mode"] = "bang_bang"
     env = gym.make(env_id, **kwargs)
     hydraulic = env.action_space.shape == (2,)
+    from balarm_env.physics import kernel as K
+    from balarm_env.physics import static_equilibrium
     rng = np.random.default_rng(3)
     env.reset(seed=11)
     assert env.unwrapped.config.params.tau_max == TAU_MAX
+    task = env.unwrapped.task
+    y_static = static_equilibrium(*task.plan.starts, task.q3_start, task.fluid_start, task.params).y
+    X = env.unwrapped._engine.X
     nonzero = {k: 0 for k in balarm_env.envs.REWARD_PARTS}
     failed = False
     for k in range(1000):
@@ -67,6 +72,9 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
         a = a.astype(np.float32)
         _, r, te, tr, info = env.step(a)
         failing = te and FAILURES[info["failure_code"]] == "pitch_limit"
+        # info's pitch and bounce are the true state's: theta, and y less the start's static bounce
+        assert info["pitch"] == X[0, K.X_TH]
+        assert info["bounce"] == pytest.approx(X[0, K.X_Y] - y_static, rel=0, abs=1e-12)
         want = _expected_parts(info, a, w, hydraulic, bang, failing)
         assert abs(info["pitch"]) > 0.05 if failing else abs(info["pitch"]) <= 0.05
         assert info["tau3"] == pytest.approx(min(max(float(a[0]), -1.0), 1.0) * TAU_MAX, rel=1e-12, abs=1e-12)
