@@ -81,8 +81,12 @@ class AtomicCheckpointCallback(BaseCallback):
 
     def _init_callback(self) -> None:
         self.n_calls = _calls_done(self)
+        self._first = self.n_calls + 1
 
     def _on_step(self) -> bool:
+        from . import runguard
+        if self.n_calls == self._first:
+            runguard.point("first-step")
         if self.n_calls % self.save_freq == 0:
             from .checkpoints import save_checkpoint
             save_checkpoint(self.model, self.run, self.off_policy, self.keep)

@@ -475,7 +475,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         if k > 0 and args.label_iterations is not None:
             label_kwargs["iterations"] = args.label_iterations
         print(f"round {k}: {n_ep} episodes, teacher share beta = {beta:.3g}", flush=True)
-        runguard.point("collect")
+        runguard.point(f"collect-{k}")
         o, a, rets = collect_parallel(args.workers, args.env, seeds, beta, (args.seed, k), run, model, normalize,
                                       label_kwargs, args.max_steps, args.teacher, args.noise, env_kwargs)
         obs_k = o if obs is None else np.concatenate([obs, o])
@@ -490,7 +490,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
                                                 "rounds_done": k + 1, "labels": int(len(obs_k)),
                                                 "train_seed0": seed0, "net_width": args.net_width,
                                                 "noise": args.noise, "label_iterations": args.label_iterations}}
-        commit = runguard.Commit(run)
+        commit = runguard.Commit(run, f"round-{k}")
         _stage(commit, model, norm_k, obs_k, acts_k, config)
         score = None
         if args.eval_episodes:

@@ -284,7 +284,7 @@ def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None,
         env = gym.make(env_id, **env_kwargs)
         paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]
         model = merge([PPO.load(p, device="cpu") for p in paths], env)
-        commit = runguard.Commit(out)
+        commit = runguard.Commit(out, "ensemble")
         shutil.copyfile(run / "vecnormalize.pkl", commit.path("vecnormalize.pkl"))
         with open(commit.path("model.zip"), "wb") as fh:
             model.save(fh)

@@ -20,8 +20,11 @@ Every long command (``balarm train``, ``agents.distill``, ``agents.ensemble``) u
 * :func:`os_error_line` turns a filesystem fault into one line that names the path and the cause
   (read-only, full: how much is free, permission).
 
-Test hook: with ``BALARM_PAUSE_AT=<point>`` in the environment, :func:`point` prints ``balarm: paused at
-<point>`` to stderr and waits for one signal there (the tests stop a child at a moment it reports).
+Test hook: with ``BALARM_PAUSE_AT=<point>[:<n>]`` in the environment, :func:`point` prints ``balarm: paused
+at <point>`` to stderr (at its n-th pass, default the first) and waits for one signal there, so that a test
+stops a child at a moment the child reports. The points: ``parsed``, ``learn``, ``first-step``,
+``checkpoint``, ``final-save`` (``balarm train``), ``collect-<round>`` and ``commit <what>`` (a commit
+after its commit point; distill's rounds are ``round-<k>``).
 """
 from __future__ import annotations
 
@@ -66,9 +69,14 @@ class StopSignals:
         self.depth = 0
         self.pending: int | None = None
         self.stopping = False        # after the first Stop: further signals are only recorded
+        self.waiting = False         # a test point waits for a signal (:func:`point`)
+        self.waited: int | None = None
         self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
 
     def _handle(self, signum, frame) -> None:
+        if self.waiting:
+            self.waited = signum
+            return
         if self.depth or self.stopping:
             if self.pending is None:
                 self.pending = signum
@@ -110,18 +118,29 @@ def critical():
     return _current.critical() if _current is not None else contextlib.nullcontext()
 
 
+_hits: dict[str, int] = {}
+
+
 def point(name: str) -> None:
-    """A moment a test may stop the process at (``BALARM_PAUSE_AT``); otherwise nothing."""
-    if os.environ.get("BALARM_PAUSE_AT") != name or _current is None:
+    """A moment a test may stop the process at: ``BALARM_PAUSE_AT=name`` (its first time) or ``name:N``
+    (its N-th time); otherwise nothing."""
+    want = os.environ.get("BALARM_PAUSE_AT")
+    if not want or _current is None:
         return
-    sigs = set(StopSignals.SIGNALS)
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)     # no race between the line and the wait
+    _hits[name] = _hits.get(name, 0) + 1
+    target, _, nth = want.partition(":")
+    if target != name or _hits[name] != (int(nth) if nth else 1):
+        return
+    guard = _current
+    guard.waiting = True             # from here a signal is only recorded: no race with the line below
     try:
         print(f"balarm: paused at {name} (pid {os.getpid()})", file=sys.stderr, flush=True)
-        signum = signal.sigwait(sigs)
+        while guard.waited is None:  # Python runs the handler in this thread, between two sleeps
+            time.sleep(0.01)
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-    _current._handle(signum, None)   # as if it came now: Stop, or held back inside a critical section
+        guard.waiting = False
+    signum, guard.waited = guard.waited, None
+    guard._handle(signum, None)      # as if it came now: Stop, or held back inside a critical section
 
 
 # ---------------- one-line faults ----------------
@@ -311,8 +330,9 @@ def recover(run: Path, log=print) -> str | None:
 class Commit:
     """Files written into ``<run>/.staging/`` by :meth:`path`, then moved into place together by :meth:`apply`."""
 
-    def __init__(self, run: Path) -> None:
+    def __init__(self, run: Path, label: str = "") -> None:
         self.run = Path(run)
+        self.label = label
         self.staging = self.run / STAGING
         recover(self.run)
         self.staging.mkdir(parents=True)
@@ -341,7 +361,7 @@ class Commit:
             os.fsync(fh.fileno())
         os.replace(tmp, self.run / JOURNAL)     # the commit point
         _fsync_dir(self.run)
-        point("commit")
+        point(f"commit {self.label}".strip())
         recover(self.run, log=lambda msg: None)
 
     def discard(self) -> None:
