@@ -220,7 +220,7 @@ def write_scores(results: list[dict], seed: int = 0, root: Path | None = None) -
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agents.benchmark", description=__doc__)
+    ap = argparse.ArgumentParser(prog="balarm benchmark", description=__doc__)
     ap.add_argument("--out", default="results/benchmark")
     ap.add_argument("--balarm-episodes", type=int, default=20)
     ap.add_argument("--random-episodes", type=int, default=50)

@@ -19,8 +19,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["Checkpoint", "save_checkpoint", "list_checkpoints", "prune_checkpoints", "load_newest_complete",
-           "cut_monitor"]
+__all__ = ["atomic_write", "atomic_save", "Checkpoint", "save_checkpoint", "list_checkpoints", "prune_checkpoints",
+           "load_newest_complete", "cut_monitor"]
 
 _NAME = re.compile(r"ckpt_(\d+)_steps\.zip$")
 
@@ -39,7 +39,7 @@ def _paths(ck_dir: Path, steps: int) -> Checkpoint:
                       ck_dir / f"ckpt_replay_buffer_{steps}_steps.pkl", ck_dir / f"ckpt_{steps}_steps.json")
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
     """``write(tmp_path)`` then fsync and rename onto ``path``; a leftover ``*.tmp`` never counts."""
     tmp = path.with_name(path.name + ".tmp")
     try:
@@ -52,13 +52,13 @@ def _atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
-def _atomic_save(path: Path, save) -> None:
-    """``save(fh)`` into a binary file, atomically (:func:`_atomic_write`): SB3's ``model.save``,
+def atomic_save(path: Path, save) -> None:
+    """``save(fh)`` into a binary file, atomically (:func:`atomic_write`): SB3's ``model.save``,
     ``save_replay_buffer`` and ``np.savez`` take a file handle, so the temporary name needs no ``.zip``."""
     def write(p):
         with open(p, "wb") as fh:
             save(fh)
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
@@ -76,11 +76,11 @@ def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
         runguard.point("checkpoint")
         try:
             if venv is not None:
-                _atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
+                atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
             if off_policy and getattr(model, "replay_buffer", None) is not None:
-                _atomic_save(ck.replay_buffer, model.save_replay_buffer)
-            _atomic_write(ck.meta, lambda p: Path(p).write_text(json.dumps(meta)))
-            _atomic_save(ck.model, model.save)
+                atomic_save(ck.replay_buffer, model.save_replay_buffer)
+            atomic_write(ck.meta, lambda p: Path(p).write_text(json.dumps(meta)))
+            atomic_save(ck.model, model.save)
         except BaseException:
             if not ck.model.exists():       # an incomplete checkpoint leaves none of its parts
                 for f in (ck.vecnormalize, ck.replay_buffer, ck.meta):

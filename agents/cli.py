@@ -10,7 +10,14 @@ saved agents (``agents``) into policies for the harness of ``balarm_env``, which
     balarm tune-baselines [--controllers ...]
     balarm video --policy NAME_OR_PATH --env ID [--seed S] [--out FILE.gif|.mp4]   [render]
     balarm bench [--json FILE]
+    balarm mpc-bench [--bench] [--demo]  the MPCs' time per control step, and a short table
     balarm train ... / balarm tune ...   (see agents/)                [train] / [train,tune]
+    balarm distill --out DIR ...         DAgger from an MPC teacher into a plain SB3 policy   [train]
+    balarm ensemble RUN ...              students of a distill run merged into one model      [train]
+    balarm diagnose STUDENT ...          a student against its teacher and the two hybrids    [train]
+    balarm ship RUN ...                  copy a finished run into agents/trained              [train]
+    balarm benchmark [--out DIR]         every controller and shipped agent on held-out seeds [train]
+    balarm compare-figure [--out PNG]    pitch traces of the MPCs and pi-hydraulic            [plot]
 
 NAME_OR_PATH: a controller (passive, pi-fixed, pi-hydraulic, pi-hydraulic-lp, model-based, mpc,
 mpc-oracle), a shipped agent (BalArm-v0/dagger_mpc; `balarm agents`; needs the [train] extra) or the
@@ -34,8 +41,10 @@ EXTRA_OF = {"yaml": "train", "torch": "train", "stable_baselines3": "train", "sb
             "matplotlib": "plot", "pygame": "render", "imageio": "render", "imageio_ffmpeg": "render",
             "optuna": "tune", "psycopg": "tune", "rl_zoo3": "zoo", "pandas": "zoo", "ray": "ray"}
 # What each command needs before it starts (checked up front: no half-done run ends in a traceback).
-NEEDS = {"reproduce": ("matplotlib",), "video": ("pygame", "imageio"),
-         "train": ("yaml", "torch", "stable_baselines3"), "tune": ("yaml", "torch", "stable_baselines3", "optuna")}
+_SB3 = ("yaml", "torch", "stable_baselines3")
+NEEDS = {"reproduce": ("matplotlib",), "video": ("pygame", "imageio"), "train": _SB3,
+         "tune": (*_SB3, "optuna"), "distill": (*_SB3, "matplotlib"), "ensemble": (*_SB3, "matplotlib"),
+         "diagnose": _SB3, "ship": _SB3, "benchmark": (*_SB3, "matplotlib"), "compare-figure": ("matplotlib",)}
 TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
 
 
@@ -194,9 +203,25 @@ def cmd_tune(argv) -> int:
     return main(argv)
 
 
+def _module_main(module: str):
+    """A subcommand that is the ``main(argv)`` of ``module`` (its ``python -m`` entry point works as well)."""
+    def run(argv) -> int:
+        import importlib
+        return importlib.import_module(module).main(argv)
+    run.__doc__ = f"``{module}.main``"
+    return run
+
+
 COMMANDS = {"evaluate": cmd_evaluate, "agents": cmd_agents, "reproduce": cmd_reproduce,
             "tune-baselines": cmd_tune_baselines, "video": cmd_video, "bench": cmd_bench, "train": cmd_train,
-            "tune": cmd_tune}
+            "tune": cmd_tune,
+            "distill": _module_main("agents.imitation.distill"),
+            "ensemble": _module_main("agents.imitation.ensemble"),
+            "diagnose": _module_main("agents.imitation.diagnose"),
+            "ship": _module_main("agents.ship"),
+            "benchmark": _module_main("agents.benchmark"),
+            "compare-figure": _module_main("agents.compare_figure"),
+            "mpc-bench": _module_main("baselines.mpc")}
 
 
 def main(argv=None) -> int:

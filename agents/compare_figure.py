@@ -61,7 +61,7 @@ def figure(trs: dict, title: str, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agents.compare_figure", description=__doc__,
+    ap = argparse.ArgumentParser(prog="balarm compare-figure", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="BalArmRandom-v0")
     ap.add_argument("--seed", type=int, default=0)

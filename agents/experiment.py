@@ -33,7 +33,7 @@ def algo_class(name: str):
         try:
             from sb3_contrib import TQC
         except ImportError as e:
-            raise SystemExit("TQC needs sb3-contrib: pip install sb3-contrib") from e
+            raise ImportError("TQC needs sb3-contrib: pip install sb3-contrib (or the [train] extra)") from e
         return TQC
     raise ValueError(f"unknown algorithm {name!r}; choose from {ALGOS}")
 

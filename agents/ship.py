@@ -185,14 +185,14 @@ def ship(run: Path, name: str | None = None, final: bool = False) -> Path:
     embed_shipped_prior(dest)
     size = sum(p.stat().st_size for p in dest.iterdir())
     if size > LIMIT:
-        raise SystemExit(f"{dest} is {size / 2**20:.1f} MB, over the 5 MB limit")
+        raise ValueError(f"{dest} is {size / 2**20:.1f} MB, over the 5 MB limit")
     return dest
 
 
 def _record_best_round(run: Path, dest: Path) -> None:
     """A distill run's best/ model is one round's (progress.json flags it): the shipped config.yml says which
     round and how many teacher labels that model was fitted on."""
-    from .distill import read_progress
+    from .imitation.rundir import read_progress
     best = [ln for ln in read_progress(run / "progress.json") if ln.get("best")]
     if not best:
         return
@@ -217,7 +217,7 @@ def embed_shipped_prior(dest: Path) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m agents.ship", description=__doc__)
+    ap = argparse.ArgumentParser(prog="balarm ship", description=__doc__)
     ap.add_argument("--embed-prior", action="store_true",
                     help="RUN is a shipped agent's directory: only embed its residual prior in its model.zip")
     ap.add_argument("--write-npz", action="store_true",
@@ -232,7 +232,11 @@ def main(argv=None) -> int:
     if a.write_npz:
         print(write_npz_beside(Path(a.run)) or f"{a.run}: no vecnormalize.pkl")
         return 0
-    dest = ship(Path(a.run), a.name, a.final)
+    try:
+        dest = ship(Path(a.run), a.name, a.final)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"balarm ship: error: {e}", file=sys.stderr)
+        return 2
     with (dest / "command.txt").open("a") as fh:   # the exact commands: the run's, then this one
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.ship {shlex.join(argv or sys.argv[1:])}\n")
     print(dest)

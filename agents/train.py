@@ -43,7 +43,7 @@ import yaml
 
 from . import runguard
 from ._args import nonneg_int, pos_int
-from .checkpoints import _atomic_save, _atomic_write, cut_monitor, load_newest_complete, save_checkpoint
+from .checkpoints import atomic_save, atomic_write, cut_monitor, load_newest_complete, save_checkpoint
 from .runguard import RunDirError, Stop, exit_code, os_error_line
 from .experiment import (ALGOS, EVAL_SEED0, OFF_POLICY, TRAIN_SEED0, algo_class, load_hyperparams,  # noqa: F401
                          make_envs, make_model, resolve)
@@ -215,7 +215,7 @@ def write_config(rc: RunConfig, setup, threads: int) -> None:
               "normalize": setup.normalize is not None, "train_seed0": rc.train_seed, "eval_seed0": EVAL_SEED0,
               "threads": threads, "residual": rc.residual, "residual_scale": rc.residual_scale,
               "schedule": rc.schedule, "versions": _versions()}
-    _atomic_write(rc.run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
+    atomic_write(rc.run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
 
 
 def make_callbacks(rc: RunConfig, setup, eval_env):
@@ -270,16 +270,16 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
             runguard.point("final-save")
             if setup.normalize is not None:
                 vn = model.get_vec_normalize_env()
-                _atomic_write(rc.run / "vecnormalize.pkl", lambda p: vn.save(str(p)))
+                atomic_write(rc.run / "vecnormalize.pkl", lambda p: vn.save(str(p)))
 
             def write_model(fh):
                 model.save(fh)
             if rc.residual:   # the prior travels inside model.zip (plain SB3 loads base + residual)
                 from .residual import embed_prior, prior_settings
                 prior = prior_settings(rc.residual, rc.residual_scale, rc.env_id, model.get_vec_normalize_env())
-                _atomic_write(rc.run / "model.zip", lambda p: (model.save(p), embed_prior(p, prior)))
+                atomic_write(rc.run / "model.zip", lambda p: (model.save(p), embed_prior(p, prior)))
             else:
-                _atomic_save(rc.run / "model.zip", write_model)
+                atomic_save(rc.run / "model.zip", write_model)
     with (rc.run / "timing.json").open("a") as fh:
         fh.write(json.dumps({"timesteps": int(model.num_timesteps), "wall_s": round(wall, 1),
                              "interrupted": interrupted}) + "\n")
@@ -295,7 +295,7 @@ def main(argv=None) -> int:
     except Stop as e:
         print(f"\n{e}: stopped; {state['saved']}" + (f" ({state['run']})" if state["run"] else ""), flush=True)
         return exit_code(e.signum)
-    except (RunDirError, ValueError) as e:
+    except (RunDirError, ValueError, ImportError) as e:
         print(f"balarm train: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:

@@ -71,7 +71,7 @@ def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypa
 
 
 def test_the_best_score_so_far_compares_only_rounds_scored_on_as_many_episodes(tmp_path):
-    from agents.distill import _best_score
+    from agents.distill import best_score as _best_score
     lines = [{"round": 0}, {"round": 1, "eval_episodes": 5, "eval": {"rms_pitch": 1e-3, "return": -10.0}},
              {"round": 2, "eval_episodes": 30, "eval": {"rms_pitch": 3e-3, "return": -50.0}},
              {"round": 3, "eval_episodes": 30, "eval": {"rms_pitch": 2e-3, "return": -60.0}}]

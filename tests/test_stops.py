@@ -388,7 +388,7 @@ def test_a_read_only_run_directory_is_one_line(tmp_path, monkeypatch, capsys):
 
 def test_a_full_disk_at_the_first_checkpoint_is_one_line_and_resume_says_what_to_do(tmp_path, monkeypatch, capsys):
     from agents import checkpoints
-    real = checkpoints._atomic_save
+    real = checkpoints.atomic_save
 
     def full(path, save):
         if path.name.startswith("ckpt_"):
@@ -397,14 +397,14 @@ def test_a_full_disk_at_the_first_checkpoint_is_one_line_and_resume_says_what_to
             os.unlink(path.with_name(path.name + ".tmp"))
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(path, save)
-    monkeypatch.setattr(checkpoints, "_atomic_save", full)
+    monkeypatch.setattr(checkpoints, "atomic_save", full)
     run = tmp_path / "r"
     rc, cap = _in_process_train(["--timesteps", "4096", "--out", str(run), "--checkpoint-freq", "100"],
                                 monkeypatch, capsys)
     assert rc == 1 and cap.err.strip().count("\n") == 0, cap.err
     assert "no space left on the device (" in cap.err and "MB free)" in cap.err, cap.err
     assert not list((run / "checkpoints").iterdir())               # no part of the failed checkpoint
-    monkeypatch.setattr(checkpoints, "_atomic_save", real)
+    monkeypatch.setattr(checkpoints, "atomic_save", real)
     from agents import train
     rc = train.main(["--resume", str(run), "--no-progress"])
     err = capsys.readouterr().err

@@ -2,7 +2,9 @@
 
 Everything that simulates the system calls into this module: the public model API
 (:mod:`balarm_env.physics.model`), the single environment, the vector environment and the baselines.
-Nothing else writes the equations of motion.
+Nothing else writes the equations of motion. It does one job, the model's equations and their
+integration, and it is the one module allowed over 600 lines (tests/test_house.py): splitting it would
+put one set of equations in several rooms.
 
 Layouts (all float64, C-contiguous); one table per layout below:
 
