@@ -20,12 +20,14 @@ def combine(base_action: np.ndarray, residual: np.ndarray, scale: float) -> np.n
 class ResidualVecEnv(VecEnvWrapper):
     """SB3 VecEnv wrapper: the agent's actions are residuals on top of a baseline controller."""
 
-    def __init__(self, venv, base: str, env_id: str, scale: float = 1.0) -> None:
+    def __init__(self, venv, base: str, env_id: str | None = None, scale: float = 1.0) -> None:
+        """``env_id`` names the env for the record only: the controller is built for ``venv``'s action space."""
         from baselines import make_controller
         super().__init__(venv)
         if not 0.0 < scale <= 2.0:
             raise ValueError(f"residual scale must lie in (0, 2], got {scale}")
-        self.controller = make_controller(base, env_id)
+        self.env_id = env_id
+        self.controller = make_controller(base, venv.action_space)
         self.scale = float(scale)
         self._obs = None
         self._state = None

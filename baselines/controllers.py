@@ -30,6 +30,8 @@ _REWARD = EnvConfig()   # the env's default reward weights and scales
 
 @functools.lru_cache(maxsize=None)
 def _action_space_of_id(env_id: str):
+    """For callers that hold only an id: one env is made (once per id) to read its space. A caller that
+    holds an env, a vector env or a space passes that instead (ResidualVecEnv passes its venv's)."""
     import gymnasium as gym
     e = gym.make(env_id)
     space = e.action_space

@@ -152,7 +152,7 @@ def test_rms_pitch_after_1s_metric():
 def _estimates_over(env, ctl, steps, seed, options, perturb=None):
     """(true task, static bounce, [(payload, delta, model bounce) after each step's estimate update])."""
     from balarm_env.physics import kernel as K
-    from baselines import mpc as M
+    from baselines.mpc import controllers as M
     obs, info = env.reset(seed=seed, options=options)
     y_static = env.unwrapped._engine.X[0, K.X_Y] - info["bounce"]    # the true static bounce of the start
     state, out = None, []

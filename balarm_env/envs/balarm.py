@@ -5,7 +5,7 @@ task class only says which task it resets to and which action it takes.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import textwrap
 
@@ -18,7 +18,7 @@ from .core import BatchEngine, EnvConfig, Task
 from .observation import ALL_HIGH, ALL_LOW, markdown_table, obs_size
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
 
-__all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "check_action"]
+__all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "OracleState", "check_action"]
 
 
 def check_action(action, shape: tuple) -> np.ndarray:
@@ -36,6 +36,28 @@ def check_action(action, shape: tuple) -> np.ndarray:
     if action.dtype.kind not in "fiu":
         raise ValueError(f"action must be numeric, got dtype {action.dtype}")
     return action
+
+
+class OracleState(NamedTuple):
+    """The true system as a privileged controller may read it (:attr:`BalArmBaseEnv.oracle_state`).
+
+    The arrays are read-only copies (kernel layouts, ``balarm_env.physics.kernel``); ``task`` is the
+    episode's (frozen) :class:`~balarm_env.envs.core.Task`."""
+
+    state: np.ndarray       # the physics state now, (NX,) in the order X_* (y, theta, q3, rates, fill, opening)
+    time: float             # the simulation time now [s], on the plan's clock
+    static_bounce: float    # the base's bounce y at the start's static equilibrium [m] (where bounce = 0)
+    action: np.ndarray      # the normalised action last applied, (2,) [tau3 / tau_max, valve]; after a
+                            # reset, the torque that holds the start (valve 0)
+    params: np.ndarray      # the task's parameters, (NP,) in the order P_* (Params.to_array())
+    plan: np.ndarray        # the task's whole main-arm plan, (2, segments, 5) (MotionPlan.padded)
+    task: Task              # the task itself (parameters, plan, q3_start, fluid_start)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=np.float64)
+    a.setflags(write=False)
+    return a
 
 
 class BalArmBaseEnv(gym.Env):
@@ -113,6 +135,17 @@ class BalArmBaseEnv(gym.Env):
             self.render()
         return e.obs[0].astype(np.float32), reward, bool(terminated), False, info
 
+    @property
+    def oracle_state(self) -> OracleState:
+        """The true task and state (read-only copies) for privileged controllers and teachers (see the
+        env's "Oracle access"); not part of the observation. ``ResetNeeded`` before the first reset."""
+        if self.task is None:
+            raise gym.error.ResetNeeded("call reset() before reading oracle_state")
+        e = self._engine
+        return OracleState(state=_read_only(e.X[0]), time=float(e.T[0]), static_bounce=float(e.Y0[0]),
+                           action=_read_only(e.act[0]), params=_read_only(e.P[0]), plan=_read_only(e.plans[0]),
+                           task=self.task)
+
     def render(self):
         self._check_open("render")
         if self.render_mode is None:
@@ -143,7 +176,7 @@ class BalArmEnv(BalArmBaseEnv):
     The paper's arrangement: a base on two spring-damper pairs (bounce and pitch), a two-link main arm with
     a 10 kg payload, and a one-link compensating arm whose tip mass is a hydraulic bellows. The main arm
     follows the paper's mission (the SRM turns +50° in 3 s from t = 0.5 s, cycloidal). The agent drives the
-    compensating joint and the bellows' valves to keep the base level and still. Physics: MODEL.md, one
+    compensating joint and the bellows' valves to keep the base level and still. Physics: docs/model.md, one
     compiled kernel (`balarm_env.physics`); 100 Hz control, RK4 with 2.5 ms substeps.
 
     ## Action Space
@@ -199,6 +232,13 @@ class BalArmEnv(BalArmBaseEnv):
     | 1 | `"pitch_limit"` | θ beyond ±`pitch_limit` |
     | 2 | `"non_finite"` | the simulation state turned NaN or infinite |
     | 3 | `"diverged"` | the state left the model's physical range (θ beyond ±π/2, bounce beyond ±1 m, a rate beyond ±1e4) |
+
+    ## Oracle access
+    `env.unwrapped.oracle_state` (an `OracleState`) gives privileged controllers and teachers (the
+    `mpc-oracle` upper bound, the distillation teacher) the true system: the physics state, the time, the
+    start's static bounce, the action last applied, and the task (its parameter array, its whole main-arm
+    plan, the `Task` itself), as read-only copies. It is not part of the observation: a fair controller
+    acts on the observation alone. It raises `ResetNeeded` before the first `reset()`.
 
     ## Arguments
     | Parameter | Type | Default | Description |

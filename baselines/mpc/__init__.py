@@ -1,0 +1,47 @@
+"""Model-predictive control of BalArm: box-constrained iLQR on the environment's own physics kernel.
+
+Two controllers share one compiled solver:
+
+* ``mpc-oracle`` (:class:`MPCOracle`) reads the *true* task and state from the env it is bound to
+  (parameters, the whole main-arm plan, the exact physics state: the env's read-only ``oracle_state``). It
+  knows what no real controller knows, so it is an **upper bound** — the floor of the benchmark — never a
+  fair baseline.
+* ``mpc`` (:class:`MPC`) acts from the observation only, like every other baseline: nominal parameters,
+  the payload read off the arm force at rest (as ``model-based`` does), the spring asymmetry fitted to the
+  start's static pitch and then tracked online from one-step prediction errors, and the main-arm plan
+  fitted to the observation's preview (one rest-to-rest quintic or cycloidal move of both joints, the
+  profile family of the env's plans; it is extrapolated beyond the preview to the move's end).
+
+One module per job:
+
+* :mod:`.solver` — the compiled iLQR (cost layout, linearisation, box QP, backward pass, line search,
+  :func:`mpc_solve`): one RK4 step of the control period (``physics.DEFAULT_DT``) of
+  :func:`balarm_env.physics.kernel.step_batch` per MPC step (the env uses ``EnvConfig.substep``
+  substeps), horizon ``horizon`` steps (default 100 = 1 s), one iteration per control step warm-started by
+  the previous solution shifted by one step;
+* :mod:`.config` — :class:`MPCConfig` / :class:`SensorMPCConfig`, the frozen, validated settings, and the
+  solver's cost array they make. The cost: the env's reward terms (pitch, bounce, torque, valve; the bound
+  env's weights and scales by default), plus a terminal cost on pitch, bounce and their rates (at the base's
+  frequencies from the linear model, :func:`base_frequencies`) and the compensating joint's rate, a small
+  cost on the change of the action from step to step (``action_rate_weight``: without it the optimiser
+  chatters the torque at 100 Hz against the bounce term once the pitch is cancelled; it is not part of the
+  reward), and a terminal cost on the compensating joint's distance from its start angle
+  (``q3_home_weight``). The bellows fill moves at most 0.5 kg/s, too slowly for a 1 s horizon to plan;
+  without this term the MPC balances with the arm alone, drives it onto its end stop on some random tasks
+  and is stuck there (RMS pitch above pi-hydraulic's on seeds 12, 35 and 36). With it, the static balance
+  shifts to the bellows;
+* :mod:`.plan_fit` — :func:`fit_plan`, the main-arm plan from the preview;
+* :mod:`.controllers` — :class:`MPCOracle`, and :class:`MPC` with its estimator;
+* :mod:`.bench` — :func:`benchmark`, :func:`demo_table` and the command line (``python -m baselines.mpc
+  --bench`` prints the time per control step).
+"""
+from __future__ import annotations
+
+from .bench import benchmark, demo_table, main
+from .config import MPCConfig, SensorMPCConfig, base_frequencies
+from .controllers import MPC, MPCOracle
+from .plan_fit import fit_plan
+from .solver import mpc_solve
+
+__all__ = ["MPC", "MPCOracle", "MPCConfig", "SensorMPCConfig", "base_frequencies", "fit_plan", "mpc_solve",
+           "benchmark", "demo_table", "main"]

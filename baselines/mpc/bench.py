@@ -1,0 +1,77 @@
+"""The MPCs' speed and a small demonstration table, and their command line (``python -m baselines.mpc``)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .solver import DT
+
+__all__ = ["benchmark", "demo_table", "main"]
+
+
+def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=("mpc", "mpc-oracle")) -> dict:
+    """Milliseconds per control step (the whole ``predict``: estimation, plan fit and one iLQR iteration;
+    the reset's iterations and the first steps excluded) over ``steps`` steps of an episode, on one core."""
+    import gymnasium as gym
+
+    from .. import make_controller
+    out = {}
+    for name in names:
+        env = gym.make(env_id)
+        pol = make_controller(name, env)   # the env's action space, no second env
+        pol.bind(env)
+        obs, _ = env.reset(seed=seed)
+        state, start = None, np.ones(1, bool)
+        times = []
+        warmup = 10   # the reset's iterations and the first loads of compiled functions
+        for k in range(steps + warmup + 1):
+            t = time.perf_counter()
+            a, state = pol.predict(obs, state, start)
+            if k > warmup:
+                times.append(time.perf_counter() - t)
+            start = np.zeros(1, bool)
+            obs, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break
+        env.close()
+        t = np.array(times) * 1e3
+        out[name] = {"mean_ms": float(t.mean()), "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+                     "steps": len(t), "horizon": pol.config.horizon}
+    return out
+
+
+def demo_table(random_tasks: int = 3, policies=("mpc-oracle", "mpc", "pi-hydraulic")) -> str:
+    """The MPCs beside pi-hydraulic on the paper's scenario and a few BalArmRandom-v0 tasks (seeds 0...)."""
+    from balarm_env.evaluation import evaluate, format_table
+
+    from .. import make_controller
+    res = []
+    for env_id, n in (("BalArm-v0", 1), ("BalArmRandom-v0", random_tasks)):
+        for name in policies:
+            res.append(evaluate(make_controller(name, env_id), env_id, n, 0, policy_name=name))
+    note = ("mpc-oracle knows the true task and state (an upper bound, not a fair baseline); mpc acts from "
+            "the observation only.")
+    return format_table(res) + "\n\n" + note
+
+
+def main(argv=None, prog: str = "balarm mpc-bench") -> int:
+    """The command line: ``--bench`` (ms per control step), ``--demo`` (the table; also without flags)."""
+    import argparse
+    ap = argparse.ArgumentParser(prog=prog, description="MPC baselines of BalArm.")
+    ap.add_argument("--bench", action="store_true", help="print the time per control step")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--demo", action="store_true", help="the MPCs on the paper's scenario and 3 random tasks")
+    a = ap.parse_args(argv)
+    if a.bench:
+        import numba
+        numba.set_num_threads(1)
+        for name, r in benchmark(a.steps, a.env).items():
+            print(f"{name} on {a.env}: {r['mean_ms']:.2f} ms per control step (median {r['median_ms']:.2f}, "
+                  f"95th percentile {r['p95_ms']:.2f}; {r['steps']} steps, horizon {r['horizon']} x "
+                  f"{DT * 1e3:g} ms, one core)")
+    if a.demo or not a.bench:
+        print(demo_table())
+    return 0
+
