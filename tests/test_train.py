@@ -183,7 +183,10 @@ def test_an_interrupted_run_resumes_its_learning_rate_schedule_and_tensorboard_s
     stopped = max(int(f.stem.split("_")[1]) for f in (run / "checkpoints").glob("ckpt_*_steps.zip"))
     assert 0 < stopped < total, stopped
     _train(tmp_path, "--resume", str(run))
-    assert PPO.load(run / "model.zip", device="cpu").num_timesteps == total
+    # PPO goes on in whole rollouts of n_steps from the checkpoint, so a stop that fell inside a rollout ends
+    # the resumed run up to n_steps - 1 past the total (SB3's learn() finishes the rollout it is in)
+    done = PPO.load(run / "model.zip", device="cpu").num_timesteps
+    assert total <= done < total + n_steps and (done - stopped) % n_steps == 0, (stopped, done)
     lr = _tb_scalars(run / "tb", "train/learning_rate")
     steps = [s for s, _ in lr]
     assert len(steps) == len(set(steps)), "a TensorBoard step was written twice (the curve restarted)"
