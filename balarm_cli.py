@@ -1,7 +1,7 @@
 """The ``balarm`` command's entry point (pyproject ``[project.scripts]``).
 
 It lives outside ``agents`` so that it can say, in one line, when the ``agents`` or ``baselines`` Python
-finds is another project's (both are generic names; README, "Package names"), instead of a traceback.
+finds is another project's (both are generic names; docs/layout.md, "Package names"), instead of a traceback.
 """
 from __future__ import annotations
 

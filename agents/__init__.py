@@ -2,7 +2,7 @@
 
 ``agents`` and ``baselines`` are generic top-level names (OpenAI Baselines installs a ``baselines``
 too). Importing ``agents`` checks that the ``baselines`` it will use is BalArm's, and says which file it
-found otherwise (README, "Package names").
+found otherwise (docs/layout.md, "Package names").
 
 The shipped agents, wherever the package is installed: ``shipped_agent("BalArm-v0/dagger_mpc")`` gives
 its directory and files (``.files["model.zip"]``, ``.files["vecnormalize.pkl"]``), its env id and env

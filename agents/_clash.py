@@ -1,4 +1,4 @@
-"""Detect another project's ``agents`` or ``baselines`` in place of BalArm's (README, "Package names").
+"""Detect another project's ``agents`` or ``baselines`` in place of BalArm's (docs/layout.md, "Package names").
 
 BalArm installs its three folders as the top-level packages ``balarm_env``, ``baselines`` and ``agents``.
 Another distribution may use the same names (OpenAI Baselines is ``baselines``); whichever comes first on

@@ -1,6 +1,6 @@
 """``make demo``: the project's main job.
 
-1. The paper's scenario with the compensating arm held still and the valves closed: MODEL.md's check
+1. The paper's scenario with the compensating arm held still and the valves closed: the model's check
    values and a PNG of pitch, bounce deviation and error torque.
 2. ``balarm reproduce``: the paper's Table 2 and Figs. 10-16 on the corrected model.
 3. The evaluation table of every baseline and every shipped agent on the paper's scenario and on 20
@@ -75,8 +75,8 @@ def held_arm(out: str) -> None:
     cv = check_values()
     ref = {"main_arm_moment_Nm": -23.5, "comp_arm_moment_Nm": 17.8, "net_moment_Nm": -5.7,
            "static_bounce_mm": -3.62}
-    print("MODEL.md check values (base level, at the start configuration)")
-    print(f"{'quantity':<28}{'model':>12}{'MODEL.md':>12}")
+    print("the model's check values (base level, at the start configuration; docs/model.md)")
+    print(f"{'quantity':<28}{'model':>12}{'reference':>12}")
     for k, v in ref.items():
         print(f"{k:<28}{cv[k]:>12.3f}{v:>12.2f}")
     print(f"static pitch {cv['static_pitch_rad']:.5f} rad; error torque at the pitched equilibrium "

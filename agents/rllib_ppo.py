@@ -8,7 +8,7 @@ deterministic action), with the same harness and metrics as every other policy.
 
 By default Ray runs as a private instance on this machine, listening on 127.0.0.1 only, with no dashboard
 (``balarm_env.integrations.ray.init_ray``). ``--ray-address HOST:PORT`` (or ``auto``) joins an existing
-cluster instead, which should sit on a private network (README, "Scaling out").
+cluster instead, which should sit on a private network (docs/security.md, "Where Ray listens").
 """
 from __future__ import annotations
 

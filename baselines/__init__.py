@@ -7,7 +7,7 @@ Layer: ``baselines`` builds on ``balarm_env`` (its physics, observation layout a
 nothing from ``agents``.
 
 ``baselines`` is also OpenAI Baselines' name: ``agents`` (and the ``balarm`` command) check that this is
-the one Python finds, and this module warns if its folder also holds OpenAI Baselines' files (README,
+the one Python finds, and this module warns if its folder also holds OpenAI Baselines' files (docs/layout.md,
 "Package names")."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Warn when this folder also holds another project's ``baselines`` (README, "Package names").
+"""Warn when this folder also holds another project's ``baselines`` (docs/layout.md, "Package names").
 
 A non-editable ``pip install`` of BalArm beside OpenAI Baselines puts both projects' files into one
 ``site-packages/baselines/``; the last install's ``__init__.py`` wins and the other project breaks.

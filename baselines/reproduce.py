@@ -41,10 +41,10 @@ EPISODE_S = 10.0
 
 NOTES = [
     "Pitch is about ten times smaller than the paper's because the paper's Eq. 11 prints the pitch "
-    "stiffness as k1h1² − k2h2², zero for its equal springs; MODEL.md (and this model) use k1h1² + k2h2² "
-    "(README, errata 1).",
+    "stiffness as k1h1² − k2h2², zero for its equal springs; this model uses k1h1² + k2h2² "
+    "(docs/model.md, erratum 1).",
     "Both cases start from the same configuration and the same 5 kg tip, at the static equilibrium, so "
-    "their initial error torque is the same (the start's static imbalance, MODEL.md's −5.7 N·m on a level "
+    "their initial error torque is the same (the start's static imbalance, the model's check value −5.7 N·m on a level "
     "base, −6.1 N·m at the pitched equilibrium). The paper's 9 N·m for the fixed case cannot come from "
     "its own Table 1 (errata 3); its '% lower' for this row has no counterpart here.",
     "Bounce is the deviation from the static equilibrium (−3.62 mm, as the paper's −3.58 … −3.68 mm). The "
@@ -278,7 +278,7 @@ def figures(runs: dict, out: Path, overview: str = "reproduce_overview.png", per
         fig.savefig(p, dpi=100)
         plt.close(fig)
         paths.append(p)
-    # one overview for the README
+    # one overview for the docs (docs/paper-study.md)
     fig, axs = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
     for tr, lab in ((tv, f"varied tip mass ({runs['varying']['policy']})"),
                     (tf, f"fixed tip mass ({runs['fixed']['policy']})")):

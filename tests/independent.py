@@ -1,6 +1,6 @@
 """An independent formulation of the BalArm kinematics, for the tests only.
 
-It knows nothing of the kernel: it writes each body's world position from MODEL.md's geometry, and gets
+It knows nothing of the kernel: it writes each body's world position from the model's geometry (docs/model.md), and gets
 Jacobians by complex-step differentiation of those positions (exact to rounding). From them it builds
 M = sum m J^T J + I Jw^T Jw and b = sum m J^T (J'q' + g y_hat), and the gravity potential's Hessian.
 """

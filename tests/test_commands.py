@@ -103,7 +103,7 @@ def test_demo_check_values_and_held_arm_figure(tmp_path, capsys):
     from balarm_env.physics import Params, paper_scenario
     assert main(["--out", str(tmp_path), "--held-arm-only"]) == 0
     assert (tmp_path / "held_arm.png").stat().st_size > 10_000
-    assert "MODEL.md check values" in capsys.readouterr().out
+    assert "the model's check values" in capsys.readouterr().out
     sc = paper_scenario()
     main_m, comp_m, _ = ind.level_base_moments(Params(), *sc.plan.starts, sc.q3_start, sc.fluid_start)
     cv = check_values()

@@ -1,4 +1,4 @@
-"""The house rules (README, "Layout"): one job per module, one command for every job, errors raised by helpers
+"""The house rules (docs/layout.md): one job per module, one command for every job, errors raised by helpers
 and turned into exit codes only by a command's ``main``."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""RK4 at the default substep against scipy's DOP853 (rtol 1e-10) on the paper's scenario (MODEL.md).
+"""RK4 at the default substep against scipy's DOP853 (rtol 1e-10) on the paper's scenario (docs/model.md).
 
 Both integrators run the same closed loop: the compensating arm is held by a PD + gravity feed-forward
 controller sampled at 100 Hz from each integrator's own state (an open-loop replay of the torques would
@@ -42,7 +42,7 @@ def pitch_error(substep, n_steps=1000):
 
 
 def test_default_substep_meets_model_bound():
-    """MODEL.md: over a 10 s episode, pitch within 1e-3 max|theta| of DOP853 at rtol 1e-10."""
+    """docs/model.md: over a 10 s episode, pitch within 1e-3 max|theta| of DOP853 at rtol 1e-10."""
     err = pitch_error(DEFAULT_SUBSTEP)
     assert err < 1e-3, err
 

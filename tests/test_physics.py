@@ -1,4 +1,4 @@
-"""Physics validation: every property MODEL.md asks of the model, each computed here."""
+"""Physics validation: every property docs/model.md asks of the model, each computed here."""
 from __future__ import annotations
 
 import math
@@ -106,7 +106,7 @@ def test_constraint_system_static_weights():
     assert ms["T_main"] == pytest.approx(-23.5, rel=0.01)
 
 
-# ---------------- MODEL.md's check values ----------------
+# ---------------- the model's check values (docs/model.md) ----------------
 
 def test_check_values():
     q = np.array([0.0, 0.0, 20 * DEG, -90 * DEG, 0.0])

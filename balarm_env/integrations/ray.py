@@ -114,8 +114,8 @@ def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwarg
     ``RAY_ADDRESS`` or an earlier ``ray start``), with ``num_cpus`` CPUs, whose every listener -- GCS, raylet,
     object manager, workers, runtime-env and dashboard agents, metrics export -- is on 127.0.0.1, with no
     dashboard and so no job API. ``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"``: join that existing
-    cluster (``num_cpus`` is ignored: the cluster has its own); it should be on a private network (README,
-    "Scaling out"). Other keywords (``log_to_driver``, ...) go to ``ray.init``; the ones that decide where a
+    cluster (``num_cpus`` is ignored: the cluster has its own); it should be on a private network (docs/security.md,
+    "Where Ray listens"). Other keywords (``log_to_driver``, ...) go to ``ray.init``; the ones that decide where a
     private instance listens are refused.
     """
     import ray

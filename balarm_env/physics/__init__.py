@@ -1,7 +1,6 @@
 """BalArm physics: parameters, main-arm motions, the compiled model and the paper's constraint method.
 
-See ``MODEL.md`` (shared with the project) for the definition of the system; the README lists the paper's
-errata and what this package does instead.
+``docs/model.md`` defines the system, and lists the paper's errata and what this package does instead.
 """
 from .params import Params, VALVE_MODES
 from .motion import MotionPlan, Segment, paper_motion

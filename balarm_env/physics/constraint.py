@@ -6,7 +6,7 @@ joint torques and the moment the arm exerts on the base. This module builds and 
 with plain numpy, from the link geometry alone. It is a documented piece of the paper, and an independent
 check of the Lagrangian model in :mod:`balarm_env.physics.kernel` (see ``tests/test_physics.py::test_constraint_method_matches_model_for_clamped_base_along_trajectory``).
 
-Differences from the paper's printed system (README, "The paper's errata"):
+Differences from the paper's printed system (docs/model.md, "The paper's errata"):
 
 * Rows 13-14 are new: the paper has no Euler (rotational) equation for the links, so it cannot give the
   servo torques and omits the links' rotary inertia I*alpha from the reaction moment.
@@ -17,7 +17,7 @@ Differences from the paper's printed system (README, "The paper's errata"):
   beta''_s2x..., and mixes l_sc1 and l_sc2 on its right-hand side. Here it is the same construction as
   the main arm: 4 kinematic rows (link COM and tip accelerations), 4 Newton rows, 1 Euler row, 1 moment.
 
-Sign conventions are MODEL.md's: x right, y up, angles and moments counter-clockwise positive.
+Sign conventions are the model's (docs/model.md): x right, y up, angles and moments counter-clockwise positive.
 ``F_ij`` is the force that body i exerts on body j; the servo torque tau_j acts on link j from the body
 before it (the base for link 1 and the compensating link).
 """

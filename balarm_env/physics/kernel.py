@@ -9,7 +9,7 @@ put one set of equations in several rooms.
 Layouts (all float64, C-contiguous); one table per layout below:
 
 * parameter array ``p`` of length :data:`NP`, built by :meth:`Params.to_array`; indices ``P_*``.
-* generalised coordinates ``q = [y, theta, q1, q2, q3]`` (MODEL.md's order); indices ``Q_*``.
+* generalised coordinates ``q = [y, theta, q1, q2, q3]`` (the order of docs/model.md); indices ``Q_*``.
 * simulation state ``x`` of length :data:`NX`, indices ``X_*``. The sump holds
   ``fluid_inventory - fluid_mass``: one number stores the fluid, so sump + bellows equals the inventory by
   construction.
@@ -19,7 +19,7 @@ Layouts (all float64, C-contiguous); one table per layout below:
   ``t_start = inf``.
 * sensor row of length :data:`NS`, indices ``S_*``.
 
-Model (MODEL.md): Lagrange's equations ``M(q, m_f) q'' + b(q, q', m_f) = Q`` for the base (bounce y,
+Model (docs/model.md): Lagrange's equations ``M(q, m_f) q'' + b(q, q', m_f) = Q`` for the base (bounce y,
 pitch theta), the main arm driven along its plan by ideal servos, and the compensating joint driven by
 the torque tau3. ``b`` collects Coriolis, centrifugal and gravity terms; ``Q`` holds the suspension, the
 joint torques and the compensating joint's end stops. The fluid moves with the body that holds it and

@@ -3,7 +3,7 @@
 Every function here is a thin, validating wrapper around the compiled kernel
 (:mod:`balarm_env.physics.kernel`); none of them re-derives the physics.
 
-Coordinates are MODEL.md's ``q = [y, theta, q1, q2, q3]``: base bounce from the springs' unstretched
+Coordinates are the model's (docs/model.md) ``q = [y, theta, q1, q2, q3]``: base bounce from the springs' unstretched
 position [m], base pitch [rad], the main arm's two joint angles and the compensating joint angle [rad].
 """
 from __future__ import annotations

@@ -7,7 +7,7 @@ accelerations all come from the compiled :func:`balarm_env.physics.kernel.plan_e
 the simulator uses, so they cannot disagree.
 
 The paper's "ramp through 50°" has infinite acceleration at its corners; BalArm smooths it with a
-cycloidal profile over the same 3 s (MODEL.md).
+cycloidal profile over the same 3 s (docs/model.md, erratum 6).
 """
 from __future__ import annotations
 

@@ -1,10 +1,10 @@
-"""Physical parameters of the BalArm system (``../shared/MODEL.md``).
+"""Physical parameters of the BalArm system (``docs/model.md``, "Parameters").
 
 :class:`Params` holds the *primary* quantities only: masses, lengths, spring constants and the hydraulic
 limits. Everything that follows from them (link inertias, the base inertia, the total mass) is a property
 computed on demand, so a derived value can never disagree with the values it comes from.
 
-Angles are in radians. The defaults reproduce MODEL.md: the paper's Table 1 plus the values it marks
+Angles are in radians. The defaults are the model's (docs/model.md): the paper's Table 1 plus the values it marks
 *assumed* (base plate size, pivot radii, springs' dampers, the sump position, the bellows' dry mass).
 """
 from __future__ import annotations
@@ -40,7 +40,7 @@ _NONNEGATIVE = (
 class Params:
     """Parameters of the base, the two-link main arm, the compensating arm and the hydraulic plant.
 
-    All fields are SI (kg, m, s, N, rad). Defaults are MODEL.md's. Construction validates every field and
+    All fields are SI (kg, m, s, N, rad). Defaults are the model's (docs/model.md). Construction validates every field and
     raises :class:`ValueError` naming the offending field; use :meth:`replace` to derive a variant.
     """
 
@@ -154,7 +154,7 @@ class Params:
 
     @property
     def pitch_stiffness(self) -> float:
-        """k1 h1² + k2 h2² (MODEL.md; the paper's Eq. 11 prints a minus sign) [N·m/rad]."""
+        """k1 h1² + k2 h2² (docs/model.md; the paper's Eq. 11 prints a minus sign) [N·m/rad]."""
         return self.spring_k1 * self.spring_h1 ** 2 + self.spring_k2 * self.spring_h2 ** 2
 
     def replace(self, **changes) -> "Params":

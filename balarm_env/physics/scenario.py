@@ -1,4 +1,4 @@
-"""The paper's scenario (MODEL.md) and the generic task description the environments reset to."""
+"""The paper's scenario (docs/model.md) and the generic task description the environments reset to."""
 from __future__ import annotations
 
 import math
