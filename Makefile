@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast test-all bench clean
+.PHONY: venv demo test test-fast test-all bench docs clean
 
 venv: $(STAMP)
 
@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned to the CPU build (constraints.txt), so nothing pulls a CUDA build.
 	$(BIN)/python -m pip install -q -c constraints.txt torch
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,plot,render,train,tune,zoo,ray]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,plot,render,train,tune,zoo,ray,docs]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -28,6 +28,10 @@ test-fast: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
+
+# The documentation site (docs/_build/html): Sphinx + MyST, every warning an error (tests/test_docs.py builds it too).
+docs: $(STAMP)
+	$(BIN)/python -m sphinx -W --keep-going -b html docs docs/_build/html
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -1,5 +1,5 @@
 """Clients nobody here wrote: Gymnasium's generic env tests (written here), plain stable-baselines3 on the
-shipped agents, the README's CleanRL / torchrl / RLlib / SB3 snippets, the CLI's one-line errors and the
+shipped agents, the CleanRL / torchrl / RLlib / SB3 snippets of docs/clients.md, the CLI's one-line errors and the
 package-name checks (issue 14)."""
 from __future__ import annotations
 
@@ -20,20 +20,23 @@ from gymnasium.utils.env_match import check_environments_match
 
 import balarm_env
 
-from conftest import HAVE_RAY, HAVE_TORCHRL, README, ROOT
+from conftest import HAVE_RAY, HAVE_TORCHRL, ROOT
 
 IDS = balarm_env.ENV_IDS
 # Regression pin: the shipped BalArm-v0/dagger_mpc agent's return on the paper's scenario (seed 0), as the
-# code computed it when the agent was shipped and the README's benchmark row quotes it. The claims behind it
-# have independent checks: plain SB3 scores what the harness scores (the README's snippets, below), and the
+# code computed it when the agent was shipped and docs/benchmark.md's benchmark row quotes it. The claims behind it
+# have independent checks: plain SB3 scores what the harness scores (the docs' snippets, below), and the
 # reward's formula is checked from the state (tests/test_env_claims.py).
 PIN_DAGGER_MPC_RETURN = -65.940
 
 
+CLIENTS_PAGE = ROOT / "docs" / "clients.md"   # the snippets live on the docs page "Using BalArm from ..."
+
+
 def snippet(name: str) -> str:
-    """The README's python block after ``<!-- snippet: name -->``."""
-    m = re.search(rf"<!-- snippet: {re.escape(name)} -->\n```python\n(.*?)```", README, re.S)
-    assert m, f"README has no snippet {name!r}"
+    """The python block after ``<!-- snippet: name -->`` on docs/clients.md, read from the page itself."""
+    m = re.search(rf"<!-- snippet: {re.escape(name)} -->\n```python\n(.*?)```", CLIENTS_PAGE.read_text(), re.S)
+    assert m, f"docs/clients.md has no snippet {name!r}"
     return m.group(1)
 
 
@@ -128,7 +131,7 @@ SHIPPED = [("dagger_mpc", "BalArm-v0", 0), ("dagger_ensemble", "BalArmRandom-v0"
 
 @pytest.mark.parametrize("name, env_id, seed", SHIPPED)
 def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id, seed, monkeypatch, capsys):
-    """The README's recipe, as written (the random-task agent: its directory, env and a seed swapped in):
+    """docs/clients.md's recipe, as written (the random-task agent: its directory, env and a seed swapped in):
     one episode, the return within 0.1 % of the harness's (which acts through MlpActor, in numpy)."""
     from stable_baselines3.common.policies import ActorCriticPolicy
 
@@ -144,7 +147,7 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     ns: dict = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        exec(compile(code, "README:sb3-load", "exec"), ns)
+        exec(compile(code, "docs/clients.md:sb3-load", "exec"), ns)
     plain = ns["result"][0]
     assert type(ns["model"].policy) is ActorCriticPolicy     # a plain MlpPolicy: nothing of BalArm's inside
     pol = resolve_policy(d, env_id)
@@ -152,13 +155,13 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     harness = evaluate(pol, env_id, 1, seed)["per_episode"][0]["return"]
     assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
     if env_id == "BalArm-v0":
-        assert abs(harness - PIN_DAGGER_MPC_RETURN) < 5e-3   # regression pin (the README's benchmark row)
-        assert f"| BalArm-v0 | {PIN_DAGGER_MPC_RETURN:.3f} ± 0.000 |" in README
+        assert abs(harness - PIN_DAGGER_MPC_RETURN) < 5e-3   # regression pin (docs/benchmark.md's benchmark row)
+        assert f"| BalArm-v0 | {PIN_DAGGER_MPC_RETURN:.3f} ± 0.000 |" in (ROOT / "docs" / "benchmark.md").read_text()
 
 
 @pytest.mark.slow
 def test_plain_sb3_seeded_per_episode_plays_the_harness_episodes(monkeypatch):
-    """The README's per-episode seeding (sb3-seeds, after sb3-load) on the random-task agent, seeds 3-7:
+    """docs/clients.md's per-episode seeding (sb3-seeds, after sb3-load) on the random-task agent, seeds 3-7:
     each episode is the harness's acting through model.predict (to Monitor's rounding), and the mean is
     within 0.1 % of the harness's (through MlpActor: seed 6 alone differs by 0.43 %, float32 rounding)."""
     from agents.policy import resolve_policy
@@ -169,7 +172,7 @@ def test_plain_sb3_seeded_per_episode_plays_the_harness_episodes(monkeypatch):
     ns: dict = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        exec(compile(code, "README:sb3-seeds", "exec"), ns)
+        exec(compile(code, "docs/clients.md:sb3-seeds", "exec"), ns)
     plain = ns["returns"]
     pol = resolve_policy("BalArmRandom-v0/dagger_ensemble", "BalArmRandom-v0")
     harness = [e["return"] for e in evaluate(pol, "BalArmRandom-v0", 5, 3)["per_episode"]]
@@ -195,11 +198,11 @@ def test_a_bare_sb3_zip_is_evaluated_with_its_observation(tmp_path):
     assert abs(res["per_episode"][0]["return"] - PIN_DAGGER_MPC_RETURN) < 5e-3      # regression pin
 
 
-# ---------------- the README's snippets ----------------
+# ---------------- the snippets of docs/clients.md ----------------
 
 def test_readme_sb3_training_snippet():
     ns: dict = {}
-    exec(compile(snippet("sb3-train"), "README:sb3-train", "exec"), ns)
+    exec(compile(snippet("sb3-train"), "docs/clients.md:sb3-train", "exec"), ns)
     assert ns["model"].num_timesteps >= 2048
 
 
@@ -207,13 +210,13 @@ def test_readme_cleanrl_snippet(capsys):
     ns: dict = {}
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)   # Gymnasium's wrappers say nothing
-        exec(compile(snippet("cleanrl"), "README:cleanrl", "exec"), ns)
+        exec(compile(snippet("cleanrl"), "docs/clients.md:cleanrl", "exec"), ns)
     out = capsys.readouterr().out
     assert len(re.findall(r"episodic_return=-?\d", out)) >= 2, out[-2000:]
 
 
 def _run_snippet(tmp_path, name: str, timeout: int):
-    """Run the README's ``name`` snippet as a script in a fresh process; it must exit 0."""
+    """Run docs/clients.md's ``name`` snippet as a script in a fresh process; it must exit 0."""
     script = tmp_path / f"{name}_snippet.py"
     script.write_text(snippet(name))
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=timeout,

@@ -1,4 +1,4 @@
-"""One home for every fact, and layers that only look down (README, "Layout").
+"""One home for every fact, and layers that only look down (docs/layout.md).
 
 - The observation encoder (compiled) and its decoder (``observation.decode``, which every controller uses)
   agree with the env's own ``info`` and state, on every id.
