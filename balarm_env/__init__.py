@@ -11,6 +11,7 @@ Importing the package registers the environments with Gymnasium:
 import hashlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 from gymnasium.envs.registration import register, registry
@@ -52,10 +53,10 @@ def _use_source_keyed_numba_cache() -> None:
         pass
     _prune_stale_caches(cache.parent, keep=cache)
     import numba
-    numba.config.CACHE_DIR = str(cache)
+    numba.config.CACHE_DIR = str(cache)  # type: ignore[attr-defined]  # numba.config sets its names at run time
 
 
-def _cache_roots():
+def _cache_roots() -> Iterator[tuple[Path, bool]]:
     """(directory, private) pairs to try for the cache: the per-user cache, then ``<tmp>/balarm_env-numba-<uid>``
     (private: created 0700 and used only if owned by this user and writable by no one else, since numba's
     cache files are pickles)."""

@@ -18,9 +18,19 @@ import stat
 import tempfile
 import warnings
 import zlib
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, Protocol, TypeVar, overload
 
 import numba
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+class JitDecorator(Protocol):
+    """What ``njit(**options)`` returns, for the type checker: it keeps the decorated function's signature."""
+
+    def __call__(self, fn: _F, /) -> _F: ...
 
 __all__ = ["njit", "usable_cache_dir", "disable_cache", "CACHE_ENABLED"]
 
@@ -68,10 +78,10 @@ def disable_cache(reason: str) -> None:
 class _RecoveringCache:
     """Wraps a dispatcher's cache: a failed load counts as a miss, after one warning naming the directory."""
 
-    def __init__(self, inner) -> None:
+    def __init__(self, inner: Any) -> None:
         self._inner = inner
 
-    def load_overload(self, sig, target_context):
+    def load_overload(self, sig: Any, target_context: Any) -> Any:
         try:
             return self._inner.load_overload(sig, target_context)
         except CORRUPT_ENTRY_ERRORS as e:   # from a damaged file (see CORRUPT_ENTRY_ERRORS)
@@ -81,7 +91,7 @@ class _RecoveringCache:
                           RuntimeWarning, stacklevel=2)
             return None
 
-    def save_overload(self, sig, data):
+    def save_overload(self, sig: Any, data: Any) -> Any:
         """numba's save, which reads the index first: a corrupt index (already reported by the load) is
         removed and the save tried once more; if that fails too the function stays compiled, uncached."""
         try:
@@ -95,16 +105,22 @@ class _RecoveringCache:
             except CORRUPT_ENTRY_ERRORS:
                 return None
 
-    def __getattr__(self, name):
+    def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
 
-def njit(*args, **kwargs):
+# Typed as returning the function itself: the dispatcher numba returns is called like it (its annotations are
+# for mypy only; numba compiles from the values it is called with, and ignores them).
+@overload
+def njit(fn: _F, /) -> _F: ...
+@overload
+def njit(**kwargs: Any) -> JitDecorator: ...
+def njit(*args: Any, **kwargs: Any) -> Any:
     """``numba.njit`` with the same arguments; with ``cache=True`` the cache recovers from corrupt entries."""
     if not CACHE_ENABLED:
         kwargs.pop("cache", None)
 
-    def decorate(fn):
+    def decorate(fn: Callable[..., Any]) -> Any:
         dispatcher = numba.njit(**kwargs)(fn)
         if kwargs.get("cache") and hasattr(dispatcher, "_cache"):
             dispatcher._cache = _RecoveringCache(dispatcher._cache)

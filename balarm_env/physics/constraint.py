@@ -24,6 +24,7 @@ before it (the base for link 1 and the compensating link).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,11 +38,11 @@ MAIN_UNKNOWNS = ("a1x", "a1y", "a2x", "a2y", "apx", "apy", "F01x", "F01y", "F12x
 COMP_UNKNOWNS = ("a3x", "a3y", "atx", "aty", "F03x", "F03y", "F3tx", "F3ty", "tau3", "T_comp")
 
 
-def _e(a):
+def _e(a: float) -> np.ndarray:
     return np.array([math.cos(a), math.sin(a)])
 
 
-def _perp(a):
+def _perp(a: float) -> np.ndarray:
     return np.array([-math.sin(a), math.cos(a)])
 
 
@@ -65,7 +66,8 @@ class CompArmSolution:
         return float(self.x[COMP_UNKNOWNS.index(name)])
 
 
-def main_arm_constraint(theta: float, q, qd, qdd, params: Params | None = None) -> MainArmSolution:
+def main_arm_constraint(theta: float, q: Sequence[float] | np.ndarray, qd: Sequence[float] | np.ndarray,
+                        qdd: Sequence[float] | np.ndarray, params: Params | None = None) -> MainArmSolution:
     """Solve the main arm's 15x15 constraint system for a base clamped at pitch ``theta``.
 
     q, qd, qdd: the main joints' angles, rates and accelerations [q1, q2] (relative angles).
@@ -83,8 +85,13 @@ def main_arm_constraint(theta: float, q, qd, qdd, params: Params | None = None) 
     rpl = rj2 + p.link2_length * _e(a2)                         # payload
     m1, m2, mp = p.link1_mass, p.link2_mass, p.payload_mass
     # kinematics (the paper's Eqs. 2-4): a = sum_k l_k (alpha_k e_perp - omega_k^2 e)
-    k1 = lambda l: l * (al1 * _perp(a1) - w1 * w1 * _e(a1))  # noqa: E731
-    k2 = lambda l: l * (al2 * _perp(a2) - w2 * w2 * _e(a2))  # noqa: E731
+
+    def k1(l: float) -> np.ndarray:  # noqa: E741
+        return l * (al1 * _perp(a1) - w1 * w1 * _e(a1))
+
+    def k2(l: float) -> np.ndarray:  # noqa: E741
+        return l * (al2 * _perp(a2) - w2 * w2 * _e(a2))
+
     acc1 = k1(p.link1_com)
     acc2 = k1(p.link1_length) + k2(p.link2_com)
     accp = k1(p.link1_length) + k2(p.link2_length)
@@ -137,7 +144,10 @@ def comp_arm_constraint(theta: float, q3: float, q3d: float, q3dd: float, fluid_
     rc3 = rs + p.comp_com * _e(a3)
     rt = rs + p.comp_length * _e(a3)
     m3, mt = p.comp_mass, p.tip_dry_mass + fluid_mass
-    kin = lambda l: l * (q3dd * _perp(a3) - q3d * q3d * _e(a3))  # noqa: E731
+
+    def kin(l: float) -> np.ndarray:  # noqa: E741
+        return l * (q3dd * _perp(a3) - q3d * q3d * _e(a3))
+
     A = np.zeros((10, 10))
     b = np.zeros(10)
     ix = {n: i for i, n in enumerate(COMP_UNKNOWNS)}

@@ -54,14 +54,20 @@ from collections import namedtuple
 from functools import partial
 
 import numpy as np
-from .._jit import njit
+import numpy.typing as npt
+
+from .._jit import JitDecorator, njit
+
+# Annotations are for the type checker only: numba compiles each function for the types it is called with.
+Array = npt.NDArray[np.float64]   # every array here is float64 (the layouts below)
+State = tuple[float, float, float, float, float, float, float, float]   # a state x as a tuple (layout X_*)
 
 # Compiled helpers called only from compiled code: no Python wrapper (it cuts the cold compile by about a third).
 # ``_inlined`` ones are inlined into their callers by numba: used for the right-hand side's pieces, each
 # at one or two call sites only, so that an RK4 stage is one straight run of scalar code, and for the thin
 # wrappers whose own compilation would only repeat their callees' machine code.
-_internal = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-_inlined = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
+_internal: JitDecorator = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+_inlined: JitDecorator = partial(njit, cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True, inline="always")
 
 # ---- parameter array layout (Params.to_array) ----
 P_G = 0          # gravitational acceleration g [m/s^2]
@@ -176,7 +182,7 @@ Frame = namedtuple("Frame", [
 # ---------------- the prescribed main-arm motion ----------------
 
 @njit(cache=True)
-def plan_eval(plan, j, t):
+def plan_eval(plan: Array, j: int | np.int64, t: float) -> tuple[float, float, float]:
     """Position, velocity and acceleration of main joint ``j`` at time ``t`` (one function for all three)."""
     q = plan[j, 0, SEG_QFROM]
     for k in range(plan.shape[1]):
@@ -207,7 +213,7 @@ def plan_eval(plan, j, t):
 
 
 @_internal
-def _main_directions(q1, q2, p):
+def _main_directions(q1: float, q2: float, p: Array) -> tuple[float, float, float, float]:
     """cos, sin of link 1's and link 2's angles in the base frame (phi0 + q1, phi0 + q1 + q2)."""
     a1 = p[P_PHI0] + q1
     a2 = a1 + q2
@@ -215,13 +221,14 @@ def _main_directions(q1, q2, p):
 
 
 @_internal
-def _joint_point(q1, q1d, q1dd, q2, q2d, q2dd, p):
+def _joint_point(q1: float, q1d: float, q1dd: float, q2: float, q2d: float, q2dd: float,
+                 p: Array) -> PlanPoint:
     c1, s1, c2, s2 = _main_directions(q1, q2, p)
     return PlanPoint(q1, q1d, q1dd, q2, q2d, q2dd, c1, s1, c2, s2)
 
 
 @_internal
-def _plan_point(plan, t, p):
+def _plan_point(plan: Array, t: float, p: Array) -> PlanPoint:
     """The main arm's planned motion and base-frame directions at time t."""
     q1, q1d, q1dd = plan_eval(plan, np.int64(0), t)
     q2, q2d, q2dd = plan_eval(plan, np.int64(1), t)
@@ -229,7 +236,7 @@ def _plan_point(plan, t, p):
 
 
 @_internal
-def _next_plan_point(plan, t, prev, p):
+def _next_plan_point(plan: Array, t: float, prev: PlanPoint, p: Array) -> PlanPoint:
     """As :func:`_plan_point`, reusing ``prev``'s directions when the joints have not moved since."""
     q1, q1d, q1dd = plan_eval(plan, np.int64(0), t)
     q2, q2d, q2dd = plan_eval(plan, np.int64(1), t)
@@ -239,12 +246,12 @@ def _next_plan_point(plan, t, prev, p):
 
 
 @_internal
-def _frame(p):
+def _frame(p: Array) -> Frame:
     return Frame(math.cos(p[P_PHI0]), math.sin(p[P_PHI0]), math.cos(p[P_BETA1]), math.sin(p[P_BETA1]))
 
 
 @_internal
-def _rotate(c, s, cb, sb):
+def _rotate(c: float, s: float, cb: float, sb: float) -> tuple[float, float]:
     """cos, sin of (angle + base-frame angle) from both pairs: the base-frame direction turned by theta."""
     return c * cb - s * sb, s * cb + c * sb
 
@@ -252,7 +259,8 @@ def _rotate(c, s, cb, sb):
 # ---------------- each arm's share of M q'' + b ----------------
 
 @_internal
-def _point_mass(m, dx, dy, ax, ay, ux, uy, vx, vy, g):
+def _point_mass(m: float, dx: float, dy: float, ax: float, ay: float, ux: float, uy: float, vx: float, vy: float,
+                g: float) -> ArmTerms:
     """One point mass's :class:`ArmTerms`: COM d and velocity-product acceleration A relative to the base
     COM; levers u (from the arm's joint a to the COM) and v (from joint b; 0 if it does not turn with b)."""
     fx = m * ax
@@ -264,7 +272,7 @@ def _point_mass(m, dx, dy, ax, ay, ux, uy, vx, vy, g):
 
 
 @_internal
-def _add3(a, b, c):
+def _add3(a: ArmTerms, b: ArmTerms, c: ArmTerms) -> ArmTerms:
     return ArmTerms(a.m + b.m + c.m, a.m_yth + b.m_yth + c.m_yth, a.m_ya + b.m_ya + c.m_ya,
                     a.m_yb + b.m_yb + c.m_yb, a.m_thth + b.m_thth + c.m_thth, a.m_tha + b.m_tha + c.m_tha,
                     a.m_thb + b.m_thb + c.m_thb, a.m_aa + b.m_aa + c.m_aa, a.m_ab + b.m_ab + c.m_ab,
@@ -273,7 +281,8 @@ def _add3(a, b, c):
 
 
 @_inlined
-def _arms(th, q3, thd, q3d, mf, pp, fr, p):
+def _arms(th: float, q3: float, thd: float, q3d: float, mf: float, pp: PlanPoint, fr: Frame,
+          p: Array) -> tuple[ArmTerms, ArmTerms]:
     """Both arms' :class:`ArmTerms` (main arm: link 1, link 2, payload, joints a = q1, b = q2; compensating
     arm: its link and the bellows tip, joint a = q3) at pitch theta (rate thd), compensating joint q3 (rate
     q3d), bellows fluid mf and the main arm's plan point pp; fr: the pivots' base-frame directions.
@@ -337,7 +346,8 @@ def _arms(th, q3, thd, q3d, mf, pp, fr, p):
 
 
 @_internal
-def _arms_shared(th, q3, thd, q3d, mf, pp, fr, p):
+def _arms_shared(th: float, q3: float, thd: float, q3d: float, mf: float, pp: PlanPoint, fr: Frame,
+                 p: Array) -> tuple[ArmTerms, ArmTerms]:
     """:func:`_arms` as one compiled function shared by the callers off the RK4 hot path (sensors, M and
     b, statics): the arm terms are compiled twice in all (here and inlined in the stepper's stages), which
     keeps the cold compile short. (Every compiled function also emits machine code for whatever it calls,
@@ -347,19 +357,19 @@ def _arms_shared(th, q3, thd, q3d, mf, pp, fr, p):
 
 
 @_internal
-def _base_mass(mf, p):
+def _base_mass(mf: float, p: Array) -> float:
     """Translational mass of the base: dry plate + the sump's fluid [kg]."""
     return p[P_MB] + (p[P_INV] - mf)
 
 
 @_internal
-def _theta_row(arm, ydd, thdd, qadd, qbdd):
+def _theta_row(arm: ArmTerms, ydd: float, thdd: float, qadd: float, qbdd: float) -> float:
     """The arm's share of the theta row of M q'' + b: minus its moment on the base about the base COM."""
     return arm.m_yth * ydd + arm.m_thth * thdd + arm.m_tha * qadd + arm.m_thb * qbdd + arm.b_th
 
 
 @_internal
-def _y_row(arm, ydd, thdd, qadd, qbdd):
+def _y_row(arm: ArmTerms, ydd: float, thdd: float, qadd: float, qbdd: float) -> float:
     """The arm's share of the y row of M q'' + b: minus its vertical force on the base."""
     return arm.m * ydd + arm.m_yth * thdd + arm.m_ya * qadd + arm.m_yb * qbdd + arm.b_y
 
@@ -367,7 +377,7 @@ def _y_row(arm, ydd, thdd, qadd, qbdd):
 # ---------------- generalised forces ----------------
 
 @_internal
-def _stop_torque(q3, q3d, p):
+def _stop_torque(q3: float, q3d: float, p: Array) -> float:
     """End-stop torque on the compensating joint (stiff spring-damper, pushes only while in contact)."""
     pen_hi = q3 - p[P_Q3MAX]
     if pen_hi > 0.0:
@@ -379,7 +389,7 @@ def _stop_torque(q3, q3d, p):
 
 
 @njit(cache=True)
-def valve_target(u, p):
+def valve_target(u: float, p: Array) -> float:
     """The valve command as the valves see it: proportional, or thresholded to {-1, 0, +1}."""
     if p[P_BANG] != 0.0:
         th = p[P_BANGTH]
@@ -392,7 +402,7 @@ def valve_target(u, p):
 
 
 @_internal
-def _suspension_forces(y, th, yd, thd, p):
+def _suspension_forces(y: float, th: float, yd: float, thd: float, p: Array) -> tuple[float, float]:
     """(Q_y, Q_theta) of the half-car springs and dampers (linearised deflections y +- h theta)."""
     h1 = p[P_H1]
     h2 = p[P_H2]
@@ -402,7 +412,7 @@ def _suspension_forces(y, th, yd, thd, p):
 
 
 @_internal
-def _hydraulics(mf, opening, target, p):
+def _hydraulics(mf: float, opening: float, target: float, p: Array) -> tuple[float, float]:
     """(fluid flow into the bellows, rate of the valve opening): first-order valve lag; the flow stops at
     the bellows' and the sump's limits."""
     tv = p[P_TAUV]
@@ -414,7 +424,8 @@ def _hydraulics(mf, opening, target, p):
 
 
 @_internal
-def _solve_spd3(a00, a01, a02, a11, a12, a22, r0, r1, r2):
+def _solve_spd3(a00: float, a01: float, a02: float, a11: float, a12: float, a22: float, r0: float, r1: float,
+                r2: float) -> tuple[float, float, float]:
     """Solve the symmetric positive-definite 3 x 3 system A z = r in closed form (adjugate / det)."""
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
@@ -428,7 +439,8 @@ def _solve_spd3(a00, a01, a02, a11, a12, a22, r0, r1, r2):
 
 
 @_inlined
-def _dynamics(y, th, q3, yd, thd, q3d, mf, pp, main, comp, tau3, p):
+def _dynamics(y: float, th: float, q3: float, yd: float, thd: float, q3d: float, mf: float, pp: PlanPoint,
+              main: ArmTerms, comp: ArmTerms, tau3: float, p: Array) -> tuple[float, float, float, float, float, float]:
     """The free coordinates' accelerations from the y, theta and q3 rows of M q'' + b = Q, the main joints
     following their plan point pp, the arms' terms being main and comp (:func:`_arms`).
 
@@ -449,7 +461,7 @@ def _dynamics(y, th, q3, yd, thd, q3d, mf, pp, main, comp, tau3, p):
 
 
 @_inlined
-def _rhs(x, pp, fr, tau3, target, p):
+def _rhs(x: State, pp: PlanPoint, fr: Frame, tau3: float, target: float, p: Array) -> State:
     """dx/dt of the state tuple x (layout X_*) with the main arm at plan point pp."""
     main, comp = _arms(x[X_TH], x[X_Q3], x[X_THD], x[X_Q3D], x[X_MF], pp, fr, p)
     ydd, thdd, q3dd, _, _, _ = _dynamics(x[X_Y], x[X_TH], x[X_Q3], x[X_YD], x[X_THD], x[X_Q3D],
@@ -459,24 +471,24 @@ def _rhs(x, pp, fr, tau3, target, p):
 
 
 @_internal
-def _axpy(x, c, k):
+def _axpy(x: State, c: float, k: State) -> State:
     """x + c k for state tuples."""
     return (x[0] + c * k[0], x[1] + c * k[1], x[2] + c * k[2], x[3] + c * k[3],
             x[4] + c * k[4], x[5] + c * k[5], x[6] + c * k[6], x[7] + c * k[7])
 
 
 @_internal
-def _state(x):
+def _state(x: Array) -> State:
     return (x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7])
 
 
 @_internal
-def _clamped_fluid(mf, p):
+def _clamped_fluid(mf: float, p: Array) -> float:
     return min(max(mf, 0.0), p[P_MFMAX])
 
 
 @_internal
-def _write_sensors(xs, pp, fr, tau3, p, out):
+def _write_sensors(xs: State, pp: PlanPoint, fr: Frame, tau3: float, p: Array, out: Array) -> None:
     """The sensor row (layout S_*) at state tuple xs with the main arm at plan point pp."""
     y, th, q3, yd, thd, q3d, mf, opening = xs
     main, comp = _arms_shared(th, q3, thd, q3d, mf, pp, fr, p)
@@ -501,7 +513,7 @@ def _write_sensors(xs, pp, fr, tau3, p, out):
 # ---------------- public kernel functions ----------------
 
 @njit(cache=True)
-def derivative(t, x, tau3, u, plan, p, dx):
+def derivative(t: float, x: Array, tau3: float, u: float, plan: Array, p: Array, dx: Array) -> None:
     """dx/dt of the simulation state x at time t under joint torque tau3 [N m] and valve command u."""
     pp = _plan_point(plan, t, p)
     d = _rhs(_state(x), pp, _frame(p), tau3, valve_target(u, p), p)
@@ -510,7 +522,7 @@ def derivative(t, x, tau3, u, plan, p, dx):
 
 
 @njit(cache=True)
-def sensors(t, x, tau3, u, plan, p, out):
+def sensors(t: float, x: Array, tau3: float, u: float, plan: Array, p: Array, out: Array) -> None:
     """Sensor readings at state x (time t) under the held commands; writes the row ``out`` (layout S_*).
 
     ``u`` (the valve command) changes no reading: the flow follows the valve opening, which is state.
@@ -519,13 +531,13 @@ def sensors(t, x, tau3, u, plan, p, out):
 
 
 @_inlined
-def _arms_at(q, qd, mf, p):
+def _arms_at(q: Array, qd: Array, mf: float, p: Array) -> tuple[ArmTerms, ArmTerms]:
     pp = _joint_point(q[Q_1], qd[Q_1], 0.0, q[Q_2], qd[Q_2], 0.0, p)
     return _arms_shared(q[Q_TH], q[Q_3], qd[Q_TH], qd[Q_3], mf, pp, _frame(p), p)
 
 
 @njit(cache=True)
-def mass_bias(q, qd, mf, p, M, b):
+def mass_bias(q: Array, qd: Array, mf: float, p: Array, M: Array, b: Array) -> None:
     """The full 5 x 5 mass matrix M and the bias b (Coriolis, centrifugal, gravity) at q, q', m_f, from
     the same arm terms as the time stepper (not on its hot path). Writes into M (5, 5) and b (5,)."""
     main, comp = _arms_at(q, qd, mf, p)
@@ -555,7 +567,7 @@ def mass_bias(q, qd, mf, p, M, b):
 
 
 @njit(cache=True)
-def arm_loads(q, qd, qdd, mf, p):
+def arm_loads(q: Array, qd: Array, qdd: Array, mf: float, p: Array) -> tuple[float, float, float]:
     """Moments of the main and compensating arms on the base about its COM, and their vertical force.
 
     Newton-Euler: the base supplies each arm body's m (a + g) and its moment, so an arm exerts minus its
@@ -570,7 +582,7 @@ def arm_loads(q, qd, qdd, mf, p):
 
 
 @njit(cache=True)
-def gravity_potential(q, mf, p):
+def gravity_potential(q: Array, mf: float, p: Array) -> float:
     """Gravitational potential energy of the whole system, zero with every COM at the base COM's y = 0."""
     zero = np.zeros(NQ)
     main, comp = _arms_at(q, zero, mf, p)
@@ -597,7 +609,7 @@ NST = 14
 
 
 @njit(cache=True)
-def statics(Q, MF, p, out):
+def statics(Q: Array, MF: Array, p: Array, out: Array) -> None:
     """The system at rest (q' = 0) in many configurations: row i of ``out`` (layout ``ST_*``) for
     configuration ``Q[i]`` = (y, theta, q1, q2, q3) with ``MF[i]`` in the bellows. One compiled call
     serves the static equilibrium (its residual and holding torques), the RK4 stability check (the free
@@ -628,7 +640,8 @@ def statics(Q, MF, p, out):
 
 
 @njit(cache=True, inline="always")
-def step_system(x, t, tau3, u, plan, p, dt, n_sub, s):
+def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array, dt: float, n_sub: int,
+                s: Array) -> float:
     """Advance one system by one control step of length dt (n_sub RK4 substeps) from time t.
 
     x: its state (NX,), updated in place; s: its sensor row (NS,), written at the end. The plan is
@@ -660,9 +673,9 @@ def step_system(x, t, tau3, u, plan, p, dt, n_sub, s):
         ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         xi = xs
         for stage in range(4):
-            k = _rhs(xi, stage_pp[stage], fr, tau3, target, p)
-            ksum = _axpy(ksum, _RK4_WEIGHT[stage], k)
-            xi = _axpy(xs, _RK4_NEXT[stage] * h, k)
+            slope = _rhs(xi, stage_pp[stage], fr, tau3, target, p)   # (not k: that is the substep index)
+            ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
+            xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
         xs = _axpy(xs, h6, ksum)
         xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
         pp0 = pp_end
@@ -677,7 +690,8 @@ def step_system(x, t, tau3, u, plan, p, dt, n_sub, s):
 
 
 @njit(cache=True)
-def step_batch(X, T, tau3, u, plans, P, dt, n_sub, S):
+def step_batch(X: Array, T: Array, tau3: Array, u: Array, plans: Array, P: Array, dt: float, n_sub: int,
+               S: Array) -> None:
     """Advance N independent systems by one control step of length dt (n_sub RK4 substeps each).
 
     X: (N, NX) states, updated in place; T: (N,) times, advanced by dt; tau3, u: (N,) commands held over

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 from . import kernel as K
 from .motion import MotionPlan, paper_motion
@@ -28,7 +29,7 @@ DEFAULT_DT = 0.01         # control period [s] (100 Hz)
 DEFAULT_SUBSTEP = 0.0025  # RK4 substep [s]; chosen by measurement, see tests/test_integration_accuracy.py
 
 
-def _check_params(params) -> np.ndarray:
+def _check_params(params: Params | None) -> np.ndarray:
     if params is None:
         params = Params()
     if not isinstance(params, Params):
@@ -36,7 +37,7 @@ def _check_params(params) -> np.ndarray:
     return params.to_array()
 
 
-def as_vector(name: str, value, size: int) -> np.ndarray:
+def as_vector(name: str, value: npt.ArrayLike, size: int) -> np.ndarray:
     """``value`` as a finite float64 vector of length ``size``, or a ValueError that says what is wrong."""
     try:
         a = np.asarray(value, dtype=np.float64)
@@ -49,7 +50,7 @@ def as_vector(name: str, value, size: int) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def as_scalar(name: str, value) -> float:
+def as_scalar(name: str, value: Any) -> float:
     """``value`` as a finite float, or a ValueError that names it and says what is wrong. A string is refused
     (``'3'`` is not read as 3: a number given as text is more often a mistake than a convenience)."""
     if isinstance(value, (str, bytes)):
@@ -63,7 +64,7 @@ def as_scalar(name: str, value) -> float:
     return v
 
 
-def _fluid(fluid_mass, params_array) -> float:
+def _fluid(fluid_mass: float, params_array: np.ndarray) -> float:
     mf = as_scalar("fluid_mass", fluid_mass)
     if not 0.0 <= mf <= params_array[K.P_MFMAX]:
         raise ValueError(f"fluid_mass must lie in [0, {params_array[K.P_MFMAX]}] kg (bellows capacity and "
@@ -71,7 +72,8 @@ def _fluid(fluid_mass, params_array) -> float:
     return mf
 
 
-def _inputs(q, qdot, fluid_mass, params):
+def _inputs(q: npt.ArrayLike, qdot: npt.ArrayLike | None, fluid_mass: float,
+            params: Params | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     p = _check_params(params)
     q = as_vector("q", q, 5)
     qd = np.zeros(5) if qdot is None else as_vector("qdot", qdot, 5)
@@ -79,7 +81,8 @@ def _inputs(q, qdot, fluid_mass, params):
     return p, q, qd, mf
 
 
-def _mass_bias(q, qdot, fluid_mass, params):
+def _mass_bias(q: npt.ArrayLike, qdot: npt.ArrayLike | None, fluid_mass: float,
+               params: Params | None) -> tuple[np.ndarray, np.ndarray]:
     p, q, qd, mf = _inputs(q, qdot, fluid_mass, params)
     M = np.empty((5, 5))
     b = np.empty(5)
@@ -87,23 +90,26 @@ def _mass_bias(q, qdot, fluid_mass, params):
     return M, b
 
 
-def mass_matrix(q, fluid_mass: float, params: Params | None = None) -> np.ndarray:
+def mass_matrix(q: npt.ArrayLike, fluid_mass: float, params: Params | None = None) -> np.ndarray:
     """The 5x5 mass matrix M(q, m_f) for q = [y, theta, q1, q2, q3] with fluid_mass in the bellows."""
     return _mass_bias(q, None, fluid_mass, params)[0]
 
 
-def bias_forces(q, qdot, fluid_mass: float, params: Params | None = None) -> np.ndarray:
+def bias_forces(q: npt.ArrayLike, qdot: npt.ArrayLike, fluid_mass: float, params: Params | None = None) -> np.ndarray:
     """Coriolis, centrifugal and gravity forces b(q, q', m_f), so that M q'' + b = Q."""
     return _mass_bias(q, qdot, fluid_mass, params)[1]
 
 
-def body_points(q, params: Params | None = None) -> dict[str, np.ndarray]:
+def body_points(q: npt.ArrayLike, params: Params | None = None) -> dict[str, np.ndarray]:
     """World (x, y) positions of the base COM, both pivots, the elbow, the payload and the bellows tip."""
     p = _check_params(params)
     q = as_vector("q", q, 5)
     y, th, q1, q2, q3 = q
     base = np.array([0.0, y])
-    e = lambda a: np.array([math.cos(a), math.sin(a)])  # noqa: E731
+
+    def e(a: float) -> np.ndarray:
+        return np.array([math.cos(a), math.sin(a)])
+
     main_pivot = base + p[K.P_R0] * e(th + p[K.P_PHI0])
     elbow = main_pivot + p[K.P_L1] * e(th + p[K.P_PHI0] + q1)
     payload = elbow + p[K.P_L2] * e(th + p[K.P_PHI0] + q1 + q2)
@@ -113,7 +119,8 @@ def body_points(q, params: Params | None = None) -> dict[str, np.ndarray]:
             "comp_pivot": comp_pivot, "tip": tip}
 
 
-def arm_moments(q, qdot=None, qddot=None, fluid_mass: float = 5.0,
+def arm_moments(q: npt.ArrayLike, qdot: npt.ArrayLike | None = None, qddot: npt.ArrayLike | None = None,
+                fluid_mass: float = 5.0,
                 params: Params | None = None) -> tuple[float, float, float]:
     """(T_main, T_comp, F_arm_y): the arms' moments on the base about its COM and their vertical force.
 
@@ -125,7 +132,7 @@ def arm_moments(q, qdot=None, qddot=None, fluid_mass: float = 5.0,
     return float(t_main), float(t_comp), float(f_arm)
 
 
-def mechanical_energy(q, qdot, fluid_mass: float, params: Params | None = None) -> float:
+def mechanical_energy(q: npt.ArrayLike, qdot: npt.ArrayLike, fluid_mass: float, params: Params | None = None) -> float:
     """Kinetic + gravitational + suspension-spring + end-stop-spring energy [J]."""
     p, q, qd, mf = _inputs(q, qdot, fluid_mass, params)
     M = np.empty((5, 5))
@@ -253,7 +260,7 @@ class Simulator:
     @property
     def state(self) -> np.ndarray:
         """Copy of [y, theta, q3, y', theta', q3', fluid_mass, valve_opening]."""
-        return self._b.X[0].copy()
+        return self._b.X[0, :].copy()
 
     @property
     def t(self) -> float:
@@ -316,7 +323,7 @@ class Simulator:
         K.sensors(t, self._b.X[0], eq.tau3, 0.0, self._b.plans[0], p, self._b.S[0])
         return eq
 
-    def set_state(self, x, t: float | None = None) -> None:
+    def set_state(self, x: npt.ArrayLike, t: float | None = None) -> None:
         """Overwrite the state vector (layout of :attr:`state`)."""
         x = as_vector("state", x, K.NX)
         if not 0.0 <= x[K.X_MF] <= self.params.fluid_max:
@@ -342,7 +349,7 @@ class Simulator:
         K.step_batch(b.X, b.T, b.tau3, b.u, b.plans, b.P, self.dt, self.n_substeps, b.S)
         return Sensors.from_row(b.S[0])
 
-    def derivative(self, t: float, x, tau3: float, valve: float = 0.0) -> np.ndarray:
+    def derivative(self, t: float, x: npt.ArrayLike, tau3: float, valve: float = 0.0) -> np.ndarray:
         """dx/dt of a state vector: the kernel's own right-hand side (for reference integrators)."""
         dx = np.empty(K.NX)
         K.derivative(float(t), as_vector("state", x, K.NX), float(tau3), float(valve), self._b.plans[0],
@@ -356,7 +363,7 @@ def _rk4_growth(z: np.ndarray) -> np.ndarray:
     return np.abs(1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24)
 
 
-def stiffest_modes(q, fluid_mass: float, params: Params | None = None) -> np.ndarray:
+def stiffest_modes(q: npt.ArrayLike, fluid_mass: float, params: Params | None = None) -> np.ndarray:
     """Eigenvalues [1/s] of the free coordinates' (y, theta, q3) linearised dynamics at configuration q:
     the mass matrix's free block against the suspension's springs and dampers and the end stops' (taken as
     engaged, the stiffest case). Gravity's small geometric stiffness is left out."""
@@ -382,15 +389,16 @@ def stiffest_modes(q, fluid_mass: float, params: Params | None = None) -> np.nda
         Li = np.linalg.inv(np.linalg.cholesky(M))
     except np.linalg.LinAlgError:   # not positive definite (degenerate masses): the generalised problem
         from scipy.linalg import eigvals
-        lam = eigvals(np.block([[np.zeros((3, 3)), np.eye(3)], [-Kf, -Cf]]),
-                      np.block([[np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M]]))
-        return lam[np.isfinite(lam)]
-    A = np.block([[np.zeros((3, 3)), np.eye(3)], [-(Li @ Kf @ Li.T), -(Li @ Cf @ Li.T)]])
-    lam = np.linalg.eigvals(A)
-    return lam[np.isfinite(lam)]
+        lam: np.ndarray = eigvals(np.block([[np.zeros((3, 3)), np.eye(3)], [-Kf, -Cf]]),
+                                  np.block([[np.eye(3), np.zeros((3, 3))], [np.zeros((3, 3)), M]]))
+    else:
+        A = np.block([[np.zeros((3, 3)), np.eye(3)], [-(Li @ Kf @ Li.T), -(Li @ Cf @ Li.T)]])
+        lam = np.linalg.eigvals(A)
+    finite: np.ndarray = lam[np.isfinite(lam)]
+    return finite
 
 
-def check_substep(q, fluid_mass: float, params: Params, substep: float, dt: float = DEFAULT_DT) -> None:
+def check_substep(q: npt.ArrayLike, fluid_mass: float, params: Params, substep: float, dt: float = DEFAULT_DT) -> None:
     """ValueError unless RK4 at ``substep`` integrates every mode of :func:`stiffest_modes` stably; the
     message names the largest stable substep that divides the control period ``dt``."""
     lam = stiffest_modes(q, fluid_mass, params)

@@ -125,7 +125,7 @@ class MotionPlan:
         times = [float(t) for t in times]
         if not (len(times) == len(q1) == len(q2)) or len(times) < 1:
             raise ValueError("times, q1 and q2 must have the same, non-zero length")
-        segs = ([], [])
+        segs: tuple[list[Segment], list[Segment]] = ([], [])
         for j, qs in enumerate((q1, q2)):
             for i in range(len(times) - 1):
                 if qs[i + 1] != qs[i]:
@@ -135,13 +135,13 @@ class MotionPlan:
     def __repr__(self) -> str:
         return f"MotionPlan(starts={self.starts}, segments={self.segments})"
 
-    def __eq__(self, other) -> bool:
+    def __eq__(self, other: object) -> bool:
         return isinstance(other, MotionPlan) and self.starts == other.starts and self.segments == other.segments
 
     def __hash__(self) -> int:
         return hash((self.starts, self.segments))
 
-    def __reduce__(self):
+    def __reduce__(self) -> tuple[type[MotionPlan], tuple[float, float, tuple[Segment, ...], tuple[Segment, ...], int]]:
         return (MotionPlan, (self.starts[0], self.starts[1], self.segments[0], self.segments[1],
                              self.array.shape[1]))
 

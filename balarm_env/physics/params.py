@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -157,7 +158,7 @@ class Params:
         """k1 h1² + k2 h2² (docs/model.md; the paper's Eq. 11 prints a minus sign) [N·m/rad]."""
         return self.spring_k1 * self.spring_h1 ** 2 + self.spring_k2 * self.spring_h2 ** 2
 
-    def replace(self, **changes) -> "Params":
+    def replace(self, **changes: Any) -> "Params":
         """A copy with some fields changed (validated). Unknown names raise ``TypeError``."""
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(changes) - names)
