@@ -146,8 +146,8 @@ def base_frequencies(params: Params | None = None) -> tuple[float, float]:
 
     The kernel's dynamics (:meth:`Simulator.derivative`) linearised by central differences about the static
     equilibrium of the paper's start (q3 = 0, 5 kg in the bellows, the compensating torque held); its two
-    oscillating modes are pitch and bounce (2.2737 and 8.1696 Hz for the nominal parameters, README:
-    "bounce and pitch frequencies of the analytic linear model"). They only normalise the terminal cost's
+    oscillating modes are pitch and bounce (2.2737 and 8.1696 Hz for the nominal parameters, docs/model.md,
+    "What the tests prove"). They only normalise the terminal cost's
     rate terms, so they are rounded to 0.01 Hz (2.27 and 8.17 Hz, as the MPC has always used them): the
     cost does not move with the last digits of the linearisation.
     """
