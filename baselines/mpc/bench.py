@@ -35,9 +35,9 @@ def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=
             if term or trunc:
                 break
         env.close()
-        t = np.array(times) * 1e3
-        out[name] = {"mean_ms": float(t.mean()), "median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
-                     "steps": len(t), "horizon": pol.config.horizon}
+        ms = np.array(times) * 1e3
+        out[name] = {"mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+                     "p95_ms": float(np.percentile(ms, 95)), "steps": len(ms), "horizon": pol.config.horizon}
     return out
 
 

@@ -173,6 +173,7 @@ class MPC(_MPCBase):
     """
 
     name = "mpc"
+    config: SensorMPCConfig
     config_class = SensorMPCConfig
     defaults = SensorMPCConfig.defaults()
 
