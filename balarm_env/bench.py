@@ -15,11 +15,16 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ._jit import njit
 from ._paths import file_arg
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 _STARTUP = """
 import time, sys
@@ -41,10 +46,10 @@ def _startup_time(cache_dir: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def time_single(env, n_steps: int, seed: int = 0) -> float:
+def time_single(env: gym.Env[Any, Any], n_steps: int, seed: int = 0) -> float:
     """Mean seconds per env.step over n_steps random actions (resets excluded)."""
     rng = np.random.default_rng(seed)
-    space = env.action_space
+    space: Any = env.action_space   # a Discrete (n) or a Box (low, high, shape), read by duck typing
     if hasattr(space, "n"):
         actions = rng.integers(0, space.n, n_steps)
     else:
@@ -61,10 +66,10 @@ def time_single(env, n_steps: int, seed: int = 0) -> float:
     return total / n_steps
 
 
-def time_vector(venv, n_steps: int, seed: int = 0) -> float:
+def time_vector(venv: gym.vector.VectorEnv[Any, Any, Any], n_steps: int, seed: int = 0) -> float:
     """Env-steps per second of a vector env over n_steps batched random steps (autoresets included)."""
     rng = np.random.default_rng(seed)
-    space = venv.single_action_space
+    space: Any = venv.single_action_space   # as in time_single
     n = venv.num_envs
     if hasattr(space, "n"):
         actions = rng.integers(0, space.n, (n_steps, n))
@@ -99,7 +104,7 @@ def time_kernel(n: int = 1024, reps: int = 50) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _spin(n):
+def _spin(n: int) -> float:
     s = 0.0
     for i in range(n):
         s += math.sin(i * 1e-3) * math.cos(i * 2e-3)
@@ -127,13 +132,13 @@ def parallel_ceiling(n: int = 5_000_000, reps: int = 3) -> float:
     return best
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False) -> dict[str, Any]:
     import gymnasium as gym
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
     import balarm_env  # noqa: F401
     n_single = 5_000 if quick else 30_000
-    res: dict = {}
+    res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
         res["compile_cold_s"] = _startup_time(d)
         res["import_cached_s"] = min(_startup_time(d) for _ in range(3))
@@ -163,7 +168,7 @@ def run(quick: bool = False) -> dict:
     return res
 
 
-def table(res: dict) -> str:
+def table(res: dict[str, Any]) -> str:
     p = res["pendulum_step_us"]
     c = res["cartpole_vector_env_steps_per_s"]
     v = res["vector_env_steps_per_s"]
@@ -195,7 +200,7 @@ def table(res: dict) -> str:
     return "\n".join(rows)
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="balarm bench", description=__doc__)
     ap.add_argument("--json", default=None, type=file_arg,
                     help="write the numbers to this JSON file (checked before the benchmark runs)")

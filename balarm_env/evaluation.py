@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ SETTLE_THRESHOLD = 0.5  # N m
 AFTER_S = 1.0           # rms_pitch_after_1s starts here [s]
 
 
-def episode_metrics(trace: dict) -> dict:
+def episode_metrics(trace: dict[str, Any]) -> dict[str, Any]:
     """Metrics of one episode from its trace.
 
     ``trace`` holds arrays over the steps (one sample after each step): ``reward``, ``pitch``, ``bounce``,
@@ -66,7 +67,8 @@ _TRACE_KEYS = ("pitch", "bounce", "t_arms", "tau3", "q3_rate", "fluid_mass", "ti
                "valve_opening", "tau1", "tau2", "q3")
 
 
-def run_episode(env: gym.Env, policy, seed: int, options: dict | None = None, on_step=None) -> dict:
+def run_episode(env: gym.Env[Any, Any], policy: Any, seed: int, options: dict[str, Any] | None = None,
+                on_step: Callable[[gym.Env[Any, Any], int], object] | None = None) -> dict[str, Any]:
     """Run one episode; return its trace (see :func:`episode_metrics`) with extra plotting series.
 
     A policy with a ``bind(env)`` method (``mpc-oracle`` reads the true task; ``mpc`` the reward weights)
@@ -112,7 +114,7 @@ def check_env_id(env_id: str) -> str:
     return env_id
 
 
-def with_observation_kwargs(policy, env_kwargs: dict | None) -> dict:
+def with_observation_kwargs(policy: Any, env_kwargs: dict[str, Any] | None) -> dict[str, Any]:
     """``env_kwargs`` plus the env keywords that ``policy``'s observations need (its ``observation_kwargs``,
     e.g. ``observe_action=True`` for an agent trained on the 26-entry observation); a contradiction is a
     ValueError."""
@@ -125,12 +127,12 @@ def with_observation_kwargs(policy, env_kwargs: dict | None) -> dict:
     return out
 
 
-def _make_env(env_id: str, env_kwargs: dict | None) -> gym.Env:
+def _make_env(env_id: str, env_kwargs: dict[str, Any] | None) -> gym.Env[Any, Any]:
     return gym.make(check_env_id(env_id), **(env_kwargs or {}))
 
 
-def evaluate(policy, env_id: str, episodes: int, seed: int, env_kwargs: dict | None = None,
-             policy_name: str | None = None, keep_traces: bool = False) -> dict:
+def evaluate(policy: Any, env_id: str, episodes: int, seed: int, env_kwargs: dict[str, Any] | None = None,
+             policy_name: str | None = None, keep_traces: bool = False) -> dict[str, Any]:
     """Score ``policy`` on ``episodes`` episodes with seeds seed, seed+1, ...; the harness's JSON layout."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -170,7 +172,7 @@ def _fmt(v: float) -> str:
     return f"{v:.3e}"
 
 
-def format_table(results: list[dict]) -> str:
+def format_table(results: list[dict[str, Any]]) -> str:
     """A Markdown table: one row per result, mean ± std of every metric (and the median decision time)."""
     timed = all("us_per_action" in r for r in results)
     head = "| policy | env | " + " | ".join(f"{k} [{_UNITS[k]}]" if _UNITS[k] else k for k in METRICS) + \
@@ -189,7 +191,7 @@ def format_table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
-def save_json(result: dict, path: str | Path) -> None:
+def save_json(result: dict[str, Any], path: str | Path) -> None:
     clean = {k: v for k, v in result.items() if k != "traces"}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(clean, indent=2))

@@ -3,6 +3,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    import numpy as np
 
 __all__ = ["FORMATS", "check_video_path", "record", "save"]
 
@@ -30,7 +35,7 @@ def check_video_path(out: str | Path) -> Path:
     return out
 
 
-def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
+def record(policy: Any, env_id: str, seed: int = 0, every: int = 4) -> list[np.ndarray]:
     """Frames of one episode of ``policy`` (an object with ``predict``): after the reset and every ``every`` steps."""
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     import gymnasium as gym
@@ -39,9 +44,9 @@ def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
     env = gym.make(env_id, render_mode="rgb_array", **with_observation_kwargs(policy, None))
-    frames: list = []
+    frames: list[Any] = []   # what env.render() gives: (H, W, 3) uint8 arrays
 
-    def grab(e, k):
+    def grab(e: gym.Env[Any, Any], k: int) -> None:
         if k % every == 0:
             frames.append(e.render())
 
@@ -52,7 +57,7 @@ def record(policy, env_id: str, seed: int = 0, every: int = 4) -> list:
     return frames
 
 
-def save(frames: list, out: str | Path, fps: float) -> Path:
+def save(frames: list[Any], out: str | Path, fps: float) -> Path:
     """Write frames to ``out``: ``.gif``, or ``.mp4`` (needs imageio-ffmpeg)."""
     import imageio.v2 as imageio
     out = check_video_path(out)

@@ -5,12 +5,13 @@ task class only says which task it resets to and which action it takes.
 """
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import textwrap
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 from gymnasium import spaces
 
 from ..physics import Params
@@ -18,10 +19,13 @@ from .core import BatchEngine, EnvConfig, Task
 from .observation import ALL_HIGH, ALL_LOW, markdown_table, obs_size
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
 
+if TYPE_CHECKING:
+    from .rendering import Renderer
+
 __all__ = ["BalArmBaseEnv", "BalArmEnv", "BalArmFixedMassEnv", "BalArmRandomEnv", "OracleState", "check_action"]
 
 
-def check_action(action, shape: tuple) -> np.ndarray:
+def check_action(action: npt.ArrayLike, shape: tuple[int, ...]) -> np.ndarray:
     """The action as an array of the given shape; ValueError for a wrong shape or a non-numeric action.
 
     Finiteness is checked, and clipping to [-1, 1] done, by the compiled step (before it steps).
@@ -60,7 +64,7 @@ def _read_only(a: np.ndarray) -> np.ndarray:
     return a
 
 
-class BalArmBaseEnv(gym.Env):
+class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
     """Shared machinery of the BalArm environments (not registered itself)."""
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -75,11 +79,11 @@ class BalArmBaseEnv(gym.Env):
         self.config = EnvConfig.from_kwargs(type(self).__name__, config)
         self.config = self.config.replace(params=self._adapt_params(self.config.params))
         n_act = 2 if self.hydraulics else 1
-        self.action_space = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
+        self.action_space: spaces.Box = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
         n_obs = obs_size(self.config.observe_action)
         self.observation_space = spaces.Box(ALL_LOW[:n_obs], ALL_HIGH[:n_obs], dtype=np.float32)
         self._engine = BatchEngine(1, self.config)
-        self._renderer = None
+        self._renderer: Renderer | None = None
         self.task: Task | None = None
         self._ended = False      # the episode terminated: step() needs a reset() first
         self._closed = False
@@ -88,7 +92,7 @@ class BalArmBaseEnv(gym.Env):
     def _adapt_params(self, params: Params) -> Params:
         return params
 
-    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
+    def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
         """The task of the next episode; every random draw comes from ``rng``."""
         raise NotImplementedError
 
@@ -98,7 +102,8 @@ class BalArmBaseEnv(gym.Env):
             raise gym.error.ClosedEnvironmentError(f"{what}() called after close(); make a new env "
                                                    "(gym.make) to go on")
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         self._check_open("reset")
         super().reset(seed=seed)
         self.task = self._make_task(options, self.np_random)
@@ -110,7 +115,7 @@ class BalArmBaseEnv(gym.Env):
             self.render()
         return e.obs[0].astype(np.float32), info
 
-    def step(self, action):
+    def step(self, action: npt.ArrayLike) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._check_open("step")
         if self.task is None:
             raise gym.error.ResetNeeded("call reset() before step()")
@@ -146,25 +151,29 @@ class BalArmBaseEnv(gym.Env):
                            action=_read_only(e.act[0]), params=_read_only(e.P[0]), plan=_read_only(e.plans[0]),
                            task=self.task)
 
-    def render(self):
+    # gymnasium types Env.render's result with a TypeVar (RenderFrame) bound to no argument, which no concrete
+    # return type matches
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
         self._check_open("render")
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
+        if self.task is None:   # (nothing to draw: the renderer would fail on the missing task)
+            raise gym.error.ResetNeeded("call reset() before render()")
         if self._renderer is None:
             from .rendering import Renderer
             self._renderer = Renderer(self.render_mode, self.metadata["render_fps"])
         e = self._engine
         return self._renderer.draw(self.task, e.X[0], e.S[0], e.T[0], e.act[0])
 
-    def close(self):
+    def close(self) -> None:
         """Release the renderer; the env cannot be used after it (reset, step and render raise)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
         self._closed = True
 
-    def __getstate__(self):
+    def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_renderer"] = None
         return state
@@ -271,7 +280,7 @@ class BalArmEnv(BalArmBaseEnv):
       given as a string (`stiffness_scale='2'`) is refused like every other.
     """
 
-    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
+    def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
         return paper_task(self.config.params, check_options(options))
 
 
@@ -311,7 +320,7 @@ class BalArmFixedMassEnv(BalArmBaseEnv):
     def _adapt_params(self, params: Params) -> Params:
         return params.replace(max_flow=0.0)
 
-    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
+    def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
         options = check_options(options, ("plan", "q3_start", "payload_mass", "stiffness_scale"))
         return paper_task(self.config.params, {**options, "fluid_start": 5.0})
 
@@ -362,7 +371,7 @@ class BalArmRandomEnv(BalArmBaseEnv):
     - v0: initial version; `info` changed as in `BalArm-v0`'s history.
     """
 
-    def __init__(self, render_mode: str | None = None, *, task_ranges: RandomTaskRanges | dict | None = None,
+    def __init__(self, render_mode: str | None = None, *, task_ranges: RandomTaskRanges | dict[str, Any] | None = None,
                  **kwargs: Any) -> None:
         super().__init__(render_mode, **kwargs)
         if task_ranges is None:
@@ -373,10 +382,11 @@ class BalArmRandomEnv(BalArmBaseEnv):
             raise TypeError(f"task_ranges must be a RandomTaskRanges or a dict, got {type(task_ranges).__name__}")
         self.task_ranges = task_ranges
 
-    def _make_task(self, options: dict | None, rng: np.random.Generator) -> Task:
+    def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
         return draw_random_task(rng, self.config.params, self.task_ranges, check_options(options),
                                 self.config.pitch_limit)
 
 
 # The observation table is generated from the one layout (observation.OBS_FIELDS), never written by hand.
-BalArmEnv.__doc__ = BalArmEnv.__doc__.replace("    <observation table>", textwrap.indent(markdown_table(), "    "))
+if BalArmEnv.__doc__:   # (None under python -OO)
+    BalArmEnv.__doc__ = BalArmEnv.__doc__.replace("    <observation table>", textwrap.indent(markdown_table(), "    "))

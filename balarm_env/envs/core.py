@@ -10,10 +10,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, SupportsInt
 
 import numpy as np
 
-from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion, static_equilibrium
+from ..physics import (DEFAULT_DT, DEFAULT_SUBSTEP, Equilibrium, MotionPlan, Params, paper_motion,
+                       static_equilibrium)
 from ..physics.model import check_substep
 from .._jit import njit
 from ..physics import kernel as K
@@ -21,6 +23,11 @@ from .observation import (ALL_HIGH, ALL_LOW, ALL_SCALES, NOBS_ALL, O_ARM_FORCE, 
                           O_OPENING, O_PITCH, O_PITCH_RATE, O_PREV_TORQUE, O_PREV_VALVE, O_PREVIEW_Q1, O_PREVIEW_Q2,
                           O_Q1, O_Q1_RATE, O_Q2, O_Q2_RATE, O_Q3, O_Q3_RATE, O_T_ARMS, OBS_HIGH, OBS_INDEX, OBS_LOW,
                           OBS_NAMES, OBS_SCALES, PREVIEW_TIMES, obs_size)
+
+if TYPE_CHECKING:
+    from concurrent.futures import ThreadPoolExecutor
+
+Array = K.Array   # float64 arrays (the compiled functions' annotations are for the type checker only)
 
 __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
            "FAILURES", "failure_name", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
@@ -36,7 +43,7 @@ NRW = len(REWARD_PARTS)
 FAILURES = ("", "pitch_limit", "non_finite", "diverged")
 
 
-def failure_name(code) -> str:
+def failure_name(code: SupportsInt) -> str:
     """The name of an ``info["failure_code"]`` (``""`` for none), e.g. ``failure_name(1) == "pitch_limit"``."""
     return FAILURES[int(code)]
 
@@ -52,12 +59,12 @@ _C_PREV = 8  # then len(PREVIEW_TIMES) horizons
 NC = _C_PREV + len(PREVIEW_TIMES)
 
 
-def _positive(name, v):
+def _positive(name: str, v: object) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
 
 
-def _nonneg(name, v):
+def _nonneg(name: str, v: object) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
         raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
 
@@ -80,7 +87,7 @@ class EnvConfig:
     observe_action: bool = False
 
     @classmethod
-    def from_kwargs(cls, env_name: str, kwargs: dict) -> "EnvConfig":
+    def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> "EnvConfig":
         """The config of an env's keyword arguments; an unknown name is a TypeError listing the valid ones."""
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(kwargs) - set(names))
@@ -124,7 +131,7 @@ class EnvConfig:
         a[_C_PREV:] = PREVIEW_TIMES
         return a
 
-    def replace(self, **kw) -> "EnvConfig":
+    def replace(self, **kw: Any) -> "EnvConfig":
         return dataclasses.replace(self, **kw)
 
 
@@ -165,7 +172,7 @@ NR = R_OBS + NOBS_ALL                     # unless observe_action)
 
 
 @_internal
-def _observe(row, plan, p, C, lo, hi):
+def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) -> None:
     """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
@@ -197,7 +204,7 @@ def _observe(row, plan, p, C, lo, hi):
 
 
 @_internal
-def _info(row):
+def _info(row: Array) -> None:
     x = row[R_X:R_X + K.NX]
     s = row[R_S:R_S + K.NS]
     f = row[R_INFO:R_INFO + len(INFO_KEYS)]
@@ -218,7 +225,7 @@ def _info(row):
 
 
 @_internal
-def _reward(row, u, C):
+def _reward(row: Array, u: float, C: Array) -> None:
     """Status, the reward's parts (RW_*) and their sum, from the row's state after a step."""
     terms = row[R_INFO:R_INFO + NRW]
     th = row[R_X + K.X_TH] / C[_C_PS]
@@ -236,7 +243,7 @@ def _reward(row, u, C):
 
 
 @_internal
-def _sum_reward(row):
+def _sum_reward(row: Array) -> None:
     total = 0.0
     for j in range(NRW):
         total += row[R_INFO + j]
@@ -244,7 +251,7 @@ def _sum_reward(row):
 
 
 @njit(cache=True)
-def actions_finite(B):
+def actions_finite(B: Array) -> bool:
     """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
     for i in range(B.shape[0]):
         for j in range(2):
@@ -254,7 +261,8 @@ def actions_finite(B):
 
 
 @njit(cache=True, nogil=True)
-def env_step_rows(B, plans, P, C, lo, hi, dt, n_sub, first, last):
+def env_step_rows(B: Array, plans: Array, P: Array, C: Array, lo: Array, hi: Array, dt: float, n_sub: int,
+                  first: int, last: int) -> None:
     """One control step of rows first..last-1 of B (actions already checked finite): physics, then status,
     reward parts, observation and info. Rows are independent, so disjoint ranges may run in parallel
     threads (the GIL is released) and give the same bits as one call over all rows.
@@ -326,7 +334,7 @@ class BatchEngine:
             raise ValueError(f"num_threads must be a positive integer, got {num_threads!r}")
         self.n = n
         self.num_threads = int(num_threads)
-        self._pool = None
+        self._pool: ThreadPoolExecutor | None = None
         self.config = config
         self.max_segments = max_segments
         self.B = np.zeros((n, NR))
@@ -336,7 +344,7 @@ class BatchEngine:
         self.tasks: list[Task | None] = [None] * n
         self.dt = DEFAULT_DT
         self.n_sub = config.n_substeps
-        self._cache: dict = {}
+        self._cache: dict[Task, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._views()
 
     def _views(self) -> None:
@@ -352,7 +360,7 @@ class BatchEngine:
         self.reward = B[:, R_REWARD]
         self.obs = B[:, R_OBS:R_OBS + obs_size(self.config.observe_action)]
 
-    def __getstate__(self):
+    def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         for k in ("X", "T", "Y0", "act", "S", "status", "info", "terms", "reward", "obs"):
             state.pop(k)
@@ -360,11 +368,11 @@ class BatchEngine:
         state["_pool"] = None
         return state
 
-    def __setstate__(self, state):
+    def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._views()
 
-    def _prepared(self, task: Task):
+    def _prepared(self, task: Task) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(initial row, padded plan, params array) of a task; repeated tasks come from a small cache."""
         hit = self._cache.get(task)
         if hit is None:
@@ -380,7 +388,7 @@ class BatchEngine:
             self._cache[task] = hit
         return hit
 
-    def _check_start(self, task: Task, eq) -> None:
+    def _check_start(self, task: Task, eq: Equilibrium) -> None:
         """ValueError for a task the engine cannot run: RK4 unstable at the substep, or a start outside the
         model's range or already beyond the pitch limit (the episode would end on its first step)."""
         if abs(eq.y) > DIVERGED_BOUNCE:
@@ -438,7 +446,7 @@ class BatchEngine:
         env_step_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub, 0, self.n)
         return True
 
-    def info_row(self, i: int) -> dict:
+    def info_row(self, i: int) -> dict[str, Any]:
         """The physical quantities users plot, and the reward parts, for row i."""
         info = dict(zip(INFO_KEYS, self.info[i].tolist()))
         info["failure_code"] = int(self.status[i])   # FAILURES[code] is its name

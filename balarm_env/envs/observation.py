@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["ObsField", "OBS_FIELDS", "ACTION_FIELDS", "ALL_FIELDS", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES",
            "OBS_LOW", "OBS_HIGH", "NOBS", "NOBS_ALL", "ALL_SCALES", "ALL_LOW", "ALL_HIGH", "obs_size",
@@ -113,12 +114,33 @@ class Readings:
     ``t + PREVIEW_TIMES`` [rad], shape (N, len(PREVIEW_TIMES)).
     """
 
+    # the attributes __init__ sets, for the type checker (prev_torque and prev_valve: with observe_action only)
+    n: int
+    bounce_dev: np.ndarray
+    pitch: np.ndarray
+    bounce_rate: np.ndarray
+    pitch_rate: np.ndarray
+    q1: np.ndarray
+    q2: np.ndarray
+    q1_rate: np.ndarray
+    q2_rate: np.ndarray
+    q3: np.ndarray
+    q3_rate: np.ndarray
+    fluid_mass: np.ndarray
+    valve_opening: np.ndarray
+    error_torque: np.ndarray
+    arm_force: np.ndarray
+    preview_q1: np.ndarray
+    preview_q2: np.ndarray
+    prev_torque: np.ndarray
+    prev_valve: np.ndarray
+
     def __init__(self, values: dict[str, np.ndarray]) -> None:
         self.__dict__.update(values)
         self.n = len(values["pitch"])
 
 
-def decode(obs, fluid_max: float) -> Readings:
+def decode(obs: npt.ArrayLike, fluid_max: float) -> Readings:
     """Physical readings of observations of shape (NOBS,) or (N, NOBS); ``fluid_max`` [kg] of the env's params.
 
     Observations with the action entries (NOBS_ALL wide, ``observe_action=True``) also give ``prev_torque``

@@ -3,12 +3,17 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from gymnasium.error import DependencyNotInstalled
 
 from ..physics import body_points
 from ..physics import kernel as K
+
+if TYPE_CHECKING:
+    from .core import Task
 
 W, H = 640, 480
 SCALE = 220.0                 # pixels per metre
@@ -37,10 +42,10 @@ class Renderer:
             self.clock = pygame.time.Clock()
         self.surface = pygame.Surface((W, H))
 
-    def _px(self, p, y0):
+    def _px(self, p: Sequence[float] | np.ndarray, y0: float) -> tuple[float, float]:
         return (ORIGIN[0] + SCALE * p[0], ORIGIN[1] - SCALE * (p[1] - y0))
 
-    def draw(self, task, x, s, t, act):
+    def draw(self, task: Task, x: np.ndarray, s: np.ndarray, t: float, act: np.ndarray) -> np.ndarray | None:
         pg = self.pg
         surf = self.surface
         surf.fill((250, 250, 248))
@@ -99,6 +104,6 @@ class Renderer:
             return None
         return np.ascontiguousarray(np.transpose(pg.surfarray.pixels3d(surf), (1, 0, 2)), dtype=np.uint8)
 
-    def close(self):
+    def close(self) -> None:
         if self.mode == "human":
             self.pg.display.quit()

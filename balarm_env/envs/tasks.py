@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -30,18 +31,18 @@ TASK_OPTIONS = ("plan", "q3_start", "fluid_start", "payload_mass", "stiffness_sc
 class RandomTaskRanges:
     """Ranges of BalArmRandom-v0's task distribution (all uniform)."""
 
-    payload_range: tuple = (0.0, 15.0)              # payload mass [kg]
-    stiffness_scale_range: tuple = (0.8, 1.2)       # each spring's k, times its default (independently)
-    fluid_range: tuple = (2.0, 6.0)                 # initial bellows fluid [kg]
-    n_moves_range: tuple = (1, 3)                   # number of main-arm moves (integers, inclusive)
-    max_turn: float = 60.0 * DEG                    # largest turn of each joint in one move [rad]
-    move_duration_range: tuple = (1.0, 5.0)         # duration of one move [s]
-    first_move_range: tuple = (0.2, 1.5)            # start time of the first move [s]
-    pause_range: tuple = (0.0, 1.0)                 # rest between moves [s]
-    q1_range: tuple = (-30.0 * DEG, 50.0 * DEG)     # reachable range of main joint 1 (link 1 at 40°…120°)
-    q2_range: tuple = (-150.0 * DEG, 30.0 * DEG)    # reachable range of main joint 2
-    horizon: float = 10.0                           # every move ends by then [s]
-    start_pitch_fraction: float = 0.5               # start's static pitch at most this x pitch_limit
+    payload_range: tuple[float, float] = (0.0, 15.0)            # payload mass [kg]
+    stiffness_scale_range: tuple[float, float] = (0.8, 1.2)     # each spring's k, times its default (independently)
+    fluid_range: tuple[float, float] = (2.0, 6.0)               # initial bellows fluid [kg]
+    n_moves_range: tuple[int, int] = (1, 3)                     # number of main-arm moves (integers, inclusive)
+    max_turn: float = 60.0 * DEG                                # largest turn of each joint in one move [rad]
+    move_duration_range: tuple[float, float] = (1.0, 5.0)       # duration of one move [s]
+    first_move_range: tuple[float, float] = (0.2, 1.5)          # start time of the first move [s]
+    pause_range: tuple[float, float] = (0.0, 1.0)               # rest between moves [s]
+    q1_range: tuple[float, float] = (-30.0 * DEG, 50.0 * DEG)   # reachable range of main joint 1 (link 1 at 40°…120°)
+    q2_range: tuple[float, float] = (-150.0 * DEG, 30.0 * DEG)  # reachable range of main joint 2
+    horizon: float = 10.0                                       # every move ends by then [s]
+    start_pitch_fraction: float = 0.5                           # start's static pitch at most this x pitch_limit
 
     def __post_init__(self) -> None:
         for name in ("payload_range", "stiffness_scale_range", "fluid_range", "n_moves_range",
@@ -65,7 +66,7 @@ class RandomTaskRanges:
             raise ValueError("task_ranges.move_duration_range must be positive")
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RandomTaskRanges":
+    def from_dict(cls, d: dict[str, Any]) -> "RandomTaskRanges":
         """From a dict of field values; an unknown key is a TypeError listing the fields."""
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))
@@ -74,14 +75,14 @@ class RandomTaskRanges:
         return cls(**d)
 
 
-def paper_task(params: Params, options: dict) -> Task:
+def paper_task(params: Params, options: dict[str, Any]) -> Task:
     """The paper's scenario, with any of TASK_OPTIONS fixed by ``options``."""
     params = _apply_param_options(params, options)
     plan = plan_from_option(options["plan"]) if "plan" in options else paper_motion()
     return Task(params, plan, float(options.get("q3_start", 0.0)), float(options.get("fluid_start", 5.0)))
 
 
-def check_options(options: dict | None, allowed=TASK_OPTIONS) -> dict:
+def check_options(options: dict[str, Any] | None, allowed: tuple[str, ...] = TASK_OPTIONS) -> dict[str, Any]:
     """The reset options, checked: known keys only, and each value of the right kind (numbers as floats,
     ``stiffness_scale`` as a pair of positive factors); a ValueError names the option and what it takes."""
     options = {} if options is None else options
@@ -101,11 +102,11 @@ def check_options(options: dict | None, allowed=TASK_OPTIONS) -> dict:
     return out
 
 
-def _number_option(name: str, value, unit: str) -> float:
+def _number_option(name: str, value: Any, unit: str) -> float:
     return as_scalar(f"reset option {name} [{unit}]", "a bool" if isinstance(value, bool) else value)
 
 
-def _scale_pair(value) -> tuple[float, float]:
+def _scale_pair(value: Any) -> tuple[float, float]:
     """One positive factor for both springs, or a (k1, k2) pair (numbers: a string or a bool is refused, as
     for every numeric option)."""
     try:
@@ -120,7 +121,7 @@ def _scale_pair(value) -> tuple[float, float]:
     return float(s[0]), float(s[1])
 
 
-def plan_from_option(value) -> MotionPlan:
+def plan_from_option(value: Any) -> MotionPlan:
     """A plan given as a MotionPlan or as waypoints {"times": [...], "q1": [...], "q2": [...]} [s, rad]."""
     if isinstance(value, MotionPlan):
         return value
@@ -130,8 +131,8 @@ def plan_from_option(value) -> MotionPlan:
                      f"(radians), got {value!r}")
 
 
-def _apply_param_options(params: Params, options: dict) -> Params:
-    changes = {}
+def _apply_param_options(params: Params, options: dict[str, Any]) -> Params:
+    changes: dict[str, Any] = {}
     if "payload_mass" in options:
         changes["payload_mass"] = options["payload_mass"]
     if "stiffness_scale" in options:
@@ -139,7 +140,7 @@ def _apply_param_options(params: Params, options: dict) -> Params:
     return params.replace(**changes) if changes else params
 
 
-def _scaled_springs(params: Params, scale) -> dict:
+def _scaled_springs(params: Params, scale: Any) -> dict[str, float]:
     """Params changes that scale the springs of ``params`` (the env's, 40 kN/m by default) by ``scale``
     (one factor or a pair)."""
     s = _scale_pair(scale)
@@ -181,7 +182,7 @@ def balance_margin(params: Params, plan: MotionPlan, horizon: float = 10.0) -> f
 def _draw_plan(rng: np.random.Generator, r: RandomTaskRanges) -> MotionPlan:
     q = [rng.uniform(*r.q1_range), rng.uniform(*r.q2_range)]
     starts = tuple(q)
-    segs = ([], [])
+    segs: tuple[list[Segment], list[Segment]] = ([], [])
     n_moves = int(rng.integers(r.n_moves_range[0], r.n_moves_range[1] + 1))
     t = rng.uniform(*r.first_move_range)
     for _ in range(n_moves):
@@ -198,7 +199,7 @@ def _draw_plan(rng: np.random.Generator, r: RandomTaskRanges) -> MotionPlan:
     return MotionPlan(starts[0], starts[1], segs[0], segs[1])
 
 
-def draw_random_task(rng: np.random.Generator, base: Params, ranges: RandomTaskRanges, options: dict,
+def draw_random_task(rng: np.random.Generator, base: Params, ranges: RandomTaskRanges, options: dict[str, Any],
                      pitch_limit: float, max_tries: int = 1000) -> Task:
     """Draw a balanceable task; any of TASK_OPTIONS in ``options`` is fixed instead of drawn."""
     for _ in range(max_tries):

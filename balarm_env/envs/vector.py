@@ -7,20 +7,21 @@ observation and reward (the same compiled step), and the same 1000-step time lim
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv, check_action
-from .core import INFO_KEYS, BatchEngine
+from .core import INFO_KEYS, BatchEngine, EnvConfig
 
 __all__ = ["BalArmVectorEnv", "make_balarm_vec", "make_fixed_mass_vec", "make_random_vec"]
 
-class BalArmVectorEnv(VectorEnv):
+class BalArmVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     """N independent BalArm environments in one batch (Gymnasium ``VectorEnv``).
 
     Its steps, resets and infos follow Gymnasium's vector semantics exactly, in both autoreset modes: it
@@ -72,10 +73,10 @@ class BalArmVectorEnv(VectorEnv):
         self._ready = False
 
     @property
-    def config(self):
+    def config(self) -> EnvConfig:
         return self.prototype.config
 
-    def _reset_row(self, i: int, options: dict | None) -> None:
+    def _reset_row(self, i: int, options: dict[str, Any] | None) -> None:
         task = self.prototype._make_task(options, self._rngs[i])
         self.engine.reset_row(i, task)
         self._elapsed[i] = 0
@@ -85,8 +86,10 @@ class BalArmVectorEnv(VectorEnv):
             raise gym.error.ClosedEnvironmentError(f"{what}() called after close(); make a new vector env "
                                                    "(gym.make_vec) to go on")
 
-    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | list[dict] | None = None):
+    def reset(self, *, seed: int | list[int | None] | None = None,
+              options: dict[str, Any] | list[dict[str, Any]] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         self._check_open("reset")
+        seeds: list[int | None]
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)):
@@ -101,7 +104,7 @@ class BalArmVectorEnv(VectorEnv):
         if isinstance(options, (list, tuple)):
             if len(options) != self.num_envs:
                 raise ValueError(f"options must be a dict or a list of {self.num_envs} dicts")
-            per_env = list(options)
+            per_env: list[dict[str, Any] | None] = list(options)
         else:
             per_env = [options] * self.num_envs
         for i in range(self.num_envs):
@@ -110,10 +113,11 @@ class BalArmVectorEnv(VectorEnv):
         self._ready = True
         return self.engine.obs.astype(np.float32), self._infos()
 
-    def _check_actions(self, actions) -> np.ndarray:
-        return check_action(actions, self.action_space.shape)
+    def _check_actions(self, actions: npt.ArrayLike) -> np.ndarray:
+        # (a Box: batch_space of the single env's Box, which its type does not say)
+        return check_action(actions, cast("tuple[int, ...]", self.action_space.shape))
 
-    def step(self, actions):
+    def step(self, actions: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One step of every sub-env, with Gymnasium's vector semantics (those of ``SyncVectorEnv``).
 
         ``NEXT_STEP``: a sub-env that ended on the previous step is reset instead of stepped (its action is
@@ -142,7 +146,7 @@ class BalArmVectorEnv(VectorEnv):
         if self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP:
             pending = np.nonzero(self._needs_reset)[0]
             for i in pending:
-                self._reset_row(i, None)
+                self._reset_row(int(i), None)
             rewards[pending] = 0.0
             terminated[pending] = False
             truncated[pending] = False
@@ -157,13 +161,13 @@ class BalArmVectorEnv(VectorEnv):
             final_obs[i] = last[i]
         final_info = self._infos(done)
         for i in np.nonzero(done)[0]:
-            self._reset_row(i, None)
+            self._reset_row(int(i), None)
         infos = {"final_obs": final_obs, "_final_obs": done.copy(), "final_info": final_info,
                  "_final_info": done.copy()}
         infos.update(self._infos())
         return e.obs.astype(np.float32), rewards, terminated, truncated, infos
 
-    def _infos(self, mask: np.ndarray | None = None) -> dict:
+    def _infos(self, mask: np.ndarray | None = None) -> dict[str, Any]:
         """The sub-envs' infos as Gymnasium's vector envs batch them: per key an array over the sub-envs
         (float64, ``failure_code`` int64) and its boolean mask ``_key``. With ``mask``, only those sub-envs
         carry the info; the others hold 0 and False, as ``SyncVectorEnv`` fills them."""
@@ -175,7 +179,7 @@ class BalArmVectorEnv(VectorEnv):
         else:
             block[:, ~mask] = 0.0
             codes[~mask] = 0
-        info: dict = {}
+        info: dict[str, Any] = {}
         for key, values in zip(INFO_KEYS, block):
             info[key] = values
             info[f"_{key}"] = mask.copy()

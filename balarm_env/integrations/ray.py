@@ -23,11 +23,15 @@ from __future__ import annotations
 
 import contextlib
 import os
-from typing import Any
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 
 import balarm_env
+
+if TYPE_CHECKING:
+    from ray._private.worker import BaseContext, RayContext
 
 __all__ = ["make_env", "register_envs", "ContextSeeded", "env_seed", "init_ray", "LOOPBACK"]
 
@@ -38,16 +42,17 @@ def env_seed(base: int, worker_index: int, vector_index: int) -> int:
     return int(base) + SEED_STRIDE * int(worker_index) + int(vector_index)
 
 
-class ContextSeeded(gym.Wrapper):
+class ContextSeeded(gym.Wrapper[Any, Any, Any, Any]):
     """Seeds the first reset from the worker and vector index when the caller gives no seed."""
 
-    def __init__(self, env: gym.Env, seed: int) -> None:
+    def __init__(self, env: gym.Env[Any, Any], seed: int) -> None:
         super().__init__(env)
         self.context_seed = seed
         self.seeds_used: list[int | None] = []
         self._first = True
 
-    def reset(self, *, seed=None, options=None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         if self._first and seed is None:
             seed = self.context_seed
         self._first = False
@@ -55,7 +60,7 @@ class ContextSeeded(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-def make_env(env_id: str, env_config: Any) -> gym.Env:
+def make_env(env_id: str, env_config: Any) -> gym.Env[Any, Any]:
     """Build ``env_id`` from an RLlib ``EnvContext`` (or any mapping with optional index attributes)."""
     if env_id not in balarm_env.ENV_IDS:
         raise ValueError(f"unknown BalArm env {env_id!r}; ids: {list(balarm_env.ENV_IDS)}")
@@ -83,7 +88,7 @@ _CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
 @contextlib.contextmanager
-def _node_ip_is_loopback():
+def _node_ip_is_loopback() -> Iterator[None]:
     """While Ray starts a node: the node's IP is 127.0.0.1, for this process and the ones it spawns.
 
     ``ray.init(_node_ip_address="127.0.0.1")`` alone is not enough: Ray replaces a loopback address by the
@@ -107,7 +112,7 @@ def _node_ip_is_loopback():
             os.environ[_CLUSTER_SWITCH] = before_env
 
 
-def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwargs):
+def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwargs: Any) -> BaseContext:
     """Start or join Ray: the one place the project calls ``ray.init``; returns its ``RayContext``.
 
     ``address`` None or ``"local"``: a new private instance on this machine (never one found through
@@ -126,7 +131,8 @@ def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwarg
         with _node_ip_is_loopback():
             ctx = ray.init(address=LOCAL, num_cpus=num_cpus, _node_ip_address=LOOPBACK, include_dashboard=False,
                            dashboard_host=LOOPBACK, **kwargs)
-        node_ip = ctx.address_info.get("node_ip_address")
+        # (a local ray.init gives a RayContext: its declared BaseContext has no address_info)
+        node_ip = cast("RayContext", ctx).address_info.get("node_ip_address")
         if node_ip != LOOPBACK:    # e.g. a host without IPv4 loopback: Ray's servers would bind every interface
             ray.shutdown()
             raise RuntimeError(f"the local Ray node took the address {node_ip!r}, not {LOOPBACK}; refusing to run "

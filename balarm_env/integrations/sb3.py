@@ -9,31 +9,35 @@ single env's info are left out to keep the step cheap.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 import balarm_env  # noqa: F401  (registers the ids)
+
+if TYPE_CHECKING:
+    from balarm_env.envs.vector import BalArmVectorEnv
 
 __all__ = ["BalArmSB3VecEnv", "make_sb3_vec_env"]
 
 
 class BalArmSB3VecEnv(VecEnv):
-    def __init__(self, env_id: str, n_envs: int, env_kwargs: dict | None = None) -> None:
+    def __init__(self, env_id: str, n_envs: int, env_kwargs: dict[str, Any] | None = None) -> None:
         if env_id not in balarm_env.ENV_IDS:
             raise ValueError(f"BalArmSB3VecEnv serves the BalArm ids {list(balarm_env.ENV_IDS)}, got {env_id!r}")
         self.env_id = env_id
-        self.venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
-                                 autoreset_mode=AutoresetMode.SAME_STEP, **(env_kwargs or {}))
+        self.venv = cast("BalArmVectorEnv", gym.make_vec(
+            env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", autoreset_mode=AutoresetMode.SAME_STEP,
+            **(env_kwargs or {})))
         self.render_mode = None
         super().__init__(n_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._actions: np.ndarray | None = None
 
     # ---- VecEnv API ----
-    def reset(self):
+    def reset(self) -> np.ndarray:
         opts = self._options
         options = opts[0] if all(o == opts[0] for o in opts) else opts
         obs, _info = self.venv.reset(seed=list(self._seeds), options=options or None)
@@ -45,10 +49,11 @@ class BalArmSB3VecEnv(VecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
 
-    def step_wait(self):
-        obs, rewards, terminated, truncated, infos = self.venv.step(self._actions)
+    def step_wait(self) -> VecEnvStepReturn:
+        # (self._actions: set by step_async, which SB3 calls first)
+        obs, rewards, terminated, truncated, infos = self.venv.step(cast(np.ndarray, self._actions))
         dones = terminated | truncated
-        out = [{} for _ in range(self.num_envs)]
+        out: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         for i in np.nonzero(dones)[0]:
             out[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
             out[i]["terminal_observation"] = infos["final_obs"][i]
@@ -58,23 +63,25 @@ class BalArmSB3VecEnv(VecEnv):
     def close(self) -> None:
         self.venv.close()
 
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         value = getattr(self.venv.prototype, attr_name)
         return [value for _ in self._indices(indices)]
 
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         raise AttributeError(f"BalArmSB3VecEnv shares one configuration across envs; cannot set {attr_name!r}")
 
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
         raise AttributeError(f"BalArmSB3VecEnv does not call per-env methods ({method_name!r})")
 
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper[Any, Any, Any, Any]],
+                       indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._indices(indices)]
 
-    def get_images(self):
+    def get_images(self) -> list[np.ndarray | None]:
         return [None for _ in range(self.num_envs)]
 
-    def _indices(self, indices) -> list[int]:
+    def _indices(self, indices: VecEnvIndices) -> list[int]:
         if indices is None:
             return list(range(self.num_envs))
         if isinstance(indices, int):
@@ -82,7 +89,7 @@ class BalArmSB3VecEnv(VecEnv):
         return list(indices)
 
 
-def make_sb3_vec_env(env_id: str, n_envs: int, env_kwargs: dict | None = None):
+def make_sb3_vec_env(env_id: str, n_envs: int, env_kwargs: dict[str, Any] | None = None) -> VecEnv:
     """The native batch for BalArm ids with more than one env; DummyVecEnv otherwise."""
     if n_envs > 1 and env_id in balarm_env.ENV_IDS:
         return BalArmSB3VecEnv(env_id, n_envs, env_kwargs)

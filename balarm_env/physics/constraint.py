@@ -86,10 +86,10 @@ def main_arm_constraint(theta: float, q: Sequence[float] | np.ndarray, qd: Seque
     m1, m2, mp = p.link1_mass, p.link2_mass, p.payload_mass
     # kinematics (the paper's Eqs. 2-4): a = sum_k l_k (alpha_k e_perp - omega_k^2 e)
 
-    def k1(l: float) -> np.ndarray:  # noqa: E741
+    def k1(l: float) -> np.ndarray:
         return l * (al1 * _perp(a1) - w1 * w1 * _e(a1))
 
-    def k2(l: float) -> np.ndarray:  # noqa: E741
+    def k2(l: float) -> np.ndarray:
         return l * (al2 * _perp(a2) - w2 * w2 * _e(a2))
 
     acc1 = k1(p.link1_com)
@@ -145,7 +145,7 @@ def comp_arm_constraint(theta: float, q3: float, q3d: float, q3dd: float, fluid_
     rt = rs + p.comp_length * _e(a3)
     m3, mt = p.comp_mass, p.tip_dry_mass + fluid_mass
 
-    def kin(l: float) -> np.ndarray:  # noqa: E741
+    def kin(l: float) -> np.ndarray:
         return l * (q3dd * _perp(a3) - q3d * q3d * _e(a3))
 
     A = np.zeros((10, 10))
