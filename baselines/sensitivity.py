@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +72,7 @@ def paper_batch(controller_cls, gains: dict, keep_t_arms: bool = False) -> dict:
         moved += np.where(alive, np.abs(info["fluid_mass"] - fluid), 0.0)
         fluid = info["fluid_mass"].copy()
         settle = np.where(alive & (np.abs(ta) > SETTLE_THRESHOLD), info["time"], settle)
-        if keep_t_arms:
+        if trace is not None:   # (keep_t_arms)
             trace.append(ta.copy())
         failed |= alive & term
         alive &= ~(term | trunc)
@@ -81,7 +82,7 @@ def paper_batch(controller_cls, gains: dict, keep_t_arms: bool = False) -> dict:
     out = {"settle_s": np.maximum(settle, 0.0), "rms_pitch": np.sqrt(sq / np.maximum(steps, 1)),
            "max_abs_pitch": max_p, "max_abs_bounce": max_b, "fluid_moved_kg": moved,
            "failures": failed.astype(int)}
-    if keep_t_arms:
+    if trace is not None:   # (keep_t_arms)
         out["t_arms"] = np.stack(trace, axis=1)
     return out
 
@@ -155,6 +156,7 @@ def summarize(res: dict) -> dict:
         for j, db in enumerate(res["deadbands"]):
             v = {k: np.asarray(a)[j] for k, a in case.items()}
             both = (fixed["failures"] == 0) & (v["failures"] == 0)
+            row: dict[str, Any]   # counts, and per metric a dict of verdict counts
             row = {"gain_sets": int(len(both)), "both_ran": int(both.sum()),
                    "varied_failed_only": int(((fixed["failures"] == 0) & (v["failures"] > 0)).sum()),
                    "fixed_never_settles": int((both & (fixed["settle_s"] >= horizon)).sum()),
@@ -320,11 +322,11 @@ def figures(res: dict, anchors: dict, out, deadband: float = 0.5, cutoff: str = 
         H = np.full_like(F, np.nan)
         for u, kd in enumerate(kds):
             for v, kp in enumerate(kps):
-                i = idx.get((kp, kd, anchor["kp_t"], anchor["ki_t"]))
-                if i is None:
+                gi = idx.get((kp, kd, anchor["kp_t"], anchor["ki_t"]))
+                if gi is None:
                     continue
-                F[u, v] = np.nan if res["fixed"]["failures"][i] else res["fixed"]["settle_s"][i]
-                H[u, v] = np.nan if res["hydraulic"]["failures"][j][i] else res["hydraulic"]["settle_s"][j][i]
+                F[u, v] = np.nan if res["fixed"]["failures"][gi] else res["fixed"]["settle_s"][gi]
+                H[u, v] = np.nan if res["hydraulic"]["failures"][j][gi] else res["hydraulic"]["settle_s"][j][gi]
         never = (F >= 10.0 - 1e-6) & (H >= 10.0 - 1e-6)
         D = np.where(never, np.nan, H - F)
         for b, (M, title, cmap, lim) in enumerate((
