@@ -26,7 +26,8 @@ def check_package(name: str) -> Path:
         spec = importlib.util.find_spec(name)
     except (ImportError, ValueError):
         spec = None
-    where = None if spec is None else (spec.submodule_search_locations or [None])[0]
+    # (None: a module, not a package; typeshed types the fallback list as the locations' list[str])
+    where = None if spec is None else (spec.submodule_search_locations or [None])[0]  # type: ignore[list-item]
     if where is None or not all((Path(where) / f).exists() for f in SIGNATURE[name]):
         found = "no such package" if spec is None else f"the one at {where or spec.origin}"
         raise PackageClash(

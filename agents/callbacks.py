@@ -14,7 +14,7 @@ class SaveVecNormalize(BaseCallback):
     two always match, and, for a residual agent (``residual`` = (controller, scale, env id)), embeds the
     prior in ``best_model.zip`` (``agents.residual.embed_prior``), so that plain SB3 loads the whole policy."""
 
-    def __init__(self, path: Path, residual: tuple | None = None):
+    def __init__(self, path: Path, residual: tuple[str, float, str] | None = None):
         super().__init__()
         self.path = path
         self.residual = residual
@@ -117,10 +117,11 @@ class TrialEvalCallback(BaseCallback):
         from stable_baselines3.common.evaluation import evaluate_policy
         from stable_baselines3.common.vec_env import VecNormalize
         if isinstance(self.eval_env, VecNormalize):
-            self.eval_env.obs_rms = self.model.get_vec_normalize_env().obs_rms
+            # (the training env is normalised whenever the evaluation env is)
+            self.eval_env.obs_rms = self.model.get_vec_normalize_env().obs_rms  # type: ignore[union-attr]
         self.eval_env.seed(self.seed)
         mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_episodes, deterministic=True)
-        self.last = float(mean)
+        self.last = float(mean)  # type: ignore[arg-type]  # a float: return_episode_rewards is False
         self.n_reports += 1
         self.trial.report(self.last, self.n_reports)
         if self.trial.should_prune():

@@ -17,6 +17,7 @@ import pickle
 import sys
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ class MlpActor:
                 or not isinstance(pol.pi_features_extractor, FlattenExtractor):
             return None
         acts = {nn.Tanh: "tanh", nn.ReLU: "relu"}
-        layers = []
+        layers: list[list[Any]] = []   # [weight, bias, activation name or None]
         for m in list(pol.mlp_extractor.policy_net) + [pol.action_net]:
             if isinstance(m, nn.Linear):
                 layers.append([m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy(), None])

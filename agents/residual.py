@@ -9,6 +9,8 @@ learned part always sees and acts on exactly what it was trained on.
 """
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
@@ -89,7 +91,7 @@ class ResidualPolicyMixin:
         obs = np.asarray(observation, dtype=np.float64)
         if self._mean is None:
             return obs.astype(np.float32)
-        return (obs * self._std + self._mean).astype(np.float32)
+        return (obs * self._std + self._mean).astype(np.float32)  # type: ignore[operator]  # _std is set with _mean
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
         return self.predict_with_raw(observation, self.raw_observation(observation), state, episode_start,
@@ -97,7 +99,7 @@ class ResidualPolicyMixin:
 
     def predict_with_raw(self, observation, raw, state=None, episode_start=None, deterministic: bool = False):
         """As ``predict``, with the raw observation given (the harness has it): no reconstruction."""
-        learned, _ = super().predict(observation, None, episode_start, deterministic)
+        learned, _ = super().predict(observation, None, episode_start, deterministic)  # type: ignore[misc]  # (a mixin)
         base, state = self.prior_controller.predict(raw, state=state, episode_start=episode_start)
         return combine(base, learned, self.prior_scale), state
 
@@ -106,7 +108,7 @@ class ResidualPolicyMixin:
             raise RuntimeError(f"this saved policy includes its prior ({self.prior['controller']!r}) and serves "
                                "evaluation only; continue training with `balarm train --resume RUN_DIR`, or "
                                "train a new residual agent with `balarm train --residual ...`")
-        super().set_training_mode(mode)
+        super().set_training_mode(mode)  # type: ignore[misc]  # (a mixin: the SB3 policy class after it has it)
 
 
 def _residual_classes() -> dict:
@@ -143,7 +145,7 @@ try:
     class ResidualTQCPolicy(ResidualPolicyMixin, _TQCP):
         """TQC's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
 except ImportError:   # sb3-contrib is optional
-    ResidualTQCPolicy = None
+    ResidualTQCPolicy = None  # type: ignore[misc, assignment]  # (no TQC variant without sb3-contrib)
 
 
 def prior_settings(controller: str, scale: float, env_id: str, vecnormalize=None) -> dict:
@@ -167,6 +169,7 @@ def embed_prior(model_zip, prior: dict, out_zip=None) -> None:
     residual one carrying ``prior``; the weights and every other entry stay as they are."""
     from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
     data, params, variables = load_from_zip_file(model_zip, device="cpu")
+    data = cast("dict[str, Any]", data)   # (None only for a zip without SB3's "data" entry)
     cls = data["policy_class"]
     base = next((c for c in cls.__mro__ if c in _residual_classes()), None)
     if base is None:

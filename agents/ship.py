@@ -26,8 +26,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 __all__ = ["ShippedAgent", "shipped_agent", "shipped_agents", "load_normalization", "write_normalization",
            "ship"]
@@ -127,7 +131,7 @@ def write_normalization(vn, path: Path) -> Path:
               "gamma": np.float64(vn.gamma), "epsilon": np.float64(vn.epsilon),
               "norm_obs": np.bool_(vn.norm_obs), "norm_reward": np.bool_(vn.norm_reward)}
     with open(path, "wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]  # (mypy matches **arrays against allow_pickle too)
     return path
 
 
@@ -147,10 +151,11 @@ def vecnormalize_from(path: Path, venv):
     vn = VecNormalize(venv, training=False, norm_obs=bool(s["norm_obs"]), norm_reward=False,
                       clip_obs=float(s["clip_obs"]), clip_reward=float(s["clip_reward"]), gamma=float(s["gamma"]),
                       epsilon=float(s["epsilon"]))
-    if vn.obs_rms.mean.shape != s["obs_mean"].shape:
+    obs_rms = cast("RunningMeanStd", vn.obs_rms)   # (SB3's type allows dict observations; these are arrays)
+    if obs_rms.mean.shape != s["obs_mean"].shape:
         raise ValueError(f"{path}: statistics of {s['obs_mean'].shape} observations, the env gives "
-                         f"{vn.obs_rms.mean.shape}")
-    vn.obs_rms.mean, vn.obs_rms.var, vn.obs_rms.count = s["obs_mean"], s["obs_var"], float(s["obs_count"])
+                         f"{obs_rms.mean.shape}")
+    obs_rms.mean, obs_rms.var, obs_rms.count = s["obs_mean"], s["obs_var"], float(s["obs_count"])
     vn.ret_rms.mean, vn.ret_rms.var, vn.ret_rms.count = s["ret_mean"], s["ret_var"], float(s["ret_count"])
     return vn
 

@@ -277,7 +277,11 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
             if rc.residual:   # the prior travels inside model.zip (plain SB3 loads base + residual)
                 from .residual import embed_prior, prior_settings
                 prior = prior_settings(rc.residual, rc.residual_scale, rc.env_id, model.get_vec_normalize_env())
-                atomic_write(rc.run / "model.zip", lambda p: (model.save(p), embed_prior(p, prior)))
+
+                def write_residual_model(p):
+                    model.save(p)
+                    embed_prior(p, prior)
+                atomic_write(rc.run / "model.zip", write_residual_model)
             else:
                 atomic_save(rc.run / "model.zip", write_model)
     with (rc.run / "timing.json").open("a") as fh:

@@ -36,7 +36,7 @@ def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=No
         sigma = noise * rng.random()
         expert = make_controller(teacher, env_id, **(teacher_kwargs or {}))
         if callable(getattr(expert, "bind", None)):
-            expert.bind(env)
+            expert.bind(env)  # type: ignore[attr-defined]  # the controllers that have one (mpc-oracle)
         obs, _ = env.reset(seed=int(seed))
         state, start, ret, n = None, True, 0.0, 0
         while True:
@@ -50,7 +50,7 @@ def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=No
             else:
                 a = np.clip(a_t + sigma * rng.standard_normal(a_t.shape), -1.0, 1.0).astype(np.float32)
             obs, r, te, tr, _ = env.step(a)
-            ret += r
+            ret += float(r)
             n += 1
             if te or tr or (max_steps is not None and n >= max_steps):
                 break
@@ -81,7 +81,7 @@ def _collect_worker(job: dict):
     student = normalize = None
     if job["run"] is not None:
         student, normalize = load_student(Path(job["run"]), job["env_id"], job["env_kwargs"])
-    lines = []
+    lines: list[str] = []
     out = collect(job["env_id"], job["seeds"], job["beta"], job["rng_key"], student, normalize,
                   job["teacher_kwargs"], job["max_steps"], lines.append, job["teacher"], job["noise"],
                   job["env_kwargs"])

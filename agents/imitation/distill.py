@@ -202,7 +202,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
             commit.apply()      # the round is saved in every file, or (a kill before this) in none
             obs, acts, normalize = obs_k, acts_k, norm_k
             if is_best:
-                best = score[args.best_by]
+                best = score[args.best_by]  # type: ignore[index]  # is_best: there is a score
             state["saved"] = f"rounds 0-{k} are saved in {run}; continue with --resume"
         print(json.dumps(line), flush=True)
         plot_progress(run)

@@ -287,8 +287,8 @@ def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None,
         model = merge([PPO.load(p, device="cpu") for p in paths], env)
         commit = runguard.Commit(out, "ensemble")
         shutil.copyfile(run / "vecnormalize.pkl", commit.path("vecnormalize.pkl"))
-        with open(commit.path("model.zip"), "wb") as fh:
-            model.save(fh)
+        with open(commit.path("model.zip"), "wb") as zf:
+            model.save(zf)
         members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
             [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
         cfg_out = dict(cfg)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -74,7 +75,7 @@ def plot_progress(run: Path, extra: dict | None = None, title: str | None = None
     refs = json.loads(ref_path.read_text()) if ref_path.exists() else {}
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharey="row")
     # rounds scored on different numbers of held-out episodes (a resumed run) are separate series
-    groups = {}
+    groups: dict[object, list[dict[str, Any]]] = {}
     for ln in lines:
         groups.setdefault(ln.get("eval_episodes"), []).append(ln)
     xs = {"teacher labels (environment steps)": lambda ln: ln["labels"],

@@ -3,8 +3,12 @@ statistics, and its fit to a teacher's labels (the mean squared error of its Gau
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
 
 __all__ = ["make_student", "fixed_normalizer", "load_normalize", "load_student", "fit"]
 
@@ -24,9 +28,10 @@ def fixed_normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0, env_k
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
     vn = VecNormalize(DummyVecEnv([lambda: gym.make(env_id, **(env_kwargs or {}))]), norm_obs=True, norm_reward=False,
                       clip_obs=clip_obs)
-    vn.obs_rms.mean = obs.mean(axis=0).astype(np.float64)
-    vn.obs_rms.var = obs.var(axis=0).astype(np.float64) + 1e-8
-    vn.obs_rms.count = float(len(obs))
+    obs_rms = cast("RunningMeanStd", vn.obs_rms)   # (SB3's type allows dict observations; these are arrays)
+    obs_rms.mean = obs.mean(axis=0).astype(np.float64)
+    obs_rms.var = obs.var(axis=0).astype(np.float64) + 1e-8
+    obs_rms.count = float(len(obs))
     vn.training = False
     return vn
 
