@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-fast test-all bench docs clean
+.PHONY: venv demo lint test test-fast test-all bench docs clean
 
 venv: $(STAMP)
 
@@ -19,7 +19,12 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(BIN)/python -m agents.demo --out results
 
-test: $(STAMP)
+# The tools that keep the house (pyproject.toml: [tool.ruff], [tool.mypy]); `make test` runs them first.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
+
+test: lint
 	$(BIN)/python -m pytest -q
 
 # The quick loop (about a minute): everything but the `slow` and `expensive` tests.

@@ -124,7 +124,8 @@ def ratios(results: list[dict]) -> list[str]:
               and us <= US_PER_ACTION_MAX)
         lines.append(f"- {r['policy']} on {env}: rms_pitch {rp:.2f}× pi-hydraulic (target ≤ {TARGETS[env]}){fl}; "
                      f"max_abs_bounce {bb:.2f}× (target ≤ {BOUNCE_TARGETS[env]}), max_abs_pitch {mp:.2f}×, "
-                     f"failures {a['failures']['mean']:.2f}, {us:.0f} µs per action (target ≤ {US_PER_ACTION_MAX:.0f}) — "
+                     f"failures {a['failures']['mean']:.2f}, {us:.0f} µs per action "
+                     f"(target ≤ {US_PER_ACTION_MAX:.0f}) — "
                      f"{'meets' if ok else 'misses'} the targets")
     return lines
 

@@ -163,7 +163,7 @@ def cmd_agents(argv) -> int:
     for x in agents:
         sc = x.scores
 
-        def f(key, fmt):
+        def f(key, fmt, sc=sc):
             return format(sc[key], fmt) if sc.get(key) is not None else "–"
         rows.append((x.name, x.env_id, f("episodes", "d"), f("return", ".3f"), f("rms_pitch", ".3e"),
                      f("rms_pitch_vs_pi_hydraulic", ".3f") + "×", f("rms_pitch_vs_mpc_oracle", ".3f") + "×",

@@ -45,7 +45,7 @@ class MlpActor:
         self.low, self.high = low, high
 
     @classmethod
-    def of(cls, model) -> "MlpActor | None":
+    def of(cls, model) -> MlpActor | None:
         import torch.nn as nn
         from gymnasium import spaces
         from stable_baselines3.common.distributions import DiagGaussianDistribution
@@ -186,6 +186,7 @@ def algo_of_zip(path: Path) -> str:
     import json
 
     import cloudpickle
+
     from .experiment import ALGOS
     try:
         with zipfile.ZipFile(path) as z:

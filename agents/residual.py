@@ -84,7 +84,8 @@ class ResidualPolicyMixin:
         self.prior_scale = float(prior.get("scale", 1.0))
         mean, var = prior.get("obs_mean"), prior.get("obs_var")
         self._mean = None if mean is None else np.asarray(mean, dtype=np.float64)
-        self._std = None if var is None else np.sqrt(np.asarray(var, dtype=np.float64) + float(prior.get("epsilon", 1e-8)))
+        eps = float(prior.get("epsilon", 1e-8))
+        self._std = None if var is None else np.sqrt(np.asarray(var, dtype=np.float64) + eps)
 
     def raw_observation(self, observation) -> np.ndarray:
         """The raw observation behind a VecNormalize-normalised one (itself when there are no statistics)."""

@@ -42,6 +42,7 @@ def main(argv=None) -> int:
                          "HOST:PORT: join that existing cluster (on a private network)")
     a = ap.parse_args(argv)
     import ray
+
     from balarm_env.integrations.ray import init_ray, register_envs
     init_ray(a.ray_address, num_cpus=max(2, a.env_runners + 1), log_to_driver=False)
     try:

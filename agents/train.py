@@ -44,9 +44,18 @@ import yaml
 from . import runguard
 from ._args import nonneg_int, pos_int
 from .checkpoints import atomic_save, atomic_write, cut_monitor, load_newest_complete, save_checkpoint
+from .experiment import (  # noqa: F401
+    ALGOS,
+    EVAL_SEED0,
+    OFF_POLICY,
+    TRAIN_SEED0,
+    algo_class,
+    load_hyperparams,
+    make_envs,
+    make_model,
+    resolve,
+)
 from .runguard import RunDirError, Stop, exit_code, os_error_line
-from .experiment import (ALGOS, EVAL_SEED0, OFF_POLICY, TRAIN_SEED0, algo_class, load_hyperparams,  # noqa: F401
-                         make_envs, make_model, resolve)
 
 
 def plot_learning_curve(run: Path, title: str) -> Path | None:

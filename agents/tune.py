@@ -171,10 +171,11 @@ def fail_stale_trials(study, log=print) -> list[int]:
     of its trials and at its end. Workers on other hosts are never judged. Two workers that find the same
     stale trial race harmlessly: only the one whose FAIL is recorded enqueues the retry.
     """
+    import socket
+
     import optuna
     from optuna.storages import RetryFailedTrialCallback
     from optuna.trial import TrialState
-    import socket
     host = socket.gethostname()
     failed = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):

@@ -144,7 +144,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         res["import_cached_s"] = min(_startup_time(d) for _ in range(3))
     envs = {"single_step_us": gym.make("BalArm-v0"), "pendulum_step_us": gym.make("Pendulum-v1"),
             "cartpole_step_us": gym.make("CartPole-v1")}
-    for key, env in envs.items():
+    for env in envs.values():
         time_single(env, 500)  # warm up
     for key, env in envs.items():
         res[key] = 1e6 * min(time_single(env, n_single, seed=s) for s in range(2))
@@ -175,9 +175,11 @@ def table(res: dict[str, Any]) -> str:
     rows = [
         "| measurement | value | ratio |",
         "|---|---|---|",
-        f"| `gym.make(\"BalArm-v0\")` step | {res['single_step_us']:.1f} µs | {res['single_step_us'] / p:.2f}× Pendulum-v1 |",
+        f"| `gym.make(\"BalArm-v0\")` step | {res['single_step_us']:.1f} µs | "
+        f"{res['single_step_us'] / p:.2f}× Pendulum-v1 |",
         f"| `gym.make(\"Pendulum-v1\")` step | {p:.1f} µs | 1.00× |",
-        f"| `gym.make(\"CartPole-v1\")` step | {res['cartpole_step_us']:.1f} µs | {res['cartpole_step_us'] / p:.2f}× Pendulum-v1 |",
+        f"| `gym.make(\"CartPole-v1\")` step | {res['cartpole_step_us']:.1f} µs | "
+        f"{res['cartpole_step_us'] / p:.2f}× Pendulum-v1 |",
     ]
     single = 1e6 / res["single_step_us"]
     for n, sps in v.items():
@@ -193,7 +195,8 @@ def table(res: dict[str, Any]) -> str:
                     f"{th['2'] / th['1'] / res['parallel_ceiling_2_threads']:.2f} of the ceiling |")
     rows += [
         f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | {c / th['1']:.0f}× BalArm's N = 1024 (one thread) |",
-        f"| bare kernel `step_batch` (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per env-step | – |",
+        f"| bare kernel `step_batch` (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per "
+        "env-step | – |",
         f"| numba cold compile (import → first steps) | {res['compile_cold_s']:.1f} s | – |",
         f"| start-up with a warm numba cache | {res['import_cached_s']:.2f} s | – |",
     ]

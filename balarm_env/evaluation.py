@@ -152,7 +152,8 @@ def evaluate(policy: Any, env_id: str, episodes: int, seed: int, env_kwargs: dic
     env.close()
     agg = {key: {"mean": float(np.mean([m[key] for m in per])), "std": float(np.std([m[key] for m in per]))}
            for key in METRICS}
-    out = {"policy": policy_name or getattr(policy, "name", type(policy).__name__), "env": env_id, "episodes": episodes, "seed": seed,
+    out = {"policy": policy_name or getattr(policy, "name", type(policy).__name__), "env": env_id,
+           "episodes": episodes, "seed": seed,
            "env_kwargs": env_kwargs or {}, "aggregate": agg, "per_episode": per,
            # the policy's decision time (wall clock, median over every step: a benchmark figure, not a metric)
            "us_per_action": 1e6 * float(np.median(np.concatenate(times)))}
@@ -161,7 +162,8 @@ def evaluate(policy: Any, env_id: str, episodes: int, seed: int, env_kwargs: dic
     return out
 
 
-_UNITS = {"return": "", "rms_pitch": "rad", "rms_pitch_after_1s": "rad", "max_abs_pitch": "rad", "rms_bounce": "m", "max_abs_bounce": "m",
+_UNITS = {"return": "", "rms_pitch": "rad", "rms_pitch_after_1s": "rad", "max_abs_pitch": "rad", "rms_bounce": "m",
+          "max_abs_bounce": "m",
           "initial_error_torque": "N m", "error_torque_settle_s": "s", "comp_energy_j": "J",
           "fluid_moved_kg": "kg", "failures": ""}
 

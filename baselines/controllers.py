@@ -28,7 +28,7 @@ __all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "PIHydraulicFilter
 _REWARD = EnvConfig()   # the env's default reward weights and scales
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _action_space_of_id(env_id: str):
     """For callers that hold only an id: one env is made (once per id) to read its space. A caller that
     holds an env, a vector env or a space passes that instead (ResidualVecEnv passes its venv's)."""

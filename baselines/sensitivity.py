@@ -173,7 +173,8 @@ def summarize(res: dict) -> dict:
             for group, sel in _inner_loop_groups(res).items():
                 g = settles & sel
                 row["by_inner_loop"][group] = {
-                    "fixed_settles": int(g.sum()), "varied_sooner": int((g & (v["settle_s"] < fixed["settle_s"])).sum()),
+                    "fixed_settles": int(g.sum()),
+                    "varied_sooner": int((g & (v["settle_s"] < fixed["settle_s"])).sum()),
                     "varied_later": int((g & (v["settle_s"] > fixed["settle_s"])).sum()),
                     "varied_never": int((g & (v["settle_s"] >= horizon)).sum())}
             all_hold = both & np.logical_and.reduce([v[m] < fixed[m] for m in CLAIM_METRICS])
@@ -255,8 +256,9 @@ def figures(res: dict, anchors: dict, out, deadband: float = 0.5, cutoff: str = 
     and ``sensitivity_map.png`` (settling times over kp x kd at each anchor's PI gains)."""
     import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from pathlib import Path
+
+    import matplotlib.pyplot as plt
 
     out = Path(out)
     dbs = res["deadbands"]
@@ -313,7 +315,12 @@ def figures(res: dict, anchors: dict, out, deadband: float = 0.5, cutoff: str = 
     p1 = out / "sensitivity.png"
     fig.savefig(p1, dpi=90)
     plt.close(fig)
+    return [p1, _map_figure(res, anchors, out, deadband, j)]
 
+
+def _map_figure(res: dict, anchors: dict, out, deadband: float, j: int):
+    """``sensitivity_map.png``: settling times over kp x kd at each anchor's PI gains (deadband index ``j``)."""
+    import matplotlib.pyplot as plt
     idx = _index(res)
     kps, kds = res["grid"]["kp"], res["grid"]["kd"]
     fig, axs = plt.subplots(len(anchors), 3, figsize=(14, 4.2 * len(anchors)), squeeze=False)
@@ -357,4 +364,4 @@ def figures(res: dict, anchors: dict, out, deadband: float = 0.5, cutoff: str = 
     p2 = out / "sensitivity_map.png"
     fig.savefig(p2, dpi=90)
     plt.close(fig)
-    return [p1, p2]
+    return p2

@@ -1,4 +1,6 @@
-"""Sphinx configuration of BalArm's documentation (``make docs``: ``sphinx -W --keep-going -b html docs docs/_build/html``).
+"""Sphinx configuration of BalArm's documentation.
+
+``make docs`` runs ``sphinx -W --keep-going -b html docs docs/_build/html``.
 
 Sphinx with MyST Markdown: the pages are Markdown, as the README is, so text moves between the two as it
 is, and GitHub renders every page (its links and images work from the repository too); Sphinx's autodoc

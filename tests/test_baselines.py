@@ -338,7 +338,7 @@ def test_sensitivity_sweep_small_grid(tmp_path):
     i = [k for k in range(4) if (res["pi"]["kp"][k], res["pi"]["kd"][k]) == (800.0, 160.0)][0]
     assert res["fixed"]["settle_s"][i] == pytest.approx(PIN_STIFF_FIXED_SETTLE_S)        # regression pins
     assert res["hydraulic"]["settle_s"][0][i] == pytest.approx(PIN_STIFF_HYDRAULIC_SETTLE_S)
-    from balarm_env.evaluation import run_episode                     # the fixed case by the plain harness
+    from balarm_env.evaluation import run_episode  # the fixed case by the plain harness
     env = gym.make("BalArmFixedMass-v0")
     trace = run_episode(env, make_controller("pi-fixed", env, kp=800.0, kd=160.0, kp_t=0.0, ki_t=0.01), seed=0)
     assert res["fixed"]["settle_s"][i] == pytest.approx(_settle_s(trace), abs=1e-9)

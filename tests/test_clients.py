@@ -19,7 +19,6 @@ from gymnasium.utils.env_checker import check_env, data_equivalence
 from gymnasium.utils.env_match import check_environments_match
 
 import balarm_env
-
 from conftest import HAVE_RAY, HAVE_TORCHRL, ROOT
 
 IDS = balarm_env.ENV_IDS

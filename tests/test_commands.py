@@ -127,6 +127,7 @@ def test_the_whole_demo_runs(tmp_path):
 
 def test_compare_figure_draws_its_policies(tmp_path):
     import matplotlib.image as mpimg
+
     from agents.compare_figure import main
     out = tmp_path / "cmp.png"
     assert main(["--seed", "0", "--policies", "passive", "pi-hydraulic", "--out", str(out)]) == 0

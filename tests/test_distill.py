@@ -16,7 +16,7 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from agents.distill import make_student, main
+    from agents.distill import main, make_student
     from agents.policy import load_policy
     run = tmp_path / "dagger"
     assert main(TINY + ["--rounds", "1", "--out", str(run), "--workers", "2"]) == 0
@@ -125,8 +125,8 @@ def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch,
 def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_path):
     from agents.diagnose import Hybrid, diagnose, main
     from agents.policy import load_policy
-    from baselines import make_controller
     from balarm_env.evaluation import evaluate
+    from baselines import make_controller
     student, kw = "agents/trained/BalArmRandom-v0/dagger_ensemble", {"horizon": 20, "reset_iterations": 5}
     rows = diagnose(student, "BalArmRandom-v0", 1, 600_000, kw)
     by = {r["policy"]: r for r in rows}

@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 
 import balarm_env
+import independent as ind
 from balarm_env.envs import FAILURES
 from balarm_env.physics import MotionPlan
-
-import independent as ind
 
 IDS = balarm_env.ENV_IDS
 
@@ -206,6 +205,7 @@ def test_render_rgb_array_headless(monkeypatch):
 def test_video_command_writes_a_gif(tmp_path, monkeypatch):
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     import imageio.v2 as imageio
+
     from agents.cli import cmd_video
     out = tmp_path / "episode.gif"
     assert cmd_video(["--policy", "passive", "--env", "BalArm-v0", "--every", "100", "--out", str(out)]) == 0

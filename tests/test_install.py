@@ -293,7 +293,7 @@ def test_shipped_statistics_load_without_pickles_and_match_the_pickles(capsys):
         with open(a.files["vecnormalize.pkl"], "rb") as fh:
             vn = pickle.load(fh)
         assert np.array_equal(pol.obs_rms.mean, vn.obs_rms.mean) and np.array_equal(pol.obs_rms.var, vn.obs_rms.var)
-        make = lambda: gym.make(a.env_id, **a.env_kwargs)    # noqa: E731
+        make = lambda a=a: gym.make(a.env_id, **a.env_kwargs)    # noqa: E731
         ours, theirs = a.vecnormalize(DummyVecEnv([make])), VecNormalize.load(str(a.files["vecnormalize.pkl"]),
                                                                            DummyVecEnv([make]))
         obs = np.random.default_rng(0).normal(size=(5, 26)).astype(np.float32) * 3

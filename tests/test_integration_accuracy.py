@@ -33,7 +33,7 @@ def pitch_error(substep, n_steps=1000):
         sim.step(ctrl(sim.state), _valve(k))
         rk4.append(sim.state)
         tau, u, t0 = ctrl(x_ref), _valve(k), k * sim.dt
-        sol = solve_ivp(lambda t, y: sim.derivative(t, y, tau, u), (t0, t0 + sim.dt), x_ref,
+        sol = solve_ivp(lambda t, y, tau=tau, u=u: sim.derivative(t, y, tau, u), (t0, t0 + sim.dt), x_ref,
                         method="DOP853", rtol=1e-10, atol=1e-13)
         x_ref = sol.y[:, -1]
         ref.append(x_ref)

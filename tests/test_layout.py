@@ -21,10 +21,8 @@ import pytest
 import balarm_env
 from balarm_env.envs import EnvConfig
 from balarm_env.envs.balarm import BalArmEnv
-from balarm_env.envs.observation import (NOBS, OBS_FIELDS, OBS_INDEX, OBS_SCALES, PREVIEW_TIMES, decode,
-                                         markdown_table)
+from balarm_env.envs.observation import NOBS, OBS_FIELDS, OBS_INDEX, OBS_SCALES, PREVIEW_TIMES, decode, markdown_table
 from balarm_env.physics import kernel as K
-
 from conftest import ROOT
 
 # observation field -> the info key that carries the same physical value

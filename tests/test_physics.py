@@ -8,8 +8,16 @@ import pytest
 
 import independent as ind
 from balarm_env.physics import (
-    MotionPlan, Params, Segment, Simulator, arm_moments, bias_forces, mass_matrix, mechanical_energy,
-    paper_motion, static_equilibrium,
+    MotionPlan,
+    Params,
+    Segment,
+    Simulator,
+    arm_moments,
+    bias_forces,
+    mass_matrix,
+    mechanical_energy,
+    paper_motion,
+    static_equilibrium,
 )
 from balarm_env.physics import kernel as K
 from balarm_env.physics.constraint import comp_arm_constraint, main_arm_constraint
@@ -397,7 +405,7 @@ def test_batch_equals_single_systems():
     dynamics against tests/independent.py above.)"""
     rng = np.random.default_rng(5)
     sims, params = [], []
-    for i in range(6):
+    for _ in range(6):
         prm = P.replace(payload_mass=float(rng.uniform(0, 15)), spring_k1=float(rng.uniform(32e3, 48e3)))
         s = Simulator(prm)
         s.reset(paper_motion(), q3=float(rng.uniform(-0.3, 0.3)), fluid_mass=float(rng.uniform(2, 6)))
@@ -408,7 +416,7 @@ def test_batch_equals_single_systems():
     plans = np.stack([s._b.plans[0] for s in sims])
     Pa = np.stack(params)
     S = np.zeros((6, K.NS))
-    for k in range(100):
+    for _ in range(100):
         tau = rng.uniform(-40, 40, 6)
         u = rng.uniform(-1, 1, 6)
         K.step_batch(X, T, tau, u, plans, Pa, 0.01, 4, S)

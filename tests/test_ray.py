@@ -67,7 +67,7 @@ def test_rllib_ppo_on_two_env_runners(tmp_path):
     assert len(seeds) == 2 and len(set(seeds)) == 2                 # per-worker seeds differ
     from agents.policy import resolve_policy
     from balarm_env.evaluation import evaluate
-    res = evaluate(resolve_policy(str(out), "BalArm-v0"), "BalArm-v0", 1, 0)                      # scored by the common harness
+    res = evaluate(resolve_policy(str(out), "BalArm-v0"), "BalArm-v0", 1, 0)    # scored by the common harness
     assert res["per_episode"][0]["rms_pitch"] > 0
 
 

@@ -17,8 +17,8 @@ import pytest
 
 import balarm_env  # noqa: F401
 from balarm_env.envs import FAILURES
-
 from conftest import ROOT
+
 CLI = [sys.executable, "-m", "agents.cli"]
 
 _STEP = """

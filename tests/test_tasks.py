@@ -15,7 +15,7 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-from scipy.stats import kstest, ks_2samp
+from scipy.stats import ks_2samp, kstest
 
 import independent as ind
 from balarm_env.envs.tasks import balance_margin

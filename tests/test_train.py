@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-TRAIN = [sys.executable, "-m", "agents.train"]
 from conftest import ROOT
+
+TRAIN = [sys.executable, "-m", "agents.train"]
 
 
 def _train(tmp: Path, *args, timeout=600):
@@ -389,8 +390,8 @@ def test_rl_zoo3_train_entry_point(tmp_path):
 
 
 def test_hyperparams_files_parse_for_every_env():
-    from agents.experiment import ALGOS, load_hyperparams, resolve
     import balarm_env
+    from agents.experiment import ALGOS, load_hyperparams, resolve
     for algo in ALGOS:
         for env_id in balarm_env.ENV_IDS:
             setup = resolve(load_hyperparams(algo, env_id), None)

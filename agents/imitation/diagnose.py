@@ -57,8 +57,8 @@ def diagnose(student_path: str, env_id: str = "BalArmRandom-v0", episodes: int =
              teacher_kwargs: dict | None = None) -> list[dict]:
     """Harness scores (mean RMS pitch, after 1 s, return, failures) of the student, the teacher and the two
     hybrids, on seeds ``seed`` … ``seed + episodes - 1``."""
-    from baselines import make_controller
     from balarm_env.evaluation import evaluate
+    from baselines import make_controller
 
     from ..policy import load_policy
     student = load_policy(student_path, env_id)

@@ -25,7 +25,6 @@ rounds are saved.
 from __future__ import annotations
 
 import argparse
-
 import json
 import os
 import shlex
@@ -41,8 +40,16 @@ from .._args import json_object, nonneg_int, pos_int
 from ..experiment import TRAIN_SEED0
 from ..runguard import RunDirError, Stop, exit_code, os_error_line
 from .collect import collect_parallel
-from .rundir import (best_score, held_out_score, is_better, last_wall, plot_progress, stage_best, stage_round,
-                     write_references)
+from .rundir import (
+    best_score,
+    held_out_score,
+    is_better,
+    last_wall,
+    plot_progress,
+    stage_best,
+    stage_round,
+    write_references,
+)
 from .student import fit, fixed_normalizer, load_student, make_student
 
 __all__ = ["build_parser", "main"]
@@ -56,7 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rounds", type=pos_int, default=8, help="DAgger rounds after the behaviour-cloning round 0")
     ap.add_argument("--episodes", type=pos_int, default=10, help="teacher-labelled episodes per round")
     ap.add_argument("--bc-episodes", type=pos_int, default=20, help="teacher episodes of round 0")
-    ap.add_argument("--beta0", type=float, default=0.5, help="teacher share of the actions in round 1 (halves each round)")
+    ap.add_argument("--beta0", type=float, default=0.5,
+                    help="teacher share of the actions in round 1 (halves each round)")
     ap.add_argument("--max-steps", type=pos_int, default=None, help="cut episodes (smoke tests)")
     ap.add_argument("--epochs", type=pos_int, default=30)
     ap.add_argument("--net-width", type=pos_int, default=128)
@@ -195,7 +203,8 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
                 "eval_episodes": args.eval_episodes, "rollout_return_mean": float(np.mean(rets)), "eval": score,
                 "best": is_best, "round_s": round(time.perf_counter() - t0, 1),
                 "wall_s": round(time.perf_counter() - wall0, 1)}
-        commit.write_text("progress.json", (progress.read_text() if progress.exists() else "") + json.dumps(line) + "\n")
+        before = progress.read_text() if progress.exists() else ""
+        commit.write_text("progress.json", before + json.dumps(line) + "\n")
         commit.write_text("timing.json", json.dumps({"labels": int(len(obs_k)), "rounds_done": k + 1,
                                                      "wall_s": line["wall_s"]}))
         with runguard.critical():

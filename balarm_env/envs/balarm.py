@@ -5,9 +5,8 @@ task class only says which task it resets to and which action it takes.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, NamedTuple
-
 import textwrap
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np

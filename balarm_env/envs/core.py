@@ -2,8 +2,8 @@
 
 :class:`BatchEngine` holds N systems as arrays and advances them with one call of
 :func:`env_step_rows`, which runs the physics kernel's :func:`~balarm_env.physics.kernel.step_system` on
-each row and then builds its observation and reward parts in the same compiled call. The single environment is a batch of
-one; the vector environment is a batch of N. Neither has physics of its own.
+each row and then builds its observation and reward parts in the same compiled call. The single environment is a
+batch of one; the vector environment is a batch of N. Neither has physics of its own.
 """
 from __future__ import annotations
 
@@ -14,15 +14,41 @@ from typing import TYPE_CHECKING, Any, SupportsInt
 
 import numpy as np
 
-from ..physics import (DEFAULT_DT, DEFAULT_SUBSTEP, Equilibrium, MotionPlan, Params, paper_motion,
-                       static_equilibrium)
-from ..physics.model import check_substep
 from .._jit import njit
+from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, Equilibrium, MotionPlan, Params, paper_motion, static_equilibrium
 from ..physics import kernel as K
-from .observation import (ALL_HIGH, ALL_LOW, ALL_SCALES, NOBS_ALL, O_ARM_FORCE, O_BOUNCE, O_BOUNCE_RATE, O_FILL,
-                          O_OPENING, O_PITCH, O_PITCH_RATE, O_PREV_TORQUE, O_PREV_VALVE, O_PREVIEW_Q1, O_PREVIEW_Q2,
-                          O_Q1, O_Q1_RATE, O_Q2, O_Q2_RATE, O_Q3, O_Q3_RATE, O_T_ARMS, OBS_HIGH, OBS_INDEX, OBS_LOW,
-                          OBS_NAMES, OBS_SCALES, PREVIEW_TIMES, obs_size)
+from ..physics.model import check_substep
+from .observation import (
+    ALL_HIGH,
+    ALL_LOW,
+    ALL_SCALES,
+    NOBS_ALL,
+    O_ARM_FORCE,
+    O_BOUNCE,
+    O_BOUNCE_RATE,
+    O_FILL,
+    O_OPENING,
+    O_PITCH,
+    O_PITCH_RATE,
+    O_PREV_TORQUE,
+    O_PREV_VALVE,
+    O_PREVIEW_Q1,
+    O_PREVIEW_Q2,
+    O_Q1,
+    O_Q1_RATE,
+    O_Q2,
+    O_Q2_RATE,
+    O_Q3,
+    O_Q3_RATE,
+    O_T_ARMS,
+    OBS_HIGH,
+    OBS_INDEX,
+    OBS_LOW,
+    OBS_NAMES,
+    OBS_SCALES,
+    PREVIEW_TIMES,
+    obs_size,
+)
 
 if TYPE_CHECKING:
     from concurrent.futures import ThreadPoolExecutor
@@ -87,7 +113,7 @@ class EnvConfig:
     observe_action: bool = False
 
     @classmethod
-    def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> "EnvConfig":
+    def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> EnvConfig:
         """The config of an env's keyword arguments; an unknown name is a TypeError listing the valid ones."""
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(kwargs) - set(names))
@@ -131,7 +157,7 @@ class EnvConfig:
         a[_C_PREV:] = PREVIEW_TIMES
         return a
 
-    def replace(self, **kw: Any) -> "EnvConfig":
+    def replace(self, **kw: Any) -> EnvConfig:
         return dataclasses.replace(self, **kw)
 
 

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from ..physics import MotionPlan, Params, Segment, paper_motion, static_equilibrium
-from ..physics.model import as_scalar
 from ..physics import kernel as K
+from ..physics.model import as_scalar
 from .core import Task
 
 __all__ = ["RandomTaskRanges", "TASK_OPTIONS", "paper_task", "draw_random_task", "balance_margin",
@@ -66,7 +66,7 @@ class RandomTaskRanges:
             raise ValueError("task_ranges.move_duration_range must be positive")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RandomTaskRanges":
+    def from_dict(cls, d: dict[str, Any]) -> RandomTaskRanges:
         """From a dict of field values; an unknown key is a TypeError listing the fields."""
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(d) - set(names))

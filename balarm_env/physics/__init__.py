@@ -2,12 +2,21 @@
 
 ``docs/model.md`` defines the system, and lists the paper's errata and what this package does instead.
 """
-from .params import Params, VALVE_MODES
-from .motion import MotionPlan, Segment, paper_motion
 from .model import (
-    DEFAULT_DT, DEFAULT_SUBSTEP, Equilibrium, Sensors, Simulator, arm_moments, bias_forces, body_points,
-    mass_matrix, mechanical_energy, static_equilibrium,
+    DEFAULT_DT,
+    DEFAULT_SUBSTEP,
+    Equilibrium,
+    Sensors,
+    Simulator,
+    arm_moments,
+    bias_forces,
+    body_points,
+    mass_matrix,
+    mechanical_energy,
+    static_equilibrium,
 )
+from .motion import MotionPlan, Segment, paper_motion
+from .params import VALVE_MODES, Params
 from .scenario import Scenario, paper_scenario
 
 __all__ = [

@@ -4,7 +4,8 @@ For a *clamped* base (fixed position and pitch), the motion of each arm is known
 each link gives a sparse linear system ``[A]{x} = {b}`` in the link accelerations, the joint forces, the
 joint torques and the moment the arm exerts on the base. This module builds and solves those systems
 with plain numpy, from the link geometry alone. It is a documented piece of the paper, and an independent
-check of the Lagrangian model in :mod:`balarm_env.physics.kernel` (see ``tests/test_physics.py::test_constraint_method_matches_model_for_clamped_base_along_trajectory``).
+check of the Lagrangian model in :mod:`balarm_env.physics.kernel` (see ``tests/test_physics.py``,
+``test_constraint_method_matches_model_for_clamped_base_along_trajectory``).
 
 Differences from the paper's printed system (docs/model.md, "The paper's errata"):
 
@@ -86,11 +87,11 @@ def main_arm_constraint(theta: float, q: Sequence[float] | np.ndarray, qd: Seque
     m1, m2, mp = p.link1_mass, p.link2_mass, p.payload_mass
     # kinematics (the paper's Eqs. 2-4): a = sum_k l_k (alpha_k e_perp - omega_k^2 e)
 
-    def k1(l: float) -> np.ndarray:
-        return l * (al1 * _perp(a1) - w1 * w1 * _e(a1))
+    def k1(length: float) -> np.ndarray:
+        return length * (al1 * _perp(a1) - w1 * w1 * _e(a1))
 
-    def k2(l: float) -> np.ndarray:
-        return l * (al2 * _perp(a2) - w2 * w2 * _e(a2))
+    def k2(length: float) -> np.ndarray:
+        return length * (al2 * _perp(a2) - w2 * w2 * _e(a2))
 
     acc1 = k1(p.link1_com)
     acc2 = k1(p.link1_length) + k2(p.link2_com)
@@ -145,8 +146,8 @@ def comp_arm_constraint(theta: float, q3: float, q3d: float, q3dd: float, fluid_
     rt = rs + p.comp_length * _e(a3)
     m3, mt = p.comp_mass, p.tip_dry_mass + fluid_mass
 
-    def kin(l: float) -> np.ndarray:
-        return l * (q3dd * _perp(a3) - q3d * q3d * _e(a3))
+    def kin(length: float) -> np.ndarray:
+        return length * (q3dd * _perp(a3) - q3d * q3d * _e(a3))
 
     A = np.zeros((10, 10))
     b = np.zeros(10)

@@ -216,7 +216,7 @@ class Sensors(NamedTuple):
     tau3: float         # compensating joint torque applied [N m]
 
     @classmethod
-    def from_row(cls, row: np.ndarray) -> "Sensors":
+    def from_row(cls, row: np.ndarray) -> Sensors:
         return cls(*(float(v) for v in row))
 
 

@@ -12,8 +12,8 @@ cycloidal profile over the same 3 s (docs/model.md, erratum 6).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -120,7 +120,7 @@ class MotionPlan:
 
     @classmethod
     def from_waypoints(cls, times: Sequence[float], q1: Sequence[float], q2: Sequence[float],
-                       shape: str = "quintic") -> "MotionPlan":
+                       shape: str = "quintic") -> MotionPlan:
         """Rest-to-rest segments through waypoints (times[i], q1[i], q2[i]) for both joints."""
         times = [float(t) for t in times]
         if not (len(times) == len(q1) == len(q2)) or len(times) < 1:

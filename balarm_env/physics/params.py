@@ -41,8 +41,8 @@ _NONNEGATIVE = (
 class Params:
     """Parameters of the base, the two-link main arm, the compensating arm and the hydraulic plant.
 
-    All fields are SI (kg, m, s, N, rad). Defaults are the model's (docs/model.md). Construction validates every field and
-    raises :class:`ValueError` naming the offending field; use :meth:`replace` to derive a variant.
+    All fields are SI (kg, m, s, N, rad). Defaults are the model's (docs/model.md). Construction validates every
+    field and raises :class:`ValueError` naming the offending field; use :meth:`replace` to derive a variant.
     """
 
     gravity: float = 9.81
@@ -158,7 +158,7 @@ class Params:
         """k1 h1² + k2 h2² (docs/model.md; the paper's Eq. 11 prints a minus sign) [N·m/rad]."""
         return self.spring_k1 * self.spring_h1 ** 2 + self.spring_k2 * self.spring_h2 ** 2
 
-    def replace(self, **changes: Any) -> "Params":
+    def replace(self, **changes: Any) -> Params:
         """A copy with some fields changed (validated). Unknown names raise ``TypeError``."""
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(changes) - names)

@@ -16,10 +16,13 @@ def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=
     import gymnasium as gym
 
     from .. import make_controller
+    from .controllers import _MPCBase
     out = {}
     for name in names:
         env = gym.make(env_id)
         pol = make_controller(name, env)   # the env's action space, no second env
+        if not isinstance(pol, _MPCBase):
+            raise ValueError(f"{name!r} is not an MPC controller (mpc, mpc-oracle)")
         pol.bind(env)
         obs, _ = env.reset(seed=seed)
         state, start = None, np.ones(1, bool)

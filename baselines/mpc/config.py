@@ -61,7 +61,7 @@ class MPCConfig:
         return {f.name: f.default for f in dataclasses.fields(cls)}
 
     @classmethod
-    def from_kwargs(cls, kwargs: dict, owner: str | None = None) -> "MPCConfig":
+    def from_kwargs(cls, kwargs: dict, owner: str | None = None) -> MPCConfig:
         """The config of a controller's keywords; an unknown one is a TypeError listing the valid ones."""
         unknown = sorted(set(kwargs) - set(cls.names()))
         if unknown:
@@ -95,7 +95,7 @@ class MPCConfig:
                     raise ValueError(f"MPC {k} must be >= 0 (a weight), got {v!r}")
                 object.__setattr__(self, k, float(v))
 
-    def replace(self, **kw) -> "MPCConfig":
+    def replace(self, **kw) -> MPCConfig:
         unknown = sorted(set(kw) - set(self.names()))
         if unknown:
             raise TypeError(f"{type(self).__name__} has no option(s) {unknown}; valid options: "

@@ -57,6 +57,18 @@ def _fit_candidate(unit, pos, vel, t0, T, w, wv, coef):
 
 
 @njit(cache=True)
+def _moving(pos, vel):
+    """Whether the preview or the joint rates show any motion."""
+    for j in range(2):
+        if abs(vel[j]) > 1e-6:
+            return True
+        for i in range(pos.shape[1]):
+            if abs(pos[j, i] - pos[j, 0]) > 1e-6:
+                return True
+    return False
+
+
+@njit(cache=True)
 def fit_plan(pos, vel, out):
     """Fit one rest-to-rest move of both main joints to the preview (the env's plans are made of such
     moves, quintic or cycloidal, both joints on the same clock).
@@ -65,13 +77,7 @@ def fit_plan(pos, vel, out):
     vel: (2,) joint rates now. Writes the plan (2, 1, 5) on a clock with t = 0 now. If the preview shows no
     motion the joints hold; beyond the preview the fitted move runs to its end. Returns the residual.
     """
-    moving = False
-    for j in range(2):
-        if abs(vel[j]) > 1e-6:
-            moving = True
-        for i in range(pos.shape[1]):
-            if abs(pos[j, i] - pos[j, 0]) > 1e-6:
-                moving = True
+    moving = _moving(pos, vel)
     for j in range(2):
         out[j, 0, 0] = math.inf
         out[j, 0, 1] = math.inf

@@ -332,7 +332,7 @@ def mpc_solve(x0, t0, plan, P, U, cfg, n_iter, mu):
     Unew = np.empty((_ALPHAS.shape[0], H, NU))
     mu_min, mu_max = cfg[G_MUMIN], cfg[G_MUMAX]
     cost = math.inf
-    for it in range(n_iter):
+    for _ in range(n_iter):
         cost = _linearize(x0, t0, plan, P, U, cfg, Xn, A, B)
         if not math.isfinite(cost):
             return cost, mu_max

@@ -65,7 +65,8 @@ PARAM_DOCS: dict[str, tuple[str, str, str]] = {
     "stop_damping": ("end stops' damping", "N·m·s/rad", "this project"),
     "fluid_inventory": ("fluid in sump + bellows", "kg", "this project (5 kg tip of the paper + 1 kg sump)"),
     "bellows_capacity": ("bellows' capacity", "kg", "this project"),
-    "max_flow": ("ṁ_max, pumps' mass flow at full opening", "kg/s", "this project (the paper moves about 1.3 kg in 3 s)"),
+    "max_flow": ("ṁ_max, pumps' mass flow at full opening", "kg/s",
+                 "this project (the paper moves about 1.3 kg in 3 s)"),
     "valve_tau": ("τ_v, valve opening's first-order lag (0: the paper's instantaneous valves)", "s", "this project"),
     "valve_mode": ("`proportional` or `bang_bang`", "–", "this project"),
     "bang_bang_threshold": ("bang-bang mode's threshold on the command", "–", "this project"),
@@ -159,6 +160,7 @@ def env_config_table() -> str:
 
 def env_page(env_id: str) -> str:
     import gymnasium as gym
+
     from balarm_env.physics import DEFAULT_DT
 
     spec = gym.spec(env_id)
