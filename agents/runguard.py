@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 __all__ = ["Stop", "StopSignals", "RunLock", "RunDirError", "open_run_dir", "Commit", "recover",
-           "remove_stale_tmp", "os_error_line", "point", "exit_code"]
+           "remove_stale_tmp", "os_error_line", "point", "exit_code", "run_command"]
 
 
 class Stop(BaseException):
@@ -141,6 +141,33 @@ def point(name: str) -> None:
         guard.waiting = False
     signum, guard.waited = guard.waited, None
     guard._handle(signum, None)      # as if it came now: Stop, or held back inside a critical section
+
+
+def run_command(name: str, body, argv, refused: tuple = ()) -> int:
+    """A long command's ``main``: ``body(argv, state)`` with SIGINT and SIGTERM turned into :class:`Stop`.
+
+    Exit status: what ``body`` returns; 128 + the signal after a stop, with one line saying what was saved
+    (``state["saved"]``, which ``body`` keeps up to date, and ``state["run"]`` if set); 2 for a refused
+    request (a :class:`RunDirError`, a ``ValueError``, and the exception types in ``refused``), 1 for a
+    filesystem fault, each in one line on stderr prefixed with ``name``.
+    """
+    refused = (RunDirError, ValueError, *refused)
+    guard = install()
+    state: dict = {"run": None, "saved": "nothing was saved"}
+    try:
+        return int(body(argv, state))
+    except Stop as e:
+        where = f" ({state['run']})" if state.get("run") else ""
+        print(f"\n{e}: stopped; {state['saved']}{where}", flush=True)
+        return exit_code(e.signum)
+    except refused as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"{name}: error: {os_error_line(e)}", file=sys.stderr)
+        return 1
+    finally:
+        guard.restore()
 
 
 # ---------------- one-line faults ----------------

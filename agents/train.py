@@ -55,7 +55,7 @@ from .experiment import (  # noqa: F401
     make_model,
     resolve,
 )
-from .runguard import RunDirError, Stop, exit_code, os_error_line
+from .runguard import RunDirError, Stop, exit_code
 
 
 def plot_learning_curve(run: Path, title: str) -> Path | None:
@@ -301,21 +301,7 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
 
 def main(argv=None) -> int:
     """``balarm train``: 0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
-    guard = runguard.install()
-    state = {"run": None, "saved": "nothing was saved"}
-    try:
-        return _main(argv, state)
-    except Stop as e:
-        print(f"\n{e}: stopped; {state['saved']}" + (f" ({state['run']})" if state["run"] else ""), flush=True)
-        return exit_code(e.signum)
-    except (RunDirError, ValueError, ImportError) as e:
-        print(f"balarm train: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"balarm train: error: {os_error_line(e)}", file=sys.stderr)
-        return 1
-    finally:
-        guard.restore()
+    return runguard.run_command("balarm train", _main, argv, refused=(ImportError,))
 
 
 def _main(argv, state: dict) -> int:

@@ -112,6 +112,17 @@ def _stopped(cmd, point, sig, expect_rc=None):
     return out
 
 
+def _killed_at(cmd, point) -> None:
+    """Run ``cmd`` until it reports ``point``, then SIGKILL it there (a lost machine: no handler runs)."""
+    child = Child(cmd, pause_at=point)
+    try:
+        child.wait_line(f"balarm: paused at {point.split(':')[0]}")
+        child.p.kill()
+        child.finish()
+    finally:
+        child.kill()
+
+
 def _checkpoints(run: Path) -> list[int]:
     return sorted(int(p.name.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*_steps.zip"))
 
@@ -175,14 +186,7 @@ def test_a_signal_during_the_final_save_waits_for_it(tmp_path):
 
 def test_sigkill_in_the_final_save_leaves_no_partial_model_and_resume_finishes(tmp_path):
     run = tmp_path / "r"
-    child = Child(TRAIN + PPO + ["--timesteps", "64", "--out", str(run), "--eval-freq", "100000"],
-                  pause_at="final-save")
-    try:
-        child.wait_line("balarm: paused at final-save")
-        child.p.kill()
-        child.finish()
-    finally:
-        child.kill()
+    _killed_at(TRAIN + PPO + ["--timesteps", "64", "--out", str(run), "--eval-freq", "100000"], "final-save")
     assert not (run / "model.zip").exists() and not list(run.rglob("*.tmp"))
     stale = run / "checkpoints" / "ckpt_replay_buffer_9_steps.pkl.tmp"   # as a killed writer leaves one
     stale.write_bytes(b"x" * 2048)
@@ -271,13 +275,7 @@ def test_sigterm_mid_round_loses_only_that_round_and_resume_equals_an_unbroken_r
 
 def test_sigkill_after_the_commit_point_finishes_the_round_on_resume(tmp_path, unbroken):
     run = tmp_path / "d"
-    child = Child(DISTILL + ARGS + ["--rounds", "2", "--out", str(run)], pause_at="commit round-1")
-    try:
-        child.wait_line("balarm: paused at commit round-1")
-        child.p.kill()
-        child.finish()
-    finally:
-        child.kill()
+    _killed_at(DISTILL + ARGS + ["--rounds", "2", "--out", str(run)], "commit round-1")
     assert (run / ".commit.json").exists()            # killed between the commit point and the renames
     r = _ok(_run(DISTILL + ARGS + ["--rounds", "2", "--out", str(run), "--resume"]))
     assert "finished a commit that was interrupted after its commit point" in r.stdout, r.stdout
@@ -287,13 +285,7 @@ def test_sigkill_after_the_commit_point_finishes_the_round_on_resume(tmp_path, u
 
 def test_sigkill_before_the_commit_point_drops_the_round_whole(tmp_path, unbroken):
     run = tmp_path / "d"
-    child = Child(DISTILL + ARGS + ["--rounds", "2", "--out", str(run)], pause_at="collect-2")
-    try:
-        child.wait_line("balarm: paused at collect-2")
-        child.p.kill()
-        child.finish()
-    finally:
-        child.kill()
+    _killed_at(DISTILL + ARGS + ["--rounds", "2", "--out", str(run)], "collect-2")
     part = _distill_state(run)
     assert part["rounds"] == [0, 1] and part["rounds_done"] == 2 and len(part["obs"]) == unbroken["labels"][1]
     _ok(_run(DISTILL + ARGS + ["--rounds", "2", "--out", str(run), "--resume"]))
@@ -340,13 +332,7 @@ def test_commit_and_recover_in_process(tmp_path, monkeypatch):
 def test_resume_after_sigkill_replays_nothing_into_monitor_and_redoes_a_missed_evaluation(tmp_path):
     run = tmp_path / "r"
     cmd = TRAIN + PPO + ["--timesteps", "600", "--out", str(run), "--checkpoint-freq", "200", "--eval-freq", "300"]
-    child = Child(cmd, pause_at="checkpoint:2")        # paused before the checkpoint at 400: the last is 200
-    try:
-        child.wait_line("balarm: paused at checkpoint")
-        child.p.kill()
-        child.finish()
-    finally:
-        child.kill()
+    _killed_at(cmd, "checkpoint:2")        # paused before the checkpoint at 400: the last is 200
     assert _checkpoints(run) == [200]
     assert list(np.load(run / "best" / "evaluations.npz")["timesteps"]) == [300]   # due after the checkpoint
     rows_before = (run / "monitor.csv").read_text().splitlines()[2:]

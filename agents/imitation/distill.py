@@ -38,7 +38,6 @@ import yaml
 from .. import runguard
 from .._args import json_object, nonneg_int, pos_int
 from ..experiment import TRAIN_SEED0
-from ..runguard import RunDirError, Stop, exit_code, os_error_line
 from .collect import collect_parallel
 from .rundir import (
     best_score,
@@ -98,21 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
-    guard = runguard.install()
-    state = {"saved": "nothing was saved"}
-    try:
-        return _main(argv, state)
-    except Stop as e:
-        print(f"\n{e}: stopped; {state['saved']}", flush=True)
-        return exit_code(e.signum)
-    except (RunDirError, ValueError) as e:
-        print(f"agents.distill: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"agents.distill: error: {os_error_line(e)}", file=sys.stderr)
-        return 1
-    finally:
-        guard.restore()
+    return runguard.run_command("balarm distill", _main, argv)
 
 
 def _main(argv, state: dict) -> int:

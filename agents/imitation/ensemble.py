@@ -37,7 +37,6 @@ import yaml
 from .. import runguard
 from .._args import nonneg_int, pos_int
 from ..checkpoints import atomic_save, atomic_write
-from ..runguard import RunDirError, Stop, exit_code, os_error_line
 from .collect import worker_pool
 from .rundir import held_out_score, last_wall, plot_progress, read_progress, references
 from .student import fit, load_normalize, make_student
@@ -212,21 +211,7 @@ class _Invocation:
 
 def main(argv=None) -> int:
     """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
-    guard = runguard.install()
-    state = {"saved": "nothing was saved"}
-    try:
-        return _main(argv, state)
-    except Stop as e:
-        print(f"\n{e}: stopped; {state['saved']}", flush=True)
-        return exit_code(e.signum)
-    except (RunDirError, ValueError) as e:
-        print(f"agents.ensemble: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"agents.ensemble: error: {os_error_line(e)}", file=sys.stderr)
-        return 1
-    finally:
-        guard.restore()
+    return runguard.run_command("balarm ensemble", _main, argv)
 
 
 def _main(argv, state: dict) -> int:
