@@ -144,9 +144,17 @@ def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_pat
     s = load_policy(student)
     h = Hybrid(s, make_controller("mpc-oracle", "BalArmRandom-v0", **kw), (1,))
     h.bind(env)
+    twin = make_controller("mpc-oracle", "BalArmRandom-v0", **kw)   # a second teacher on the same env
+    twin.bind(env)
     obs, _ = env.reset(seed=3)
-    a, _ = h.predict(obs, episode_start=np.array([True]))
-    assert a[0] == np.float32(s.predict(obs)[0][0]) and a.shape == (2,)
+    t_state = None
+    for k in range(5):   # the student's torque, the teacher's valve, on the states the hybrid itself reaches
+        start = np.array([k == 0])
+        a, _ = h.predict(obs, episode_start=start)
+        a_t, t_state = twin.predict(obs, state=t_state, episode_start=start)
+        assert a.shape == (2,) and a[0] == np.float32(s.predict(obs)[0][0])
+        assert a[1] == np.float32(np.asarray(a_t).reshape(-1)[1]) and a[0] != np.float32(a_t[0]), (k, a, a_t)
+        obs, *_ = env.step(a)
     out = tmp_path / "d.json"
     assert main([student, "--episodes", "1", "--teacher-kwargs", json.dumps(kw), "--json", str(out)]) == 0
     assert [r["policy"] for r in json.loads(out.read_text())] == [r["policy"] for r in rows]
