@@ -91,6 +91,8 @@ def test_env_keyword_defaults_live_in_env_config_and_the_docs_show_them():
         default = getattr(cfg, name)
         if isinstance(default, bool):
             assert rows[name] == str(default), name
+        elif isinstance(default, int):
+            assert int(rows[name]) == default, name
         elif isinstance(default, float):
             assert float(rows[name]) == default, name
         elif isinstance(default, str):

@@ -107,7 +107,7 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         self.task = self._make_task(options, self.np_random)
         e = self._engine
-        e.reset_row(0, self.task)
+        e.reset_row(0, self.task, self.config.noise_seed(self.np_random))
         self._ended = False
         info = e.info_row(0)
         if self.render_mode == "human":
@@ -264,8 +264,23 @@ class BalArmEnv(BalArmBaseEnv):
     | `failure_penalty` | float | 100.0 | reward subtracted on a failure |
     | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
+    | `sensor_noise` | float or dict | 0.0 | white Gaussian noise on each sensor entry (0–13), its standard deviation in units of the entry's scale (a dict keyed by field names sets some entries; the others 0) |
+    | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise` |
+    | `action_delay` | int | 0 | control steps (0–10) between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0) |
+    | `torque_lag` | float | 0.0 | time constant [s] of a first-order lag from the applied torque command to the compensating joint's torque: 0 (none) or at least `substep` |
 
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
+
+    The real conditions (`sensor_noise`, `sensor_bias`, `action_delay`, `torque_lag`) are off by default, and
+    then the transitions are exactly those without them. They are computed in the compiled step, seeded
+    from the env's generator (a seed gives the same episode; each reset draws one noise seed after the task,
+    only when noise or bias is set), the same in the single and the vector env. Noise and bias touch only
+    the observation's sensor entries 0–13, before the clipping: the planned-motion entries (a plan) and
+    the action entries (the agent's own command) stay exact, and `info` keeps the true values. With a
+    delay, the applied action (what the physics, the reward's torque and valve parts, entries 24–25 and
+    `oracle_state.action` see) is the command given `action_delay` steps before. With a lag, the torque
+    follows the applied command as `τ(t) = τ_cmd + (τ_0 − τ_cmd)·exp(−t/torque_lag)`, evaluated exactly at
+    each RK4 stage; `info["tau3"]` is the torque at the step's end, and at reset the holding torque.
 
     ## Version History
     - v0: initial version. Within v0 (no change of the dynamics, the observation or any valid
@@ -276,7 +291,8 @@ class BalArmEnv(BalArmBaseEnv):
       `final_info`, truncation also on a terminating last step); the `observe_action` keyword (off by
       default: the 24 entries are unchanged); a step after termination raises `ResetNeeded` (before: a
       warning, then rewards of about −3000), and a closed env raises `ClosedEnvironmentError`; a number
-      given as a string (`stiffness_scale='2'`) is refused like every other.
+      given as a string (`stiffness_scale='2'`) is refused like every other; added `sensor_noise`,
+      `sensor_bias`, `action_delay`, `torque_lag` (off by default; transitions unchanged).
     """
 
     def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:

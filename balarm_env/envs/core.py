@@ -79,10 +79,21 @@ DIVERGED_PITCH = 0.5 * math.pi   # [rad]
 DIVERGED_BOUNCE = 1.0            # deviation from the static bounce [m]
 DIVERGED_RATE = 1e4              # any rate [m/s, rad/s]
 
+# the sensor entries of the observation (0..N_SENSORS-1): what sensor_noise and sensor_bias act on. The
+# planned-motion previews after them are a plan, not a measurement, and the action entries the agent's own command.
+N_SENSORS = O_PREVIEW_Q1
+SENSOR_NAMES = OBS_NAMES[:N_SENSORS]
+MAX_ACTION_DELAY = 10   # [control steps]
+
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
 _C_PREV = 8  # then len(PREVIEW_TIMES) horizons
-NC = _C_PREV + len(PREVIEW_TIMES)
+_C_NOISY = _C_PREV + len(PREVIEW_TIMES)   # 1.0 if any sensor noise or bias is set (else nothing is drawn)
+_C_DELAY = _C_NOISY + 1                   # action_delay [control steps]
+_C_LAG = _C_DELAY + 1                     # torque_lag [s]
+_C_SIG = _C_LAG + 1                       # sensor_noise per sensor entry [scaled units], N_SENSORS
+_C_BSIG = _C_SIG + N_SENSORS              # sensor_bias per sensor entry [scaled units], N_SENSORS
+NC = _C_BSIG + N_SENSORS
 
 
 def _positive(name: str, v: object) -> None:
@@ -93,6 +104,30 @@ def _positive(name: str, v: object) -> None:
 def _nonneg(name: str, v: object) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
         raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+
+
+def _sensor_sigmas(name: str, v: object) -> np.ndarray:
+    """The per-sensor standard deviations [scaled units] of sensor_noise or sensor_bias: a number for every
+    sensor entry, or a dict keyed by sensor field names (the others 0); ValueError naming the keyword."""
+    sig = np.zeros(N_SENSORS)
+    if isinstance(v, dict):
+        plan = sorted(k for k in v if k in OBS_NAMES[N_SENSORS:])
+        if plan:
+            raise ValueError(f"{name}: {plan} are planned-motion entries (a plan, not a measurement: they stay "
+                             f"exact); sensor fields: {list(SENSOR_NAMES)}")
+        unknown = sorted(str(k) for k in v if k not in SENSOR_NAMES)
+        if unknown:
+            raise ValueError(f"{name}: unknown field(s) {unknown}; sensor fields: {list(SENSOR_NAMES)}")
+        for key, value in v.items():
+            _nonneg(f"{name}[{key!r}]", value)
+            sig[SENSOR_NAMES.index(key)] = float(value)
+        return sig
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0 (a standard deviation in units of each entry's "
+                         f"scale) or a dict of them keyed by sensor field names, got {v!r}")
+    sig[:] = float(v)
+    return sig
 
 
 @dataclass(frozen=True)
@@ -111,6 +146,11 @@ class EnvConfig:
     failure_penalty: float = 100.0
     substep: float = DEFAULT_SUBSTEP
     observe_action: bool = False
+    # real conditions (all off by default: then the transitions are today's, bit for bit)
+    sensor_noise: float | dict[str, float] = 0.0
+    sensor_bias: float | dict[str, float] = 0.0
+    action_delay: int = 0
+    torque_lag: float = 0.0
 
     @classmethod
     def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> EnvConfig:
@@ -143,10 +183,36 @@ class EnvConfig:
         n = round(DEFAULT_DT / self.substep)
         if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
             raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
+        for name in ("sensor_noise", "sensor_bias"):
+            v = getattr(self, name)
+            _sensor_sigmas(name, v)
+            if isinstance(v, dict):   # (a copy: the caller's dict may change later)
+                object.__setattr__(self, name, {k: float(x) for k, x in v.items()})
+        d = self.action_delay
+        if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or not 0 <= d <= MAX_ACTION_DELAY:
+            raise ValueError(f"action_delay must be a whole number of control steps from 0 to {MAX_ACTION_DELAY}, "
+                             f"got {d!r}")
+        object.__setattr__(self, "action_delay", int(d))
+        _nonneg("torque_lag", self.torque_lag)
+        if 0 < self.torque_lag < self.substep:
+            raise ValueError(f"torque_lag must be 0 (no lag) or at least the substep ({self.substep} s), the "
+                             f"shortest lag the integrator resolves, got {self.torque_lag!r}")
 
     @property
     def n_substeps(self) -> int:
         return round(DEFAULT_DT / self.substep)
+
+    @property
+    def noisy(self) -> bool:
+        """True if any sensor noise or bias is set (each reset then draws the row's noise seed)."""
+        return bool(_sensor_sigmas("sensor_noise", self.sensor_noise).any()
+                    or _sensor_sigmas("sensor_bias", self.sensor_bias).any())
+
+    def noise_seed(self, rng: np.random.Generator) -> int:
+        """The seed of an episode's sensor noise and bias, drawn from the env's generator right after the
+        task (the single env's np_random, the vector env's row generator: so they agree); with no noise and
+        no bias set, 0 and nothing is drawn (the generator's stream, and so every task, is today's)."""
+        return int(rng.integers(2**53)) if self.noisy else 0
 
     def to_array(self) -> np.ndarray:
         a = np.zeros(NC)
@@ -154,7 +220,12 @@ class EnvConfig:
         a[_C_WP], a[_C_WB], a[_C_WT], a[_C_WV] = (self.pitch_weight, self.bounce_weight, self.torque_weight,
                                                   self.valve_weight)
         a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_penalty
-        a[_C_PREV:] = PREVIEW_TIMES
+        a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
+        a[_C_NOISY] = 1.0 if self.noisy else 0.0
+        a[_C_DELAY] = self.action_delay
+        a[_C_LAG] = self.torque_lag
+        a[_C_SIG:_C_SIG + N_SENSORS] = _sensor_sigmas("sensor_noise", self.sensor_noise)
+        a[_C_BSIG:_C_BSIG + N_SENSORS] = _sensor_sigmas("sensor_bias", self.sensor_bias)
         return a
 
     def replace(self, **kw: Any) -> EnvConfig:
@@ -190,16 +261,51 @@ R_STATUS = R_S + K.NS                     # index into FAILURES: 0 ok, 1 pitch l
 R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
 R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
 R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows NOBS of them
-NR = R_OBS + NOBS_ALL                     # unless observe_action)
+                                          # unless observe_action)
+R_SEED = R_OBS + NOBS_ALL                 # the episode's noise seed, an integer < 2**53 (splitmix64 key)
+R_CTR = R_SEED + 1                        # draws made from it so far (splitmix64 counter)
+R_TAUA = R_CTR + 1                        # the applied torque [N m] (with torque_lag: the lag's state)
+R_QHEAD = R_TAUA + 1                      # action_delay queue: the slot of the oldest command
+R_QUEUE = R_QHEAD + 1                     # the queue: MAX_ACTION_DELAY (torque, valve) pairs, action_delay in use
+R_BIAS = R_QUEUE + 2 * MAX_ACTION_DELAY   # the episode's sensor bias [scaled units], N_SENSORS
+NR = R_BIAS + N_SENSORS
 
 # info block entries after the reward parts, by name
 (I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
  I_ARM_FORCE, I_TIME) = range(NRW, len(INFO_KEYS))
 
 
+# splitmix64 (Steele, Lea & Flood 2014), counter-based: draw c of a row is the mix of key + c * golden
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+
+
+@_internal
+def _uniform(row: Array) -> float:
+    """The row's next uniform draw in (0, 1]: splitmix64 of its seed (R_SEED) and counter (R_CTR)."""
+    c = row[R_CTR] + 1.0
+    row[R_CTR] = c
+    z = np.uint64(row[R_SEED]) + np.uint64(c) * _GOLDEN
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    z = z ^ (z >> np.uint64(31))
+    return (float(z >> np.uint64(11)) + 1.0) * 1.1102230246251565e-16   # (top 53 bits + 1) / 2**53
+
+
+@_internal
+def _normal(row: Array) -> float:
+    """A standard normal draw from the row's generator (Box-Muller, two uniforms)."""
+    r = math.sqrt(-2.0 * math.log(_uniform(row)))
+    return r * math.cos(2.0 * math.pi * _uniform(row))
+
+
 @_internal
 def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) -> None:
-    """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped."""
+    """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped.
+
+    With sensor noise or bias set, each sensor entry (0..N_SENSORS-1) gets the episode's bias plus white
+    Gaussian noise of its standard deviation, in scaled units, before the clipping."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
     q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
@@ -219,14 +325,20 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
     o[O_OPENING] = x[K.X_OPEN]
     o[O_T_ARMS] = row[R_S + K.S_TARMS]
     o[O_ARM_FORCE] = row[R_S + K.S_FARM]
-    for k in range(NC - _C_PREV):
+    for k in range(len(PREVIEW_TIMES)):
         h = C[_C_PREV + k]
         o[O_PREVIEW_Q1 + k] = K.plan_eval(plan, np.int64(0), t + h)[0] - q1
         o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, np.int64(1), t + h)[0] - q2
     o[O_PREV_TORQUE] = row[R_ACT]
     o[O_PREV_VALVE] = row[R_ACT + 1]
+    noisy = C[_C_NOISY] != 0.0
     for j in range(NOBS_ALL):
-        o[j] = min(max(o[j] / ALL_SCALES[j], lo[j]), hi[j])
+        v = o[j] / ALL_SCALES[j]
+        if noisy and j < N_SENSORS:
+            v += row[R_BIAS + j]
+            if C[_C_SIG + j] > 0.0:
+                v += C[_C_SIG + j] * _normal(row)
+        o[j] = min(max(v, lo[j]), hi[j])
 
 
 @_internal
@@ -276,6 +388,34 @@ def _sum_reward(row: Array) -> None:
     row[R_REWARD] = total
 
 
+@_internal
+def _start_conditions(row: Array, tau: float, delay: int, C: Array) -> None:
+    """At a reset: the delay queue full of the holding action (valve 0), the applied torque (the lag's
+    state) at the holding torque tau, and the episode's sensor bias drawn (the first draws of its seed)."""
+    for j in range(delay):
+        row[R_QUEUE + 2 * j] = row[R_ACT]
+        row[R_QUEUE + 2 * j + 1] = 0.0
+    row[R_QHEAD] = 0.0
+    row[R_TAUA] = tau
+    if C[_C_NOISY] != 0.0:
+        row[R_CTR] = 0.0
+        for j in range(N_SENSORS):
+            row[R_BIAS + j] = C[_C_BSIG + j] * _normal(row) if C[_C_BSIG + j] > 0.0 else 0.0
+
+
+@_internal
+def _delayed(row: Array, a0: float, a1: float, delay: int) -> tuple[float, float]:
+    """The command (a0, a1) joins the row's queue of delay commands; returns the oldest, which it replaces."""
+    h = int(row[R_QHEAD])
+    q = R_QUEUE + 2 * h
+    c0 = row[q]
+    c1 = row[q + 1]
+    row[q] = a0
+    row[q + 1] = a1
+    row[R_QHEAD] = float((h + 1) % delay)
+    return c0, c1
+
+
 @njit(cache=True)
 def actions_finite(B: Array) -> bool:
     """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
@@ -298,21 +438,38 @@ def env_step_rows(B: Array, plans: Array, P: Array, C: Array, lo: Array, hi: Arr
 
     With n_sub = 0 (after a reset) nothing moves: sensors, observation and info are recomputed from each
     row's state, with zero reward. One compiled function for both keeps the cold start short.
+
+    Real conditions (C[_C_*], each off at 0): with ``action_delay`` k the command written to row[R_ACT] joins
+    a queue of k commands and the one k steps old is applied (and left in row[R_ACT]: the reward, the
+    observation's action entries and the oracle see the applied action); a reset fills the queue with
+    the holding action. With ``torque_lag`` the applied torque follows the applied command through a
+    first-order lag (:func:`~balarm_env.physics.kernel.step_system`), its state carried in row[R_TAUA].
+    Sensor noise and bias: :func:`_observe`; a reset draws the bias.
     """
+    delay = int(C[_C_DELAY])
+    lag = C[_C_LAG]
     for i in range(first, last):
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
         refresh = n_sub == 0   # after a reset: sensors at the state as it is, under the held torque
         if refresh:
             tau, u = row[R_ACT] * p[K.P_TAUMAX], 0.0
+            _start_conditions(row, tau, delay, C)
+            tau_start = tau
         else:
             a0 = min(max(row[R_ACT], -1.0), 1.0)
             a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
+            if delay > 0:
+                a0, a1 = _delayed(row, a0, a1, delay)
             row[R_ACT] = a0
             row[R_ACT + 1] = a1
             tau, u = a0 * p[K.P_TAUMAX], K.valve_target(a1, p)
+            tau_start = row[R_TAUA] if lag > 0.0 else tau
         # (one call site: each would be a copy of the whole stepper in the compiled code)
-        row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], tau, u, plans[i], p, dt, n_sub, row[R_S:R_S + K.NS])
+        row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], tau, u, plans[i], p, dt, n_sub, row[R_S:R_S + K.NS],
+                                 tau_start, lag)
+        if not refresh:   # the applied torque at the step's end (the lag's state)
+            row[R_TAUA] = tau + (tau_start - tau) * math.exp(-dt / lag) if lag > 0.0 else tau
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0
@@ -429,10 +586,13 @@ class BatchEngine:
         check_substep([eq.y, eq.theta, *task.plan.starts, task.q3_start], task.fluid_start, task.params,
                       self.config.substep)
 
-    def reset_row(self, i: int, task: Task) -> None:
+    def reset_row(self, i: int, task: Task, noise_seed: int = 0) -> None:
+        """Reset row i to the task's start; ``noise_seed`` (< 2**53) seeds its sensor noise and bias
+        (:meth:`EnvConfig.noise_seed`)."""
         row, plan, p = self._prepared(task)
         self.tasks[i] = task
         self.B[i] = row
+        self.B[i, R_SEED] = float(noise_seed)
         self.plans[i] = plan
         self.P[i] = p
         env_step_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, 0, i, i + 1)   # no step

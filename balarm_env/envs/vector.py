@@ -78,7 +78,7 @@ class BalArmVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
 
     def _reset_row(self, i: int, options: dict[str, Any] | None) -> None:
         task = self.prototype._make_task(options, self._rngs[i])
-        self.engine.reset_row(i, task)
+        self.engine.reset_row(i, task, self.config.noise_seed(self._rngs[i]))   # (as the single env draws)
         self._elapsed[i] = 0
 
     def _check_open(self, what: str) -> None:

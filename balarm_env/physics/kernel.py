@@ -641,10 +641,15 @@ def statics(Q: Array, MF: Array, p: Array, out: Array) -> None:
 
 @njit(cache=True, inline="always")
 def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array, dt: float, n_sub: int,
-                s: Array) -> float:
+                s: Array, tau3_start: float, lag: float) -> float:
     """Advance one system by one control step of length dt (n_sub RK4 substeps) from time t.
 
-    x: its state (NX,), updated in place; s: its sensor row (NS,), written at the end. The plan is
+    x: its state (NX,), updated in place; s: its sensor row (NS,), written at the end. tau3 is the
+    commanded torque, held over the step. With ``lag = 0`` it is the applied torque; with ``lag > 0`` the
+    applied torque follows it through a first-order lag of time constant ``lag`` [s] from ``tau3_start``
+    (its value at time t): ``tau(t + s) = tau3 + (tau3_start - tau3) exp(-s / lag)``, the exact solution of
+    ``d tau / dt = (tau3 - tau) / lag`` for a command held over the step, evaluated at each RK4 stage time
+    (the sensors at the end of the step read ``tau(t + dt)``). The plan is
     evaluated once per distinct stage time; a state that turns non-finite stops integrating for the rest
     of the step. Returns the new time t + dt. With n_sub = 0 nothing moves: only the sensor row at time t
     is written (what :func:`sensors` does; the env's reset uses it so that its one compiled call serves both).
@@ -664,16 +669,24 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
     t_end = t + dt if n_sub > 0 else t
     pp0 = _plan_point(plan, t, p)
     finite = True
+    lagged = lag > 0.0
+    dtau = tau3_start - tau3
+    tau_a = tau_m = tau_e = tau3   # the applied torque at the substep's start, middle and end
     for k in range(n_sub):
         t0 = t + k * h
         pp_mid = _next_plan_point(plan, t0 + hh, pp0, p)
         pp_end = _next_plan_point(plan, t_end if k == n_sub - 1 else t0 + h, pp_mid, p)
+        if lagged:
+            tau_a = tau3 + dtau * math.exp(-(k * h) / lag)
+            tau_m = tau3 + dtau * math.exp(-(k * h + hh) / lag)
+            tau_e = tau3 + dtau * math.exp(-((k + 1) * h) / lag)
         # the four RK4 stages: one call site of the right-hand side, so it is compiled into this loop once
         stage_pp = (pp0, pp_mid, pp_mid, pp_end)
+        stage_tau = (tau_a, tau_m, tau_m, tau_e)
         ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         xi = xs
         for stage in range(4):
-            slope = _rhs(xi, stage_pp[stage], fr, tau3, target, p)   # (not k: that is the substep index)
+            slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p)   # (not k: the substep index)
             ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
             xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
         xs = _axpy(xs, h6, ksum)
@@ -685,7 +698,8 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
             break
     for i in range(NX):
         x[i] = xs[i]
-    _write_sensors(xs, pp0 if finite else _plan_point(plan, t_end, p), fr, tau3, p, s)
+    tau_end = tau3 + dtau * math.exp(-(dt if n_sub > 0 else 0.0) / lag) if lagged else tau3   # (the env's carry)
+    _write_sensors(xs, pp0 if finite else _plan_point(plan, t_end, p), fr, tau_end, p, s)
     return t_end
 
 
@@ -701,4 +715,5 @@ def step_batch(X: Array, T: Array, tau3: Array, u: Array, plans: Array, P: Array
     """
     shared = P.shape[0] == 1
     for i in range(X.shape[0]):
-        T[i] = step_system(X[i], T[i], tau3[i], u[i], plans[i], P[0] if shared else P[i], dt, n_sub, S[i])
+        T[i] = step_system(X[i], T[i], tau3[i], u[i], plans[i], P[0] if shared else P[i], dt, n_sub, S[i],
+                           tau3[i], 0.0)

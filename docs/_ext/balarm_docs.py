@@ -150,7 +150,7 @@ def env_config_table() -> str:
         default = getattr(cfg, f.name)
         shown = f"`{type(default).__name__}()`" if dataclasses.is_dataclass(default) else _num(default)
         typ = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-        rows.append(f"| `{f.name}` | {typ} | {shown} | {_cell(described[f.name][1])} |")
+        rows.append(f"| `{f.name}` | {_cell(typ)} | {shown} | {_cell(described[f.name][1])} |")
     sig = inspect.signature(BalArmRandomEnv.__init__)
     if "task_ranges" in sig.parameters:
         typ, desc = described["task_ranges"]
