@@ -8,6 +8,7 @@ batch of one; the vector environment is a batch of N. Neither has physics of its
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, SupportsInt
@@ -202,7 +203,7 @@ class EnvConfig:
     def n_substeps(self) -> int:
         return round(DEFAULT_DT / self.substep)
 
-    @property
+    @functools.cached_property   # (it writes the instance's __dict__, which a frozen dataclass allows)
     def noisy(self) -> bool:
         """True if any sensor noise or bias is set (each reset then draws the row's noise seed)."""
         return bool(_sensor_sigmas("sensor_noise", self.sensor_noise).any()
