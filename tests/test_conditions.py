@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 import balarm_env
 from balarm_env.envs import EnvConfig
-from balarm_env.envs.core import MAX_ACTION_DELAY, N_SENSORS, SENSOR_NAMES
+from balarm_env.envs.config import MAX_ACTION_DELAY, N_SENSORS, SENSOR_NAMES
 from balarm_env.physics import DEFAULT_DT
 from balarm_env.physics import kernel as K
 

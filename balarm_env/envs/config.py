@@ -1,0 +1,192 @@
+"""The environments' configuration: :class:`EnvConfig` (every keyword, validated, and its compiled array) and
+:class:`Task` (one episode's parameters, plan and start), shared by the single and the vector env."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion
+from ..physics import kernel as K
+from .observation import (
+    O_PREVIEW_Q1,
+    OBS_NAMES,
+    PREVIEW_TIMES,
+)
+
+Array = K.Array
+
+# the sensor entries of the observation (0..N_SENSORS-1): what sensor_noise and sensor_bias act on. The
+# planned-motion previews after them are a plan, not a measurement, and the action entries the agent's own command.
+N_SENSORS = O_PREVIEW_Q1
+SENSOR_NAMES = OBS_NAMES[:N_SENSORS]
+MAX_ACTION_DELAY = 10   # [control steps]
+
+# compiled config array layout
+_C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
+_C_PREV = 8  # then len(PREVIEW_TIMES) horizons
+_C_NOISY = _C_PREV + len(PREVIEW_TIMES)   # 1.0 if any sensor noise or bias is set (else nothing is drawn)
+_C_DELAY = _C_NOISY + 1                   # action_delay [control steps]
+_C_LAG = _C_DELAY + 1                     # torque_lag [s]
+_C_SIG = _C_LAG + 1                       # sensor_noise per sensor entry [scaled units], N_SENSORS
+_C_BSIG = _C_SIG + N_SENSORS              # sensor_bias per sensor entry [scaled units], N_SENSORS
+NC = _C_BSIG + N_SENSORS
+
+
+def _positive(name: str, v: object) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+
+def _nonneg(name: str, v: object) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+
+
+def _sensor_sigmas(name: str, v: object) -> np.ndarray:
+    """The per-sensor standard deviations [scaled units] of sensor_noise or sensor_bias: a number for every
+    sensor entry, or a dict keyed by sensor field names (the others 0); ValueError naming the keyword."""
+    sig = np.zeros(N_SENSORS)
+    if isinstance(v, dict):
+        plan = sorted(k for k in v if k in OBS_NAMES[N_SENSORS:])
+        if plan:
+            raise ValueError(f"{name}: {plan} are planned-motion entries (a plan, not a measurement: they stay "
+                             f"exact); sensor fields: {list(SENSOR_NAMES)}")
+        unknown = sorted(str(k) for k in v if k not in SENSOR_NAMES)
+        if unknown:
+            raise ValueError(f"{name}: unknown field(s) {unknown}; sensor fields: {list(SENSOR_NAMES)}")
+        for key, value in v.items():
+            _nonneg(f"{name}[{key!r}]", value)
+            sig[SENSOR_NAMES.index(key)] = float(value)
+        return sig
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0 (a standard deviation in units of each entry's "
+                         f"scale) or a dict of them keyed by sensor field names, got {v!r}")
+    sig[:] = float(v)
+    return sig
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Validated keyword arguments shared by all BalArm environments (see the env docstrings)."""
+
+    params: Params = field(default_factory=Params)
+    valve_mode: str = "proportional"
+    pitch_weight: float = 1.0
+    bounce_weight: float = 0.1
+    torque_weight: float = 0.01
+    valve_weight: float = 0.01
+    pitch_scale: float = 2e-3
+    bounce_scale: float = 2e-5
+    pitch_limit: float = 0.05
+    failure_penalty: float = 100.0
+    substep: float = DEFAULT_SUBSTEP
+    observe_action: bool = False
+    # real conditions (all off by default: then the transitions are today's, bit for bit)
+    sensor_noise: float | dict[str, float] = 0.0
+    sensor_bias: float | dict[str, float] = 0.0
+    action_delay: int = 0
+    torque_lag: float = 0.0
+
+    @classmethod
+    def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> EnvConfig:
+        """The config of an env's keyword arguments; an unknown name is a TypeError listing the valid ones."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            # Python's own wording ("got an unexpected keyword argument 'x'"), which clients match on
+            # (torchrl retries without 'frameskip' when it reads it), followed by the valid names
+            what = (f"an unexpected keyword argument {unknown[0]!r}" if len(unknown) == 1 else
+                    "unexpected keyword arguments " + ", ".join(repr(u) for u in unknown))
+            raise TypeError(f"{env_name}.__init__() got {what}; valid keywords: {['render_mode'] + names}")
+        return cls(**kwargs)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.params, dict):
+            object.__setattr__(self, "params", Params().replace(**self.params))
+        if not isinstance(self.params, Params):
+            raise TypeError(f"params must be a Params or a dict of Params fields, got {type(self.params).__name__}")
+        if self.valve_mode not in ("proportional", "bang_bang"):
+            raise ValueError(f"valve_mode must be 'proportional' or 'bang_bang', got {self.valve_mode!r}")
+        if self.params.valve_mode != self.valve_mode:
+            object.__setattr__(self, "params", self.params.replace(valve_mode=self.valve_mode))
+        for name in ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "failure_penalty"):
+            _nonneg(name, getattr(self, name))
+        for name in ("pitch_scale", "bounce_scale", "pitch_limit", "substep"):
+            _positive(name, getattr(self, name))
+        if not isinstance(self.observe_action, (bool, np.bool_)):
+            raise TypeError(f"observe_action must be True or False, got {self.observe_action!r}")
+        n = round(DEFAULT_DT / self.substep)
+        if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
+            raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
+        for name in ("sensor_noise", "sensor_bias"):
+            v = getattr(self, name)
+            _sensor_sigmas(name, v)
+            if isinstance(v, dict):   # (a copy: the caller's dict may change later)
+                object.__setattr__(self, name, {k: float(x) for k, x in v.items()})
+        d = self.action_delay
+        if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or not 0 <= d <= MAX_ACTION_DELAY:
+            raise ValueError(f"action_delay must be a whole number of control steps from 0 to {MAX_ACTION_DELAY}, "
+                             f"got {d!r}")
+        object.__setattr__(self, "action_delay", int(d))
+        _nonneg("torque_lag", self.torque_lag)
+        if 0 < self.torque_lag < self.substep:
+            raise ValueError(f"torque_lag must be 0 (no lag) or at least the substep ({self.substep} s), the "
+                             f"shortest lag the integrator resolves, got {self.torque_lag!r}")
+
+    @property
+    def n_substeps(self) -> int:
+        return round(DEFAULT_DT / self.substep)
+
+    @functools.cached_property   # (it writes the instance's __dict__, which a frozen dataclass allows)
+    def noisy(self) -> bool:
+        """True if any sensor noise or bias is set (each reset then draws the row's noise seed)."""
+        return bool(_sensor_sigmas("sensor_noise", self.sensor_noise).any()
+                    or _sensor_sigmas("sensor_bias", self.sensor_bias).any())
+
+    def noise_seed(self, rng: np.random.Generator) -> int:
+        """The seed of an episode's sensor noise and bias, drawn from the env's generator right after the
+        task (the single env's np_random, the vector env's row generator: so they agree); with no noise and
+        no bias set, 0 and nothing is drawn (the generator's stream, and so every task, is today's)."""
+        return int(rng.integers(2**53)) if self.noisy else 0
+
+    def to_array(self) -> np.ndarray:
+        a = np.zeros(NC)
+        a[_C_PS], a[_C_YS] = self.pitch_scale, self.bounce_scale
+        a[_C_WP], a[_C_WB], a[_C_WT], a[_C_WV] = (self.pitch_weight, self.bounce_weight, self.torque_weight,
+                                                  self.valve_weight)
+        a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_penalty
+        a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
+        a[_C_NOISY] = 1.0 if self.noisy else 0.0
+        a[_C_DELAY] = self.action_delay
+        a[_C_LAG] = self.torque_lag
+        a[_C_SIG:_C_SIG + N_SENSORS] = _sensor_sigmas("sensor_noise", self.sensor_noise)
+        a[_C_BSIG:_C_BSIG + N_SENSORS] = _sensor_sigmas("sensor_bias", self.sensor_bias)
+        return a
+
+    def replace(self, **kw: Any) -> EnvConfig:
+        return dataclasses.replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One episode's task: physics parameters, main-arm plan, compensating-arm start and bellows fill."""
+
+    params: Params
+    plan: MotionPlan = field(default_factory=paper_motion)
+    q3_start: float = 0.0
+    fluid_start: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.fluid_start <= self.params.fluid_max:
+            raise ValueError(f"fluid_start must lie in [0, {self.params.fluid_max}] kg, got {self.fluid_start}")
+        if not self.params.q3_min <= self.q3_start <= self.params.q3_max:
+            raise ValueError(f"q3_start must lie in the joint's travel [{self.params.q3_min:.3f}, "
+                             f"{self.params.q3_max:.3f}] rad, got {self.q3_start}")
+
+
