@@ -8,7 +8,12 @@ processes; ``make test-fast`` skips them) and ``expensive`` (training to target;
 from __future__ import annotations
 
 import importlib.util
+import os
+import queue
+import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,3 +26,65 @@ HAVE_TORCHRL = importlib.util.find_spec("torchrl") is not None
 TINY = ["--env", "BalArmRandom-v0", "--bc-episodes", "2", "--episodes", "1", "--max-steps", "40", "--epochs", "20",
         "--eval-episodes", "0", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',
         "--env-kwargs", '{"observe_action": true}', "--noise", "0.1", "--label-iterations", "2"]
+
+
+class Child:
+    """A subprocess whose merged stdout and stderr a thread reads line by line, so that a test waits on what
+    the child prints or writes (never on a sleep) and every failure shows the child's output. ``pause_at``
+    sets ``BALARM_PAUSE_AT`` (agents/runguard.py's test points); the caller kills the child in a ``finally``."""
+
+    def __init__(self, cmd, pause_at=None, env=None, preexec_fn=None):
+        full_env = dict(os.environ, **(env or {}))
+        full_env.pop("BALARM_PAUSE_AT", None)
+        if pause_at:
+            full_env["BALARM_PAUSE_AT"] = pause_at
+        self.p = subprocess.Popen(cmd, cwd=ROOT, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True, preexec_fn=preexec_fn)
+        self.lines: list[str] = []
+        self._q: queue.Queue = queue.Queue()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for ln in self.p.stdout:
+            self.lines.append(ln)
+            self._q.put(ln)
+        self._q.put(None)
+
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, predicate, what, timeout: float = 240):
+        """Return once ``predicate()`` holds; fail if the child exits first or ``timeout`` passes."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"timed out waiting for {what}:\n{self.output()[-4000:]}")
+            try:
+                if self._q.get(timeout=min(left, 0.2)) is None and not predicate():
+                    raise AssertionError(f"the child exited before {what}:\n{self.output()[-4000:]}")
+            except queue.Empty:
+                pass
+
+    def wait_line(self, text: str, timeout: float = 240) -> None:
+        self.wait_for(lambda: any(text in ln for ln in self.lines), repr(text), timeout)
+
+    def drain(self, timeout: float = 30) -> None:
+        """Wait until the reader has read the pipe to its end (the child exited and every line is in)."""
+        self._reader.join(timeout)
+        assert not self._reader.is_alive(), f"the child's output did not end:\n{self.output()[-4000:]}"
+
+    def finish(self, timeout: float = 240) -> int:
+        """The child's exit status, once it has exited and its output is read."""
+        try:
+            rc = self.p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"the child did not exit within {timeout} s:\n{self.output()[-4000:]}") from None
+        self.drain()
+        return rc
+
+    def kill(self) -> None:
+        if self.p.poll() is None:
+            self.p.kill()
+        self.p.wait()

@@ -9,12 +9,9 @@ from __future__ import annotations
 import errno
 import json
 import os
-import queue
 import signal
 import subprocess
 import sys
-import threading
-import time
 import zipfile
 from pathlib import Path
 
@@ -22,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import ROOT, TINY
+from conftest import ROOT, TINY, Child
 
 pytestmark = pytest.mark.slow
 
@@ -31,58 +28,6 @@ DISTILL = [sys.executable, "-m", "agents.distill"]
 # a PPO run on 1 env of 50-step episodes: episodes finish (monitor.csv) within the first rollout
 PPO = ["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "1", "--env-kwargs", '{"max_episode_steps": 50}',
        "--no-progress", "--eval-episodes", "1"]
-
-
-class Child:
-    """A subprocess whose merged output a thread reads line by line, so a test waits on what it prints."""
-
-    def __init__(self, cmd, pause_at=None, env=None):
-        full_env = dict(os.environ, **(env or {}))
-        full_env.pop("BALARM_PAUSE_AT", None)
-        if pause_at:
-            full_env["BALARM_PAUSE_AT"] = pause_at
-        self.p = subprocess.Popen(cmd, cwd=ROOT, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True)
-        self.lines: list[str] = []
-        self._q: queue.Queue = queue.Queue()
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self):
-        for ln in self.p.stdout:
-            self.lines.append(ln)
-            self._q.put(ln)
-        self._q.put(None)
-
-    def output(self) -> str:
-        return "".join(self.lines)
-
-    def wait_line(self, text: str, timeout: float = 240) -> None:
-        deadline = time.monotonic() + timeout
-        while True:
-            if any(text in ln for ln in self.lines):
-                return
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise AssertionError(f"timed out waiting for {text!r}:\n{self.output()[-4000:]}")
-            try:
-                if self._q.get(timeout=min(left, 1.0)) is None and not any(text in ln for ln in self.lines):
-                    raise AssertionError(f"the child exited before {text!r}:\n{self.output()[-4000:]}")
-            except queue.Empty:
-                pass
-
-    def finish(self, timeout: float = 240) -> int:
-        try:
-            rc = self.p.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"the child did not exit within {timeout} s:\n{self.output()[-4000:]}") from None
-        self._t.join(30)
-        return rc
-
-    def kill(self) -> None:
-        if self.p.poll() is None:
-            self.p.kill()
-            self.p.wait()
 
 
 def _run(cmd, timeout=600, env=None):

@@ -6,14 +6,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from conftest import ROOT
+from conftest import ROOT, Child
 
 TRAIN = [sys.executable, "-m", "agents.train"]
 
@@ -63,51 +62,11 @@ def test_resume_continues_timesteps_and_curve(tmp_path):
     assert [t["timesteps"] for t in timing] == [400, 800]
 
 
-class _Child:
-    """A training subprocess whose output is read by a thread, so a test waits on what it prints or writes."""
-
-    def __init__(self, args, ignore_sigint=False):
-        import queue
-        import threading
-        self.lines: list[str] = []
-        self._q: queue.Queue = queue.Queue()
-        pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None
-        self.p = subprocess.Popen(TRAIN + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  text=True, preexec_fn=pre)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self):
-        for line in self.p.stdout:
-            self.lines.append(line)
-            self._q.put(line)
-        self._q.put(None)
-
-    def output(self) -> str:
-        return "".join(self.lines)
-
-    def drain(self, timeout=30):
-        """Wait until the reader thread has read the pipe to its end (the child exited and every line is in)."""
-        self._reader.join(timeout)
-        assert not self._reader.is_alive(), f"the child's output did not end:\n{self.output()[-3000:]}"
-
-    def wait_for(self, predicate, what, timeout=180):
-        import queue
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            if predicate():
-                return
-            try:
-                if self._q.get(timeout=0.2) is None and not predicate():
-                    raise AssertionError(f"child exited before {what}:\n{self.output()[-3000:]}")
-            except queue.Empty:
-                pass
-        raise AssertionError(f"timed out waiting for {what}:\n{self.output()[-3000:]}")
-
-    def kill(self):
-        if self.p.poll() is None:
-            self.p.kill()
-        self.p.wait()
+def _child(args, ignore_sigint=False) -> Child:
+    """A training subprocess (``conftest.Child``); ``ignore_sigint``: started as a background job of a
+    non-interactive shell is, with SIGINT ignored."""
+    pre = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None
+    return Child(TRAIN + args, preexec_fn=pre)
 
 
 def _monitor_rows(run: Path) -> int:
@@ -123,7 +82,7 @@ def test_stop_signal_saves_a_checkpoint_then_resume(tmp_path, how):
     """Ctrl-C works even when the parent started us with SIGINT ignored (a background job), and a
     scheduler's SIGTERM saves a checkpoint too."""
     run = tmp_path / "ppo"
-    child = _Child(["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "2", "--timesteps", "10000000",
+    child = _child(["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "2", "--timesteps", "10000000",
                     "--out", str(run), "--eval-freq", "10000000", "--checkpoint-freq", "10000000",
                     "--no-progress"], ignore_sigint=how.startswith("sigint"))
     try:
@@ -170,7 +129,7 @@ def test_an_interrupted_run_resumes_its_learning_rate_schedule_and_tensorboard_s
         "learning_rate": "lin_1e-3", "n_timesteps": total, "normalize": False,
         "policy_kwargs": "dict(net_arch=[16])"}}))
     run = tmp_path / "ppo"
-    child = _Child(["--algo", "ppo", "--env", "BalArm-v0", "--hyperparams", str(hp), "--out", str(run),
+    child = _child(["--algo", "ppo", "--env", "BalArm-v0", "--hyperparams", str(hp), "--out", str(run),
                     "--eval-freq", "100000000", "--checkpoint-freq", "256", "--no-progress"])
     try:
         child.wait_for(lambda: any((run / "checkpoints").glob("ckpt_*_steps.zip")), "a first checkpoint")
