@@ -96,10 +96,11 @@ _use_source_keyed_numba_cache()
 
 __version__ = "0.1.0"
 
-ENV_IDS = ("BalArm-v0", "BalArmFixedMass-v0", "BalArmRandom-v0")
+ENV_IDS = ("BalArm-v0", "BalArmFixedMass-v0", "BalArmRandom-v0", "BalArmRough-v0")
 _ENTRY = {"BalArm-v0": ("BalArmEnv", "make_balarm_vec"),
           "BalArmFixedMass-v0": ("BalArmFixedMassEnv", "make_fixed_mass_vec"),
-          "BalArmRandom-v0": ("BalArmRandomEnv", "make_random_vec")}
+          "BalArmRandom-v0": ("BalArmRandomEnv", "make_random_vec"),
+          "BalArmRough-v0": ("BalArmRoughEnv", "make_rough_vec")}
 
 for _id in ENV_IDS:
     if _id not in registry:

@@ -20,9 +20,11 @@ from balarm_env.envs.config import MAX_ACTION_DELAY, N_SENSORS, SENSOR_NAMES
 from balarm_env.physics import DEFAULT_DT
 from balarm_env.physics import kernel as K
 
-IDS = balarm_env.ENV_IDS
-OFF = {"sensor_noise": 0.0, "sensor_bias": {}, "action_delay": 0, "torque_lag": 0.0}
-ON = {"sensor_noise": 0.05, "sensor_bias": {"pitch": 0.2, "q3": 0.1}, "action_delay": 2, "torque_lag": 0.03}
+IDS = tuple(i for i in balarm_env.ENV_IDS if i != "BalArmRough-v0")   # (Rough draws its own: test_ground.py)
+OFF = {"sensor_noise": 0.0, "sensor_bias": {}, "action_delay": 0, "torque_lag": 0.0, "road_class": None,
+       "speed": 0.0, "bump_height": 0.0, "bump_length": 0.0, "push_torque": 0.0}
+ON = {"sensor_noise": 0.05, "sensor_bias": {"pitch": 0.2, "q3": 0.1}, "action_delay": 2, "torque_lag": 0.03,
+      "road_class": "A", "speed": 0.5, "bump_height": 0.003, "bump_length": 0.2, "push_torque": 3.0}
 
 
 def _rollout(env, seed, n_steps=300, action_seed=7):
@@ -277,6 +279,9 @@ BAD = [
     ("action_delay", True), ("action_delay", "2"), ("action_delay", None),
     ("torque_lag", -0.01), ("torque_lag", float("inf")), ("torque_lag", float("nan")), ("torque_lag", "0.1"),
     ("torque_lag", 0.001),   # below the substep: not resolved by the integrator
+    ("road_class", "F"), ("road_class", "a"), ("road_class", 1), ("speed", -1.0), ("speed", float("nan")),
+    ("speed", "1"), ("bump_height", float("inf")), ("bump_length", -0.1), ("push_torque", -1.0),
+    ("push_torque", "2"),
 ]
 
 

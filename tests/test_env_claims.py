@@ -54,6 +54,8 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
     bang = weights == "bang_bang"
     if bang:
         kwargs["valve_mode"] = "bang_bang"
+    if env_id == "BalArmRough-v0":   # (its delay applies an older command: the ideal plant of the same tasks)
+        kwargs["condition_scale"] = 0.0
     env = gym.make(env_id, **kwargs)
     hydraulic = env.action_space.shape == (2,)
     from balarm_env.physics import kernel as K

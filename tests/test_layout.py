@@ -37,7 +37,8 @@ def _close(decoded, true, scale):
 
 @pytest.mark.parametrize("env_id", balarm_env.ENV_IDS)
 def test_observation_decodes_back_to_the_physical_values(env_id):
-    env = gym.make(env_id)
+    # (Rough's sensors are noisy: its ideal plant, whose observation the same decoder reads)
+    env = gym.make(env_id, **({"condition_scale": 0.0} if env_id == "BalArmRough-v0" else {}))
     u = env.unwrapped
     rng = np.random.default_rng(0)
     checked = 0
@@ -89,7 +90,7 @@ def test_env_keyword_defaults_live_in_env_config_and_the_docs_show_them():
     cfg = EnvConfig()
     for name in fields:
         default = getattr(cfg, name)
-        if isinstance(default, bool):
+        if default is None or isinstance(default, bool):
             assert rows[name] == str(default), name
         elif isinstance(default, int):
             assert int(rows[name]) == default, name

@@ -28,3 +28,7 @@ BalArmFixedMass-v0:
 BalArmRandom-v0:
   <<: *default
   n_timesteps: !!float 4e6
+
+BalArmRough-v0:
+  <<: *default
+  n_timesteps: !!float 4e6

@@ -27,3 +27,7 @@ BalArmFixedMass-v0:
 BalArmRandom-v0:
   <<: *default
   n_timesteps: !!float 3e6
+
+BalArmRough-v0:
+  <<: *default
+  n_timesteps: !!float 3e6

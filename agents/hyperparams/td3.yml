@@ -24,3 +24,7 @@ BalArmFixedMass-v0:
 BalArmRandom-v0:
   <<: *default
   n_timesteps: !!float 3e5
+
+BalArmRough-v0:
+  <<: *default
+  n_timesteps: !!float 3e5

@@ -14,6 +14,8 @@ import numpy.typing as npt
 from gymnasium import spaces
 
 from ..physics import Params
+from .conditions import Levels, RoughLevels
+from .config import _CONDITION_KEYWORDS, episode_seed
 from .core import BatchEngine, EnvConfig, Task
 from .observation import ALL_HIGH, ALL_LOW, markdown_table, obs_size
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
@@ -55,6 +57,11 @@ class OracleState(NamedTuple):
     params: np.ndarray      # the task's parameters, (NP,) in the order P_* (Params.to_array())
     plan: np.ndarray        # the task's whole main-arm plan, (2, segments, 5) (MotionPlan.padded)
     task: Task              # the task itself (parameters, plan, q3_start, fluid_start)
+    levels: Levels          # the episode's real conditions (conditions.Levels)
+    disturbance: np.ndarray  # the episode's disturbance row (layout kernel.D_*): the whole road ahead, the bump,
+                             # the push pulse acting now
+    pending: np.ndarray     # the commands still in the action_delay queue, oldest first, (action_delay, 2)
+    applied_torque: float   # the torque acting on the compensating joint now [N m] (with torque_lag: the lag's state)
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:
@@ -68,6 +75,7 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
     hydraulics = True
+    draws_roads = False   # True where _make_levels may draw a road (the engine then has room for its table)
 
     def __init__(self, render_mode: str | None = None, **config: Any) -> None:
         """``config``: the keyword arguments of :class:`EnvConfig` (the Arguments table), validated there."""
@@ -81,7 +89,8 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.action_space: spaces.Box = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
         n_obs = obs_size(self.config.observe_action)
         self.observation_space = spaces.Box(ALL_LOW[:n_obs], ALL_HIGH[:n_obs], dtype=np.float32)
-        self._engine = BatchEngine(1, self.config)
+        self._engine = BatchEngine(1, self.config, with_road=True if self.draws_roads else None)
+        self.levels: Levels = self.config.levels
         self._renderer: Renderer | None = None
         self.task: Task | None = None
         self._ended = False      # the episode terminated: step() needs a reset() first
@@ -95,6 +104,11 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         """The task of the next episode; every random draw comes from ``rng``."""
         raise NotImplementedError
 
+    def _make_levels(self, rng: np.random.Generator) -> Levels:
+        """The real conditions of the next episode, drawn after its task (here: the keywords' fixed levels,
+        nothing drawn)."""
+        return self.config.levels
+
     # ---- Gymnasium API ----
     def _check_open(self, what: str) -> None:
         if self._closed:
@@ -107,7 +121,8 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         self.task = self._make_task(options, self.np_random)
         e = self._engine
-        e.reset_row(0, self.task, self.config.noise_seed(self.np_random))
+        self.levels = self._make_levels(self.np_random)
+        e.reset_row(0, self.task, episode_seed(self.levels, self.np_random), self.levels)
         self._ended = False
         info = e.info_row(0)
         if self.render_mode == "human":
@@ -148,7 +163,8 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         e = self._engine
         return OracleState(state=_read_only(e.X[0]), time=float(e.T[0]), static_bounce=float(e.Y0[0]),
                            action=_read_only(e.act[0]), params=_read_only(e.P[0]), plan=_read_only(e.plans[0]),
-                           task=self.task)
+                           task=self.task, levels=self.levels, disturbance=_read_only(e.D[0]),
+                           pending=_read_only(e.pending(0)), applied_torque=e.applied_torque(0))
 
     # gymnasium types Env.render's result with a TypeVar (RenderFrame) bound to no argument, which no concrete
     # return type matches
@@ -268,19 +284,29 @@ class BalArmEnv(BalArmBaseEnv):
     | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise` |
     | `action_delay` | int | 0 | control steps (0–10) between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0) |
     | `torque_lag` | float | 0.0 | time constant [s] of a first-order lag from the applied torque command to the compensating joint's torque: 0 (none) or at least `substep` |
+    | `road_class` | str or None | None | moving ground: an ISO 8608 road class `"A"` (very good) to `"E"` (very poor) under the springs, a new profile each episode; needs `speed` |
+    | `speed` | float | 0.0 | travel speed [m/s] over the road (the rear support sees the front's ground (h1 + h2) / speed later) |
+    | `bump_height` | float | 0.0 | one half-sine bump [m] (negative: a dip) reached at a random time in 1–8 s; needs `speed` and `bump_length` |
+    | `bump_length` | float | 0.0 | the bump's length [m] |
+    | `push_torque` | float | 0.0 | external torque pulses on the base: each a half-sine of 0.1 s whose peak is N(0, push_torque²) [N·m], arriving at 0.5 per second |
 
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
 
-    The real conditions (`sensor_noise`, `sensor_bias`, `action_delay`, `torque_lag`) are off by default, and
-    then the transitions are exactly those without them. They are computed in the compiled step, seeded
-    from the env's generator (a seed gives the same episode; each reset draws one noise seed after the task,
-    only when noise or bias is set), the same in the single and the vector env. Noise and bias touch only
+    The real conditions (`sensor_noise` to `push_torque`) are off by default, and then the transitions are
+    exactly those without them. They are computed in the compiled step, seeded from the env's generator (a
+    seed gives the same episode; each reset draws one seed after the task, only when noise, bias, ground or
+    pushes are set), the same in the single and the vector env. Noise and bias touch only
     the observation's sensor entries 0–13, before the clipping: the planned-motion entries (a plan) and
     the action entries (the agent's own command) stay exact, and `info` keeps the true values. With a
     delay, the applied action (what the physics, the reward's torque and valve parts, entries 24–25 and
     `oracle_state.action` see) is the command given `action_delay` steps before. With a lag, the torque
     follows the applied command as `τ(t) = τ_cmd + (τ_0 − τ_cmd)·exp(−t/torque_lag)`, evaluated exactly at
     each RK4 stage; `info["tau3"]` is the torque at the step's end, and at reset the holding torque.
+    Moving ground: the ground ends of the springs and dampers follow a road profile (ISO 8608's
+    displacement PSD G_d(n) = G_d(0.1)·(n/0.1)⁻², summed harmonics over 0.011–2.83 cycles/m with random
+    phases, repeating after 204.8 m), faded in over the first second of travel so that the start is at rest;
+    `info` has no ground entry, and `bounce` and `pitch` stay absolute (the base's motion in the world).
+    Pushes add to the pitch moment on the base; the error torque `t_arms` stays the arms' moment alone.
 
     ## Version History
     - v0: initial version. Within v0 (no change of the dynamics, the observation or any valid
@@ -292,7 +318,9 @@ class BalArmEnv(BalArmBaseEnv):
       default: the 24 entries are unchanged); a step after termination raises `ResetNeeded` (before: a
       warning, then rewards of about −3000), and a closed env raises `ClosedEnvironmentError`; a number
       given as a string (`stiffness_scale='2'`) is refused like every other; added `sensor_noise`,
-      `sensor_bias`, `action_delay`, `torque_lag` (off by default; transitions unchanged).
+      `sensor_bias`, `action_delay`, `torque_lag`, `road_class`, `speed`, `bump_height`, `bump_length`,
+      `push_torque` (off by default; transitions unchanged); `oracle_state` gained `levels`, `disturbance`,
+      `pending` and `applied_torque`.
     """
 
     def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
@@ -402,6 +430,93 @@ class BalArmRandomEnv(BalArmBaseEnv):
                                 self.config.pitch_limit)
 
 
+class BalArmRoughEnv(BalArmRandomEnv):
+    """
+    ## Description
+    `BalArmRandom-v0`'s tasks under real conditions: each reset draws the task, then a level of every
+    condition, each independently, up to what a real machine has:
+
+    <rough table>
+
+    Sensor noise and bias act on the observation's entries 0–13 (per entry, in units of its scale: the
+    table's physical figure over the entry's scale); one uniform factor per episode scales the whole noise
+    vector, another the bias vector. A controller sees only the observation; `info` and
+    `oracle_state` keep the truth (`oracle_state.levels` is the episode's draw).
+
+    ## Action Space
+    As `BalArm-v0`.
+
+    ## Observation Space
+    As `BalArm-v0` (noisy and biased entries 0–13).
+
+    ## Rewards
+    As `BalArm-v0`: pitch and bounce are the base's, in the world (on a moving ground the bounce term
+    mostly measures the ground itself).
+
+    ## Starting State
+    As `BalArmRandom-v0`: the ground is flat at the start and the road fades in over the first second.
+
+    ## Episode End
+    As `BalArm-v0`.
+
+    ## Arguments
+    As `BalArmRandom-v0` without the fixed condition keywords (`sensor_noise` ... `push_torque`: this id
+    draws them), plus:
+
+    | Parameter | Type | Default | Description |
+    |-----------|------|---------|-------------|
+    | `condition_scale` | float | 1.0 | multiplies every top level above (0: `BalArmRandom-v0`'s ideal plant; the delay's top is rounded to whole steps) |
+
+    ## Version History
+    - v0: initial version.
+    """
+
+    draws_roads = True
+
+    def __init__(self, render_mode: str | None = None, *, condition_scale: float = 1.0,
+                 task_ranges: RandomTaskRanges | dict[str, Any] | None = None, **kwargs: Any) -> None:
+        fixed = sorted(k for k in kwargs if k in _CONDITION_KEYWORDS)
+        if fixed:
+            raise ValueError(f"BalArmRough-v0 draws {fixed} per episode (condition_scale scales the levels); "
+                             "for fixed levels use BalArmRandom-v0 with those keywords")
+        self.rough = RoughLevels(scale=condition_scale)
+        super().__init__(render_mode, task_ranges=task_ranges, **kwargs)
+
+    def _make_levels(self, rng: np.random.Generator) -> Levels:
+        return self.rough.draw(rng)
+
+
+def rough_table() -> str:
+    """The Markdown table of ``BalArmRough-v0``'s levels and their sources (generated, never written by hand)."""
+    r = RoughLevels()
+    noise = RoughLevels.physical_noise()
+    src = RoughLevels.sources()
+    rows = ["| condition | per episode | where the top level comes from |", "|---|---|---|"]
+    units = {"bounce_dev": "m", "pitch": "rad", "bounce_rate": "m/s", "pitch_rate": "rad/s", "q1": "rad",
+             "q2": "rad", "q1_rate": "rad/s", "q2_rate": "rad/s", "q3": "rad", "q3_rate": "rad/s",
+             "fluid_mass": "kg", "valve_opening": "", "error_torque": "N·m", "arm_force": "N"}
+    for name, sigma in noise.items():
+        rows.append(f"| sensor noise, `{name}` | U(0, 1) × {sigma:g} {units[name]} (one factor for all entries) | "
+                    f"{src[name]} |")
+    rows += [
+        "| sensor bias | U(0, 1) × the noise's top, per entry (drawn N(0, σ²) at reset) | a residual zero offset "
+        "after calibration, about one noise standard deviation |",
+        f"| `action_delay` | U{{0, …, {r.delay_top}}} steps | a fieldbus cycle plus one cycle of computation "
+        "(0–20 ms at 100 Hz) |",
+        f"| `torque_lag` | U({r.lag_range[0] * 1e3:g}, {r.lag_range[1] * 1e3:g}) ms | a geared servo drive's "
+        "torque bandwidth of 16–64 Hz |",
+        f"| road | ISO 8608 class {r.road_class} in {r.road_probability:.0%} of the episodes, at "
+        f"U({r.speed_range[0]:g}, {r.speed_range[1]:g}) m/s | a very good floor, a platform moving at "
+        "walking pace |",
+        f"| bump | in {r.bump_probability:.0%} of the moving episodes: U(0, {r.bump_height_top * 1e3:g} mm) "
+        f"high, U({r.bump_length_range[0]:g}, {r.bump_length_range[1]:g}) m long | a cable or a floor joint |",
+        f"| `push_torque` | U(0, {r.push_top:g}) N·m | 10 N of contact at half a metre, or a gust |",
+    ]
+    return "\n".join(rows)
+
+
 # The observation table is generated from the one layout (observation.OBS_FIELDS), never written by hand.
 if BalArmEnv.__doc__:   # (None under python -OO)
     BalArmEnv.__doc__ = BalArmEnv.__doc__.replace("    <observation table>", textwrap.indent(markdown_table(), "    "))
+if BalArmRoughEnv.__doc__:
+    BalArmRoughEnv.__doc__ = BalArmRoughEnv.__doc__.replace("    <rough table>", textwrap.indent(rough_table(), "    "))

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion
 from ..physics import kernel as K
+from .conditions import Levels, check_ground
 from .observation import (
     O_PREVIEW_Q1,
     OBS_NAMES,
@@ -29,12 +30,7 @@ MAX_ACTION_DELAY = 10   # [control steps]
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
 _C_PREV = 8  # then len(PREVIEW_TIMES) horizons
-_C_NOISY = _C_PREV + len(PREVIEW_TIMES)   # 1.0 if any sensor noise or bias is set (else nothing is drawn)
-_C_DELAY = _C_NOISY + 1                   # action_delay [control steps]
-_C_LAG = _C_DELAY + 1                     # torque_lag [s]
-_C_SIG = _C_LAG + 1                       # sensor_noise per sensor entry [scaled units], N_SENSORS
-_C_BSIG = _C_SIG + N_SENSORS              # sensor_bias per sensor entry [scaled units], N_SENSORS
-NC = _C_BSIG + N_SENSORS
+NC = _C_PREV + len(PREVIEW_TIMES)   # (the real conditions' levels are per row: BatchEngine's R_* slots)
 
 
 def _positive(name: str, v: object) -> None:
@@ -92,6 +88,11 @@ class EnvConfig:
     sensor_bias: float | dict[str, float] = 0.0
     action_delay: int = 0
     torque_lag: float = 0.0
+    road_class: str | None = None
+    speed: float = 0.0
+    bump_height: float = 0.0
+    bump_length: float = 0.0
+    push_torque: float = 0.0
 
     @classmethod
     def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> EnvConfig:
@@ -138,22 +139,34 @@ class EnvConfig:
         if 0 < self.torque_lag < self.substep:
             raise ValueError(f"torque_lag must be 0 (no lag) or at least the substep ({self.substep} s), the "
                              f"shortest lag the integrator resolves, got {self.torque_lag!r}")
+        check_ground(self.road_class, self.speed, self.bump_height, self.bump_length)
+        for name in ("speed", "bump_height", "bump_length"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        _nonneg("push_torque", self.push_torque)
 
     @property
     def n_substeps(self) -> int:
         return round(DEFAULT_DT / self.substep)
 
     @functools.cached_property   # (it writes the instance's __dict__, which a frozen dataclass allows)
-    def noisy(self) -> bool:
-        """True if any sensor noise or bias is set (each reset then draws the row's noise seed)."""
-        return bool(_sensor_sigmas("sensor_noise", self.sensor_noise).any()
-                    or _sensor_sigmas("sensor_bias", self.sensor_bias).any())
+    def levels(self) -> Levels:
+        """The real conditions these keywords set, as one episode's :class:`~.conditions.Levels`."""
+        return Levels(sensor_noise=tuple(_sensor_sigmas("sensor_noise", self.sensor_noise).tolist()),
+                      sensor_bias=tuple(_sensor_sigmas("sensor_bias", self.sensor_bias).tolist()),
+                      action_delay=self.action_delay, torque_lag=float(self.torque_lag), road_class=self.road_class,
+                      speed=self.speed, bump_height=self.bump_height, bump_length=self.bump_length,
+                      push_torque=float(self.push_torque))
 
-    def noise_seed(self, rng: np.random.Generator) -> int:
-        """The seed of an episode's sensor noise and bias, drawn from the env's generator right after the
-        task (the single env's np_random, the vector env's row generator: so they agree); with no noise and
-        no bias set, 0 and nothing is drawn (the generator's stream, and so every task, is today's)."""
-        return int(rng.integers(2**53)) if self.noisy else 0
+    @property
+    def noisy(self) -> bool:
+        """True if any sensor noise or bias is set."""
+        return bool(any(self.levels.sensor_noise) or any(self.levels.sensor_bias))
+
+    @property
+    def conditions_set(self) -> list[str]:
+        """The names of the real-condition keywords set to something other than their default."""
+        return [f.name for f in dataclasses.fields(self) if f.name in _CONDITION_KEYWORDS
+                and getattr(self, f.name) != f.default]
 
     def to_array(self) -> np.ndarray:
         a = np.zeros(NC)
@@ -162,15 +175,22 @@ class EnvConfig:
                                                   self.valve_weight)
         a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_penalty
         a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
-        a[_C_NOISY] = 1.0 if self.noisy else 0.0
-        a[_C_DELAY] = self.action_delay
-        a[_C_LAG] = self.torque_lag
-        a[_C_SIG:_C_SIG + N_SENSORS] = _sensor_sigmas("sensor_noise", self.sensor_noise)
-        a[_C_BSIG:_C_BSIG + N_SENSORS] = _sensor_sigmas("sensor_bias", self.sensor_bias)
         return a
 
     def replace(self, **kw: Any) -> EnvConfig:
         return dataclasses.replace(self, **kw)
+
+
+def episode_seed(levels: Levels, rng: np.random.Generator) -> int:
+    """The seed of an episode's random conditions (sensor noise and bias, road, bump, pushes), drawn from the
+    env's generator right after the task (and, in ``BalArmRough-v0``, its levels): the single env's
+    np_random, the vector env's row generator, so they agree. With none of them on: 0, and nothing is drawn
+    (the generator's stream, and so every task, is the ideal plant's)."""
+    return int(rng.integers(2**53)) if levels.random else 0
+
+
+_CONDITION_KEYWORDS = ("sensor_noise", "sensor_bias", "action_delay", "torque_lag", "road_class", "speed",
+                       "bump_height", "bump_length", "push_torque")
 
 
 @dataclass(frozen=True)

@@ -17,16 +17,12 @@ from .._jit import njit
 from ..physics import DEFAULT_DT, Equilibrium, static_equilibrium
 from ..physics import kernel as K
 from ..physics.model import check_substep
+from .conditions import ROAD_SAMPLES, Levels, disturbance_row
 from .config import (
-    _C_BSIG,
-    _C_DELAY,
     _C_FPEN,
-    _C_LAG,
-    _C_NOISY,
     _C_PLIM,
     _C_PREV,
     _C_PS,
-    _C_SIG,
     _C_WB,
     _C_WP,
     _C_WT,
@@ -118,7 +114,12 @@ R_TAUA = R_CTR + 1                        # the applied torque [N m] (with torqu
 R_QHEAD = R_TAUA + 1                      # action_delay queue: the slot of the oldest command
 R_QUEUE = R_QHEAD + 1                     # the queue: MAX_ACTION_DELAY (torque, valve) pairs, action_delay in use
 R_BIAS = R_QUEUE + 2 * MAX_ACTION_DELAY   # the episode's sensor bias [scaled units], N_SENSORS
-NR = R_BIAS + N_SENSORS
+R_RANDOM = R_BIAS + N_SENSORS             # the episode's levels (conditions.Levels): 1.0 if it draws (noise, bias)
+R_DELAY = R_RANDOM + 1                    # action_delay [control steps]
+R_LAG = R_DELAY + 1                       # torque_lag [s]
+R_SIG = R_LAG + 1                         # sensor_noise per sensor entry [scaled units], N_SENSORS
+R_BSIG = R_SIG + N_SENSORS                # sensor_bias per sensor entry [scaled units], N_SENSORS
+NR = R_BSIG + N_SENSORS
 
 # info block entries after the reward parts, by name
 (I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
@@ -181,13 +182,13 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
         o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, np.int64(1), t + h)[0] - q2
     o[O_PREV_TORQUE] = row[R_ACT]
     o[O_PREV_VALVE] = row[R_ACT + 1]
-    noisy = C[_C_NOISY] != 0.0
+    noisy = row[R_RANDOM] != 0.0
     for j in range(NOBS_ALL):
         v = o[j] / ALL_SCALES[j]
         if noisy and j < N_SENSORS:
             v += row[R_BIAS + j]
-            if C[_C_SIG + j] > 0.0:
-                v += C[_C_SIG + j] * _normal(row)
+            if row[R_SIG + j] > 0.0:
+                v += row[R_SIG + j] * _normal(row)
         o[j] = min(max(v, lo[j]), hi[j])
 
 
@@ -239,7 +240,7 @@ def _sum_reward(row: Array) -> None:
 
 
 @_internal
-def _start_conditions(row: Array, tau: float, delay: int, C: Array) -> None:
+def _start_conditions(row: Array, tau: float, delay: int) -> None:
     """At a reset: the delay queue full of the holding action (valve 0), the applied torque (the lag's
     state) at the holding torque tau, and the episode's sensor bias drawn (the first draws of its seed)."""
     for j in range(delay):
@@ -247,10 +248,23 @@ def _start_conditions(row: Array, tau: float, delay: int, C: Array) -> None:
         row[R_QUEUE + 2 * j + 1] = 0.0
     row[R_QHEAD] = 0.0
     row[R_TAUA] = tau
-    if C[_C_NOISY] != 0.0:
-        row[R_CTR] = 0.0
+    row[R_CTR] = 0.0
+    if row[R_RANDOM] != 0.0:
         for j in range(N_SENSORS):
-            row[R_BIAS + j] = C[_C_BSIG + j] * _normal(row) if C[_C_BSIG + j] > 0.0 else 0.0
+            row[R_BIAS + j] = row[R_BSIG + j] * _normal(row) if row[R_BSIG + j] > 0.0 else 0.0
+
+
+@_internal
+def _push_arrival(row: Array, d: Array, dt: float) -> None:
+    """Pushes: while no pulse acts, a new one starts at this step with probability rate * dt, its peak
+    normal with the push level's standard deviation (draws from the row's generator)."""
+    t = row[R_T]
+    if t < d[K.D_PUSH_T0] + d[K.D_PUSH_W]:
+        return
+    d[K.D_PUSH_A] = 0.0
+    if _uniform(row) <= d[K.D_PUSH_RATE] * dt:
+        d[K.D_PUSH_T0] = t
+        d[K.D_PUSH_A] = d[K.D_PUSH_SIG] * _normal(row)
 
 
 @_internal
@@ -277,8 +291,8 @@ def actions_finite(B: Array) -> bool:
 
 
 @njit(cache=True, nogil=True)
-def env_step_rows(B: Array, plans: Array, P: Array, C: Array, lo: Array, hi: Array, dt: float, n_sub: int,
-                  first: int, last: int) -> None:
+def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Array, hi: Array, dt: float,
+                  n_sub: int, first: int, last: int) -> None:
     """One control step of rows first..last-1 of B (actions already checked finite): physics, then status,
     reward parts, observation and info. Rows are independent, so disjoint ranges may run in parallel
     threads (the GIL is released) and give the same bits as one call over all rows.
@@ -289,22 +303,24 @@ def env_step_rows(B: Array, plans: Array, P: Array, C: Array, lo: Array, hi: Arr
     With n_sub = 0 (after a reset) nothing moves: sensors, observation and info are recomputed from each
     row's state, with zero reward. One compiled function for both keeps the cold start short.
 
-    Real conditions (C[_C_*], each off at 0): with ``action_delay`` k the command written to row[R_ACT] joins
-    a queue of k commands and the one k steps old is applied (and left in row[R_ACT]: the reward, the
-    observation's action entries and the oracle see the applied action); a reset fills the queue with
-    the holding action. With ``torque_lag`` the applied torque follows the applied command through a
-    first-order lag (:func:`~balarm_env.physics.kernel.step_system`), its state carried in row[R_TAUA].
-    Sensor noise and bias: :func:`_observe`; a reset draws the bias.
+    Real conditions (each row's levels, R_DELAY ... R_BSIG, and its disturbance row D[i]; each off at 0):
+    with ``action_delay`` k the command written to row[R_ACT] joins a queue of k commands and the one k
+    steps old is applied (and left in row[R_ACT]: the reward, the observation's action entries and the
+    oracle see the applied action); a reset fills the queue with the holding action. With ``torque_lag``
+    the applied torque follows the applied command through a first-order lag
+    (:func:`~balarm_env.physics.kernel.step_system`), its state carried in row[R_TAUA]. Sensor noise and
+    bias: :func:`_observe`; a reset draws the bias. The ground and the pushes: D[i] (:func:`_push_arrival`).
     """
-    delay = int(C[_C_DELAY])
-    lag = C[_C_LAG]
     for i in range(first, last):
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
+        d = D[i]
+        delay = int(row[R_DELAY])
+        lag = row[R_LAG]
         refresh = n_sub == 0   # after a reset: sensors at the state as it is, under the held torque
         if refresh:
             tau, u = row[R_ACT] * p[K.P_TAUMAX], 0.0
-            _start_conditions(row, tau, delay, C)
+            _start_conditions(row, tau, delay)
             tau_start = tau
         else:
             a0 = min(max(row[R_ACT], -1.0), 1.0)
@@ -315,11 +331,13 @@ def env_step_rows(B: Array, plans: Array, P: Array, C: Array, lo: Array, hi: Arr
             row[R_ACT + 1] = a1
             tau, u = a0 * p[K.P_TAUMAX], K.valve_target(a1, p)
             tau_start = row[R_TAUA] if lag > 0.0 else tau
+            if d[K.D_PUSH_RATE] > 0.0:
+                _push_arrival(row, d, dt)
         # (one call site: each would be a copy of the whole stepper in the compiled code)
         row[R_T] = K.step_system(row[R_X:R_X + K.NX], row[R_T], tau, u, plans[i], p, dt, n_sub, row[R_S:R_S + K.NS],
-                                 tau_start, lag)
-        if not refresh:   # the applied torque at the step's end (the lag's state)
-            row[R_TAUA] = tau + (tau_start - tau) * math.exp(-dt / lag) if lag > 0.0 else tau
+                                 tau_start, lag, d)
+        if not refresh:   # the applied torque at the step's end (the lag's state; within tau_max, so unclipped)
+            row[R_TAUA] = row[R_S + K.S_TAU3]
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0
@@ -362,7 +380,10 @@ class BatchEngine:
     _LO = ALL_LOW.astype(np.float64)
     _HI = ALL_HIGH.astype(np.float64)
 
-    def __init__(self, n: int, config: EnvConfig, max_segments: int = 4, num_threads: int = 1) -> None:
+    def __init__(self, n: int, config: EnvConfig, max_segments: int = 4, num_threads: int = 1,
+                 with_road: bool | None = None) -> None:
+        """``with_road``: room for a road table in every disturbance row (64 kB each); None: if the config
+        sets a road class (``BalArmRough-v0`` asks for it, since it draws roads)."""
         if isinstance(num_threads, bool) or not isinstance(num_threads, (int, np.integer)) or num_threads < 1:
             raise ValueError(f"num_threads must be a positive integer, got {num_threads!r}")
         self.n = n
@@ -374,6 +395,11 @@ class BatchEngine:
         self.plans = np.zeros((n, 2, max_segments, 5))
         self.P = np.tile(config.params.to_array(), (n, 1))
         self.C = config.to_array()
+        if with_road is None:
+            with_road = config.road_class is not None
+        self.D = np.zeros((n, K.D_TABLE + (2 * ROAD_SAMPLES if with_road else 0)))
+        self.D[:, K.D_PUSH_T0] = -1e9
+        self.levels: list[Levels] = [config.levels] * n
         self.tasks: list[Task | None] = [None] * n
         self.dt = DEFAULT_DT
         self.n_sub = config.n_substeps
@@ -436,16 +462,25 @@ class BatchEngine:
         check_substep([eq.y, eq.theta, *task.plan.starts, task.q3_start], task.fluid_start, task.params,
                       self.config.substep)
 
-    def reset_row(self, i: int, task: Task, noise_seed: int = 0) -> None:
-        """Reset row i to the task's start; ``noise_seed`` (< 2**53) seeds its sensor noise and bias
-        (:meth:`EnvConfig.noise_seed`)."""
+    def reset_row(self, i: int, task: Task, seed: int = 0, levels: Levels | None = None) -> None:
+        """Reset row i to the task's start under the episode's real conditions ``levels`` (None: the
+        config's); ``seed`` (< 2**53, :func:`~.config.episode_seed`) seeds their random draws."""
         row, plan, p = self._prepared(task)
+        lv = self.config.levels if levels is None else levels
         self.tasks[i] = task
-        self.B[i] = row
-        self.B[i, R_SEED] = float(noise_seed)
+        self.levels[i] = lv
+        b = self.B[i]
+        b[:] = row
+        b[R_SEED] = float(seed)
+        b[R_RANDOM] = 1.0 if lv.random else 0.0
+        b[R_DELAY] = lv.action_delay
+        b[R_LAG] = lv.torque_lag
+        b[R_SIG:R_SIG + N_SENSORS] = lv.sensor_noise
+        b[R_BSIG:R_BSIG + N_SENSORS] = lv.sensor_bias
+        self.D[i] = disturbance_row(lv, seed, self.D.shape[1])
         self.plans[i] = plan
         self.P[i] = p
-        env_step_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, 0, i, i + 1)   # no step
+        env_step_rows(self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, 0, i, i + 1)
 
     def _step_threaded(self, k: int) -> bool:
         """Split the rows into k contiguous ranges: k - 1 run on a persistent thread pool, one here.
@@ -456,7 +491,7 @@ class BatchEngine:
             from concurrent.futures import ThreadPoolExecutor
             self._pool = ThreadPoolExecutor(max_workers=k - 1, thread_name_prefix="balarm-step")
         edges = [self.n * j // k for j in range(k + 1)]
-        args = (self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub)
+        args = (self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, self.n_sub)
         futures = [self._pool.submit(env_step_rows, *args, edges[j], edges[j + 1]) for j in range(1, k)]
         env_step_rows(*args, edges[0], edges[1])
         for f in futures:
@@ -479,8 +514,19 @@ class BatchEngine:
             return self._step_threaded(k)
         if not actions_finite(self.B):
             return False
-        env_step_rows(self.B, self.plans, self.P, self.C, self._LO, self._HI, self.dt, self.n_sub, 0, self.n)
+        env_step_rows(self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, self.n_sub, 0, self.n)
         return True
+
+    def pending(self, i: int) -> np.ndarray:
+        """Row i's commands still in the action_delay queue, oldest (the next applied) first, (delay, 2)."""
+        k = int(self.B[i, R_DELAY])
+        h = int(self.B[i, R_QHEAD])
+        q = self.B[i, R_QUEUE:R_QUEUE + 2 * k].reshape(k, 2)
+        return np.roll(q, -h, axis=0) if k else q.copy()
+
+    def applied_torque(self, i: int) -> float:
+        """The torque acting on row i's compensating joint now [N m] (with a torque lag: the lag's state)."""
+        return float(self.B[i, R_TAUA])
 
     def info_row(self, i: int) -> dict[str, Any]:
         """The physical quantities users plot, and the reward parts, for row i."""

@@ -16,7 +16,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv, check_action
+from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv, BalArmRoughEnv, check_action
+from .config import episode_seed
 from .core import INFO_KEYS, BatchEngine, EnvConfig
 
 __all__ = ["BalArmVectorEnv", "make_balarm_vec", "make_fixed_mass_vec", "make_random_vec"]
@@ -66,7 +67,8 @@ class BalArmVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.hydraulics = self.prototype.hydraulics
-        self.engine = BatchEngine(self.num_envs, self.prototype.config, num_threads=int(num_threads))
+        self.engine = BatchEngine(self.num_envs, self.prototype.config, num_threads=int(num_threads),
+                                  with_road=True if self.prototype.draws_roads else None)
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
@@ -78,7 +80,8 @@ class BalArmVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
 
     def _reset_row(self, i: int, options: dict[str, Any] | None) -> None:
         task = self.prototype._make_task(options, self._rngs[i])
-        self.engine.reset_row(i, task, self.config.noise_seed(self._rngs[i]))   # (as the single env draws)
+        levels = self.prototype._make_levels(self._rngs[i])   # (as the single env draws)
+        self.engine.reset_row(i, task, episode_seed(levels, self._rngs[i]), levels)
         self._elapsed[i] = 0
 
     def _check_open(self, what: str) -> None:
@@ -210,3 +213,8 @@ def make_random_vec(num_envs: int = 1, **kwargs: Any) -> BalArmVectorEnv:
     """Vector entry point of BalArmRandom-v0."""
     return BalArmVectorEnv(BalArmRandomEnv, num_envs, **kwargs)
 
+
+
+def make_rough_vec(num_envs: int = 1, **kwargs: Any) -> BalArmVectorEnv:
+    """Vector entry point of BalArmRough-v0."""
+    return BalArmVectorEnv(BalArmRoughEnv, num_envs, **kwargs)

@@ -18,6 +18,9 @@ Layouts (all float64, C-contiguous); one table per layout below:
   ``q_from`` of segment 0, between and after segments it holds the last ``q_to``. Unused rows have
   ``t_start = inf``.
 * sensor row of length :data:`NS`, indices ``S_*``.
+* disturbance row ``d`` (at least :data:`D_TABLE` long), indices ``D_*``: the ground under the two supports
+  (static offsets, a road table, a bump, the travel speed) and the push pulse on the base. All zeros is an
+  ideal plant (:data:`NO_DISTURBANCE`), and then every result is the same, bit for bit, as without it.
 
 Model (docs/model.md): Lagrange's equations ``M(q, m_f) q'' + b(q, q', m_f) = Q`` for the base (bounce y,
 pitch theta), the main arm driven along its plan by ideal servos, and the compensating joint driven by
@@ -152,6 +155,25 @@ S_FLOW = 10   # fluid mass flow into the bellows [kg/s]
 S_TAU3 = 11   # compensating joint torque actually applied (after saturation) [N m]
 NS = 12
 
+# ---- disturbance row layout (one per system: moving ground and pushes; all zeros is an ideal plant) ----
+D_ROAD = 0        # 1.0 if the road table below is in use
+D_SPEED = 1       # travel speed v [m/s]: the front support (x = +h1) is at road coordinate s = v t, the rear
+                  # one at s - (h1 + h2), so the rear sees the front's ground (h1 + h2) / v later
+D_FADE = 2        # the road's fade-in length [m]: zero ground for s <= 0, a smoothstep up to the full road
+D_DS = 3          # road table spacing [m]
+D_NT = 4          # road table samples (the road repeats after D_NT * D_DS)
+D_BUMP_S = 5      # road coordinate where the half-sine bump starts [m]
+D_BUMP_H = 6      # its height [m] (0: no bump)
+D_BUMP_L = 7      # its length [m]
+D_PUSH_T0 = 8     # start time of the current push pulse [s]
+D_PUSH_A = 9      # its peak torque on the base [N m] (0: none)
+D_PUSH_W = 10     # its width [s] (a half-sine pulse)
+D_PUSH_SIG = 11   # the env's push level: standard deviation of a pulse's peak [N m] (read by the env)
+D_PUSH_RATE = 12  # the env's pulse rate [1/s] (read by the env)
+D_OFF1 = 13       # static ground offset under the front support [m]
+D_OFF2 = 14       # under the rear support [m]
+D_TABLE = 16      # then the road's heights R(s_j) [m], D_NT of them, then its slopes R'(s_j)
+
 _RK4_WEIGHT = (1.0, 2.0, 2.0, 1.0)   # RK4: x + h/6 (k1 + 2 k2 + 2 k3 + k4)
 _RK4_NEXT = (0.5, 0.5, 1.0, 0.0)     # stage i+1 is evaluated at x + c_i h k_i
 
@@ -171,6 +193,11 @@ ArmTerms = namedtuple("ArmTerms", [
 PlanPoint = namedtuple("PlanPoint", [
     "q1", "q1d", "q1dd", "q2", "q2d", "q2dd",   # the main joints' planned motion at one time
     "c1", "s1", "c2", "s2",                      # cos, sin of link 1's and link 2's base-frame angles
+])
+
+Ground = namedtuple("Ground", [
+    "g1", "g1d", "g2", "g2d",   # ground height [m] and rate [m/s] under the front (x = +h1) and rear support
+    "push",                     # external torque on the base [N m] (CCW positive)
 ])
 
 Frame = namedtuple("Frame", [
@@ -402,13 +429,84 @@ def valve_target(u: float, p: Array) -> float:
 
 
 @_internal
-def _suspension_forces(y: float, th: float, yd: float, thd: float, p: Array) -> tuple[float, float]:
-    """(Q_y, Q_theta) of the half-car springs and dampers (linearised deflections y +- h theta)."""
+def _suspension_forces(y: float, th: float, yd: float, thd: float, p: Array, gr: Ground) -> tuple[float, float]:
+    """(Q_y, Q_theta) of the half-car springs and dampers: linearised deflections y + h1 theta - g1 and
+    y - h2 theta - g2 over the ground heights g1, g2 (and their rates). (Subtracting a flat ground's +0.0
+    changes no bit: x - 0.0 is x for every x.)"""
     h1 = p[P_H1]
     h2 = p[P_H2]
-    f1 = p[P_K1] * (y + h1 * th) + p[P_C1] * (yd + h1 * thd)
-    f2 = p[P_K2] * (y - h2 * th) + p[P_C2] * (yd - h2 * thd)
+    f1 = p[P_K1] * (y + h1 * th - gr.g1) + p[P_C1] * (yd + h1 * thd - gr.g1d)
+    f2 = p[P_K2] * (y - h2 * th - gr.g2) + p[P_C2] * (yd - h2 * thd - gr.g2d)
     return -(f1 + f2), -(h1 * f1 - h2 * f2)
+
+
+@_inlined
+def _flat() -> Ground:
+    """An ideal plant's ground: flat and still, no push."""
+    return Ground(0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@_inlined
+def _road(d: Array, s: float) -> tuple[float, float]:
+    """(height [m], slope dg/ds) of the ground at road coordinate s [m]: the faded road table (cubic
+    Hermite between its samples) plus the half-sine bump."""
+    g = 0.0
+    gs = 0.0
+    if d[D_ROAD] != 0.0 and s > 0.0:
+        ds = d[D_DS]
+        n = int(d[D_NT])
+        u = s / ds
+        j0 = math.floor(u)
+        f = u - j0
+        j = int(j0) % n
+        j1 = (j + 1) % n
+        v0 = d[D_TABLE + j]
+        v1 = d[D_TABLE + j1]
+        m0 = d[D_TABLE + n + j] * ds
+        m1 = d[D_TABLE + n + j1] * ds
+        f2 = f * f
+        f3 = f2 * f
+        r = (2.0 * f3 - 3.0 * f2 + 1.0) * v0 + (f3 - 2.0 * f2 + f) * m0 + (3.0 * f2 - 2.0 * f3) * v1 + (f3 - f2) * m1
+        dr = ((6.0 * f2 - 6.0 * f) * (v0 - v1) + (3.0 * f2 - 4.0 * f + 1.0) * m0 + (3.0 * f2 - 2.0 * f) * m1) / ds
+        fade = d[D_FADE]
+        if s < fade:
+            x = s / fade
+            w = x * x * (3.0 - 2.0 * x)
+            g = w * r
+            gs = 6.0 * x * (1.0 - x) / fade * r + w * dr
+        else:
+            g = r
+            gs = dr
+    bh = d[D_BUMP_H]
+    if bh != 0.0:
+        sb = s - d[D_BUMP_S]
+        bl = d[D_BUMP_L]
+        if 0.0 <= sb <= bl:
+            a = math.pi / bl
+            g += bh * math.sin(a * sb)
+            gs += bh * a * math.cos(a * sb)
+    return g, gs
+
+
+@_internal
+def _ground(d: Array, t: float, p: Array) -> Ground:
+    """The disturbances at time t from the system's disturbance row d (layout D_*): the ground under each
+    support (static offsets, the road and the bump, the rear seeing the front's ground (h1 + h2) / v later)
+    and the push torque (a half-sine pulse)."""
+    push = 0.0
+    a = d[D_PUSH_A]
+    if a != 0.0:
+        tp = t - d[D_PUSH_T0]
+        w = d[D_PUSH_W]
+        if 0.0 <= tp <= w:
+            push = a * math.sin(math.pi * tp / w)
+    v = d[D_SPEED]
+    if v == 0.0:
+        return Ground(d[D_OFF1], 0.0, d[D_OFF2], 0.0, push)
+    s1 = v * t
+    g1, g1s = _road(d, s1)
+    g2, g2s = _road(d, s1 - (p[P_H1] + p[P_H2]))
+    return Ground(g1 + d[D_OFF1], v * g1s, g2 + d[D_OFF2], v * g2s, push)
 
 
 @_internal
@@ -440,13 +538,17 @@ def _solve_spd3(a00: float, a01: float, a02: float, a11: float, a12: float, a22:
 
 @_inlined
 def _dynamics(y: float, th: float, q3: float, yd: float, thd: float, q3d: float, mf: float, pp: PlanPoint,
-              main: ArmTerms, comp: ArmTerms, tau3: float, p: Array) -> tuple[float, float, float, float, float, float]:
+              main: ArmTerms, comp: ArmTerms, tau3: float, p: Array,
+              gr: Ground) -> tuple[float, float, float, float, float, float]:
     """The free coordinates' accelerations from the y, theta and q3 rows of M q'' + b = Q, the main joints
-    following their plan point pp, the arms' terms being main and comp (:func:`_arms`).
+    following their plan point pp, the arms' terms being main and comp (:func:`_arms`), the ground and the
+    push being gr.
 
-    Returns (y'', theta'', q3'', end-stop torque, applied torque, Q_theta).
+    Returns (y'', theta'', q3'', end-stop torque, applied torque, Q_theta of the suspension and the push).
     """
-    Qy, Qth = _suspension_forces(y, th, yd, thd, p)
+    Qy, Qth = _suspension_forces(y, th, yd, thd, p, gr)
+    if gr.push != 0.0:
+        Qth += gr.push
     tmax = p[P_TAUMAX]
     tau = min(max(tau3, -tmax), tmax)
     tstop = _stop_torque(q3, q3d, p)
@@ -461,11 +563,11 @@ def _dynamics(y: float, th: float, q3: float, yd: float, thd: float, q3d: float,
 
 
 @_inlined
-def _rhs(x: State, pp: PlanPoint, fr: Frame, tau3: float, target: float, p: Array) -> State:
-    """dx/dt of the state tuple x (layout X_*) with the main arm at plan point pp."""
+def _rhs(x: State, pp: PlanPoint, fr: Frame, tau3: float, target: float, p: Array, gr: Ground) -> State:
+    """dx/dt of the state tuple x (layout X_*) with the main arm at plan point pp, the ground at gr."""
     main, comp = _arms(x[X_TH], x[X_Q3], x[X_THD], x[X_Q3D], x[X_MF], pp, fr, p)
     ydd, thdd, q3dd, _, _, _ = _dynamics(x[X_Y], x[X_TH], x[X_Q3], x[X_YD], x[X_THD], x[X_Q3D],
-                                         x[X_MF], pp, main, comp, tau3, p)
+                                         x[X_MF], pp, main, comp, tau3, p, gr)
     flow, dopen = _hydraulics(x[X_MF], x[X_OPEN], target, p)
     return (x[X_YD], x[X_THD], x[X_Q3D], ydd, thdd, q3dd, flow, dopen)
 
@@ -488,11 +590,12 @@ def _clamped_fluid(mf: float, p: Array) -> float:
 
 
 @_internal
-def _write_sensors(xs: State, pp: PlanPoint, fr: Frame, tau3: float, p: Array, out: Array) -> None:
-    """The sensor row (layout S_*) at state tuple xs with the main arm at plan point pp."""
+def _write_sensors(xs: State, pp: PlanPoint, fr: Frame, tau3: float, p: Array, out: Array, gr: Ground) -> None:
+    """The sensor row (layout S_*) at state tuple xs with the main arm at plan point pp, the ground at gr
+    (T_arms is the arms' moment: I_b theta'' minus the suspension's and the push's)."""
     y, th, q3, yd, thd, q3d, mf, opening = xs
     main, comp = _arms_shared(th, q3, thd, q3d, mf, pp, fr, p)
-    ydd, thdd, q3dd, tstop, tau, Qth = _dynamics(y, th, q3, yd, thd, q3d, mf, pp, main, comp, tau3, p)
+    ydd, thdd, q3dd, tstop, tau, Qth = _dynamics(y, th, q3, yd, thd, q3d, mf, pp, main, comp, tau3, p, gr)
     flow, _ = _hydraulics(mf, opening, 0.0, p)
     t_main = -_theta_row(main, ydd, thdd, pp.q1dd, pp.q2dd)
     t_comp = -_theta_row(comp, ydd, thdd, q3dd, 0.0)
@@ -512,13 +615,35 @@ def _write_sensors(xs: State, pp: PlanPoint, fr: Frame, tau3: float, p: Array, o
 
 # ---------------- public kernel functions ----------------
 
+NO_DISTURBANCE = np.zeros((1, D_TABLE))   # the disturbance row of an ideal plant (flat, still ground; no push)
+
+
+@njit(cache=True)
+def derivative_disturbed(t: float, x: Array, tau3: float, u: float, plan: Array, p: Array, d: Array,
+                         dx: Array) -> None:
+    """dx/dt of the simulation state x at time t under joint torque tau3 [N m] and valve command u, with
+    the disturbance row d (layout D_*: the ground and the push)."""
+    pp = _plan_point(plan, t, p)
+    f = _rhs(_state(x), pp, _frame(p), tau3, valve_target(u, p), p, _ground(d, t, p))
+    for i in range(NX):
+        dx[i] = f[i]
+
+
+@njit(cache=True)
+def ground_at(d: Array, t: float, p: Array) -> tuple[float, float, float, float, float]:
+    """(g1, g1', g2, g2', push) at time t from the disturbance row d: the ground height [m] and rate [m/s]
+    under the front and the rear support, and the push torque on the base [N m] (what the stepper sees)."""
+    g = _ground(d, t, p)
+    return g.g1, g.g1d, g.g2, g.g2d, g.push
+
+
 @njit(cache=True)
 def derivative(t: float, x: Array, tau3: float, u: float, plan: Array, p: Array, dx: Array) -> None:
     """dx/dt of the simulation state x at time t under joint torque tau3 [N m] and valve command u."""
     pp = _plan_point(plan, t, p)
-    d = _rhs(_state(x), pp, _frame(p), tau3, valve_target(u, p), p)
+    f = _rhs(_state(x), pp, _frame(p), tau3, valve_target(u, p), p, _flat())
     for i in range(NX):
-        dx[i] = d[i]
+        dx[i] = f[i]
 
 
 @njit(cache=True)
@@ -527,7 +652,7 @@ def sensors(t: float, x: Array, tau3: float, u: float, plan: Array, p: Array, ou
 
     ``u`` (the valve command) changes no reading: the flow follows the valve opening, which is state.
     """
-    _write_sensors(_state(x), _plan_point(plan, t, p), _frame(p), tau3, p, out)
+    _write_sensors(_state(x), _plan_point(plan, t, p), _frame(p), tau3, p, out, _flat())
 
 
 @_inlined
@@ -621,7 +746,7 @@ def statics(Q: Array, MF: Array, p: Array, out: Array) -> None:
         pp = _joint_point(q[Q_1], 0.0, 0.0, q[Q_2], 0.0, 0.0, p)
         main, comp = _arms_shared(q[Q_TH], q[Q_3], 0.0, 0.0, mf, pp, fr, p)
         mb = _base_mass(mf, p)
-        Qy, Qth = _suspension_forces(q[Q_Y], q[Q_TH], 0.0, 0.0, p)
+        Qy, Qth = _suspension_forces(q[Q_Y], q[Q_TH], 0.0, 0.0, p, _flat())
         o = out[i]
         o[ST_TMAIN] = -main.b_th
         o[ST_TCOMP] = -comp.b_th
@@ -641,7 +766,7 @@ def statics(Q: Array, MF: Array, p: Array, out: Array) -> None:
 
 @njit(cache=True, inline="always")
 def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array, dt: float, n_sub: int,
-                s: Array, tau3_start: float, lag: float) -> float:
+                s: Array, tau3_start: float, lag: float, d: Array) -> float:
     """Advance one system by one control step of length dt (n_sub RK4 substeps) from time t.
 
     x: its state (NX,), updated in place; s: its sensor row (NS,), written at the end. tau3 is the
@@ -649,12 +774,13 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
     applied torque follows it through a first-order lag of time constant ``lag`` [s] from ``tau3_start``
     (its value at time t): ``tau(t + s) = tau3 + (tau3_start - tau3) exp(-s / lag)``, the exact solution of
     ``d tau / dt = (tau3 - tau) / lag`` for a command held over the step, evaluated at each RK4 stage time
-    (the sensors at the end of the step read ``tau(t + dt)``). The plan is
+    (the sensors at the end of the step read ``tau(t + dt)``). d is the system's disturbance row (layout
+    D_*: the ground under the supports and the push), evaluated at each stage time. The plan is
     evaluated once per distinct stage time; a state that turns non-finite stops integrating for the rest
     of the step. Returns the new time t + dt. With n_sub = 0 nothing moves: only the sensor row at time t
     is written (what :func:`sensors` does; the env's reset uses it so that its one compiled call serves both).
-    Inlined by numba into its callers (:func:`step_batch`, the env's step), which it has one call site in
-    each: compiled on its own and then linked, its machine code would be emitted twice.
+    Inlined by numba into its callers (:func:`step_batch_disturbed`, the env's step), which it has one call
+    site in each: compiled on its own and then linked, its machine code would be emitted twice.
     """
     fr = _frame(p)
     target = valve_target(u, p)
@@ -668,39 +794,65 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
     h6 = h / 6.0
     t_end = t + dt if n_sub > 0 else t
     pp0 = _plan_point(plan, t, p)
+    gr0 = _ground(d, t, p)
     finite = True
     lagged = lag > 0.0
     dtau = tau3_start - tau3
+    # the lag's decay over half a substep; its powers give the applied torque at every stage time
+    decay = math.exp(-hh / lag) if lagged else 0.0
     tau_a = tau_m = tau_e = tau3   # the applied torque at the substep's start, middle and end
     for k in range(n_sub):
         t0 = t + k * h
-        pp_mid = _next_plan_point(plan, t0 + hh, pp0, p)
-        pp_end = _next_plan_point(plan, t_end if k == n_sub - 1 else t0 + h, pp_mid, p)
+        t_mid = t0 + hh
+        t1 = t_end if k == n_sub - 1 else t0 + h
+        pp_mid = _next_plan_point(plan, t_mid, pp0, p)
+        pp_end = _next_plan_point(plan, t1, pp_mid, p)
+        gr_mid = _ground(d, t_mid, p)
+        gr_end = _ground(d, t1, p)
         if lagged:
-            tau_a = tau3 + dtau * math.exp(-(k * h) / lag)
-            tau_m = tau3 + dtau * math.exp(-(k * h + hh) / lag)
-            tau_e = tau3 + dtau * math.exp(-((k + 1) * h) / lag)
+            tau_a = tau3 + dtau
+            dtau *= decay
+            tau_m = tau3 + dtau
+            dtau *= decay
+            tau_e = tau3 + dtau
         # the four RK4 stages: one call site of the right-hand side, so it is compiled into this loop once
         stage_pp = (pp0, pp_mid, pp_mid, pp_end)
+        stage_gr = (gr0, gr_mid, gr_mid, gr_end)
         stage_tau = (tau_a, tau_m, tau_m, tau_e)
         ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         xi = xs
         for stage in range(4):
-            slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p)   # (not k: the substep index)
+            slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p, stage_gr[stage])   # (not k)
             ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
             xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
         xs = _axpy(xs, h6, ksum)
         xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
         pp0 = pp_end
+        gr0 = gr_end
         if not (math.isfinite(xs[0]) and math.isfinite(xs[1]) and math.isfinite(xs[2])
                 and math.isfinite(xs[3]) and math.isfinite(xs[4]) and math.isfinite(xs[5])):
             finite = False
             break
     for i in range(NX):
         x[i] = xs[i]
-    tau_end = tau3 + dtau * math.exp(-(dt if n_sub > 0 else 0.0) / lag) if lagged else tau3   # (the env's carry)
-    _write_sensors(xs, pp0 if finite else _plan_point(plan, t_end, p), fr, tau_end, p, s)
+    tau_end = tau_e if lagged and n_sub > 0 else tau3_start   # (the caller's carry reads it from the sensors)
+    if not finite:
+        pp0 = _plan_point(plan, t_end, p)
+        gr0 = _ground(d, t_end, p)
+    _write_sensors(xs, pp0, fr, tau_end, p, s, gr0)
     return t_end
+
+
+@njit(cache=True)
+def step_batch_disturbed(X: Array, T: Array, tau3: Array, u: Array, plans: Array, P: Array, D: Array, dt: float,
+                         n_sub: int, S: Array) -> None:
+    """:func:`step_batch` with a disturbance row per system: D is (N, >= D_TABLE) or (1, >= D_TABLE)
+    (shared if one row), layout D_* (the ground under the supports and the push)."""
+    shared = P.shape[0] == 1
+    shared_d = D.shape[0] == 1
+    for i in range(X.shape[0]):
+        T[i] = step_system(X[i], T[i], tau3[i], u[i], plans[i], P[0] if shared else P[i], dt, n_sub, S[i],
+                           tau3[i], 0.0, D[0] if shared_d else D[i])
 
 
 @njit(cache=True)
@@ -711,9 +863,6 @@ def step_batch(X: Array, T: Array, tau3: Array, u: Array, plans: Array, P: Array
     X: (N, NX) states, updated in place; T: (N,) times, advanced by dt; tau3, u: (N,) commands held over
     the step; plans: (N, 2, K, NSEG); P: (N, NP) or (1, NP) parameters (shared if one row); S: (N, NS)
     sensor rows written at the end of the step. A system whose state turns non-finite stops integrating
-    for the rest of the step; the caller checks ``np.isfinite``.
+    for the rest of the step; the caller checks ``np.isfinite``. An ideal plant: flat, still ground.
     """
-    shared = P.shape[0] == 1
-    for i in range(X.shape[0]):
-        T[i] = step_system(X[i], T[i], tau3[i], u[i], plans[i], P[0] if shared else P[i], dt, n_sub, S[i],
-                           tau3[i], 0.0)
+    step_batch_disturbed(X, T, tau3, u, plans, P, NO_DISTURBANCE, dt, n_sub, S)
