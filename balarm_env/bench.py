@@ -132,6 +132,12 @@ def parallel_ceiling(n: int = 5_000_000, reps: int = 3) -> float:
     return best
 
 
+# the bench's "every condition on" row: BalArmRough-v0's top levels, a class-A road at 0.5 m/s and a bump
+ALL_CONDITIONS: dict[str, Any] = {"sensor_noise": 0.02, "sensor_bias": 0.02, "action_delay": 2, "torque_lag": 0.01,
+                                  "road_class": "A", "speed": 0.5, "bump_height": 0.005, "bump_length": 0.2,
+                                  "push_torque": 5.0}
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     import gymnasium as gym
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
@@ -159,6 +165,19 @@ def run(quick: bool = False) -> dict[str, Any]:
         v = gym.make_vec("BalArm-v0", num_envs=1024, vectorization_mode="vector_entry_point", num_threads=k)
         res["vector_env_steps_per_s_threads"][str(k)] = max(time_vector(v, 4 if quick else 20, seed=s)
                                                            for s in range(2 if quick else 3))
+        v.close()
+    # every real condition on (BalArm-v0 with Rough's top levels and a road) against the same env with none
+    res["conditions_on_kwargs"] = ALL_CONDITIONS
+    on_off = {}
+    for key, kw in (("off", {}), ("on", ALL_CONDITIONS)):
+        v = gym.make_vec("BalArm-v0", num_envs=1024, vectorization_mode="vector_entry_point", **kw)
+        on_off[key] = v
+    res["conditions_steps_per_s"] = {"off": 0.0, "on": 0.0}
+    for _ in range(2 if quick else 3):   # (alternated, so that a drift of the machine hits both alike)
+        for key, v in on_off.items():
+            res["conditions_steps_per_s"][key] = max(res["conditions_steps_per_s"][key],
+                                                     time_vector(v, 4 if quick else 20, seed=0))
+    for v in on_off.values():
         v.close()
     cp = CartPoleVectorEnv(num_envs=1024)
     res["cartpole_vector_env_steps_per_s"] = max(time_vector(cp, 200 if quick else 1000, seed=s) for s in range(2))
@@ -193,6 +212,11 @@ def table(res: dict[str, Any]) -> str:
         rows.append(f"| this machine's two-thread ceiling (a compute-only loop on 2 threads) | "
                     f"{res['parallel_ceiling_2_threads']:.2f}× one thread | vector env: "
                     f"{th['2'] / th['1'] / res['parallel_ceiling_2_threads']:.2f} of the ceiling |")
+    if "conditions_steps_per_s" in res:
+        cs = res["conditions_steps_per_s"]
+        rows.append(f"| BalArm-v0 vector env, N = 1024, every real condition on (noise, bias, 2-step delay, 10 ms "
+                    f"lag, class-A road at 0.5 m/s, a bump, pushes) | {cs['on']:,.0f} env-steps/s | "
+                    f"{cs['off'] / cs['on']:.2f}× the time per env-step with none ({cs['off']:,.0f} env-steps/s) |")
     rows += [
         f"| CartPoleVectorEnv, N = 1024 | {c:,.0f} env-steps/s | {c / th['1']:.0f}× BalArm's N = 1024 (one thread) |",
         f"| bare kernel `step_batch` (RK4, 4 × 2.5 ms), N = 1024 | {res['kernel_us_per_env_step']:.2f} µs per "

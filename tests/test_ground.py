@@ -83,13 +83,20 @@ def test_a_uniform_static_ground_offset_shifts_the_equilibrium_by_exactly_the_of
     e.D[0, K.D_OFF1] = e.D[0, K.D_OFF2] = g0
     e.X[0, K.X_Y] += g0
     hold = float(e.act[0, 0])
-    X = []
+    f = BatchEngine(1, env.config)
+    f.reset_row(0, env.task)
+    X, bounce, flat_bounce = [], [], []
     for _ in range(400):
-        e.act[0] = (hold, 0.0)
+        e.act[0] = f.act[0] = (hold, 0.0)
         e.step()
+        f.step()
         X.append(e.X[0].copy())
+        bounce.append(e.info_row(0)["bounce"])
+        flat_bounce.append(f.info_row(0)["bounce"])
     X = np.array(X)
     assert np.abs(X[:, K.X_Y] - g0 - flat[:, K.X_Y]).max() < 1e-12
+    # bounce is measured from the ground under the base: the same as on the flat ground
+    assert np.abs(np.array(bounce) - flat_bounce).max() < 1e-12
     others = [i for i in range(K.NX) if i != K.X_Y]
     assert np.abs(X[:, others] - flat[:, others]).max() < 1e-10
     assert np.abs(flat[:, K.X_TH] - flat[0, K.X_TH]).max() > 1e-4   # (the episode does move)

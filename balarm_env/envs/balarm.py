@@ -305,7 +305,9 @@ class BalArmEnv(BalArmBaseEnv):
     Moving ground: the ground ends of the springs and dampers follow a road profile (ISO 8608's
     displacement PSD G_d(n) = G_d(0.1)·(n/0.1)⁻², summed harmonics over 0.011–2.83 cycles/m with random
     phases, repeating after 204.8 m), faded in over the first second of travel so that the start is at rest;
-    `info` has no ground entry, and `bounce` and `pitch` stay absolute (the base's motion in the world).
+    Bounce (observation entry 0, the reward, `info["bounce"]`) is then measured from the ground under the
+    base COM, (h2·g1 + h1·g2)/(h1 + h2), as a displacement sensor on the base reads it and the springs feel
+    it; pitch stays absolute, the base's tilt in the world (an inclinometer's).
     Pushes add to the pitch moment on the base; the error torque `t_arms` stays the arms' moment alone.
 
     ## Version History
@@ -450,8 +452,8 @@ class BalArmRoughEnv(BalArmRandomEnv):
     As `BalArm-v0` (noisy and biased entries 0–13).
 
     ## Rewards
-    As `BalArm-v0`: pitch and bounce are the base's, in the world (on a moving ground the bounce term
-    mostly measures the ground itself).
+    As `BalArm-v0`: the pitch is the base's tilt in the world, the bounce its height over the ground under
+    it (so the ground's own heave, which no arm can cancel, is not charged).
 
     ## Starting State
     As `BalArmRandom-v0`: the ground is flat at the start and the road fades in over the first second.

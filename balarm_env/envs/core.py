@@ -119,7 +119,8 @@ R_DELAY = R_RANDOM + 1                    # action_delay [control steps]
 R_LAG = R_DELAY + 1                       # torque_lag [s]
 R_SIG = R_LAG + 1                         # sensor_noise per sensor entry [scaled units], N_SENSORS
 R_BSIG = R_SIG + N_SENSORS                # sensor_bias per sensor entry [scaled units], N_SENSORS
-NR = R_BSIG + N_SENSORS
+R_GROUND = R_BSIG + N_SENSORS             # the ground's height under the base COM now [m] (0 on a still ground)
+NR = R_GROUND + 1
 
 # info block entries after the reward parts, by name
 (I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
@@ -162,7 +163,7 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
     q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
     q2, q2d, _ = K.plan_eval(plan, np.int64(1), t)
     o = row[R_OBS:R_OBS + NOBS_ALL]
-    o[O_BOUNCE] = x[K.X_Y] - row[R_Y0]
+    o[O_BOUNCE] = x[K.X_Y] - row[R_Y0] - row[R_GROUND]
     o[O_PITCH] = x[K.X_TH]
     o[O_BOUNCE_RATE] = x[K.X_YD]
     o[O_PITCH_RATE] = x[K.X_THD]
@@ -198,7 +199,7 @@ def _info(row: Array) -> None:
     s = row[R_S:R_S + K.NS]
     f = row[R_INFO:R_INFO + len(INFO_KEYS)]
     f[I_PITCH] = x[K.X_TH]
-    f[I_BOUNCE] = x[K.X_Y] - row[R_Y0]
+    f[I_BOUNCE] = x[K.X_Y] - row[R_Y0] - row[R_GROUND]
     f[I_T_ARMS] = s[K.S_TARMS]
     f[I_T_MAIN] = s[K.S_TMAIN]
     f[I_T_COMP] = s[K.S_TCOMP]
@@ -218,7 +219,7 @@ def _reward(row: Array, u: float, C: Array) -> None:
     """Status, the reward's parts (RW_*) and their sum, from the row's state after a step."""
     terms = row[R_INFO:R_INFO + NRW]
     th = row[R_X + K.X_TH] / C[_C_PS]
-    dy = (row[R_X + K.X_Y] - row[R_Y0]) / C[_C_YS]
+    dy = (row[R_X + K.X_Y] - row[R_Y0] - row[R_GROUND]) / C[_C_YS]
     terms[RW_PITCH] = -C[_C_WP] * th * th
     terms[RW_BOUNCE] = -C[_C_WB] * dy * dy
     terms[RW_TORQUE] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
@@ -280,6 +281,21 @@ def _delayed(row: Array, a0: float, a1: float, delay: int) -> tuple[float, float
     return c0, c1
 
 
+@_internal
+def _ground_under(row: Array, d: Array, p: Array) -> None:
+    """row[R_GROUND]: the ground's height under the base COM at the row's time, interpolated between the
+    supports ((h2 g1 + h1 g2) / (h1 + h2)); 0 on a still, flat ground. Bounce (the observation, the
+    reward, info) is measured from it: the base's height over the ground, as a displacement sensor on the
+    base reads it and the springs feel it. Pitch stays absolute (an inclinometer's)."""
+    if d[K.D_SPEED] == 0.0 and d[K.D_OFF1] == 0.0 and d[K.D_OFF2] == 0.0:
+        row[R_GROUND] = 0.0
+        return
+    g1, _, g2, _, _ = K.ground_at(d, row[R_T], p)
+    h1 = p[K.P_H1]
+    h2 = p[K.P_H2]
+    row[R_GROUND] = (h2 * g1 + h1 * g2) / (h1 + h2)
+
+
 @njit(cache=True)
 def actions_finite(B: Array) -> bool:
     """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
@@ -338,6 +354,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
                                  tau_start, lag, d)
         if not refresh:   # the applied torque at the step's end (the lag's state; within tau_max, so unclipped)
             row[R_TAUA] = row[R_S + K.S_TAU3]
+        _ground_under(row, d, p)
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0

@@ -45,7 +45,9 @@ def _preview(joint: int, h: float) -> ObsField:
 
 
 OBS_FIELDS: tuple[ObsField, ...] = (
-    ObsField("bounce_dev", 1e-4, -100.0, 100.0, "base bounce deviation from static equilibrium y − y_s", "1e-4 m"),
+    ObsField("bounce_dev", 1e-4, -100.0, 100.0,
+             "base bounce deviation from static equilibrium y − y_s (from the ground under the base, if it moves)",
+             "1e-4 m"),
     ObsField("pitch", 1e-2, -10.0, 10.0, "base pitch θ", "0.01 rad"),
     ObsField("bounce_rate", 1e-2, -100.0, 100.0, "bounce rate ẏ", "0.01 m/s"),
     ObsField("pitch_rate", 1e-1, -100.0, 100.0, "pitch rate θ̇", "0.1 rad/s"),

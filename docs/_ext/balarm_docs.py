@@ -74,6 +74,8 @@ PARAM_DOCS: dict[str, tuple[str, str, str]] = {
 
 
 def _num(v) -> str:
+    if v is None:
+        return "None"
     if isinstance(v, str):
         return f'`"{v}"`'
     if isinstance(v, bool):
@@ -135,10 +137,11 @@ def _cell(text: str) -> str:
 def env_config_table() -> str:
     """The Arguments table: names, types and defaults from EnvConfig, descriptions from the env docstrings."""
     from balarm_env.envs import EnvConfig
-    from balarm_env.envs.balarm import BalArmEnv, BalArmRandomEnv
+    from balarm_env.envs.balarm import BalArmEnv, BalArmRandomEnv, BalArmRoughEnv
 
     described = _doc_arguments(BalArmEnv.__doc__)
     described.update(_doc_arguments(BalArmRandomEnv.__doc__))
+    described.update(_doc_arguments(BalArmRoughEnv.__doc__))
     cfg = EnvConfig()
     fields = dataclasses.fields(EnvConfig)
     missing = sorted({f.name for f in fields} - set(described))
@@ -154,7 +157,12 @@ def env_config_table() -> str:
     sig = inspect.signature(BalArmRandomEnv.__init__)
     if "task_ranges" in sig.parameters:
         typ, desc = described["task_ranges"]
-        rows.append(f"| `task_ranges` (`BalArmRandom-v0` only) | {typ} | `RandomTaskRanges()` | {_cell(desc)} |")
+        rows.append(f"| `task_ranges` (`BalArmRandom-v0` and `BalArmRough-v0`) | {typ} | `RandomTaskRanges()` | "
+                    f"{_cell(desc)} |")
+    if "condition_scale" in inspect.signature(BalArmRoughEnv.__init__).parameters:
+        typ, desc = described["condition_scale"]
+        rows.append(f"| `condition_scale` (`BalArmRough-v0` only, which refuses the fixed condition keywords) | "
+                    f"{typ} | 1.0 | {_cell(desc)} |")
     return "\n".join(rows)
 
 
