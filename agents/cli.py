@@ -18,6 +18,8 @@ saved agents (``agents``) into policies for the harness of ``balarm_env``, which
     balarm ship RUN ...                  copy a finished run into agents/trained              [train]
     balarm benchmark [--out DIR]         every controller and shipped agent on held-out seeds [train]
     balarm compare-figure [--out PNG]    pitch traces of the MPCs and pi-hydraulic            [plot]
+    balarm robustness [--policies ...] [--episodes N] [--out DIR] [--figure PNG]
+                                         each policy under one real condition at a time       [plot]
 
 NAME_OR_PATH: a controller (passive, pi-fixed, pi-hydraulic, pi-hydraulic-lp, model-based, mpc,
 mpc-oracle), a shipped agent (BalArm-v0/dagger_mpc; `balarm agents`; needs the [train] extra) or the
@@ -44,7 +46,8 @@ EXTRA_OF = {"yaml": "train", "torch": "train", "stable_baselines3": "train", "sb
 _SB3 = ("yaml", "torch", "stable_baselines3")
 NEEDS = {"reproduce": ("matplotlib",), "video": ("pygame", "imageio"), "train": _SB3,
          "tune": (*_SB3, "optuna"), "distill": (*_SB3, "matplotlib"), "ensemble": (*_SB3, "matplotlib"),
-         "diagnose": _SB3, "ship": _SB3, "benchmark": (*_SB3, "matplotlib"), "compare-figure": ("matplotlib",)}
+         "diagnose": _SB3, "ship": _SB3, "benchmark": (*_SB3, "matplotlib"), "compare-figure": ("matplotlib",),
+         "robustness": ("matplotlib",)}
 TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
 
 
@@ -221,6 +224,7 @@ COMMANDS = {"evaluate": cmd_evaluate, "agents": cmd_agents, "reproduce": cmd_rep
             "ship": _module_main("agents.ship"),
             "benchmark": _module_main("agents.benchmark"),
             "compare-figure": _module_main("agents.compare_figure"),
+            "robustness": _module_main("agents.robustness"),
             "mpc-bench": _module_main("baselines.mpc")}
 
 

@@ -1,0 +1,483 @@
+"""The robustness sweep: every controller and shipped agent under one real condition at a time, from none to
+at least twice ``BalArmRough-v0``'s top level, on held-out random tasks (``balarm robustness``).
+
+    balarm robustness [--policies ...] [--conditions ...] [--episodes 20] [--mpc-episodes 10] [--workers 2]
+                      [--out robustness] [--figure docs/img/robustness.png] [--quick] [--max-steps N]
+
+The tasks: ``BalArmRandom-v0`` with the condition set through its env keywords, the benchmark's held-out
+seeds 0, 1, ..., N-1 (``agents.benchmark``), the same seeds at every level, so that a policy's line
+compares like with like. The levels (:data:`LEVELS`; ``--quick``: :data:`QUICK_LEVELS`, none and the top):
+
+- ``sensor_noise``, ``sensor_bias``: factors 0, 0.5, 1, 2 of Rough's top vectors (``RoughLevels().noise_top``,
+  ``bias_top``: per sensor entry, in units of its scale);
+- ``action_delay``: 0 ... 4 control steps (Rough's top: 2);
+- ``torque_lag``: 0, 5, 10, 20 ms (Rough's range: 2.5 ... 10 ms);
+- ``road_class``: none, ISO 8608 class A, class B, at 0.5 m/s (Rough: class A at up to 0.5 m/s; B has
+  four times A's displacement PSD, twice its amplitude);
+- ``push_torque``: 0, 2.5, 5, 10 N·m (Rough's top: 5 N·m).
+
+The zero level of every condition is the same ideal plant: it is computed once per policy (the cell
+``ideal/0``). The MPCs are slow (2-3 s per 1000-step episode): they run ``--mpc-episodes`` of the seeds
+(the first ones), the others ``--episodes``; the output says how many each had.
+
+Each (policy, condition, level) cell runs in a pool of ``--workers`` processes and is written, complete
+or not at all, to ``<out>/cells/<policy>__<condition>__<level>.json``; a rerun skips every cell already
+there with the same settings (a stopped sweep resumes where it was; a cell written with other episodes,
+seed or episode length is computed again). Then ``<out>/robustness.json`` (every cell's means and spreads,
+pitch in rad), ``robustness.md`` (RMS pitch in mrad, policy by condition and level, failures marked, and
+which policy each condition degrades most) and ``robustness.png`` (one panel per condition: RMS pitch
+against the level, one line per policy, failures marked; ``--figure`` writes a copy elsewhere).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from ._args import pos_int, writable_dir, writable_path
+
+ENV = "BalArmRandom-v0"
+FIT_ENVS = ("BalArmRandom-v0", "BalArmRough-v0")   # a shipped agent trained on one of these fits the tasks
+MPCS = ("mpc", "mpc-oracle")
+ROAD_SPEED = 0.5   # [m/s]: the road levels' speed (Rough's top)
+LEVELS: dict[str, tuple] = {
+    "sensor_noise": (0.0, 0.5, 1.0, 2.0),      # factor of Rough's noise_top
+    "sensor_bias": (0.0, 0.5, 1.0, 2.0),       # factor of Rough's bias_top
+    "action_delay": (0, 1, 2, 3, 4),           # control steps
+    "torque_lag": (0.0, 0.005, 0.01, 0.02),    # [s]
+    "road_class": (None, "A", "B"),            # ISO 8608 class at ROAD_SPEED
+    "push_torque": (0.0, 2.5, 5.0, 10.0),      # [N m]
+}
+QUICK_LEVELS: dict[str, tuple] = {c: (v[0], v[-1]) for c, v in LEVELS.items()}
+CONDITIONS = tuple(LEVELS)
+IDEAL = ("ideal", "0")   # the cell every condition's zero level reads
+TITLES = {"sensor_noise": "sensor noise", "sensor_bias": "sensor bias", "action_delay": "action delay",
+          "torque_lag": "torque lag", "road_class": f"road class at {ROAD_SPEED:g} m/s", "push_torque": "pushes"}
+X_LABELS = {"sensor_noise": "factor of BalArmRough-v0's top noise",
+            "sensor_bias": "factor of BalArmRough-v0's top bias",
+            "action_delay": "delay [control steps of 10 ms]", "torque_lag": "drive time constant [ms]",
+            "road_class": "ISO 8608 class", "push_torque": "push standard deviation [N·m]"}
+SHORT = {"sensor_noise": "noise ×", "sensor_bias": "bias ×", "action_delay": "delay ", "torque_lag": "lag ",
+         "road_class": "road ", "push_torque": "push "}
+
+
+def rough_top() -> dict:
+    """``BalArmRough-v0``'s top level of each condition, in the sweep's units (marked in the figure)."""
+    from balarm_env.envs import RoughLevels
+    r = RoughLevels()
+    return {"sensor_noise": 1.0, "sensor_bias": 1.0, "action_delay": r.delay_top, "torque_lag": r.lag_range[1],
+            "road_class": r.road_class, "push_torque": r.push_top}
+
+
+def is_zero(level) -> bool:
+    return level is None or (not isinstance(level, str) and level == 0)
+
+
+def label(level) -> str:
+    """A level as it appears in file names and tables: ``none``, ``A``, ``2``, ``0.5``, ``0.005``."""
+    if level is None:
+        return "none"
+    return level if isinstance(level, str) else f"{level:g}"
+
+
+def level_kwargs(condition: str, level) -> dict:
+    """The env keywords of one condition at one level (the zero level: none, the ideal plant)."""
+    if condition not in LEVELS:
+        raise ValueError(f"unknown condition {condition!r}; conditions: {', '.join(CONDITIONS)}")
+    if is_zero(level):
+        return {}
+    if condition in ("sensor_noise", "sensor_bias"):
+        from balarm_env.envs import RoughLevels
+        from balarm_env.envs.conditions import SENSOR_NAMES
+        top = getattr(RoughLevels(), "noise_top" if condition == "sensor_noise" else "bias_top")
+        return {condition: {k: float(level) * float(v) for k, v in zip(SENSOR_NAMES, top)}}
+    if condition == "road_class":
+        return {"road_class": str(level), "speed": ROAD_SPEED}
+    if condition == "action_delay":
+        return {"action_delay": int(level)}
+    return {condition: float(level)}
+
+
+def slug(name: str) -> str:
+    """A policy's name as a file-name part: ``BalArmRandom-v0/dagger_ensemble`` gives
+    ``BalArmRandom-v0+dagger_ensemble``."""
+    return re.sub(r"[^A-Za-z0-9._+-]", "_", name.replace("/", "+"))
+
+
+def default_policies() -> list[str]:
+    """Every controller of ``baselines.CONTROLLERS``, then every shipped agent trained on random tasks."""
+    from baselines import CONTROLLERS
+
+    from .ship import shipped_agents
+    return list(CONTROLLERS) + [a.name for a in shipped_agents() if a.env_id in FIT_ENVS]
+
+
+def is_mpc(policy: str) -> bool:
+    return policy in MPCS
+
+
+def episodes_of(policy: str, episodes: int, mpc_episodes: int) -> int:
+    return min(episodes, mpc_episodes) if is_mpc(policy) else episodes
+
+
+def plan(policies, levels: dict[str, tuple], episodes: int, mpc_episodes: int, seed: int = 0,
+         max_steps: int | None = None) -> list[dict]:
+    """The cells to run: per policy the ideal plant once (if any condition has a zero level), then each
+    condition's other levels. Each cell is a dict of its settings (what a cell file must match to be reused)."""
+    cells = []
+    for pol in policies:
+        n = episodes_of(pol, episodes, mpc_episodes)
+        base = {"policy": pol, "env": ENV, "episodes": n, "seed": seed, "max_steps": max_steps}
+        if any(is_zero(v) for vs in levels.values() for v in vs):
+            cells.append(dict(base, condition=IDEAL[0], level=IDEAL[1], env_kwargs={}))
+        for cond, vs in levels.items():
+            for v in vs:
+                if not is_zero(v):
+                    cells.append(dict(base, condition=cond, level=label(v), env_kwargs=level_kwargs(cond, v)))
+    return cells
+
+
+def cell_path(out: Path, cell: dict) -> Path:
+    return out / "cells" / f"{slug(cell['policy'])}__{cell['condition']}__{cell['level']}.json"
+
+
+SETTINGS = ("policy", "env", "episodes", "seed", "max_steps", "condition", "level", "env_kwargs")
+
+
+def load_cell(path: Path, cell: dict) -> dict | None:
+    """The finished cell at ``path`` if it was computed with ``cell``'s settings, else None."""
+    if not path.exists():
+        return None
+    try:
+        done = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return done if all(done.get(k) == cell[k] for k in SETTINGS) else None
+
+
+_POLICIES: dict = {}   # a worker's resolved policies, by name
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")   # one core per worker (torch reads it at its import)
+
+
+def run_cell(cell: dict, out: str) -> dict:
+    """Evaluate one cell and write its file atomically; return the file's content. (Runs in a worker.)"""
+    from balarm_env.evaluation import evaluate
+
+    from .checkpoints import atomic_write
+    from .policy import resolve_policy
+    pol = cell["policy"]
+    if pol not in _POLICIES:
+        _POLICIES[pol] = resolve_policy(pol, ENV)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+    kw = dict(cell["env_kwargs"])
+    if cell["max_steps"] is not None:
+        kw["max_episode_steps"] = cell["max_steps"]
+    t0 = time.perf_counter()
+    res = evaluate(_POLICIES[pol], ENV, cell["episodes"], cell["seed"], kw, policy_name=pol)
+    done = dict(cell, result={k: v for k, v in res.items() if k != "traces"}, wall_s=time.perf_counter() - t0)
+    path = cell_path(Path(out), cell)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda p: p.write_text(json.dumps(done, indent=1) + "\n"))
+    return done
+
+
+def _line(done: dict, k: int, total: int, what: str) -> str:
+    a = done["result"]["aggregate"]
+    return (f"[{k}/{total}] {done['policy']} {done['condition']}={done['level']}: rms_pitch "
+            f"{1e3 * a['rms_pitch']['mean']:.3f} mrad, failures {round(a['failures']['mean'] * done['episodes'])}/"
+            f"{done['episodes']} ({what})")
+
+
+def sweep(cells: list[dict], out: Path, workers: int = 2, log=print) -> dict[tuple, dict]:
+    """Every cell, from its file where one with the same settings is there, else computed (in a process pool
+    of ``workers``; 1: in this process); by (policy, condition, level)."""
+    done, todo = {}, []
+    for c in cells:
+        d = load_cell(cell_path(out, c), c)
+        if d is None:
+            todo.append(c)
+        else:
+            done[(c["policy"], c["condition"], c["level"])] = d
+    total = len(cells)
+    log(f"{len(done)} of {total} cells already in {out / 'cells'} (kept); {len(todo)} to run on {workers} worker(s)")
+    todo.sort(key=lambda c: -c["episodes"] * (25 if is_mpc(c["policy"]) else 1))   # the slowest first
+    k = len(done)
+    if workers == 1 or len(todo) <= 1:
+        for c in todo:
+            d = run_cell(c, str(out))
+            k += 1
+            done[(c["policy"], c["condition"], c["level"])] = d
+            log(_line(d, k, total, f"{d['wall_s']:.1f} s"))
+        return done
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    ctx = multiprocessing.get_context("spawn")   # no fork of a process that may hold torch's threads
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+        futures = [pool.submit(run_cell, c, str(out)) for c in todo]
+        try:
+            for f in as_completed(futures):
+                d = f.result()
+                k += 1
+                done[(d["policy"], d["condition"], d["level"])] = d
+                log(_line(d, k, total, f"{d['wall_s']:.1f} s"))
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+    return done
+
+
+def assemble(done: dict[tuple, dict], policies, levels: dict[str, tuple], episodes: int, mpc_episodes: int,
+             seed: int = 0, max_steps: int | None = None) -> dict:
+    """The sweep's JSON: per policy and condition, one row per level (means and spreads over the episodes)."""
+    results: dict = {}
+    for pol in policies:
+        results[pol] = {}
+        for cond, vs in levels.items():
+            rows = []
+            for v in vs:
+                key = (pol, *IDEAL) if is_zero(v) else (pol, cond, label(v))
+                d = done[key]
+                a = d["result"]["aggregate"]
+                rows.append({"level": label(v), "value": v, "cell": f"{key[1]}/{key[2]}",
+                             "env_kwargs": d["env_kwargs"], "episodes": d["episodes"],
+                             "rms_pitch": a["rms_pitch"]["mean"], "rms_pitch_std": a["rms_pitch"]["std"],
+                             "rms_pitch_after_1s": a["rms_pitch_after_1s"]["mean"],
+                             "rms_pitch_after_1s_std": a["rms_pitch_after_1s"]["std"],
+                             "failures": a["failures"]["mean"],
+                             "failed_episodes": sum(m["failures"] for m in d["result"]["per_episode"]),
+                             "us_per_action": d["result"].get("us_per_action"), "wall_s": d.get("wall_s")})
+            results[pol][cond] = rows
+    return {"env": ENV, "seed": seed, "episodes": {p: episodes_of(p, episodes, mpc_episodes) for p in policies},
+            "seeds": {p: f"{seed}..{seed + episodes_of(p, episodes, mpc_episodes) - 1}" for p in policies},
+            "max_steps": max_steps, "units": {"rms_pitch": "rad", "rms_pitch_after_1s": "rad",
+                                              "failures": "fraction of the episodes"},
+            "levels": {c: [label(v) for v in vs] for c, vs in levels.items()},
+            "level_kwargs": {c: {label(v): level_kwargs(c, v) for v in vs} for c, vs in levels.items()},
+            "road_speed": ROAD_SPEED, "rough_top": {c: label(v) for c, v in rough_top().items()},
+            "note": note(policies, episodes, mpc_episodes),
+            "results": results, "degradation": degradation(results)}
+
+
+def note(policies, episodes: int, mpc_episodes: int) -> str:
+    slow = [p for p in policies if is_mpc(p)]
+    n = min(episodes, mpc_episodes)
+    head = (f"The MPCs ({', '.join(slow)}: 2-3 s per episode) run {n} episode(s) per cell, on the first "
+            f"of the seeds; the others {episodes}; "
+            if slow and n < episodes else "")
+    return head + "every condition's zero level is the same ideal-plant cell"
+
+
+def degradation(results: dict) -> dict:
+    """Per condition and policy: RMS pitch at the condition's top level over its lowest level's."""
+    out: dict = {}
+    for pol, conds in results.items():
+        for cond, rows in conds.items():
+            if len(rows) > 1 and rows[0]["rms_pitch"] > 0:
+                out.setdefault(cond, {})[pol] = rows[-1]["rms_pitch"] / rows[0]["rms_pitch"]
+    return out
+
+
+def _cell_text(row: dict, key: str = "rms_pitch") -> str:
+    s = f"{1e3 * row[key]:.3f}"
+    return s + (f" (✗{row['failed_episodes']})" if row["failed_episodes"] else "")
+
+
+def markdown(data: dict) -> str:
+    res, levels = data["results"], data["levels"]
+    pols = list(res)
+    cols = []   # (header, condition, index of the level)
+    if any(lab in ("0", "none") for labs in levels.values() for lab in labs):
+        c0 = next(c for c, labs in levels.items() if labs[0] in ("0", "none"))
+        cols.append(("ideal", c0, 0))
+    for c, labs in levels.items():
+        for i, lab in enumerate(labs):
+            if lab not in ("0", "none"):
+                unit = " ms" if c == "torque_lag" else " N·m" if c == "push_torque" else ""
+                shown = f"{1e3 * float(lab):g}" if c == "torque_lag" else lab
+                cols.append((f"{SHORT[c]}{shown}{unit}", c, i))
+    eps = ", ".join(f"{p}: {n}" for p, n in data["episodes"].items())
+    steps = f"; episodes cut at {data['max_steps']} steps" if data["max_steps"] else ""
+    lines = [f"# Robustness on {data['env']}: one condition at a time", "",
+             f"Held-out seeds from {data['seed']}, the same at every level (episodes per policy: {eps}){steps}. "
+             f"{data['note']}. Road classes at {data['road_speed']:g} m/s. BalArmRough-v0's top levels: "
+             + ", ".join(f"{c} {v}" for c, v in data["rough_top"].items()) + ". (✗k): k episodes failed (their "
+             "RMS is over the steps before the failure).", ""]
+    for key, what in (("rms_pitch", "RMS pitch"), ("rms_pitch_after_1s", "RMS pitch after 1 s")):
+        lines += [f"## {what} [mrad]", "", "| policy | " + " | ".join(h for h, _, _ in cols) + " |",
+                  "|---|" + "---|" * len(cols)]
+        for p in pols:
+            lines.append(f"| {p} | " + " | ".join(_cell_text(res[p][c][i], key) for _, c, i in cols) + " |")
+        lines.append("")
+    deg = data["degradation"]
+    if deg:
+        conds = list(deg)
+        lines += ["## Which degrades most", "",
+                  "RMS pitch at each condition's top level over the same policy's at its lowest (the same seeds):", "",
+                  "| policy | " + " | ".join(f"{TITLES[c]} {levels[c][-1]}" for c in conds) + " | worst |",
+                  "|---|" + "---|" * (len(conds) + 1)]
+        for p in pols:
+            r = {c: deg[c][p] for c in conds if p in deg[c]}
+            worst = max(r, key=lambda c: r[c]) if r else "–"
+            lines.append(f"| {p} | " + " | ".join(f"{r[c]:.2f}×" if c in r else "–" for c in conds) + f" | {worst} |")
+        lines.append("")
+        for c in conds:
+            hi = max(deg[c], key=lambda p: deg[c][p])
+            lo = min(deg[c], key=lambda p: deg[c][p])
+            fails = [p for p in pols if res[p][c][-1]["failed_episodes"]]
+            tail = f"; failures at the top level: {', '.join(fails)}" if fails else ""
+            lines.append(f"- {TITLES[c]} at {levels[c][-1]}: {hi} degrades most ({deg[c][hi]:.2f}×), "
+                         f"{lo} least ({deg[c][lo]:.2f}×){tail}")
+    return "\n".join(lines) + "\n"
+
+
+def figure(data: dict, path: Path) -> None:
+    """One panel per condition: RMS pitch [mrad] against the level, one line per policy, failures marked."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+    res, levels = data["results"], data["levels"]
+    conds = list(levels)
+    ncol = min(3, len(conds))
+    nrow = math.ceil(len(conds) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(5.2 * ncol, 3.9 * nrow + 0.9), squeeze=False)
+    top = data["rough_top"]
+    styles = ["-o", "-s", "-^", "-v", "-D", "-P", "-X", "-*", "-h", "-<", "->"]
+    for ax, c in zip(axes.flat, conds):
+        labs = levels[c]
+        categorical = c == "road_class"
+        xs = list(range(len(labs))) if categorical else [
+            (1e3 if c == "torque_lag" else 1.0) * (0.0 if lab == "none" else float(lab)) for lab in labs]
+        for j, p in enumerate(res):
+            rows = res[p][c]
+            y = [1e3 * r["rms_pitch"] for r in rows]
+            ax.plot(xs, y, styles[j % len(styles)], ms=4, lw=1.3, label=f"{p} ({data['episodes'][p]} ep.)",
+                    color=f"C{j % 10}")
+            for x, yy, r in zip(xs, y, rows):
+                if r["failed_episodes"]:
+                    ax.plot([x], [yy], "x", color="red", ms=11, mew=2.2, zorder=5)
+                    ax.annotate(f"{r['failed_episodes']}/{r['episodes']}", (x, yy), textcoords="offset points",
+                                xytext=(5, 4), fontsize=7, color="red")
+        t = top.get(c)
+        if t is not None and (t in labs if categorical else min(xs) <= float(t) * (1e3 if c == "torque_lag" else 1)
+                                                                  <= max(xs)):
+            tx = labs.index(t) if categorical else (1e3 if c == "torque_lag" else 1.0) * float(t)
+            ax.axvline(tx, color="0.4", ls="--", lw=0.9)
+            ax.annotate("Rough's top", (tx, 0), xycoords=("data", "axes fraction"), xytext=(3, 3),
+                        textcoords="offset points", fontsize=7, color="0.3",
+                        bbox={"fc": "white", "ec": "none", "alpha": 0.7, "pad": 1})
+        ax.set_xticks(xs, labs if categorical else [f"{x:g}" for x in xs])
+        ax.set_yscale("log")
+        lo, hi = ax.get_ylim()
+        keep = (1, 2, 3, 4, 5, 6, 7, 8, 9) if hi / lo < 4 else (2, 5) if hi / lo < 30 else ()
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(FuncFormatter(
+            lambda v, _, keep=keep: f"{v:g}" if round(v / 10 ** math.floor(math.log10(v) + 1e-9)) in keep else ""))
+        ax.set_title(TITLES[c], fontsize=10)
+        ax.set_xlabel(X_LABELS[c], fontsize=8)
+        ax.set_ylabel("RMS pitch [mrad]", fontsize=8)
+        ax.grid(alpha=0.3, which="both")
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(conds):]:
+        ax.set_visible(False)
+    handles, names = axes.flat[0].get_legend_handles_labels()
+    handles.append(plt.Line2D([], [], ls="", marker="x", color="red", ms=9, mew=2))
+    names.append("failures (k of n episodes)")
+    fig.legend(handles, names, loc="lower center", ncol=min(5, len(names)), fontsize=8, frameon=False)
+    steps = f", episodes cut at {data['max_steps']} steps" if data["max_steps"] else ""
+    fig.suptitle(f"Robustness on {data['env']}: one condition at a time, held-out seeds from {data['seed']}, the "
+                 f"same at every level{steps}", fontsize=11)
+    nleg = math.ceil(len(names) / min(5, len(names)))
+    fig.tight_layout(rect=(0, 0.03 + 0.035 * nleg, 1, 0.96))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "robustness.json", out / "robustness.md", out / "robustness.png"]
+    paths[0].write_text(json.dumps(data, indent=1) + "\n")
+    paths[1].write_text(markdown(data))
+    figure(data, paths[2])
+    if fig_copy:
+        Path(fig_copy).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(paths[2], fig_copy)
+        paths.append(Path(fig_copy))
+    return paths
+
+
+def run(policies=None, levels: dict[str, tuple] | None = None, episodes: int = 20, mpc_episodes: int = 10,
+        seed: int = 0, out: str | Path = "robustness", workers: int = 2, max_steps: int | None = None,
+        fig_copy: str | None = None, log=print) -> dict:
+    """The sweep (resuming from ``out``'s cells), assembled and written; returns the JSON's content."""
+    from .policy import resolve_policy
+    policies = list(default_policies() if policies is None else policies)
+    levels = LEVELS if levels is None else levels
+    for c in levels:
+        level_kwargs(c, levels[c][-1])   # an unknown condition: a ValueError before anything runs
+    if episodes < 1 or mpc_episodes < 1 or workers < 1:
+        raise ValueError(f"episodes, mpc_episodes and workers must be >= 1, got {episodes}, {mpc_episodes}, {workers}")
+    for p in policies:   # an unknown policy, or one that does not fit the tasks: an error before anything runs
+        resolve_policy(p, ENV)
+    out = Path(out)
+    cells = plan(policies, levels, episodes, mpc_episodes, seed, max_steps)
+    log(note(policies, episodes, mpc_episodes))
+    t0 = time.perf_counter()
+    done = sweep(cells, out, workers, log)
+    data = assemble(done, policies, levels, episodes, mpc_episodes, seed, max_steps)
+    paths = write(data, out, fig_copy)
+    log(f"{len(cells)} cells in {time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in paths))
+    return data
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="balarm robustness", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
+                    help="controllers, shipped agents or saved-agent paths (default: every controller of "
+                    "baselines.CONTROLLERS and every shipped agent trained on BalArmRandom-v0 or BalArmRough-v0)")
+    ap.add_argument("--conditions", nargs="+", default=None, choices=CONDITIONS, metavar="CONDITION",
+                    help=f"the conditions to sweep (default: all: {', '.join(CONDITIONS)})")
+    ap.add_argument("--episodes", type=pos_int, default=20, help="held-out seeds per cell: seed, seed + 1, ...")
+    ap.add_argument("--mpc-episodes", type=pos_int, default=10, help="the MPCs' episodes per cell (they are slow)")
+    ap.add_argument("--seed", type=int, default=0, help="the first seed (the benchmark's held-out seeds start at 0)")
+    ap.add_argument("--workers", type=pos_int, default=2, help="processes running cells at once (1: this one)")
+    ap.add_argument("--out", type=writable_dir, default="robustness",
+                    help="directory of cells/, robustness.json, .md and .png (a rerun skips the cells already "
+                    "there, so a stopped sweep resumes)")
+    ap.add_argument("--figure", type=writable_path, default=None, metavar="PNG",
+                    help="also write the figure here (docs/img/robustness.png)")
+    ap.add_argument("--quick", action="store_true", help="two levels per condition: none and the top")
+    ap.add_argument("--max-steps", type=pos_int, default=None,
+                    help="end every episode after this many steps (a smoke test; default: the env's 1000, 10 s)")
+    a = ap.parse_args(argv)
+    if a.seed < 0:
+        ap.error(f"--seed must be >= 0, got {a.seed}")
+    levels = QUICK_LEVELS if a.quick else LEVELS
+    if a.conditions:
+        levels = {c: levels[c] for c in CONDITIONS if c in a.conditions}
+    try:
+        run(a.policies, levels, a.episodes, a.mpc_episodes, a.seed, a.out, a.workers, a.max_steps, a.figure)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        print(f"balarm robustness: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"balarm robustness: stopped; the finished cells are in {a.out}/cells: rerun the same command to "
+              "resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
