@@ -51,7 +51,7 @@ def test_only_a_commands_main_raises_systemexit():
 
 
 JOBS = ("evaluate", "agents", "reproduce", "tune-baselines", "video", "bench", "mpc-bench", "train", "tune", "distill",
-        "ensemble", "diagnose", "ship", "benchmark", "compare-figure")
+        "ensemble", "diagnose", "ship", "benchmark", "compare-figure", "robustness")
 
 
 @pytest.mark.parametrize("cmd", JOBS)
