@@ -12,11 +12,31 @@ Two controllers share one compiled solver:
   fitted to the observation's preview (one rest-to-rest quintic or cycloidal move of both joints, the
   profile family of the env's plans; it is extrapolated beyond the preview to the move's end).
 
+Under the env's real conditions (``sensor_noise`` ... ``push_torque``, ``BalArmRough-v0``; with them off both
+act bit for bit as on the ideal plant):
+
+* ``mpc-oracle`` keeps perfect information: the true state (no noise, no bias), the true parameters, and
+  in its rollouts the episode's true disturbance row (the road ahead, the bump, the push pulse acting
+  now). With an ``action_delay`` of k steps it steps the true state through the k queued commands
+  (``oracle_state.pending``, the torque lag followed exactly) and solves from t + k dt. Its rollouts apply
+  each command at once (no torque lag: at 10 ms, BalArmRough-v0's top, the lag costs it about 2 % of RMS
+  pitch). On a moving ground its 1 s horizon is shorter than the time the rear support takes to meet
+  the front's ground ((h1 + h2) / speed): seeing only the front's half of a ground tilt it fares worse
+  than on an ideal plant model (road A at 0.3 m/s: 14.98 against 7.72 mrad over 3 s), and with
+  ``horizon=200`` better (4.85 against 9.03 mrad).
+* ``mpc`` knows a data sheet: the episode's ``action_delay``, ``torque_lag`` and ``sensor_noise`` levels
+  (its bound env's ``levels`` at each episode start; none unbound), not the bias, the noise's
+  realisation, the road or the pushes. It filters the measured state with a fixed-gain
+  predictor-corrector (x = x_pred + L (x_meas - x_pred), x_pred its one-step model prediction; on the
+  main joints' angles and rates the previous plan fit's; L the steady-state Kalman gain of the model's
+  measured one-step error against the data sheet's noise), remembers the last k commands it issued and
+  steps its filtered estimate through them with its own model before it solves.
+
 One module per job:
 
 * :mod:`.solver` — the compiled iLQR (cost layout, linearisation, box QP, backward pass, line search,
   :func:`mpc_solve`): one RK4 step of the control period (``physics.DEFAULT_DT``) of
-  :func:`balarm_env.physics.kernel.step_batch` per MPC step (the env uses ``EnvConfig.substep``
+  :func:`balarm_env.physics.kernel.step_batch_disturbed` per MPC step (the env uses ``EnvConfig.substep``
   substeps), horizon ``horizon`` steps (default 100 = 1 s), one iteration per control step warm-started by
   the previous solution shifted by one step;
 * :mod:`.config` — :class:`MPCConfig` / :class:`SensorMPCConfig`, the frozen, validated settings, and the

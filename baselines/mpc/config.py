@@ -1,10 +1,10 @@
 """The MPCs' settings: one frozen, validated dataclass per controller, and the cost array they make.
 
 :class:`MPCConfig` holds what both MPCs take as keywords (``make_controller("mpc-oracle", env, horizon=50)``);
-:class:`SensorMPCConfig` adds the estimator's gain of ``mpc``. Construction validates every field and
-raises a one-line ``ValueError`` naming it (as :class:`balarm_env.envs.EnvConfig` does); an unknown
-keyword is a ``TypeError`` listing the valid ones (:meth:`MPCConfig.from_kwargs`); :meth:`MPCConfig.replace`
-derives a variant, validated again.
+:class:`SensorMPCConfig` adds the estimator's gain and the noise filter's switch of ``mpc``. Construction
+validates every field and raises a one-line ``ValueError`` naming it (as :class:`balarm_env.envs.EnvConfig`
+does); an unknown keyword is a ``TypeError`` listing the valid ones (:meth:`MPCConfig.from_kwargs`);
+:meth:`MPCConfig.replace` derives a variant, validated again.
 
 The stage cost's weights and scales default to ``None``: the bound env's (its ``EnvConfig``; the
 defaults of ``EnvConfig`` until an env is bound). :meth:`MPCConfig.cost_array` resolves them and lays
@@ -30,7 +30,8 @@ __all__ = ["MPCConfig", "SensorMPCConfig", "REWARD_KEYS", "base_frequencies"]
 # the stage cost's weights and scales that default to the bound env's reward (EnvConfig's fields)
 REWARD_KEYS = ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "pitch_scale", "bounce_scale")
 _COUNTS = ("horizon", "iterations", "reset_iterations")   # whole numbers; the horizon > 0, the others >= 0
-_SCALES = ("pitch_scale", "bounce_scale")                 # > 0; every other field is a weight (>= 0)
+_SCALES = ("pitch_scale", "bounce_scale")                 # > 0; every other number is a weight (>= 0)
+_SWITCHES = ("delay_compensation", "noise_filter")         # True or False
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class MPCConfig:
     q3_rate_weight: float = 10.0    # terminal cost per (rad/s)² of the compensating joint's rate
     action_rate_weight: float = 1.0   # cost per squared change of a normalised action from one step to the next
     q3_home_weight: float = 200.0   # terminal cost per rad² of the compensating joint away from its start angle
+    delay_compensation: bool = True   # with an action_delay: solve from the state predicted through the queue
 
     @classmethod
     def names(cls) -> tuple:
@@ -73,6 +75,11 @@ class MPCConfig:
         for k in self.names():
             v = getattr(self, k)
             if v is None and k in REWARD_KEYS:
+                continue
+            if k in _SWITCHES:
+                if not isinstance(v, (bool, np.bool_)):
+                    raise ValueError(f"MPC {k} must be True or False, got {v!r}")
+                object.__setattr__(self, k, bool(v))
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
                 raise ValueError(f"MPC {k} must be a real number, got {v!r}")
@@ -138,6 +145,7 @@ class SensorMPCConfig(MPCConfig):
     """:class:`MPCConfig` plus the estimator of ``mpc`` (the MPC from the observation only)."""
 
     estimator_gain: float = 0.1     # low-pass gain of the springs' and bounce offset's Gauss-Newton steps
+    noise_filter: bool = True       # with sensor noise: the fixed-gain predictor-corrector on the measured state
 
 
 @functools.lru_cache(maxsize=16)

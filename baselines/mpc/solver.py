@@ -1,8 +1,9 @@
 """The compiled solver of the MPCs: a box-constrained iLQR on the environment's own physics kernel.
 
-* model: one RK4 step of :func:`balarm_env.physics.kernel.step_batch` per MPC step of one control period
-  (``physics.DEFAULT_DT``; the env splits it into ``EnvConfig.substep`` substeps, the solver's model takes
-  it whole), horizon ``U.shape[0]`` steps;
+* model: one RK4 step of :func:`balarm_env.physics.kernel.step_batch_disturbed` per MPC step of one control
+  period (``physics.DEFAULT_DT``; the env splits it into ``EnvConfig.substep`` substeps, the solver's model
+  takes it whole), horizon ``U.shape[0]`` steps, under one disturbance row ``D`` (the oracle's: the true
+  road, bump and push pulse; the sensor-only MPC's: ``kernel.NO_DISTURBANCE``, an ideal plant);
 * linearisation (:func:`_linearize`): central finite differences in scaled states, all 2·(8 + 2)
   perturbations and the nominal in one ``step_batch`` call per MPC step;
 * backward pass (:func:`_backward`): the action box enforced exactly in each step by a 2-D box QP
@@ -105,7 +106,7 @@ def _batch(n, plan):
 
 
 @njit(cache=True)
-def _linearize(x0, t0, plan, P, U, cfg, Xn, A, B):
+def _linearize(x0, t0, plan, P, D, U, cfg, Xn, A, B):
     """Nominal rollout of U from x0 and its Jacobians (scaled states), one step_batch call per MPC step.
 
     Returns the nominal cost, or inf if any rollout turned non-finite."""
@@ -141,7 +142,7 @@ def _linearize(x0, t0, plan, P, U, cfg, Xn, A, B):
                 uv[r + 1] = dn
         for i in range(nb):
             tau[i] *= tmax
-        K.step_batch(Xb, Tb, tau, uv, plans, P, DT, 1, Sb)
+        K.step_batch_disturbed(Xb, Tb, tau, uv, plans, P, D, DT, 1, Sb)
         for i in range(nb):
             for j in range(nx):
                 if not math.isfinite(Xb[i, j]):
@@ -270,7 +271,7 @@ def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
 
 
 @njit(cache=True)
-def _line_search(x0, t0, plan, P, U, Xn, dvec, Kg, cfg, Unew):
+def _line_search(x0, t0, plan, P, D, U, Xn, dvec, Kg, cfg, Unew):
     """Forward passes for every step size of _ALPHAS at once; returns (best cost, its index)."""
     H = U.shape[0]
     na = _ALPHAS.shape[0]
@@ -298,7 +299,7 @@ def _line_search(x0, t0, plan, P, U, Xn, dvec, Kg, cfg, Unew):
             for j in range(NU):
                 pj = cfg[G_UP0 + j] if k == 0 else Unew[a, k - 1, j]
                 cost[a] += cfg[G_WR] * (Unew[a, k, j] - pj) ** 2
-        K.step_batch(Xb, Tb, tau, uv, plans, P, DT, 1, Sb)
+        K.step_batch_disturbed(Xb, Tb, tau, uv, plans, P, D, DT, 1, Sb)
         for a in range(na):
             ok = True
             for i in range(nx):
@@ -317,11 +318,14 @@ def _line_search(x0, t0, plan, P, U, Xn, dvec, Kg, cfg, Unew):
 
 
 @njit(cache=True)
-def mpc_solve(x0, t0, plan, P, U, cfg, n_iter, mu):
+def mpc_solve(x0, t0, plan, P, D, U, cfg, n_iter, mu):
     """``n_iter`` box-constrained iLQR iterations on the action sequence U (H, 2), in place.
 
     x0: start state (kernel layout) at time t0; plan: main-arm plan (2, K, 5) on the same clock; P: (1, NP)
-    parameters. Returns (cost of U, regularisation mu for the next call)."""
+    parameters; D: (1, >= kernel.D_TABLE) the disturbance row the rollouts see (layout kernel.D_*: the road,
+    the bump, the push pulse; on the same clock; ``kernel.NO_DISTURBANCE`` for an ideal plant, and then the
+    rollouts are :func:`~balarm_env.physics.kernel.step_batch`'s bit for bit). Returns (cost of U,
+    regularisation mu for the next call)."""
     H = U.shape[0]
     nx = K.NX
     Xn = np.empty((H + 1, nx))
@@ -333,7 +337,7 @@ def mpc_solve(x0, t0, plan, P, U, cfg, n_iter, mu):
     mu_min, mu_max = cfg[G_MUMIN], cfg[G_MUMAX]
     cost = math.inf
     for _ in range(n_iter):
-        cost = _linearize(x0, t0, plan, P, U, cfg, Xn, A, B)
+        cost = _linearize(x0, t0, plan, P, D, U, cfg, Xn, A, B)
         if not math.isfinite(cost):
             return cost, mu_max
         ok = False
@@ -344,7 +348,7 @@ def mpc_solve(x0, t0, plan, P, U, cfg, n_iter, mu):
             mu = min(max(mu * 10.0, mu_min * 10.0), mu_max)
         if not ok:
             break
-        new_cost, a = _line_search(x0, t0, plan, P, U, Xn, dvec, Kg, cfg, Unew)
+        new_cost, a = _line_search(x0, t0, plan, P, D, U, Xn, dvec, Kg, cfg, Unew)
         if new_cost < cost:
             U[:, :] = Unew[a]
             cost = new_cost

@@ -1,0 +1,120 @@
+"""The two MPCs under the env's real conditions: the delay (a prediction through the queued commands), the
+moving ground (the oracle's rollouts see the true disturbance row) and the sensor noise (the sensor-only
+MPC's filter). Short episodes; the numbers they compare are in the MPC package's docs."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import balarm_env  # noqa: F401
+from balarm_env.envs.conditions import ROUGH_SENSOR_NOISE, SENSOR_NAMES, Levels
+from balarm_env.evaluation import episode_metrics, run_episode
+from balarm_env.physics import DEFAULT_DT
+from balarm_env.physics import kernel as K
+from baselines import make_controller
+from baselines.mpc import MPC, MPCConfig, MPCOracle, SensorMPCConfig
+from baselines.mpc.controllers import _ahead, filter_gains
+
+STEPS = 300
+ROUGH_NOISE = dict(zip(SENSOR_NAMES, ROUGH_SENSOR_NOISE))   # BalArmRough-v0's top noise on every sensor
+
+
+def _run(policy, steps=STEPS, seed=0, env_id="BalArm-v0", **env_kw):
+    env = gym.make(env_id, max_episode_steps=steps, **env_kw)
+    tr = run_episode(env, policy, seed)
+    env.close()
+    return episode_metrics(tr), tr
+
+
+class _BlindOracle(MPCOracle):
+    """The oracle with its rollouts on an ideal plant (NO_DISTURBANCE): what it did before it saw the road."""
+
+    def _solve(self, x0, t0, plan, P, U, cfg, n_iter, mu, D=K.NO_DISTURBANCE):
+        return super()._solve(x0, t0, plan, P, U, cfg, n_iter, mu)
+
+
+@pytest.mark.parametrize("name", ["mpc-oracle", "mpc"])
+def test_delay_compensation_holds_the_pitch(name):
+    """With action_delay=2 the MPC that predicts through its queued commands stays within 5 % of its RMS
+    pitch without a delay (measured: 0.824 / 0.826 against 0.809 / 0.811 mrad); ignoring the queue it
+    oscillates (about 19 mrad)."""
+    ideal, _ = _run(make_controller(name, "BalArm-v0"))
+    comp, _ = _run(make_controller(name, "BalArm-v0"), action_delay=2)
+    blind, _ = _run(make_controller(name, "BalArm-v0", delay_compensation=False), action_delay=2)
+    assert comp["failures"] == 0
+    assert comp["rms_pitch"] < 1.05 * ideal["rms_pitch"], (comp["rms_pitch"], ideal["rms_pitch"])
+    assert blind["rms_pitch"] > 5 * comp["rms_pitch"], (blind["rms_pitch"], comp["rms_pitch"])
+
+
+def test_oracle_prediction_through_the_queue_is_the_envs_future():
+    """The oracle's k-step prediction (true parameters, the true disturbance row, the torque lag, the env's
+    substeps) is the state the env reaches k steps later, whatever is commanded meanwhile."""
+    k = 3
+    env = gym.make("BalArm-v0", action_delay=k, torque_lag=0.01, road_class="B", speed=0.5)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for n in range(40):
+        env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        if n % 10 == 9:
+            o = env.unwrapped.oracle_state
+            x = o.state.copy()
+            t, _ = _ahead(x, o.time, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
+                          o.applied_torque, o.levels.torque_lag, DEFAULT_DT, env.unwrapped.config.n_substeps)
+            for _ in range(k):
+                env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            truth = env.unwrapped.oracle_state
+            assert t == pytest.approx(truth.time, abs=1e-12)
+            np.testing.assert_allclose(x, truth.state, rtol=1e-12, atol=1e-15)
+    env.close()
+
+
+def test_oracle_rollouts_see_the_road():
+    """On a road the oracle's solver rolls out with the true disturbance row; with a horizon that covers
+    the wheelbase's delay (the rear support meets the front's ground later) that holds the pitch far better
+    than the same oracle on an ideal plant (measured: 4.85 against 9.03 mrad)."""
+    road = {"road_class": "A", "speed": 0.3}
+    seeing, _ = _run(make_controller("mpc-oracle", "BalArm-v0", horizon=200), **road)
+    blind, _ = _run(_BlindOracle(horizon=200), **road)
+    assert seeing["rms_pitch"] < 0.75 * blind["rms_pitch"], (seeing["rms_pitch"], blind["rms_pitch"])
+
+
+def test_noise_filter_calms_the_sensor_mpc():
+    """Under BalArmRough-v0's top sensor noise the filter halves the torque's step-to-step jitter and does
+    not lose pitch (measured: 3.5 against 7.8 N m RMS per step; 0.801 against 0.855 mrad)."""
+    res = {}
+    for filt in (True, False):
+        m, tr = _run(make_controller("mpc", "BalArm-v0", noise_filter=filt), sensor_noise=ROUGH_NOISE)
+        res[filt] = (m["rms_pitch"], float(np.sqrt(np.mean(np.diff(tr["tau3"]) ** 2))))
+    assert res[True][1] < 0.6 * res[False][1], res
+    assert res[True][0] <= res[False][0], res
+
+
+def test_data_sheet_and_filter_gains():
+    """The sensor-only MPC knows its bound env's delay, lag and noise levels (none unbound); its gains are 1
+    (the measurement as it is) without noise and below 1 on the noisy entries."""
+    c = make_controller("mpc", "BalArm-v0")
+    assert c.data_sheet() == Levels()
+    env = gym.make("BalArm-v0", action_delay=2, sensor_noise={"pitch": 0.02})
+    c.bind(env)
+    env.reset(seed=0)
+    assert c.data_sheet().action_delay == 2
+    np.testing.assert_array_equal(filter_gains(Levels().sensor_noise, 6.0), 1.0)
+    g = filter_gains(c.data_sheet().sensor_noise, 6.0)
+    assert 0 < g[K.X_TH] < 1 and np.all(np.delete(g, K.X_TH) == 1.0)
+    state = np.zeros((1, c.state_size))
+    obs = env.unwrapped._engine.obs[0].astype(np.float32)
+    _, state = c.predict(obs, state, np.ones(1, bool))
+    assert isinstance(c, MPC) and c.state_size == state.shape[1]
+    env.close()
+
+
+@pytest.mark.parametrize("cls", [MPCConfig, SensorMPCConfig])
+def test_switches_are_validated(cls):
+    assert cls().delay_compensation is True
+    with pytest.raises(ValueError, match="delay_compensation"):
+        cls(delay_compensation=1)
+    if cls is SensorMPCConfig:
+        assert cls().noise_filter is True
+        with pytest.raises(ValueError, match="noise_filter"):
+            cls(noise_filter="yes")
