@@ -70,13 +70,13 @@ def test_oracle_prediction_through_the_queue_is_the_envs_future():
 
 
 def test_oracle_rollouts_see_the_road():
-    """On a road the oracle's solver rolls out with the true disturbance row; with a horizon that covers
-    the wheelbase's delay (the rear support meets the front's ground later) that holds the pitch far better
-    than the same oracle on an ideal plant (measured: 4.85 against 9.03 mrad)."""
+    """On a road the oracle's solver rolls out with the true disturbance row (and measures the bounce from
+    the ground, as the reward does): that holds the pitch far better than the same oracle on an ideal plant
+    (measured: 2.75 against 7.72 mrad over 3 s)."""
     road = {"road_class": "A", "speed": 0.3}
-    seeing, _ = _run(make_controller("mpc-oracle", "BalArm-v0", horizon=200), **road)
-    blind, _ = _run(_BlindOracle(horizon=200), **road)
-    assert seeing["rms_pitch"] < 0.75 * blind["rms_pitch"], (seeing["rms_pitch"], blind["rms_pitch"])
+    seeing, _ = _run(make_controller("mpc-oracle", "BalArm-v0"), **road)
+    blind, _ = _run(_BlindOracle(), **road)
+    assert seeing["rms_pitch"] < 0.5 * blind["rms_pitch"], (seeing["rms_pitch"], blind["rms_pitch"])
 
 
 def test_noise_filter_calms_the_sensor_mpc():

@@ -281,21 +281,6 @@ def _delayed(row: Array, a0: float, a1: float, delay: int) -> tuple[float, float
     return c0, c1
 
 
-@_internal
-def _ground_under(row: Array, d: Array, p: Array) -> None:
-    """row[R_GROUND]: the ground's height under the base COM at the row's time, interpolated between the
-    supports ((h2 g1 + h1 g2) / (h1 + h2)); 0 on a still, flat ground. Bounce (the observation, the
-    reward, info) is measured from it: the base's height over the ground, as a displacement sensor on the
-    base reads it and the springs feel it. Pitch stays absolute (an inclinometer's)."""
-    if d[K.D_SPEED] == 0.0 and d[K.D_OFF1] == 0.0 and d[K.D_OFF2] == 0.0:
-        row[R_GROUND] = 0.0
-        return
-    g1, _, g2, _, _ = K.ground_at(d, row[R_T], p)
-    h1 = p[K.P_H1]
-    h2 = p[K.P_H2]
-    row[R_GROUND] = (h2 * g1 + h1 * g2) / (h1 + h2)
-
-
 @njit(cache=True)
 def actions_finite(B: Array) -> bool:
     """True if every row's action (row[R_ACT:R_ACT+2]) is finite."""
@@ -354,7 +339,9 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
                                  tau_start, lag, d)
         if not refresh:   # the applied torque at the step's end (the lag's state; within tau_max, so unclipped)
             row[R_TAUA] = row[R_S + K.S_TAU3]
-        _ground_under(row, d, p)
+        # bounce is measured from the ground under the base COM (a displacement sensor's and the springs' view;
+        # pitch stays absolute): kernel.ground_under, 0.0 on a still ground
+        row[R_GROUND] = K.ground_under(d, row[R_T], p)
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0

@@ -638,6 +638,16 @@ def ground_at(d: Array, t: float, p: Array) -> tuple[float, float, float, float,
 
 
 @njit(cache=True)
+def ground_under(d: Array, t: float, p: Array) -> float:
+    """The ground's height [m] under the base COM at time t, interpolated between the supports,
+    (h2 g1 + h1 g2) / (h1 + h2): what the env's bounce is measured from. 0.0 on a still, flat ground."""
+    if d[D_SPEED] == 0.0 and d[D_OFF1] == 0.0 and d[D_OFF2] == 0.0:
+        return 0.0
+    g = _ground(d, t, p)
+    return (p[P_H2] * g.g1 + p[P_H1] * g.g2) / (p[P_H1] + p[P_H2])
+
+
+@njit(cache=True)
 def derivative(t: float, x: Array, tau3: float, u: float, plan: Array, p: Array, dx: Array) -> None:
     """dx/dt of the simulation state x at time t under joint torque tau3 [N m] and valve command u."""
     pp = _plan_point(plan, t, p)

@@ -20,10 +20,9 @@ act bit for bit as on the ideal plant):
   now). With an ``action_delay`` of k steps it steps the true state through the k queued commands
   (``oracle_state.pending``, the torque lag followed exactly) and solves from t + k dt. Its rollouts apply
   each command at once (no torque lag: at 10 ms, BalArmRough-v0's top, the lag costs it about 2 % of RMS
-  pitch). On a moving ground its 1 s horizon is shorter than the time the rear support takes to meet
-  the front's ground ((h1 + h2) / speed): seeing only the front's half of a ground tilt it fares worse
-  than on an ideal plant model (road A at 0.3 m/s: 14.98 against 7.72 mrad over 3 s), and with
-  ``horizon=200`` better (4.85 against 9.03 mrad).
+  pitch). Its cost measures the bounce from the ground under the base, as the env's reward does (the
+  ground's own heave is not charged): on road A at 0.3 m/s it holds 2.75 mrad RMS pitch over 3 s of
+  ``BalArm-v0`` against 7.72 for the same oracle on an ideal plant model (``pi-hydraulic``: 8.93).
 * ``mpc`` knows a data sheet: the episode's ``action_delay``, ``torque_lag`` and ``sensor_noise`` levels
   (its bound env's ``levels`` at each episode start; none unbound), not the bias, the noise's
   realisation, the road or the pushes. It filters the measured state with a fixed-gain

@@ -47,10 +47,11 @@ NA = K.NX + NU   # the backward pass's state: the physics state and the previous
 
 
 @njit(cache=True)
-def _state_cost(x, cfg, terminal):
-    """Cost of a state after a step (the reward's pitch and bounce terms), and the terminal extra."""
+def _state_cost(x, cfg, terminal, yg):
+    """Cost of a state after a step (the reward's pitch and bounce terms), and the terminal extra; yg is the
+    ground's height under the base at the state's time (the env measures bounce from it; 0 on a still ground)."""
     th = x[K.X_TH] / cfg[G_PS]
-    dy = (x[K.X_Y] - cfg[G_YREF]) / cfg[G_YS]
+    dy = (x[K.X_Y] - cfg[G_YREF] - yg) / cfg[G_YS]
     c = cfg[G_WP] * th * th + cfg[G_WB] * dy * dy
     if terminal:
         thd = x[K.X_THD] / (cfg[G_WPIT] * cfg[G_PS])
@@ -63,7 +64,7 @@ def _state_cost(x, cfg, terminal):
 
 
 @njit(cache=True)
-def _state_cost_derivs(x, cfg, terminal, gx, hxx):
+def _state_cost_derivs(x, cfg, terminal, gx, hxx, yg):
     """Gradient and (diagonal) Hessian of :func:`_state_cost` in scaled states, added into gx, hxx."""
     wp = cfg[G_WP] / (cfg[G_PS] * cfg[G_PS])
     wb = cfg[G_WB] / (cfg[G_YS] * cfg[G_YS])
@@ -84,7 +85,7 @@ def _state_cost_derivs(x, cfg, terminal, gx, hxx):
         hxx[K.X_Q3, K.X_Q3] += 2 * cfg[G_Q3W] * _SX[K.X_Q3] ** 2
     gx[K.X_TH] += 2 * dpit * x[K.X_TH] * _SX[K.X_TH]
     hxx[K.X_TH, K.X_TH] += 2 * dpit * _SX[K.X_TH] ** 2
-    gx[K.X_Y] += 2 * dbou * (x[K.X_Y] - cfg[G_YREF]) * _SX[K.X_Y]
+    gx[K.X_Y] += 2 * dbou * (x[K.X_Y] - cfg[G_YREF] - yg) * _SX[K.X_Y]
     hxx[K.X_Y, K.X_Y] += 2 * dbou * _SX[K.X_Y] ** 2
 
 
@@ -106,7 +107,7 @@ def _batch(n, plan):
 
 
 @njit(cache=True)
-def _linearize(x0, t0, plan, P, D, U, cfg, Xn, A, B):
+def _linearize(x0, t0, plan, P, D, YG, U, cfg, Xn, A, B):
     """Nominal rollout of U from x0 and its Jacobians (scaled states), one step_batch call per MPC step.
 
     Returns the nominal cost, or inf if any rollout turned non-finite."""
@@ -160,7 +161,7 @@ def _linearize(x0, t0, plan, P, D, U, cfg, Xn, A, B):
         p0 = cfg[G_UP0] if k == 0 else U[k - 1, 0]
         p1 = cfg[G_UP1] if k == 0 else U[k - 1, 1]
         cost += cfg[G_WR] * ((U[k, 0] - p0) ** 2 + (U[k, 1] - p1) ** 2)
-        cost += _state_cost(Xn[k + 1], cfg, k == H - 1)
+        cost += _state_cost(Xn[k + 1], cfg, k == H - 1, YG[k + 1])
     return cost
 
 
@@ -198,7 +199,7 @@ def _box_qp(Quu, Qu, lo0, hi0, lo1, hi1, d, free):
 
 
 @njit(cache=True)
-def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
+def _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg):
     """Box-constrained iLQR backward pass; fills feed-forward dvec (H, 2) and gains Kg (H, 2, NA) on the
     state augmented by the previous action (for the action-rate cost). Returns (ok, dV1, dV2)."""
     H = U.shape[0]
@@ -211,7 +212,7 @@ def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
     Bk = np.zeros((na, NU))
     Bk[nx, 0] = 1.0
     Bk[nx + 1, 1] = 1.0
-    _state_cost_derivs(Xn[H], cfg, True, Vx, Vxx)
+    _state_cost_derivs(Xn[H], cfg, True, Vx, Vxx, YG[H])
     dv1 = 0.0
     dv2 = 0.0
     Quu = np.empty((2, 2))
@@ -266,12 +267,12 @@ def _backward(Xn, U, A, B, cfg, mu, dvec, Kg):
         Vxx = Qxx + Kk.T @ (Quu0 @ Kk) + Kk.T @ Qux + Qux.T @ Kk
         Vxx = 0.5 * (Vxx + Vxx.T)
         if k > 0:
-            _state_cost_derivs(Xn[k], cfg, False, Vx, Vxx)
+            _state_cost_derivs(Xn[k], cfg, False, Vx, Vxx, YG[k])
     return True, dv1, dv2
 
 
 @njit(cache=True)
-def _line_search(x0, t0, plan, P, D, U, Xn, dvec, Kg, cfg, Unew):
+def _line_search(x0, t0, plan, P, D, YG, U, Xn, dvec, Kg, cfg, Unew):
     """Forward passes for every step size of _ALPHAS at once; returns (best cost, its index)."""
     H = U.shape[0]
     na = _ALPHAS.shape[0]
@@ -306,7 +307,7 @@ def _line_search(x0, t0, plan, P, D, U, Xn, dvec, Kg, cfg, Unew):
                 if not math.isfinite(Xb[a, i]):
                     ok = False
             if ok:
-                cost[a] += _state_cost(Xb[a], cfg, k == H - 1)
+                cost[a] += _state_cost(Xb[a], cfg, k == H - 1, YG[k + 1])
             else:
                 cost[a] = math.inf
                 Xb[a] = x0   # keep the batch finite; this candidate is out
@@ -335,20 +336,23 @@ def mpc_solve(x0, t0, plan, P, D, U, cfg, n_iter, mu):
     Kg = np.empty((H, NU, NA))
     Unew = np.empty((_ALPHAS.shape[0], H, NU))
     mu_min, mu_max = cfg[G_MUMIN], cfg[G_MUMAX]
+    YG = np.empty(H + 1)   # the ground under the base at each step's time (bounce is measured from it)
+    for k in range(H + 1):
+        YG[k] = K.ground_under(D[0], t0 + k * DT, P[0])
     cost = math.inf
     for _ in range(n_iter):
-        cost = _linearize(x0, t0, plan, P, D, U, cfg, Xn, A, B)
+        cost = _linearize(x0, t0, plan, P, D, YG, U, cfg, Xn, A, B)
         if not math.isfinite(cost):
             return cost, mu_max
         ok = False
         for _ in range(8):
-            ok, dv1, dv2 = _backward(Xn, U, A, B, cfg, mu, dvec, Kg)
+            ok, dv1, dv2 = _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg)
             if ok:
                 break
             mu = min(max(mu * 10.0, mu_min * 10.0), mu_max)
         if not ok:
             break
-        new_cost, a = _line_search(x0, t0, plan, P, D, U, Xn, dvec, Kg, cfg, Unew)
+        new_cost, a = _line_search(x0, t0, plan, P, D, YG, U, Xn, dvec, Kg, cfg, Unew)
         if new_cost < cost:
             U[:, :] = Unew[a]
             cost = new_cost
