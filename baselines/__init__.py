@@ -1,6 +1,7 @@
 """Classical baselines for BalArm: the paper's PI (+ hydraulic logic), a passive hold and a model-based
 controller, and two model-predictive controllers (``mpc``: from the sensors; ``mpc-oracle``: the upper
-bound that reads the true task from its env). ``make_controller(name, env)`` builds one with the tuned
+bound that reads the true task from its env), and ``limit``, the non-causal optimum of each episode (the
+benchmark's true floor). ``make_controller(name, env)`` builds one with the tuned
 gains of ``gains.json``.
 
 Layer: ``baselines`` builds on ``balarm_env`` (its physics, observation layout and harness) and imports
@@ -20,12 +21,14 @@ from pathlib import Path
 
 from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic, PIHydraulicFiltered, action_dim_of
 from .mpc import MPC, MPCOracle
+from .mpc.limit import Limit
 
 __all__ = ["CONTROLLERS", "make_controller", "tuned_gains", "Controller", "Passive", "PIFixed",
-           "PIHydraulic", "PIHydraulicFiltered", "ModelBased", "MPC", "MPCOracle"]
+           "PIHydraulic", "PIHydraulicFiltered", "ModelBased", "MPC", "MPCOracle", "Limit"]
 
 CONTROLLERS = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased, MPC, MPCOracle)}
 CONTROLLERS[PIHydraulicFiltered.name] = PIHydraulicFiltered   # not the paper's: its valve logic on a low-passed e
+CONTROLLERS[Limit.name] = Limit   # not a controller: the non-causal optimum, the benchmark's floor
 GAINS_FILE = Path(__file__).with_name("gains.json")
 
 

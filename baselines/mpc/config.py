@@ -137,6 +137,7 @@ class MPCConfig:
         g[S.G_UP0], g[S.G_UP1] = u_prev
         g[S.G_Q3W], g[S.G_Q3H] = self.q3_home_weight, q3_home
         g[S.G_WPIT], g[S.G_WBOU] = frequencies
+        g[S.G_NSUB] = 1   # one RK4 step per control period (the env's substeps: ``limit``)
         return g
 
 

@@ -41,8 +41,8 @@ _ALPHAS = np.array([1.0, 0.5, 0.25, 0.1, 0.03])
 # box, the regularisation's range, the action-rate weight and the previous action, the compensating joint's
 # home weight and angle, and the base's pitch and bounce frequencies [rad/s] (the terminal rate terms)
 (G_WP, G_WB, G_WT, G_WV, G_PS, G_YS, G_YREF, G_TERM, G_Q3R, G_LO1, G_HI1, G_MUMIN,
- G_MUMAX, G_WR, G_UP0, G_UP1, G_Q3W, G_Q3H, G_WPIT, G_WBOU) = range(20)
-NG = 20
+ G_MUMAX, G_WR, G_UP0, G_UP1, G_Q3W, G_Q3H, G_WPIT, G_WBOU, G_NSUB) = range(21)
+NG = 21   # (G_NSUB: the model's RK4 substeps per MPC step: 1 for the MPCs, the env's for ``limit``)
 NA = K.NX + NU   # the backward pass's state: the physics state and the previous action (for the rate cost)
 
 
@@ -143,7 +143,7 @@ def _linearize(x0, t0, plan, P, D, YG, U, cfg, Xn, A, B):
                 uv[r + 1] = dn
         for i in range(nb):
             tau[i] *= tmax
-        K.step_batch_disturbed(Xb, Tb, tau, uv, plans, P, D, DT, 1, Sb)
+        K.step_batch_disturbed(Xb, Tb, tau, uv, plans, P, D, DT, int(cfg[G_NSUB]), Sb)
         for i in range(nb):
             for j in range(nx):
                 if not math.isfinite(Xb[i, j]):
@@ -300,7 +300,7 @@ def _line_search(x0, t0, plan, P, D, YG, U, Xn, dvec, Kg, cfg, Unew):
             for j in range(NU):
                 pj = cfg[G_UP0 + j] if k == 0 else Unew[a, k - 1, j]
                 cost[a] += cfg[G_WR] * (Unew[a, k, j] - pj) ** 2
-        K.step_batch_disturbed(Xb, Tb, tau, uv, plans, P, D, DT, 1, Sb)
+        K.step_batch_disturbed(Xb, Tb, tau, uv, plans, P, D, DT, int(cfg[G_NSUB]), Sb)
         for a in range(na):
             ok = True
             for i in range(nx):
