@@ -9,6 +9,10 @@ pitch, with the targets against pi-hydraulic marked, and each policy's RMS pitch
 ``mpc-oracle``'s, the floor).
 
 ``mpc-oracle`` knows the true task (an upper bound, not a fair baseline); ``mpc`` acts from the sensors.
+``limit`` knows the whole episode in advance (the non-causal optimum of its return: the true floor). Every
+policy is reported against it on its seeds: its RMS pitch as a multiple of ``limit``'s, and its normalised
+score, 100 (R - R_passive) / (R_limit - R_passive) of the mean returns R (D4RL's normalisation: 0 is
+``passive``, 100 the floor).
 A distilled agent whose teacher ran with other options (its config.yml's ``distill.teacher_kwargs``) gets
 that teacher as a row of its own, ``mpc-oracle key=value``, and its ratio to it.
 On the deterministic ``BalArm-v0`` every seed gives the same episode, so the two MPCs (much slower than
@@ -25,12 +29,14 @@ from balarm_env.evaluation import evaluate, format_table
 from .policy import resolve_policy
 
 TRAINED = Path(__file__).with_name("trained")
-BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based", "mpc", "mpc-oracle")
+BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based", "mpc", "mpc-oracle", "limit")
 MPCS = ("mpc", "mpc-oracle")
 MPC_DETERMINISTIC_EPISODES = 2
-# the learned policies' targets against pi-hydraulic (rms_pitch, max_abs_bounce), and their decision time
-TARGETS = {"BalArm-v0": 0.6, "BalArmRandom-v0": 0.5}
-BOUNCE_TARGETS = {"BalArm-v0": 3.0, "BalArmRandom-v0": 2.0}
+LIMIT_EPISODES = {"BalArm-v0": 1, "BalArmRandom-v0": 10, "BalArmRough-v0": 10}   # (about 10 s per task)
+# the learned policies' targets against pi-hydraulic (rms_pitch, max_abs_bounce: None for none), and their
+# decision time
+TARGETS = {"BalArm-v0": 0.6, "BalArmRandom-v0": 0.5, "BalArmRough-v0": 0.6}
+BOUNCE_TARGETS = {"BalArm-v0": 3.0, "BalArmRandom-v0": 2.0, "BalArmRough-v0": None}
 US_PER_ACTION_MAX = 100.0
 MPC_TARGETS = {"BalArm-v0": 0.7, "BalArmRandom-v0": 0.6}   # the sensor-only mpc's rms_pitch vs pi-hydraulic
 
@@ -62,9 +68,10 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
     results = []
     for env_id, n in episodes.items():
         for name in BASELINES:
-            if name in MPCS and not include_mpc:
+            if name in MPCS + ("limit",) and not include_mpc:
                 continue
             k = mpc_episodes(env_id, n) if name in MPCS else n
+            k = min(n, LIMIT_EPISODES.get(env_id, n)) if name == "limit" else k
             results.append(evaluate(resolve_policy(name, env_id), env_id, k, seed, policy_name=name))
         if include_agents:
             teachers = []
@@ -87,6 +94,44 @@ def _is_mpc(policy: str) -> bool:
     return policy.split(" ")[0] in MPCS and "(" not in policy
 
 
+def against_limit(results: list[dict]) -> dict[tuple[str, str], dict]:
+    """Per (env, policy): its RMS pitch over ``limit``'s and its normalised score, both on ``limit``'s seeds
+    (the first ones of every policy's), from the per-episode numbers."""
+    by = {(r["env"], r["policy"]): r for r in results}
+    out = {}
+    for (env, name), r in by.items():
+        lim, pas = by.get((env, "limit")), by.get((env, "passive"))
+        if lim is None or pas is None:
+            continue
+        seeds = {e["seed"] for e in lim["per_episode"]}
+        r_lim, r_pas = _seed_mean(lim, "return", seeds), _seed_mean(pas, "return", seeds)
+        rms_lim = _seed_mean(lim, "rms_pitch", seeds)
+        out[(env, name)] = {"episodes": len(seeds), "rms_pitch_vs_limit": _seed_mean(r, "rms_pitch", seeds) / rms_lim,
+                            "normalised_score": 100.0 * (_seed_mean(r, "return", seeds) - r_pas) / (r_lim - r_pas)}
+    return out
+
+
+def _seed_mean(res: dict, key: str, seeds: set) -> float:
+    """The mean of a metric over the episodes of ``seeds`` (nan unless the result has them all)."""
+    vals = [e[key] for e in res["per_episode"] if e["seed"] in seeds]
+    return sum(vals) / len(vals) if len(vals) == len(seeds) else float("nan")
+
+
+def limit_table(results: list[dict]) -> str:
+    """Every policy against the true floor, per env (on ``limit``'s seeds)."""
+    vs = against_limit(results)
+    rows = []
+    for env in dict.fromkeys(r["env"] for r in results):
+        cells = [(name, v) for (e, name), v in vs.items() if e == env]
+        if not cells:
+            continue
+        rows += [f"Against `limit` on {env} ({cells[0][1]['episodes']} seeds):", "",
+                 "| policy | RMS pitch / limit's | normalised score (passive 0, limit 100) |", "|---|---|---|"]
+        rows += [f"| {name} | {v['rms_pitch_vs_limit']:.2f} | {v['normalised_score']:.1f} |" for name, v in cells]
+        rows.append("")
+    return "\n".join(rows)
+
+
 def ratios(results: list[dict]) -> list[str]:
     """Lines comparing each MPC and agent with pi-hydraulic (and the agents with the mpc-oracle floor)."""
     lines = []
@@ -105,7 +150,7 @@ def ratios(results: list[dict]) -> list[str]:
                          f"max_abs_bounce {q['max_abs_bounce']:.2f}×, rms_pitch_after_1s "
                          f"{q['rms_pitch_after_1s']:.3f}×, failures {a['failures']['mean']:.2f}")
             continue
-        if r["policy"] in BASELINES:
+        if r["policy"] in BASELINES or r["policy"].startswith("mpc-oracle "):
             continue
         env = r["env"]
         ref = by[(env, "pi-hydraulic")]["aggregate"]
@@ -120,10 +165,11 @@ def ratios(results: list[dict]) -> list[str]:
             fl += (f", {a['rms_pitch']['mean'] / teacher['aggregate']['rms_pitch']['mean']:.2f}× "
                    f"its teacher ({r['teacher']})")
         us = r.get("us_per_action", float("nan"))
-        ok = (rp <= TARGETS[env] and bb <= BOUNCE_TARGETS[env] and a["failures"]["mean"] == 0
+        bt = BOUNCE_TARGETS[env]
+        ok = (rp <= TARGETS[env] and (bt is None or bb <= bt) and a["failures"]["mean"] == 0
               and us <= US_PER_ACTION_MAX)
         lines.append(f"- {r['policy']} on {env}: rms_pitch {rp:.2f}× pi-hydraulic (target ≤ {TARGETS[env]}){fl}; "
-                     f"max_abs_bounce {bb:.2f}× (target ≤ {BOUNCE_TARGETS[env]}), max_abs_pitch {mp:.2f}×, "
+                     f"max_abs_bounce {bb:.2f}×{'' if bt is None else f' (target ≤ {bt})'}, max_abs_pitch {mp:.2f}×, "
                      f"failures {a['failures']['mean']:.2f}, {us:.0f} µs per action "
                      f"(target ≤ {US_PER_ACTION_MAX:.0f}) — "
                      f"{'meets' if ok else 'misses'} the targets")
@@ -149,7 +195,9 @@ def bar_chart(results: list[dict], path: Path) -> None:
         ref = next(r for r in rs if r["policy"] == "pi-hydraulic")["aggregate"]["rms_pitch"]["mean"] * 1e3
         ax.axhline(TARGETS[env] * ref, color="k", ls="--", lw=1,
                    label=f"target: {TARGETS[env]}× pi-hydraulic RMS")
-        floor = next((r for r in rs if r["policy"] == "mpc-oracle"), None)
+        floor = next((r for r in rs if r["policy"] == "limit"), None) or next(
+            (r for r in rs if r["policy"] == "mpc-oracle"), None)
+        fname = floor["policy"] if floor is not None else "mpc-oracle"
         f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"] if floor is not None else float("nan")
         for xi, v, e in zip(x, rms, rms_e):   # RMS pitch as a multiple of the floor's and of pi-hydraulic's
             ax.annotate(f"{v / f:.2f}×\n{v / ref:.2f}×", (xi - 0.2, v + e), textcoords="offset points",
@@ -157,7 +205,7 @@ def bar_chart(results: list[dict], path: Path) -> None:
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")
         n = rs[0]["episodes"]
-        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / mpc-oracle's, / pi-hydraulic's)",
+        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / {fname}'s, / pi-hydraulic's)",
                      fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)
@@ -173,6 +221,9 @@ def write(results: list[dict], out: Path) -> str:
     comp = ratios(results)
     if comp:
         md += "\n\n" + "\n".join(comp)
+    lt = limit_table(results)
+    if lt:
+        md += "\n\n" + lt
     (out / "benchmark.md").write_text(md + "\n")
     (out / "benchmark.json").write_text(json.dumps(
         [{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2) + "\n")
@@ -203,6 +254,10 @@ def agent_scores(results: list[dict], seed: int = 0) -> dict[str, dict]:
             d["max_abs_bounce_vs_pi_hydraulic"] = a["max_abs_bounce"]["mean"] / ref["max_abs_bounce"]["mean"]
         if floor:
             d["rms_pitch_vs_mpc_oracle"] = a["rms_pitch"]["mean"] / floor["rms_pitch"]["mean"]
+        vs = against_limit(results).get((env, pol))
+        if vs:
+            d["rms_pitch_vs_limit"], d["normalised_score"] = vs["rms_pitch_vs_limit"], vs["normalised_score"]
+            d["limit_episodes"] = vs["episodes"]
         d["source"] = "python -m agents.benchmark (means over the held-out seeds seed, seed + 1, ...)"
         out[name] = d
     return out
@@ -225,16 +280,18 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/benchmark")
     ap.add_argument("--balarm-episodes", type=int, default=20)
     ap.add_argument("--random-episodes", type=int, default=50)
+    ap.add_argument("--rough-episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-agents", action="store_true", help="baselines only")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(1)   # decision times on one core
-    res = run({"BalArm-v0": a.balarm_episodes, "BalArmRandom-v0": a.random_episodes}, a.seed, not a.no_agents)
+    res = run({"BalArm-v0": a.balarm_episodes, "BalArmRandom-v0": a.random_episodes,
+               "BalArmRough-v0": a.rough_episodes}, a.seed, not a.no_agents)
     print(write(res, Path(a.out)))
     print(f"wrote {a.out}/benchmark.md, benchmark.json, benchmark.png")
-    defaults = (a.balarm_episodes, a.random_episodes, a.seed) == (ap.get_default("balarm_episodes"),
-                                                                   ap.get_default("random_episodes"), 0)
+    defaults = (a.balarm_episodes, a.random_episodes, a.rough_episodes, a.seed) == (
+        ap.get_default("balarm_episodes"), ap.get_default("random_episodes"), ap.get_default("rough_episodes"), 0)
     if defaults:   # the benchmark's own seeds and episodes: the shipped agents' recorded scores
         for p in write_scores(res, a.seed):
             print(f"wrote {p}")

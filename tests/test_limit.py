@@ -55,3 +55,23 @@ def test_limit_runs_through_the_harness_and_refuses_bad_options():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="time limit"):
         pol.predict(np.zeros(24, np.float32))
+
+
+def test_the_benchmark_scores_every_policy_against_limit_on_its_seeds():
+    """RMS pitch over limit's and D4RL's normalised score, on limit's seeds only (a policy with more
+    episodes is cut to them), computed here by hand from the per-episode numbers."""
+    from agents.benchmark import against_limit, limit_table
+
+    def res(name, returns, rms):
+        return {"env": "BalArmRandom-v0", "policy": name,
+                "per_episode": [{"seed": k, "return": r, "rms_pitch": p} for k, (r, p) in enumerate(zip(returns, rms))]}
+    results = [res("passive", [-10.0, -20.0, -99.0], [4.0, 6.0, 9.0]), res("limit", [-2.0, -4.0], [1.0, 2.0]),
+               res("pi-hydraulic", [-6.0, -10.0, -50.0], [2.0, 4.0, 9.0])]
+    vs = against_limit(results)
+    pi = vs[("BalArmRandom-v0", "pi-hydraulic")]
+    assert pi["episodes"] == 2
+    assert pi["normalised_score"] == pytest.approx(100 * (-8.0 - -15.0) / (-3.0 - -15.0))
+    assert pi["rms_pitch_vs_limit"] == pytest.approx(3.0 / 1.5)
+    assert vs[("BalArmRandom-v0", "limit")]["normalised_score"] == pytest.approx(100.0)
+    assert vs[("BalArmRandom-v0", "passive")]["normalised_score"] == pytest.approx(0.0)
+    assert "| pi-hydraulic | 2.00 | 58.3 |" in limit_table(results)
