@@ -1,16 +1,21 @@
-"""Teacher-labelled episodes: one process (:func:`collect`) or spawned workers that exit with their parent and
-stop at once when it stops (:func:`collect_parallel`, :class:`worker_pool`)."""
+"""Teacher-labelled episodes: one process (:func:`collect`), spawned workers that exit with their parent and
+stop at once when it stops (:func:`collect_parallel`, :class:`worker_pool`), or Ray tasks on a cluster or a
+private loopback instance (:class:`ray_tasks`: the same :func:`collect` on the same chunks of seeds, so the same
+bits)."""
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .. import runguard
 from .student import load_student
 
-__all__ = ["collect", "collect_parallel", "worker_pool", "exit_with_parent"]
+__all__ = ["collect", "collect_parallel", "worker_pool", "exit_with_parent", "ray_tasks", "RemoteTaskError",
+           "task_errors_are_one_line", "student_bytes"]
 
 
 def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=None,
@@ -114,20 +119,45 @@ class worker_pool:
             proc.join(5)
 
 
+def _collect_task(job: dict, student: tuple[bytes, bytes] | None):
+    """A Ray task's share of a round: the student comes by value (``model.zip`` and ``vecnormalize.pkl``, as
+    bytes: a remote node does not see the run directory), written to a private directory and loaded as a
+    spawned worker loads it from the run, so the task labels exactly what that worker would."""
+    if student is None:
+        return _collect_worker({**job, "run": None})
+    with tempfile.TemporaryDirectory(prefix="balarm-student-") as d:
+        Path(d, "model.zip").write_bytes(student[0])
+        Path(d, "vecnormalize.pkl").write_bytes(student[1])
+        return _collect_worker({**job, "run": d})
+
+
+def student_bytes(run: Path) -> tuple[bytes, bytes]:
+    """The saved student of ``run`` by value: (``model.zip``, ``vecnormalize.pkl``)."""
+    return (run / "model.zip").read_bytes(), (run / "vecnormalize.pkl").read_bytes()
+
+
 def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run: Path | None, model, normalize,
-                     teacher_kwargs: dict, max_steps, teacher: str, noise: float, env_kwargs: dict | None = None):
-    """:func:`collect` over ``seeds``, split across ``workers`` spawned processes (one: in this process).
-    The student (if any) is the one saved in ``run``; results come back in the order of ``seeds``."""
+                     teacher_kwargs: dict, max_steps, teacher: str, noise: float, env_kwargs: dict | None = None,
+                     ray: ray_tasks | None = None):
+    """:func:`collect` over ``seeds``, split across ``workers`` spawned processes (one: in this process), or
+    with ``ray`` across ``workers`` Ray tasks (the same split; one task if ``workers`` is 1). The student (if
+    any) is the one saved in ``run``; results come back in the order of ``seeds``."""
     seeds = [int(s) for s in seeds]
-    if workers <= 1 or len(seeds) < 2:
+    if ray is None and (workers <= 1 or len(seeds) < 2):
         return collect(env_id, seeds, beta, rng_key, model, normalize, teacher_kwargs, max_steps,
                        teacher=teacher, noise=noise, env_kwargs=env_kwargs)
-    chunks = [c.tolist() for c in np.array_split(np.array(seeds), min(workers, len(seeds)))]
+    chunks = [c.tolist() for c in np.array_split(np.array(seeds), max(1, min(workers, len(seeds))))]
     jobs = [dict(env_id=env_id, seeds=c, beta=beta, rng_key=list(rng_key), run=None if model is None else str(run),
                  teacher_kwargs=teacher_kwargs, max_steps=max_steps, teacher=teacher, noise=noise,
                  env_kwargs=dict(env_kwargs or {})) for c in chunks]
-    with worker_pool(len(jobs)) as pool:
-        results = list(pool.map(_collect_worker, jobs))
+    if ray is not None:
+        student = None if model is None or run is None else ray.put(student_bytes(run))
+        refs = [ray.submit(_collect_task, j, student, what=f"collecting seeds {j['seeds'][0]}-{j['seeds'][-1]}")
+                for j in jobs]
+        results = ray.get(refs)
+    else:
+        with worker_pool(len(jobs)) as pool:
+            results = list(pool.map(_collect_worker, jobs))
     obs, acts, rets = [], [], []
     for (o, a, r), lines in results:
         obs.append(o)
@@ -137,3 +167,114 @@ def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run
             print(ln)
     return np.concatenate(obs), np.concatenate(acts), rets
 
+
+class RemoteTaskError(RuntimeError):
+    """A Ray task that failed (its exception, or its worker's or node's death), in one line."""
+
+
+def _one_line(text: str, limit: int = 400) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+class ray_tasks:
+    """Ray for a command's length: ``address`` ``"local"`` starts a private instance on 127.0.0.1 with ``cpus``
+    CPUs, anything else (``auto``, ``HOST:PORT``, ``ray://HOST:PORT``) joins that running cluster, both through
+    ``balarm_env.integrations.ray.init_ray``. :meth:`submit` runs a function of this package as a task of one
+    CPU; :meth:`get` and :meth:`as_completed` wait in short slices, so a SIGINT or SIGTERM stops the command at
+    once. Leaving the block by an exception (a stop, a failed task) cancels every unfinished task
+    (``ray.cancel(force=True)``: its worker is killed); leaving it at all shuts Ray down (a private instance
+    stops, a cluster only loses this driver). ``ray.init`` puts in its own SIGTERM handler; the command's
+    SIGINT and SIGTERM handlers are put back after it. A failed task is a :class:`RemoteTaskError` naming the
+    task and its exception in one line. Test hook: :func:`runguard.point` ``ray-tasks`` (``ray-tasks:<n>``:
+    the n-th batch) once a batch of tasks is submitted."""
+
+    def __init__(self, address: str, cpus: int) -> None:
+        self.address, self.cpus = address, cpus
+        self.pending: dict = {}      # object ref -> what the task does
+
+    def __enter__(self) -> ray_tasks:
+        import logging
+        import signal
+
+        import ray
+
+        from balarm_env.integrations.ray import LOCAL, init_ray
+        self._ray = ray
+        self.local = self.address in ("", LOCAL)
+        kept = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            init_ray(LOCAL if self.local else self.address, num_cpus=self.cpus if self.local else None,
+                     log_to_driver=False, logging_level=logging.WARNING)
+        except BaseException:
+            ray.shutdown()            # a stop while Ray starts: no half-started instance is left behind
+            raise
+        finally:
+            for s, h in kept.items():
+                if h is not None:
+                    signal.signal(s, h)
+        where = f"a private Ray instance on 127.0.0.1 with {self.cpus} CPUs" if self.local else \
+            f"the Ray cluster at {self.address}"
+        print(f"ray: tasks run on {where} ({ray.cluster_resources().get('CPU', 0):g} CPUs)", flush=True)
+        return self
+
+    def put(self, value):
+        return self._ray.put(value)
+
+    def submit(self, fn, *args, what: str):
+        ref = self._ray.remote(num_cpus=1)(fn).remote(*args)
+        self.pending[ref] = what
+        return ref
+
+    def as_completed(self, refs):
+        """``(ref, value)`` of each task of ``refs`` as it finishes."""
+        left = list(refs)
+        if left:
+            runguard.point("ray-tasks")
+        while left:
+            done, left = self._ray.wait(left, num_returns=1, timeout=0.5)
+            for ref in done:
+                yield ref, self._value(ref)
+
+    def get(self, refs) -> list:
+        """The values of ``refs``, in their order."""
+        values = dict(self.as_completed(refs))
+        return [values[r] for r in refs]
+
+    def _value(self, ref):
+        from ray.exceptions import RayError, RayTaskError
+        what = self.pending.pop(ref, "a task")
+        try:
+            return self._ray.get(ref)
+        except RayTaskError as e:
+            cause = getattr(e, "cause", None)
+            msg = f"{type(cause).__name__}: {cause}" if cause is not None else str(e).splitlines()[0]
+            raise RemoteTaskError(_one_line(f"{what} failed on a Ray worker: {msg}")) from None
+        except RayError as e:
+            raise RemoteTaskError(_one_line(f"{what} failed on a Ray worker: {type(e).__name__}: {e}")) from None
+
+    def __exit__(self, kind, exc, tb) -> None:
+        try:
+            if kind is not None:
+                for ref in list(self.pending):
+                    try:
+                        self._ray.cancel(ref, force=True)
+                    except Exception:   # noqa: BLE001 - a task that finished meanwhile
+                        pass
+        finally:
+            self.pending.clear()
+            self._ray.shutdown()
+
+
+def task_errors_are_one_line(name: str, body):
+    """``body(argv, state)`` (a :func:`runguard.run_command` body) whose failed Ray task ends the command with
+    one line on stderr, ``<name>: error: ...``, and exit status 1."""
+    import sys
+
+    def wrapped(argv, state):
+        try:
+            return body(argv, state)
+        except RemoteTaskError as e:
+            print(f"{name}: error: {e}", file=sys.stderr, flush=True)
+            return 1
+    return wrapped

@@ -20,11 +20,17 @@ The run directory is locked while in use; an existing one is refused without ``-
 renames it). SIGINT and SIGTERM stop the workers at once and exit 130 or 143 with one line saying which
 rounds are saved.
 
+``--ray-address local`` collects each round's chunks of seeds (the same split as ``--workers`` processes) as Ray
+tasks on a private loopback instance of ``--workers`` CPUs, ``--ray-address auto|HOST:PORT`` on a running
+cluster (``--workers`` tasks a round; the student travels by value): the same labels, bit for bit. A failed task
+ends the command in one line; a stop cancels the tasks and shuts a private instance down.
+
     python -m agents.distill --env BalArmRandom-v0 --rounds 8 --episodes 10 --out ~/runs/dagger_random
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -38,7 +44,7 @@ import yaml
 from .. import runguard
 from .._args import json_object, nonneg_int, pos_int
 from ..experiment import TRAIN_SEED0
-from .collect import collect_parallel
+from .collect import collect_parallel, ray_tasks, task_errors_are_one_line
 from .rundir import (
     best_score,
     held_out_score,
@@ -83,7 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--label-iterations", type=pos_int, default=None,
                     help="the teacher's iLQR iterations per step in the DAgger rounds (the student's states are "
                          "off the teacher's warm start; default: the teacher's own setting)")
-    ap.add_argument("--workers", type=pos_int, default=1, help="processes that collect a round's episodes")
+    ap.add_argument("--workers", type=pos_int, default=1,
+                    help="processes (or, with --ray-address, Ray tasks) that collect a round's episodes")
+    ap.add_argument("--ray-address", default=None, metavar="local|auto|HOST:PORT",
+                    help="collect as Ray tasks: local = a private Ray instance on 127.0.0.1 with --workers CPUs; "
+                         "auto or HOST:PORT: that running cluster (on a private network). Default: no Ray")
     ap.add_argument("--batch-size", type=pos_int, default=256)
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--threads", type=pos_int, default=1)
@@ -96,8 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
-    return runguard.run_command("balarm distill", _main, argv)
+    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault or a failed Ray
+    task."""
+    return runguard.run_command("balarm distill", task_errors_are_one_line("balarm distill", _main), argv)
 
 
 def _main(argv, state: dict) -> int:
@@ -125,12 +136,13 @@ def _main(argv, state: dict) -> int:
             write_references(run, args.env, args.eval_episodes or 5)
             print(plot_progress(run))
             return 0
-        return _rounds(args, argv, run, env_kwargs, teacher_kwargs, state, gym)
+        with ray_tasks(args.ray_address, args.workers) if args.ray_address else contextlib.nullcontext() as ray:
+            return _rounds(args, argv, run, env_kwargs, teacher_kwargs, state, gym, ray)
     finally:
         lock.release()
 
 
-def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state: dict, gym) -> int:
+def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state: dict, gym, ray=None) -> int:
     with (run / "command.txt").open("a") as fh:
         fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.distill {shlex.join(argv)}\n")
     env = gym.make(args.env, **env_kwargs)
@@ -163,7 +175,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         print(f"round {k}: {n_ep} episodes, teacher share beta = {beta:.3g}", flush=True)
         runguard.point(f"collect-{k}")
         o, a, rets = collect_parallel(args.workers, args.env, seeds, beta, (args.seed, k), run, model, normalize,
-                                      label_kwargs, args.max_steps, args.teacher, args.noise, env_kwargs)
+                                      label_kwargs, args.max_steps, args.teacher, args.noise, env_kwargs, ray)
         obs_k = o if obs is None else np.concatenate([obs, o])
         acts_k = a if acts is None else np.concatenate([acts, a])
         norm_k = normalize

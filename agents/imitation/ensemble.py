@@ -17,6 +17,9 @@ resumes), ``fits.json``, ``invocations.json`` (every invocation's wall time, a s
 run's and this stage's, summed), committed together as one step (``runguard.Commit``), then
 ``command.txt`` and ``learning_curve.png`` (the run's rounds and the ensemble). The output directory is
 locked while in use; an existing one is refused without ``--resume`` (``--move-aside`` renames it).
+``--ray-address local|auto|HOST:PORT`` fits the members as Ray tasks (a private loopback instance of ``--workers``
+CPUs, or a running cluster; the labels and statistics travel by value, each member comes back as its zip): the
+same members, parameter for parameter, as the worker processes fit.
 
     python -m agents.ensemble ~/runs/dagger_random --fits 2 --workers 2
 """
@@ -37,7 +40,7 @@ import yaml
 from .. import runguard
 from .._args import nonneg_int, pos_int
 from ..checkpoints import atomic_save, atomic_write
-from .collect import worker_pool
+from .collect import ray_tasks, task_errors_are_one_line, worker_pool
 from .rundir import held_out_score, last_wall, plot_progress, read_progress, references
 from .student import fit, load_normalize, make_student
 
@@ -104,22 +107,42 @@ def merge(models, env):
     return new
 
 
-def _fit_worker(job: dict) -> dict:
-    """Fit one member in a spawned process and save it atomically; returns its fits.json line."""
+def _fit_line(job: dict, normalize, obs: np.ndarray, acts: np.ndarray):
+    """Fit one member (one torch thread); returns (model, its fits.json line)."""
     import gymnasium as gym
     import torch
     torch.set_num_threads(1)
 
     import balarm_env  # noqa: F401
-    run = Path(job["run"])
-    d = np.load(run / "data.npz")
     env = gym.make(job["env_id"], **job["env_kwargs"])
     t0 = time.perf_counter()
-    model, loss = fit_member(env, load_normalize(run, job["env_id"], job["env_kwargs"]), d["obs"], d["acts"],
-                             job["seed"], job["net_width"], job["epochs"], job["batch"])
+    model, loss = fit_member(env, normalize, obs, acts, job["seed"], job["net_width"], job["epochs"], job["batch"])
+    return model, {"seed": job["seed"], "labels": job["labels"], "epochs": job["epochs"], "batch": job["batch"],
+                   "net_width": job["net_width"], "fit_mse": loss, "fit_s": round(time.perf_counter() - t0, 1)}
+
+
+def _fit_worker(job: dict) -> dict:
+    """Fit one member in a spawned process and save it atomically; returns its fits.json line."""
+    run = Path(job["run"])
+    d = np.load(run / "data.npz")
+    model, line = _fit_line(job, load_normalize(run, job["env_id"], job["env_kwargs"]), d["obs"], d["acts"])
     atomic_save(Path(job["path"]), model.save)
-    return {"seed": job["seed"], "labels": job["labels"], "epochs": job["epochs"], "batch": job["batch"],
-            "net_width": job["net_width"], "fit_mse": loss, "fit_s": round(time.perf_counter() - t0, 1)}
+    return line
+
+
+def _fit_task(job: dict, files: tuple[bytes, bytes]) -> tuple[dict, bytes]:
+    """Fit one member as a Ray task from the run's ``data.npz`` and ``vecnormalize.pkl`` by value (a remote node
+    does not see the run directory); returns its fits.json line and the member's zip."""
+    import io
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="balarm-fit-") as tmp:
+        Path(tmp, "vecnormalize.pkl").write_bytes(files[1])
+        normalize = load_normalize(Path(tmp), job["env_id"], job["env_kwargs"])
+    d = np.load(io.BytesIO(files[0]))
+    model, line = _fit_line(job, normalize, d["obs"], d["acts"])
+    buf = io.BytesIO()
+    model.save(buf)
+    return line, buf.getvalue()
 
 
 def _fits_done(out: Path) -> dict[int, dict]:
@@ -129,9 +152,11 @@ def _fits_done(out: Path) -> dict[int, dict]:
 
 
 def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs: dict, width: int, labels: int,
-                 epochs: int, batch: int, workers: int, on_member=lambda seed: None) -> list[int]:
+                 epochs: int, batch: int, workers: int, on_member=lambda seed: None,
+                 ray_address: str | None = None) -> list[int]:
     """Fit the fresh members of ``seeds`` not yet in ``out`` (``workers`` at once, each saved as it finishes
-    and recorded in fits.json); refuse a member that exists with other settings. Returns the seeds fitted."""
+    and recorded in fits.json; with ``ray_address`` as Ray tasks there); refuse a member that exists with other
+    settings. Returns the seeds fitted."""
     done = _fits_done(out)
     want = {"labels": labels, "epochs": epochs, "batch": batch, "net_width": width}
     for s in seeds:
@@ -151,6 +176,14 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
                 fh.write(json.dumps(line) + "\n")
         print(json.dumps(line), flush=True)
         on_member(line["seed"])
+    if ray_address and jobs:
+        with ray_tasks(ray_address, workers) as ray:
+            files = ray.put(((run / "data.npz").read_bytes(), (run / "vecnormalize.pkl").read_bytes()))
+            refs = {ray.submit(_fit_task, j, files, what=f"fitting member {j['seed']}"): j for j in jobs}
+            for ref, (line, zipped) in ray.as_completed(list(refs)):
+                atomic_write(Path(str(refs[ref]["path"])), lambda p, b=zipped: Path(p).write_bytes(b))
+                record(line)
+        return todo
     if workers <= 1 or len(jobs) < 2:
         for j in jobs:
             record(_fit_worker(j))
@@ -174,7 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-best", action="store_true",
                     help="take the run's last round as the DAgger member instead of its best/ round")
     ap.add_argument("--no-student", action="store_true", help="the fresh students only (no DAgger member)")
-    ap.add_argument("--workers", type=pos_int, default=1, help="processes that fit members at once")
+    ap.add_argument("--workers", type=pos_int, default=1,
+                    help="processes that fit members at once (with --ray-address local: the instance's CPUs)")
+    ap.add_argument("--ray-address", default=None, metavar="local|auto|HOST:PORT",
+                    help="fit the members as Ray tasks: local = a private Ray instance on 127.0.0.1 with --workers "
+                         "CPUs; auto or HOST:PORT: that running cluster (on a private network). Default: no Ray")
     ap.add_argument("--eval-episodes", type=nonneg_int, default=30,
                     help="held-out episodes (seeds EVAL_SEED0 + k) that score the merged model")
     ap.add_argument("--out", default=None, help="output directory (default RUN/ensemble)")
@@ -210,8 +247,9 @@ class _Invocation:
 
 
 def main(argv=None) -> int:
-    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
-    return runguard.run_command("balarm ensemble", _main, argv)
+    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault or a failed Ray
+    task."""
+    return runguard.run_command("balarm ensemble", task_errors_are_one_line("balarm ensemble", _main), argv)
 
 
 def _main(argv, state: dict) -> int:
@@ -265,7 +303,7 @@ def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None,
         state["saved"] = f"members {sorted(_fits_done(out))} are saved in {out}; rerun with --resume to go on"
     try:
         todo = _fit_members(run, out, seeds, env_id, env_kwargs, width, labels, args.epochs, args.batch_size,
-                            args.workers, member_done)
+                            args.workers, member_done, args.ray_address)
         done = _fits_done(out)
         env = gym.make(env_id, **env_kwargs)
         paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]

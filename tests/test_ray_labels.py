@@ -1,0 +1,167 @@
+"""Teacher labels and ensemble members as Ray tasks (``--ray-address``): the same bits as the worker processes for
+the same seeds, a failed task in one line, a stop that cancels the tasks and shuts the private instance down."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import HAVE_RAY, PY, ROOT, Child
+
+needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="ray is not installed")
+
+DISTILL = [PY, "-m", "agents.distill"]
+ENSEMBLE = [PY, "-m", "agents.ensemble"]
+# a tiny distill run: two BC episodes, one DAgger round of two episodes (so each of two workers gets a seed)
+ARGS = ["--env", "BalArmRandom-v0", "--rounds", "1", "--bc-episodes", "2", "--episodes", "2", "--max-steps", "30",
+        "--epochs", "1", "--eval-episodes", "1", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',
+        "--env-kwargs", '{"observe_action": true}', "--noise", "0.1", "--label-iterations", "2"]
+CLOCKS = ("round_s", "wall_s")
+
+
+def _run(cmd, timeout=600):
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def _ok(r):
+    assert r.returncode == 0, (r.stdout[-3000:], r.stderr[-3000:])
+    return r
+
+
+def _progress(run: Path) -> list[dict]:
+    lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines() if x.strip()]
+    return [{k: v for k, v in ln.items() if k not in CLOCKS} for ln in lines]
+
+
+def _params(path: Path) -> dict:
+    from stable_baselines3 import PPO
+    return {k: v.numpy() for k, v in PPO.load(path, device="cpu").policy.state_dict().items()}
+
+
+def _same_params(a: Path, b: Path) -> None:
+    pa, pb = _params(a), _params(b)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        assert np.array_equal(pa[k], pb[k]), (a, b, k)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("raylabels")
+    procs, ray = base / "processes", base / "ray"
+    _ok(_run(DISTILL + ARGS + ["--workers", "2", "--out", str(procs)]))
+    r = _ok(_run(DISTILL + ARGS + ["--workers", "2", "--ray-address", "local", "--out", str(ray)]))
+    assert "ray: tasks run on a private Ray instance on 127.0.0.1 with 2 CPUs" in r.stdout, r.stdout[-2000:]
+    return procs, ray
+
+
+@pytest.mark.slow
+@needs_ray
+def test_distill_on_ray_labels_exactly_as_the_worker_processes(runs):
+    procs, ray = runs
+    a, b = np.load(procs / "data.npz"), np.load(ray / "data.npz")
+    assert len(a["obs"]) == 2 * 30 + 2 * 30                      # both rounds' episodes, cut at 30 steps
+    assert np.array_equal(a["obs"], b["obs"]) and np.array_equal(a["acts"], b["acts"])
+    pa, pb = _progress(procs), _progress(ray)
+    assert [ln["round"] for ln in pa] == [0, 1]
+    assert pa == pb                                              # labels, returns, fit, held-out score, best
+    _same_params(procs / "model.zip", ray / "model.zip")         # the students fitted to them are the same too
+
+
+@pytest.mark.slow
+@needs_ray
+def test_ensemble_on_ray_fits_the_same_members_as_the_worker_processes(runs):
+    procs, _ = runs
+    common = [str(procs), "--fits", "2", "--epochs", "3", "--eval-episodes", "0", "--workers", "2"]
+    _ok(_run(ENSEMBLE + common + ["--out", str(procs.parent / "ens_processes")]))
+    _ok(_run(ENSEMBLE + common + ["--ray-address", "local", "--out", str(procs.parent / "ens_ray")]))
+    outs = [procs.parent / "ens_processes", procs.parent / "ens_ray"]
+
+    def fits(out):
+        lines = [json.loads(x) for x in (out / "fits.json").read_text().splitlines() if x.strip()]
+        return sorted(({k: v for k, v in ln.items() if k != "fit_s"} for ln in lines), key=lambda ln: ln["seed"])
+    assert fits(outs[0]) == fits(outs[1]) and [ln["seed"] for ln in fits(outs[0])] == [1, 2]
+    for name in ("fit_1.zip", "fit_2.zip", "model.zip"):
+        _same_params(outs[0] / name, outs[1] / name)
+
+
+@pytest.mark.slow
+@needs_ray
+def test_a_failed_ray_task_ends_the_command_in_one_line(tmp_path):
+    bad = ARGS[:ARGS.index("--teacher-kwargs") + 1] + ['{"no_such_option": 1}'] + \
+        ARGS[ARGS.index("--teacher-kwargs") + 2:]
+    t0 = time.perf_counter()
+    r = _run(DISTILL + bad + ["--eval-episodes", "0", "--workers", "2", "--ray-address", "local",
+                              "--out", str(tmp_path / "d")], timeout=300)
+    assert r.returncode == 1, (r.stdout[-2000:], r.stderr[-3000:])
+    err = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(err) == 1, r.stderr                               # no traceback, no Ray log lines
+    assert err[0].startswith("balarm distill: error: collecting seeds ") and "failed on a Ray worker: TypeError" in \
+        err[0] and "no_such_option" in err[0], err[0]
+    assert time.perf_counter() - t0 < 240                        # it did not hang on the other task
+
+
+def _alive(procs) -> list:
+    out = []
+    for p in procs:
+        try:
+            if p.is_running() and p.status() != "zombie":
+                out.append(f"{p.pid} {p.name()}")
+        except Exception:   # noqa: BLE001 - gone meanwhile
+            pass
+    return out
+
+
+@pytest.mark.slow
+@needs_ray
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_cancels_the_ray_tasks_and_shuts_the_private_instance_down(tmp_path, sig):
+    import ray  # noqa: F401
+    psutil = pytest.importorskip("psutil")                      # after ray: Ray ships its own copy
+    run = tmp_path / "d"
+    # paused right after round 1's tasks are submitted (the second batch), while they run
+    child = Child(DISTILL + ARGS + ["--eval-episodes", "0", "--workers", "2", "--ray-address", "local",
+                                    "--out", str(run)], pause_at="ray-tasks:2")
+    try:
+        child.wait_line("balarm: paused at ray-tasks")
+        me = psutil.Process(child.p.pid)
+
+        def tasks():
+            return [p for p in me.children(recursive=True) if "_collect_task" in " ".join(_cmd(p))]
+        child.wait_for(lambda: len(tasks()) == 2, "two running Ray collection tasks", timeout=120)
+        ray_procs = me.children(recursive=True)
+        child.p.send_signal(sig)
+        code = child.finish(timeout=120)
+    finally:
+        if child.p.poll() is None:
+            child.p.kill()
+    out = child.output()
+    assert code == 128 + sig, out[-3000:]
+    assert f"{signal.Signals(sig).name}: stopped; rounds 0-0 are saved in {run}" in out, out[-3000:]
+    deadline = time.monotonic() + 30
+    while _alive(ray_procs) and time.monotonic() < deadline:     # the raylet reaps its workers as it goes
+        time.sleep(0.2)
+    assert not _alive(ray_procs), ("Ray processes outlived the stopped command", _alive(ray_procs))
+    assert [ln["round"] for ln in _progress(run)] == [0]         # round 1 was not committed
+
+
+def _cmd(p) -> list[str]:
+    try:
+        return p.cmdline() + [p.name()]
+    except Exception:   # noqa: BLE001
+        return []
+
+
+def test_without_ray_address_no_ray_is_started():
+    code = ("import sys, agents.imitation.distill as d, agents.imitation.ensemble as e\n"
+            "assert d.build_parser().parse_args(['--out', 'x']).ray_address is None\n"
+            "assert e.build_parser().parse_args(['x']).ray_address is None\n"
+            "assert 'ray' not in sys.modules, 'importing the commands imports ray'\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
