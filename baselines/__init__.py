@@ -26,7 +26,8 @@ from .mpc.limit import Limit
 __all__ = ["CONTROLLERS", "make_controller", "tuned_gains", "Controller", "Passive", "PIFixed",
            "PIHydraulic", "PIHydraulicFiltered", "ModelBased", "MPC", "MPCOracle", "Limit"]
 
-CONTROLLERS = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased, MPC, MPCOracle)}
+CONTROLLERS: dict[str, type[Controller]] = {c.name: c for c in (Passive, PIFixed, PIHydraulic, ModelBased, MPC,
+                                                                 MPCOracle)}
 CONTROLLERS[PIHydraulicFiltered.name] = PIHydraulicFiltered   # not the paper's: its valve logic on a low-passed e
 CONTROLLERS[Limit.name] = Limit   # not a controller: the non-causal optimum, the benchmark's floor
 GAINS_FILE = Path(__file__).with_name("gains.json")

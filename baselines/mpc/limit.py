@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from typing import Any
 
 import numpy as np
 
@@ -61,8 +62,12 @@ class Limit(_MPCBase):
         self.tolerance = float(tolerance)
         self.warm_start = dict(warm_start or {})
         MPCConfig.from_kwargs(self.warm_start, "limit warm_start")   # (validated now, not mid-benchmark)
-        self._env = None
+        self._env: Any = None
         self._U: np.ndarray | None = None
+        self._X: np.ndarray = np.zeros(0)
+        self._Kg: np.ndarray = np.zeros(0)
+        self._prev: np.ndarray = np.zeros(0)
+        self._delay = 0
         self._k = 0
         self.last_plan: dict = {}
 
@@ -158,6 +163,7 @@ class Limit(_MPCBase):
         corrected by the feedback gains from the true state then (predicted through the queue)."""
         k = self._k
         U, X, Kg, delay = self._U, self._X, self._Kg, self._delay
+        assert U is not None
         if k >= U.shape[0]:
             return U[-1].copy()
         o = self._env.unwrapped.oracle_state
