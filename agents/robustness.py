@@ -111,11 +111,12 @@ def slug(name: str) -> str:
 
 
 def default_policies() -> list[str]:
-    """Every controller of ``baselines.CONTROLLERS``, then every shipped agent trained on random tasks."""
+    """Every controller of ``baselines.CONTROLLERS`` but ``limit`` (a bound that plans each episode in advance,
+    about 10 s a task: ``--policies limit`` adds it), then every shipped agent trained on random tasks."""
     from baselines import CONTROLLERS
 
     from .ship import shipped_agents
-    return list(CONTROLLERS) + [a.name for a in shipped_agents() if a.env_id in FIT_ENVS]
+    return [c for c in CONTROLLERS if c != "limit"] + [a.name for a in shipped_agents() if a.env_id in FIT_ENVS]
 
 
 def is_mpc(policy: str) -> bool:
