@@ -275,6 +275,10 @@ def write_scores(results: list[dict], seed: int = 0, root: Path | None = None) -
     return paths
 
 
+ENV_EPISODES = (("BalArm-v0", "balarm_episodes"), ("BalArmRandom-v0", "random_episodes"),
+                ("BalArmRough-v0", "rough_episodes"))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="balarm benchmark", description=__doc__)
     ap.add_argument("--out", default="results/benchmark")
@@ -283,20 +287,27 @@ def main(argv=None) -> int:
     ap.add_argument("--rough-episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-agents", action="store_true", help="baselines only")
+    ap.add_argument("--envs", nargs="+", default=[e for e, _ in ENV_EPISODES], choices=[e for e, _ in ENV_EPISODES],
+                    help="run these envs only (parts of one benchmark can run in parallel, then --merge)")
+    ap.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                    help="run nothing: merge the benchmark.json of these --out directories into --out")
     a = ap.parse_args(argv)
-    import torch
-    torch.set_num_threads(1)   # decision times on one core
-    res = run({"BalArm-v0": a.balarm_episodes, "BalArmRandom-v0": a.random_episodes,
-               "BalArmRough-v0": a.rough_episodes}, a.seed, not a.no_agents)
+    if a.merge:
+        res = [r for d in a.merge for r in json.loads((Path(d) / "benchmark.json").read_text())]
+    else:
+        import torch
+        torch.set_num_threads(1)   # decision times on one core
+        res = run({e: getattr(a, k) for e, k in ENV_EPISODES if e in a.envs}, a.seed, not a.no_agents)
     print(write(res, Path(a.out)))
     print(f"wrote {a.out}/benchmark.md, benchmark.json, benchmark.png")
-    defaults = (a.balarm_episodes, a.random_episodes, a.rough_episodes, a.seed) == (
-        ap.get_default("balarm_episodes"), ap.get_default("random_episodes"), ap.get_default("rough_episodes"), 0)
-    if defaults:   # the benchmark's own seeds and episodes: the shipped agents' recorded scores
-        for p in write_scores(res, a.seed):
+    episodes = {r["env"]: r["episodes"] for r in res if r["policy"] == "passive"}
+    defaults = episodes == {e: ap.get_default(k) for e, k in ENV_EPISODES} and all(r["seed"] == 0 for r in res)
+    if defaults and not a.no_agents:   # the benchmark's own seeds and episodes: the shipped agents' scores
+        for p in write_scores(res, 0):
             print(f"wrote {p}")
     elif not a.no_agents:
-        print("scores.json of the shipped agents not written (only the default episodes and seed 0 are recorded)")
+        print("scores.json of the shipped agents not written (only the default episodes and seed 0 of every env "
+              "are recorded)")
     return 0
 
 
