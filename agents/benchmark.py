@@ -142,7 +142,7 @@ def ratios(results: list[dict]) -> list[str]:
             a = r["aggregate"]
             q = {k: a[k]["mean"] / ref[k]["mean"] for k in ("rms_pitch", "max_abs_bounce", "rms_pitch_after_1s")}
             tail = ""
-            if r["policy"] == "mpc":
+            if r["policy"] == "mpc" and r["env"] in MPC_TARGETS:
                 t = MPC_TARGETS[r["env"]]
                 ok = q["rms_pitch"] <= t and a["failures"]["mean"] == 0
                 tail = f" (target ≤ {t}, no failures) — {'meets' if ok else 'misses'} the target"
@@ -216,6 +216,8 @@ def bar_chart(results: list[dict], path: Path) -> None:
 
 def write(results: list[dict], out: Path) -> str:
     out.mkdir(parents=True, exist_ok=True)
+    (out / "benchmark.json").write_text(json.dumps(   # (first: the numbers are kept whatever follows)
+        [{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2) + "\n")
     md = "\n\n".join(format_table([r for r in results if r["env"] == env])
                      for env in dict.fromkeys(r["env"] for r in results))
     comp = ratios(results)

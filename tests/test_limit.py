@@ -75,3 +75,15 @@ def test_the_benchmark_scores_every_policy_against_limit_on_its_seeds():
     assert vs[("BalArmRandom-v0", "limit")]["normalised_score"] == pytest.approx(100.0)
     assert vs[("BalArmRandom-v0", "passive")]["normalised_score"] == pytest.approx(0.0)
     assert "| pi-hydraulic | 2.00 | 58.3 |" in limit_table(results)
+
+
+@pytest.mark.slow
+def test_the_benchmark_runs_on_rough_with_the_mpcs_and_limit(tmp_path):
+    """One held-out Rough task through the benchmark's own run and write (every baseline, limit included)."""
+    from agents.benchmark import run, write
+    res = run({"BalArmRough-v0": 1}, include_agents=False)
+    assert {r["policy"] for r in res} >= {"passive", "pi-hydraulic", "mpc", "mpc-oracle", "limit"}
+    md = write(res, tmp_path)
+    assert "Against `limit` on BalArmRough-v0 (1 seeds)" in md and "mpc on BalArmRough-v0" in md
+    for f in ("benchmark.md", "benchmark.json", "benchmark.png"):
+        assert (tmp_path / f).stat().st_size > 100
