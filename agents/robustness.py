@@ -411,7 +411,7 @@ def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
     paths[0].write_text(json.dumps(data, indent=1) + "\n")
     paths[1].write_text(markdown(data))
     figure(data, paths[2])
-    if fig_copy:
+    if fig_copy and Path(fig_copy).resolve() != paths[2].resolve():   # (--figure may name the out dir's own)
         Path(fig_copy).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(paths[2], fig_copy)
         paths.append(Path(fig_copy))
