@@ -147,8 +147,8 @@ def disturbance_row(levels: Levels, seed: int, width: int) -> np.ndarray:
         d[K.D_FADE] = v * ROAD_FADE_TIME
         d[K.D_DS] = ROAD_SPACING
         d[K.D_NT] = ROAD_SAMPLES
-        d[K.D_TABLE:K.D_TABLE + ROAD_SAMPLES] = heights
-        d[K.D_TABLE + ROAD_SAMPLES:K.D_TABLE + 2 * ROAD_SAMPLES] = slopes
+        d[K.D_TABLE:K.D_TABLE + 2 * ROAD_SAMPLES:2] = heights   # (interleaved: kernel.D_TABLE's layout)
+        d[K.D_TABLE + 1:K.D_TABLE + 2 * ROAD_SAMPLES:2] = slopes
     if levels.bump_height != 0.0:
         d[K.D_BUMP_S] = v * rng.uniform(*BUMP_TIMES)
         d[K.D_BUMP_H] = levels.bump_height

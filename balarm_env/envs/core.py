@@ -146,10 +146,17 @@ def _uniform(row: Array) -> float:
 
 
 @_internal
-def _normal(row: Array) -> float:
-    """A standard normal draw from the row's generator (Box-Muller, two uniforms)."""
+def _normal_pair(row: Array) -> tuple[float, float]:
+    """Two independent standard normal draws from the row's generator (Box-Muller: two uniforms)."""
     r = math.sqrt(-2.0 * math.log(_uniform(row)))
-    return r * math.cos(2.0 * math.pi * _uniform(row))
+    a = 2.0 * math.pi * _uniform(row)
+    return r * math.cos(a), r * math.sin(a)
+
+
+@_internal
+def _normal(row: Array) -> float:
+    """A standard normal draw from the row's generator (one of a Box-Muller pair)."""
+    return _normal_pair(row)[0]
 
 
 @_internal
@@ -184,12 +191,20 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
     o[O_PREV_TORQUE] = row[R_ACT]
     o[O_PREV_VALVE] = row[R_ACT + 1]
     noisy = row[R_RANDOM] != 0.0
+    spare = 0.0
+    have = False   # (each Box-Muller pair serves two noisy entries)
     for j in range(NOBS_ALL):
         v = o[j] / ALL_SCALES[j]
         if noisy and j < N_SENSORS:
             v += row[R_BIAS + j]
             if row[R_SIG + j] > 0.0:
-                v += row[R_SIG + j] * _normal(row)
+                if have:
+                    z = spare
+                    have = False
+                else:
+                    z, spare = _normal_pair(row)
+                    have = True
+                v += row[R_SIG + j] * z
         o[j] = min(max(v, lo[j]), hi[j])
 
 

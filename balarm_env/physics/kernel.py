@@ -172,7 +172,8 @@ D_PUSH_SIG = 11   # the env's push level: standard deviation of a pulse's peak [
 D_PUSH_RATE = 12  # the env's pulse rate [1/s] (read by the env)
 D_OFF1 = 13       # static ground offset under the front support [m]
 D_OFF2 = 14       # under the rear support [m]
-D_TABLE = 16      # then the road's heights R(s_j) [m], D_NT of them, then its slopes R'(s_j)
+D_TABLE = 16      # then the road: D_NT pairs (height R(s_j) [m], slope R'(s_j)), interleaved (one cache line
+                  # serves both of a sample)
 
 _RK4_WEIGHT = (1.0, 2.0, 2.0, 1.0)   # RK4: x + h/6 (k1 + 2 k2 + 2 k3 + k4)
 _RK4_NEXT = (0.5, 0.5, 1.0, 0.0)     # stage i+1 is evaluated at x + c_i h k_i
@@ -454,16 +455,19 @@ def _road(d: Array, s: float) -> tuple[float, float]:
     gs = 0.0
     if d[D_ROAD] != 0.0 and s > 0.0:
         ds = d[D_DS]
-        n = int(d[D_NT])
+        nt = d[D_NT]
         u = s / ds
+        if u >= nt:   # (the road repeats: wrap in floats, cheaper than integer modulo in the hot loop)
+            u -= nt * math.floor(u / nt)
         j0 = math.floor(u)
         f = u - j0
-        j = int(j0) % n
-        j1 = (j + 1) % n
-        v0 = d[D_TABLE + j]
-        v1 = d[D_TABLE + j1]
-        m0 = d[D_TABLE + n + j] * ds
-        m1 = d[D_TABLE + n + j1] * ds
+        n = int(nt)
+        j = min(int(j0), n - 1)
+        j1 = j + 1 if j + 1 < n else 0
+        v0 = d[D_TABLE + 2 * j]
+        v1 = d[D_TABLE + 2 * j1]
+        m0 = d[D_TABLE + 2 * j + 1] * ds
+        m1 = d[D_TABLE + 2 * j1 + 1] * ds
         f2 = f * f
         f3 = f2 * f
         r = (2.0 * f3 - 3.0 * f2 + 1.0) * v0 + (f3 - 2.0 * f2 + f) * m0 + (3.0 * f2 - 2.0 * f3) * v1 + (f3 - f2) * m1
@@ -488,7 +492,7 @@ def _road(d: Array, s: float) -> tuple[float, float]:
     return g, gs
 
 
-@_internal
+@_inlined
 def _ground(d: Array, t: float, p: Array) -> Ground:
     """The disturbances at time t from the system's disturbance row d (layout D_*): the ground under each
     support (static offsets, the road and the bump, the rear seeing the front's ground (h1 + h2) / v later)
