@@ -32,7 +32,9 @@ TRAINED = Path(__file__).with_name("trained")
 BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based", "mpc", "mpc-oracle", "limit")
 MPCS = ("mpc", "mpc-oracle")
 MPC_DETERMINISTIC_EPISODES = 2
-LIMIT_EPISODES = {"BalArm-v0": 1, "BalArmRandom-v0": 10, "BalArmRough-v0": 10}   # (about 10 s per task)
+# (about 10 s per task). Not on BalArmRough-v0: its pushes after the first step and its torque lag are outside
+# limit's model, and there it does worse than mpc-oracle (measured: 3.7x its RMS pitch on 10 tasks)
+LIMIT_EPISODES = {"BalArm-v0": 1, "BalArmRandom-v0": 10}
 # the learned policies' targets against pi-hydraulic (rms_pitch, max_abs_bounce: None for none), and their
 # decision time
 TARGETS = {"BalArm-v0": 0.6, "BalArmRandom-v0": 0.5, "BalArmRough-v0": 0.6}
@@ -71,7 +73,9 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
             if name in MPCS + ("limit",) and not include_mpc:
                 continue
             k = mpc_episodes(env_id, n) if name in MPCS else n
-            k = min(n, LIMIT_EPISODES.get(env_id, n)) if name == "limit" else k
+            if name == "limit" and env_id not in LIMIT_EPISODES:
+                continue
+            k = min(n, LIMIT_EPISODES[env_id]) if name == "limit" else k
             results.append(evaluate(resolve_policy(name, env_id), env_id, k, seed, policy_name=name))
         if include_agents:
             teachers = []
@@ -199,13 +203,18 @@ def bar_chart(results: list[dict], path: Path) -> None:
             (r for r in rs if r["policy"] == "mpc-oracle"), None)
         fname = floor["policy"] if floor is not None else "mpc-oracle"
         f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"] if floor is not None else float("nan")
-        for xi, v, e in zip(x, rms, rms_e):   # RMS pitch as a multiple of the floor's and of pi-hydraulic's
-            ax.annotate(f"{v / f:.2f}×\n{v / ref:.2f}×", (xi - 0.2, v + e), textcoords="offset points",
+        vs = against_limit(results)
+        for r, xi, v, e in zip(rs, x, rms, rms_e):   # RMS pitch as a multiple of the floor's and of pi-hydraulic's
+            # (against limit on limit's own seeds, as its table; else against the floor's mean)
+            lim = vs.get((env, r["policy"]))
+            q = lim["rms_pitch_vs_limit"] if lim is not None else v / f
+            ax.annotate(f"{q:.2f}×\n{v / ref:.2f}×", (xi - 0.2, v + e), textcoords="offset points",
                         xytext=(0, 2), ha="center", fontsize=6)
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")
         n = rs[0]["episodes"]
-        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / {fname}'s, / pi-hydraulic's)",
+        on = f" on its {floor['episodes']} seeds" if fname == "limit" else ""
+        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / {fname}'s{on}, / pi-hydraulic's)",
                      fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)
@@ -295,7 +304,8 @@ def main(argv=None) -> int:
                     help="run nothing: merge the benchmark.json of these --out directories into --out")
     a = ap.parse_args(argv)
     if a.merge:
-        res = [r for d in a.merge for r in json.loads((Path(d) / "benchmark.json").read_text())]
+        res = [r for d in a.merge for r in json.loads((Path(d) / "benchmark.json").read_text())
+               if r["policy"] != "limit" or r["env"] in LIMIT_EPISODES]
     else:
         import torch
         torch.set_num_threads(1)   # decision times on one core

@@ -79,11 +79,13 @@ def test_the_benchmark_scores_every_policy_against_limit_on_its_seeds():
 
 @pytest.mark.slow
 def test_the_benchmark_runs_on_rough_with_the_mpcs_and_limit(tmp_path):
-    """One held-out Rough task through the benchmark's own run and write (every baseline, limit included)."""
+    """One held-out Rough task through the benchmark's own run and write (every baseline; limit is not run
+    there: pushes and the torque lag are outside its model), and limit on one random task."""
     from agents.benchmark import run, write
-    res = run({"BalArmRough-v0": 1}, include_agents=False)
-    assert {r["policy"] for r in res} >= {"passive", "pi-hydraulic", "mpc", "mpc-oracle", "limit"}
+    res = run({"BalArmRough-v0": 1, "BalArmRandom-v0": 1}, include_agents=False)
+    rough = {r["policy"] for r in res if r["env"] == "BalArmRough-v0"}
+    assert rough >= {"passive", "pi-hydraulic", "mpc", "mpc-oracle"} and "limit" not in rough
     md = write(res, tmp_path)
-    assert "Against `limit` on BalArmRough-v0 (1 seeds)" in md and "mpc on BalArmRough-v0" in md
+    assert "Against `limit` on BalArmRandom-v0 (1 seeds)" in md and "mpc on BalArmRough-v0" in md
     for f in ("benchmark.md", "benchmark.json", "benchmark.png"):
         assert (tmp_path / f).stat().st_size > 100
