@@ -213,7 +213,7 @@ def bar_chart(results: list[dict], path: Path) -> None:
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")
         n = rs[0]["episodes"]
-        on = f" on its {floor['episodes']} seeds" if fname == "limit" else ""
+        on = f" on its {floor['episodes']} seeds" if floor is not None and fname == "limit" else ""
         ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / {fname}'s{on}, / pi-hydraulic's)",
                      fontsize=9)
         ax.grid(alpha=0.3, axis="y")
