@@ -88,3 +88,24 @@ class Child:
         if self.p.poll() is None:
             self.p.kill()
         self.p.wait()
+
+
+def step_vector_beside_singles(v, envs, steps: int, rng, low: float = -1.0, high: float = 1.0, infos=None) -> None:
+    """Step the vector env ``v`` and the single envs ``envs`` (one per row, already reset alike) with the
+    same random actions; every row's observation and reward must equal its single env's, bit for bit, across
+    autoresets (the vector env's next-step autoreset: a finished row resets on its next step). ``infos``:
+    keys of ``info`` to compare too."""
+    import numpy as np
+    done = np.zeros(len(envs), bool)
+    for t in range(steps):
+        acts = rng.uniform(low, high, v.action_space.shape).astype(np.float32)
+        obs, r, te, tr, info = v.step(acts)
+        for i, e in enumerate(envs):
+            if done[i]:
+                o, ri = e.reset()[0], 0.0
+            else:
+                o, ri, *_, inf = e.step(acts[i])
+                for key in infos or ():
+                    assert info[key][i] == inf[key], (t, i, key)
+            assert np.array_equal(obs[i], o) and r[i] == ri, (t, i)
+        done = te | tr

@@ -19,6 +19,7 @@ from balarm_env.envs import EnvConfig
 from balarm_env.envs.config import MAX_ACTION_DELAY, N_SENSORS, SENSOR_NAMES
 from balarm_env.physics import DEFAULT_DT
 from balarm_env.physics import kernel as K
+from conftest import step_vector_beside_singles
 
 IDS = tuple(i for i in balarm_env.ENV_IDS if i != "BalArmRough-v0")   # (Rough draws its own: test_ground.py)
 OFF = {"sensor_noise": 0.0, "sensor_bias": {}, "action_delay": 0, "torque_lag": 0.0, "road_class": None,
@@ -254,19 +255,7 @@ def test_conditions_are_seeded_and_the_vector_env_equals_single_envs(env_id):
     obs, _ = v.reset(seed=11)
     for i, e in enumerate(envs):
         assert np.array_equal(obs[i], e.reset(seed=11 + i)[0])
-    rng = np.random.default_rng(3)
-    done = np.zeros(n, bool)
-    for t in range(200):
-        acts = rng.uniform(-1, 1, v.action_space.shape).astype(np.float32)
-        obs, r, te, tr, info = v.step(acts)
-        for i, e in enumerate(envs):
-            if done[i]:
-                o, ri = e.reset()[0], 0.0
-            else:
-                o, ri, *_, inf = e.step(acts[i])
-                assert info["tau3"][i] == inf["tau3"] and info["pitch"][i] == inf["pitch"]
-            assert np.array_equal(obs[i], o) and r[i] == ri, (t, i)
-        done = te | tr
+    step_vector_beside_singles(v, envs, 200, np.random.default_rng(3), infos=("tau3", "pitch"))
 
 
 BAD = [

@@ -30,6 +30,7 @@ from balarm_env.envs.conditions import (
 from balarm_env.envs.core import BatchEngine, Task
 from balarm_env.physics import DEFAULT_DT, MotionPlan, Params
 from balarm_env.physics import kernel as K
+from conftest import step_vector_beside_singles
 
 WIDTH = K.D_TABLE + 2 * ROAD_SAMPLES
 
@@ -353,18 +354,7 @@ def test_rough_is_deterministic_per_seed_and_the_vector_env_equals_single_envs()
     for i, e in enumerate(envs):
         assert np.array_equal(obs[i], e.reset(seed=21 + i)[0])
         assert v.unwrapped.engine.levels[i] == e.unwrapped.levels
-    rng = np.random.default_rng(1)
-    done = np.zeros(n, bool)
-    for t in range(200):
-        acts = rng.uniform(-0.3, 0.3, v.action_space.shape).astype(np.float32)
-        obs, r, te, tr, info = v.step(acts)
-        for i, e in enumerate(envs):
-            if done[i]:
-                o, ri = e.reset()[0], 0.0
-            else:
-                o, ri, *_ = e.step(acts[i])
-            assert np.array_equal(obs[i], o) and r[i] == ri, (t, i)
-        done = te | tr
+    step_vector_beside_singles(v, envs, 200, np.random.default_rng(1), -0.3, 0.3)
     a, b = gym.make("BalArmRough-v0"), gym.make("BalArmRough-v0")
     assert np.array_equal(a.reset(seed=3)[0], b.reset(seed=3)[0]) and a.unwrapped.levels == b.unwrapped.levels
     v.close()

@@ -8,6 +8,7 @@ by one step).
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -82,6 +83,18 @@ class _MPCBase(Controller):
         self.last_solve_s = time.perf_counter() - t
         return cost, mu
 
+    _env: Any = None   # (the env of the controllers that read it: mpc-oracle, limit)
+
+    def _bound_start(self, observation, state, episode_start) -> bool:
+        """For the controllers that read their bound env (mpc-oracle, limit): RuntimeError if unbound,
+        ValueError for a batch; True at an episode's first step."""
+        if self._env is None:
+            raise RuntimeError(f"{self.name} reads the true task from its env: call bind(env) first (the "
+                               "evaluation harness does this)")
+        if np.asarray(observation).ndim != 1:
+            raise ValueError(f"{self.name} acts on the one env it is bound to: pass one observation")
+        return state is None or (episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]))
+
     @staticmethod
     def _initial_actions(H, hold):
         U = np.zeros((H, NU))
@@ -120,8 +133,8 @@ class MPCOracle(_MPCBase):
 
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
-        self._env = None
-        self._U = None
+        self._env: Any = None
+        self._U: Any = None
         self._mu = 1e-6
 
     def bind(self, env) -> None:
@@ -130,14 +143,8 @@ class MPCOracle(_MPCBase):
         self._U = None
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        if self._env is None:
-            raise RuntimeError("mpc-oracle reads the true task from its env: call bind(env) first (the "
-                               "evaluation harness does this)")
-        obs = np.asarray(observation)
-        if obs.ndim != 1:
-            raise ValueError("mpc-oracle controls the one env it is bound to: pass one observation")
+        fresh = self._bound_start(observation, state, episode_start)
         o = self._env.unwrapped.oracle_state
-        fresh = state is None or (episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]))
         H = self.config.horizon
         if fresh or self._U is None:
             self._U = self._initial_actions(H, o.action[0])

@@ -181,13 +181,7 @@ class Limit(_MPCBase):
         return a
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        if self._env is None:
-            raise RuntimeError("limit reads the true task from its env: call bind(env) first (the evaluation "
-                               "harness does this)")
-        obs = np.asarray(observation)
-        if obs.ndim != 1:
-            raise ValueError("limit plans the one env it is bound to: pass one observation")
-        fresh = state is None or (episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]))
+        fresh = self._bound_start(observation, state, episode_start)
         if fresh or self._U is None:
             self._plan()
         a = self._command()
