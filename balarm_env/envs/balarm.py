@@ -14,8 +14,8 @@ import numpy.typing as npt
 from gymnasium import spaces
 
 from ..physics import Params
-from .conditions import Levels, RoughLevels
-from .config import _CONDITION_KEYWORDS, episode_seed
+from .conditions import CONDITION_KEYWORDS, Levels, RoughLevels
+from .config import episode_seed
 from .core import BatchEngine, EnvConfig, Task
 from .observation import ALL_HIGH, ALL_LOW, markdown_table, obs_size
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
@@ -477,7 +477,7 @@ class BalArmRoughEnv(BalArmRandomEnv):
 
     def __init__(self, render_mode: str | None = None, *, condition_scale: float = 1.0,
                  task_ranges: RandomTaskRanges | dict[str, Any] | None = None, **kwargs: Any) -> None:
-        fixed = sorted(k for k in kwargs if k in _CONDITION_KEYWORDS)
+        fixed = sorted(k for k in kwargs if k in CONDITION_KEYWORDS)
         if fixed:
             raise ValueError(f"BalArmRough-v0 draws {fixed} per episode (condition_scale scales the levels); "
                              "for fixed levels use BalArmRandom-v0 with those keywords")

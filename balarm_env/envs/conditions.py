@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any
 
 import numpy as np
 
@@ -103,12 +102,10 @@ class Levels:
         """True if the episode draws from its seed (noise, bias, road, bump or pushes)."""
         return bool(any(self.sensor_noise) or any(self.sensor_bias) or self.moving or self.push_torque > 0)
 
-    def as_dict(self) -> dict[str, Any]:
-        """The levels by keyword (sensor_noise and sensor_bias as dicts by sensor field name, zeros left out)."""
-        d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
-        for name in ("sensor_noise", "sensor_bias"):
-            d[name] = {k: v for k, v in zip(SENSOR_NAMES, d[name]) if v}
-        return d
+
+
+# the env keywords of the real conditions: Levels' fields (EnvConfig has one of each)
+CONDITION_KEYWORDS = tuple(f.name for f in fields(Levels))
 
 
 def check_ground(road_class: object, speed: object, bump_height: object, bump_length: object) -> None:

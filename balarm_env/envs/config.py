@@ -12,9 +12,10 @@ import numpy as np
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion
 from ..physics import kernel as K
-from .conditions import Levels, check_ground
+from .conditions import CONDITION_KEYWORDS, Levels, check_ground
+from .conditions import N_SENSORS as N_SENSORS  # (re-exported: the sensor entries' one home is .conditions)
+from .conditions import SENSOR_NAMES as SENSOR_NAMES
 from .observation import (
-    O_PREVIEW_Q1,
     OBS_NAMES,
     PREVIEW_TIMES,
 )
@@ -23,8 +24,6 @@ Array = K.Array
 
 # the sensor entries of the observation (0..N_SENSORS-1): what sensor_noise and sensor_bias act on. The
 # planned-motion previews after them are a plan, not a measurement, and the action entries the agent's own command.
-N_SENSORS = O_PREVIEW_Q1
-SENSOR_NAMES = OBS_NAMES[:N_SENSORS]
 MAX_ACTION_DELAY = 10   # [control steps]
 
 # compiled config array layout
@@ -151,22 +150,17 @@ class EnvConfig:
     @functools.cached_property   # (it writes the instance's __dict__, which a frozen dataclass allows)
     def levels(self) -> Levels:
         """The real conditions these keywords set, as one episode's :class:`~.conditions.Levels`."""
-        return Levels(sensor_noise=tuple(_sensor_sigmas("sensor_noise", self.sensor_noise).tolist()),
-                      sensor_bias=tuple(_sensor_sigmas("sensor_bias", self.sensor_bias).tolist()),
-                      action_delay=self.action_delay, torque_lag=float(self.torque_lag), road_class=self.road_class,
-                      speed=self.speed, bump_height=self.bump_height, bump_length=self.bump_length,
-                      push_torque=float(self.push_torque))
+        kw = {name: getattr(self, name) for name in CONDITION_KEYWORDS}
+        for name in ("sensor_noise", "sensor_bias"):
+            kw[name] = tuple(_sensor_sigmas(name, kw[name]).tolist())
+        for name in ("torque_lag", "push_torque"):
+            kw[name] = float(kw[name])
+        return Levels(**kw)
 
     @property
     def noisy(self) -> bool:
         """True if any sensor noise or bias is set."""
         return bool(any(self.levels.sensor_noise) or any(self.levels.sensor_bias))
-
-    @property
-    def conditions_set(self) -> list[str]:
-        """The names of the real-condition keywords set to something other than their default."""
-        return [f.name for f in dataclasses.fields(self) if f.name in _CONDITION_KEYWORDS
-                and getattr(self, f.name) != f.default]
 
     def to_array(self) -> np.ndarray:
         a = np.zeros(NC)
@@ -188,9 +182,6 @@ def episode_seed(levels: Levels, rng: np.random.Generator) -> int:
     (the generator's stream, and so every task, is the ideal plant's)."""
     return int(rng.integers(2**53)) if levels.random else 0
 
-
-_CONDITION_KEYWORDS = ("sensor_noise", "sensor_bias", "action_delay", "torque_lag", "road_class", "speed",
-                       "bump_height", "bump_length", "push_torque")
 
 
 @dataclass(frozen=True)

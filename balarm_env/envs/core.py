@@ -17,7 +17,7 @@ from .._jit import njit
 from ..physics import DEFAULT_DT, Equilibrium, static_equilibrium
 from ..physics import kernel as K
 from ..physics.model import check_substep
-from .conditions import ROAD_SAMPLES, Levels, disturbance_row
+from .conditions import N_SENSORS, ROAD_SAMPLES, Levels, disturbance_row
 from .config import (
     _C_FPEN,
     _C_PLIM,
@@ -29,7 +29,6 @@ from .config import (
     _C_WV,
     _C_YS,
     MAX_ACTION_DELAY,
-    N_SENSORS,
     EnvConfig,
     Task,
 )
@@ -160,6 +159,13 @@ def _normal(row: Array) -> float:
 
 
 @_internal
+def _bounce(row: Array) -> float:
+    """The bounce the observation, the reward and info report: from the static equilibrium, over the ground
+    under the base (row[R_GROUND], 0 on a still ground)."""
+    return float(row[R_X + K.X_Y] - row[R_Y0] - row[R_GROUND])
+
+
+@_internal
 def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) -> None:
     """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped.
 
@@ -170,7 +176,7 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
     q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
     q2, q2d, _ = K.plan_eval(plan, np.int64(1), t)
     o = row[R_OBS:R_OBS + NOBS_ALL]
-    o[O_BOUNCE] = x[K.X_Y] - row[R_Y0] - row[R_GROUND]
+    o[O_BOUNCE] = _bounce(row)
     o[O_PITCH] = x[K.X_TH]
     o[O_BOUNCE_RATE] = x[K.X_YD]
     o[O_PITCH_RATE] = x[K.X_THD]
@@ -214,7 +220,7 @@ def _info(row: Array) -> None:
     s = row[R_S:R_S + K.NS]
     f = row[R_INFO:R_INFO + len(INFO_KEYS)]
     f[I_PITCH] = x[K.X_TH]
-    f[I_BOUNCE] = x[K.X_Y] - row[R_Y0] - row[R_GROUND]
+    f[I_BOUNCE] = _bounce(row)
     f[I_T_ARMS] = s[K.S_TARMS]
     f[I_T_MAIN] = s[K.S_TMAIN]
     f[I_T_COMP] = s[K.S_TCOMP]
@@ -234,7 +240,7 @@ def _reward(row: Array, u: float, C: Array) -> None:
     """Status, the reward's parts (RW_*) and their sum, from the row's state after a step."""
     terms = row[R_INFO:R_INFO + NRW]
     th = row[R_X + K.X_TH] / C[_C_PS]
-    dy = (row[R_X + K.X_Y] - row[R_Y0] - row[R_GROUND]) / C[_C_YS]
+    dy = _bounce(row) / C[_C_YS]
     terms[RW_PITCH] = -C[_C_WP] * th * th
     terms[RW_BOUNCE] = -C[_C_WB] * dy * dy
     terms[RW_TORQUE] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
