@@ -215,9 +215,9 @@ def test_video_command_writes_a_gif(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("env_id", ["BalArmRandom-v0", "BalArmFixedMass-v0"])
 def test_observe_action_appends_the_applied_action_and_changes_nothing_else(env_id):
-    from balarm_env.envs.observation import NOBS, NOBS_ALL, decode
+    from balarm_env.envs.observation import NOBS, NOBS_ACTION, decode
     plain, wide = gym.make(env_id), gym.make(env_id, observe_action=True)
-    assert plain.observation_space.shape == (NOBS,) and wide.observation_space.shape == (NOBS_ALL,)
+    assert plain.observation_space.shape == (NOBS,) and wide.observation_space.shape == (NOBS_ACTION,)
     o0, i0 = plain.reset(seed=3)
     o1, i1 = wide.reset(seed=3)
     assert np.array_equal(o0, o1[:NOBS]) and i0 == i1
@@ -238,6 +238,62 @@ def test_observe_action_appends_the_applied_action_and_changes_nothing_else(env_
     assert r.prev_torque[0] == pytest.approx(applied[0]) and r.pitch[0] == pytest.approx(s1[4]["pitch"], rel=1e-5)
     with pytest.raises(TypeError, match="observe_action must be True or False"):
         gym.make(env_id, observe_action="yes")
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_observe_commands_show_the_commands_sent_newest_first_and_change_nothing_else(delay):
+    """observe_commands=k appends the last k clipped commands sent; under a delay of d the applied action
+    (entries 24, 25) is the command sent d + 1 steps ago; the first 26 entries, rewards and info are those
+    of the env without it."""
+    from balarm_env.envs.observation import NOBS_ACTION, O_CMDS, decode
+    k = 3
+    kw = {"observe_action": True, "action_delay": delay}
+    plain, wide = gym.make("BalArmRandom-v0", **kw), gym.make("BalArmRandom-v0", observe_commands=k, **kw)
+    assert wide.observation_space.shape == (NOBS_ACTION + 2 * k,)
+    o0, i0 = plain.reset(seed=5)
+    o1, i1 = wide.reset(seed=5)
+    assert np.array_equal(o0, o1[:NOBS_ACTION]) and i0 == i1
+    hold = o1[NOBS_ACTION - 2]
+    assert np.array_equal(o1[O_CMDS:], np.tile(np.float32([hold, 0.0]), k))   # at reset: the holding action
+    rng = np.random.default_rng(1)
+    sent = [np.float32([hold, 0.0])] * k
+    for _ in range(40):
+        a = rng.uniform(-1.5, 1.5, 2).astype(np.float32)
+        s0, s1 = plain.step(a), wide.step(a)
+        assert np.array_equal(s0[0], s1[0][:NOBS_ACTION]) and s0[1:4] == s1[1:4] and s0[4] == s1[4]
+        sent = [np.clip(a, -1, 1)] + sent[:-1]
+        assert np.array_equal(s1[0][O_CMDS:], np.concatenate(sent))
+        assert np.array_equal(s1[0][NOBS_ACTION - 2:NOBS_ACTION], sent[delay])   # the applied one: d + 1 old
+        assert wide.observation_space.contains(s1[0])
+    r = decode(s1[0], 6.0)
+    assert r.cmd_torque_1[0] == pytest.approx(sent[0][0]) and r.cmd_valve_3[0] == pytest.approx(sent[2][1])
+
+
+def test_observe_commands_vector_equals_single_and_bad_values_are_refused():
+    from conftest import step_vector_beside_singles
+    kw = {"observe_action": True, "observe_commands": 2, "action_delay": 1}
+    v = gym.make_vec("BalArmRandom-v0", num_envs=3, vectorization_mode="vector_entry_point", **kw)
+    envs = [gym.make("BalArmRandom-v0", **kw) for _ in range(3)]
+    obs, _ = v.reset(seed=11)
+    for i, e in enumerate(envs):
+        assert np.array_equal(obs[i], e.reset(seed=11 + i)[0])
+    step_vector_beside_singles(v, envs, 30, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="observe_commands=2 needs observe_action=True"):
+        gym.make("BalArm-v0", observe_commands=2)
+    for bad in (-1, 11, 1.5, True):
+        with pytest.raises(ValueError, match="observe_commands must be a whole number"):
+            gym.make("BalArm-v0", observe_action=True, observe_commands=bad)
+
+
+def test_observation_keywords_invert_the_observation_width():
+    from balarm_env.envs.observation import MAX_COMMANDS, NOBS, obs_size, observation_keywords
+    assert observation_keywords(NOBS) == {}
+    for k in range(MAX_COMMANDS + 1):
+        kw = observation_keywords(obs_size(True, k))
+        assert gym.make("BalArmFixedMass-v0", **kw).observation_space.shape == (obs_size(True, k),)
+    for bad in (NOBS + 1, NOBS + 3, obs_size(True, MAX_COMMANDS + 1)):
+        with pytest.raises(ValueError, match=f"no BalArm observation has {bad} entries"):
+            observation_keywords(bad)
 
 
 def test_observe_action_vector_env_equals_single_envs():

@@ -87,7 +87,7 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.config = self.config.replace(params=self._adapt_params(self.config.params))
         n_act = 2 if self.hydraulics else 1
         self.action_space: spaces.Box = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
-        n_obs = obs_size(self.config.observe_action)
+        n_obs = obs_size(self.config.observe_action, self.config.observe_commands)
         self.observation_space = spaces.Box(ALL_LOW[:n_obs], ALL_HIGH[:n_obs], dtype=np.float32)
         self._engine = BatchEngine(1, self.config, with_road=True if self.draws_roads else None)
         self.levels: Levels = self.config.levels
@@ -215,7 +215,8 @@ class BalArmEnv(BalArmBaseEnv):
     ## Observation Space
     `Box(low, high, (24,), float32)`: each entry is a sensor reading divided by its scale, kept inside
     [Min, Max] (a safety net: the pitch limit terminates at 5). With `observe_action=True`, 26 entries:
-    the controller's own last command follows (what a memoryless policy needs to act smoothly).
+    the controller's own last command follows (what a memoryless policy needs to act smoothly). With
+    `observe_commands=k` too, 26 + 2k: the last k commands it sent follow.
 
     <observation table>
 
@@ -280,6 +281,7 @@ class BalArmEnv(BalArmBaseEnv):
     | `failure_penalty` | float | 100.0 | reward subtracted on a failure |
     | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
+    | `observe_commands` | int | 0 | with `observe_action=True`: append the last k commands sent (2 entries each, newest first; 0–10): under an `action_delay` a memoryless policy then sees what is still queued |
     | `sensor_noise` | float or dict | 0.0 | white Gaussian noise on each sensor entry (0–13), its standard deviation in units of the entry's scale (a dict keyed by field names sets some entries; the others 0) |
     | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise` |
     | `action_delay` | int | 0 | control steps (0–10) between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0) |

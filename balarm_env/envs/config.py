@@ -16,6 +16,7 @@ from .conditions import CONDITION_KEYWORDS, Levels, check_ground
 from .conditions import N_SENSORS as N_SENSORS  # (re-exported: the sensor entries' one home is .conditions)
 from .conditions import SENSOR_NAMES as SENSOR_NAMES
 from .observation import (
+    MAX_COMMANDS,
     OBS_NAMES,
     PREVIEW_TIMES,
 )
@@ -29,7 +30,8 @@ MAX_ACTION_DELAY = 10   # [control steps]
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
 _C_PREV = 8  # then len(PREVIEW_TIMES) horizons
-NC = _C_PREV + len(PREVIEW_TIMES)   # (the real conditions' levels are per row: BatchEngine's R_* slots)
+_C_NCMD = _C_PREV + len(PREVIEW_TIMES)   # observe_commands
+NC = _C_NCMD + 1   # (the real conditions' levels are per row: BatchEngine's R_* slots)
 
 
 def _positive(name: str, v: object) -> None:
@@ -66,6 +68,16 @@ def _sensor_sigmas(name: str, v: object) -> np.ndarray:
     return sig
 
 
+def _observed_commands(k: object, observe_action: bool) -> int:
+    """observe_commands as an int; ValueError naming the keyword (and the fix) for a bad one."""
+    if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_COMMANDS:
+        raise ValueError(f"observe_commands must be a whole number of commands from 0 to {MAX_COMMANDS}, got {k!r}")
+    if k and not observe_action:
+        raise ValueError(f"observe_commands={k} needs observe_action=True (the command entries follow the "
+                         "applied action's); set observe_action=True")
+    return int(k)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Validated keyword arguments shared by all BalArm environments (see the env docstrings)."""
@@ -82,6 +94,7 @@ class EnvConfig:
     failure_penalty: float = 100.0
     substep: float = DEFAULT_SUBSTEP
     observe_action: bool = False
+    observe_commands: int = 0
     # real conditions (all off by default: then the transitions are today's, bit for bit)
     sensor_noise: float | dict[str, float] = 0.0
     sensor_bias: float | dict[str, float] = 0.0
@@ -121,6 +134,7 @@ class EnvConfig:
             _positive(name, getattr(self, name))
         if not isinstance(self.observe_action, (bool, np.bool_)):
             raise TypeError(f"observe_action must be True or False, got {self.observe_action!r}")
+        object.__setattr__(self, "observe_commands", _observed_commands(self.observe_commands, self.observe_action))
         n = round(DEFAULT_DT / self.substep)
         if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
             raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
@@ -169,6 +183,7 @@ class EnvConfig:
                                                   self.valve_weight)
         a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_penalty
         a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
+        a[_C_NCMD] = self.observe_commands
         return a
 
     def replace(self, **kw: Any) -> EnvConfig:

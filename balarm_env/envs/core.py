@@ -20,6 +20,7 @@ from ..physics.model import check_substep
 from .conditions import N_SENSORS, ROAD_SAMPLES, Levels, disturbance_row
 from .config import (
     _C_FPEN,
+    _C_NCMD,
     _C_PLIM,
     _C_PREV,
     _C_PS,
@@ -36,10 +37,13 @@ from .observation import (
     ALL_HIGH,
     ALL_LOW,
     ALL_SCALES,
+    MAX_COMMANDS,
+    NOBS_ACTION,
     NOBS_ALL,
     O_ARM_FORCE,
     O_BOUNCE,
     O_BOUNCE_RATE,
+    O_CMDS,
     O_FILL,
     O_OPENING,
     O_PITCH,
@@ -119,7 +123,8 @@ R_LAG = R_DELAY + 1                       # torque_lag [s]
 R_SIG = R_LAG + 1                         # sensor_noise per sensor entry [scaled units], N_SENSORS
 R_BSIG = R_SIG + N_SENSORS                # sensor_bias per sensor entry [scaled units], N_SENSORS
 R_GROUND = R_BSIG + N_SENSORS             # the ground's height under the base COM now [m] (0 on a still ground)
-NR = R_GROUND + 1
+R_CMDS = R_GROUND + 1                     # the last observe_commands (torque, valve) commands sent, newest first
+NR = R_CMDS + 2 * MAX_COMMANDS
 
 # info block entries after the reward parts, by name
 (I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
@@ -170,7 +175,8 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
     """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped.
 
     With sensor noise or bias set, each sensor entry (0..N_SENSORS-1) gets the episode's bias plus white
-    Gaussian noise of its standard deviation, in scaled units, before the clipping."""
+    Gaussian noise of its standard deviation, in scaled units, before the clipping. The command entries are
+    written only as far as the env shows them (observe_commands, C[_C_NCMD])."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
     q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
@@ -196,10 +202,13 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
         o[O_PREVIEW_Q2 + k] = K.plan_eval(plan, np.int64(1), t + h)[0] - q2
     o[O_PREV_TORQUE] = row[R_ACT]
     o[O_PREV_VALVE] = row[R_ACT + 1]
+    n_cmd = int(C[_C_NCMD])
+    for j in range(2 * n_cmd):
+        o[O_CMDS + j] = row[R_CMDS + j]
     noisy = row[R_RANDOM] != 0.0
     spare = 0.0
     have = False   # (each Box-Muller pair serves two noisy entries)
-    for j in range(NOBS_ALL):
+    for j in range(NOBS_ACTION + 2 * n_cmd):
         v = o[j] / ALL_SCALES[j]
         if noisy and j < N_SENSORS:
             v += row[R_BIAS + j]
@@ -262,12 +271,16 @@ def _sum_reward(row: Array) -> None:
 
 
 @_internal
-def _start_conditions(row: Array, tau: float, delay: int) -> None:
-    """At a reset: the delay queue full of the holding action (valve 0), the applied torque (the lag's
-    state) at the holding torque tau, and the episode's sensor bias drawn (the first draws of its seed)."""
+def _start_conditions(row: Array, tau: float, delay: int, n_cmd: int) -> None:
+    """At a reset: the delay queue and the observed commands full of the holding action (valve 0), the
+    applied torque (the lag's state) at the holding torque tau, and the episode's sensor bias drawn (the
+    first draws of its seed)."""
     for j in range(delay):
         row[R_QUEUE + 2 * j] = row[R_ACT]
         row[R_QUEUE + 2 * j + 1] = 0.0
+    for j in range(n_cmd):
+        row[R_CMDS + 2 * j] = row[R_ACT]
+        row[R_CMDS + 2 * j + 1] = 0.0
     row[R_QHEAD] = 0.0
     row[R_TAUA] = tau
     row[R_CTR] = 0.0
@@ -287,6 +300,18 @@ def _push_arrival(row: Array, d: Array, dt: float) -> None:
     if _uniform(row) <= d[K.D_PUSH_RATE] * dt:
         d[K.D_PUSH_T0] = t
         d[K.D_PUSH_A] = d[K.D_PUSH_SIG] * _normal(row)
+
+
+@_internal
+def _sent(row: Array, a0: float, a1: float, n_cmd: int) -> None:
+    """The command (a0, a1) becomes the newest of the row's n_cmd observed commands (none: nothing)."""
+    if n_cmd == 0:
+        return
+    for j in range(n_cmd - 1, 0, -1):
+        row[R_CMDS + 2 * j] = row[R_CMDS + 2 * j - 2]
+        row[R_CMDS + 2 * j + 1] = row[R_CMDS + 2 * j - 1]
+    row[R_CMDS] = a0
+    row[R_CMDS + 1] = a1
 
 
 @_internal
@@ -328,8 +353,9 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
     Real conditions (each row's levels, R_DELAY ... R_BSIG, and its disturbance row D[i]; each off at 0):
     with ``action_delay`` k the command written to row[R_ACT] joins a queue of k commands and the one k
     steps old is applied (and left in row[R_ACT]: the reward, the observation's action entries and the
-    oracle see the applied action); a reset fills the queue with the holding action. With ``torque_lag``
-    the applied torque follows the applied command through a first-order lag
+    oracle see the applied action); a reset fills the queue with the holding action. With
+    ``observe_commands`` the clipped command joins the observed commands (row[R_CMDS]) before the queue.
+    With ``torque_lag`` the applied torque follows the applied command through a first-order lag
     (:func:`~balarm_env.physics.kernel.step_system`), its state carried in row[R_TAUA]. Sensor noise and
     bias: :func:`_observe`; a reset draws the bias. The ground and the pushes: D[i] (:func:`_push_arrival`).
     """
@@ -339,14 +365,16 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
         d = D[i]
         delay = int(row[R_DELAY])
         lag = row[R_LAG]
+        n_cmd = int(C[_C_NCMD])
         refresh = n_sub == 0   # after a reset: sensors at the state as it is, under the held torque
         if refresh:
             tau, u = row[R_ACT] * p[K.P_TAUMAX], 0.0
-            _start_conditions(row, tau, delay)
+            _start_conditions(row, tau, delay, n_cmd)
             tau_start = tau
         else:
             a0 = min(max(row[R_ACT], -1.0), 1.0)
             a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
+            _sent(row, a0, a1, n_cmd)
             if delay > 0:
                 a0, a1 = _delayed(row, a0, a1, delay)
             row[R_ACT] = a0
@@ -442,7 +470,7 @@ class BatchEngine:
         self.info = B[:, R_INFO:R_INFO + len(INFO_KEYS)]
         self.terms = B[:, R_INFO:R_INFO + NRW]
         self.reward = B[:, R_REWARD]
-        self.obs = B[:, R_OBS:R_OBS + obs_size(self.config.observe_action)]
+        self.obs = B[:, R_OBS:R_OBS + obs_size(self.config.observe_action, self.config.observe_commands)]
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

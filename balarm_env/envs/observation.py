@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["ObsField", "OBS_FIELDS", "ACTION_FIELDS", "ALL_FIELDS", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES",
-           "OBS_LOW", "OBS_HIGH", "NOBS", "NOBS_ALL", "ALL_SCALES", "ALL_LOW", "ALL_HIGH", "obs_size",
+__all__ = ["ObsField", "OBS_FIELDS", "ACTION_FIELDS", "COMMAND_FIELDS", "ALL_FIELDS", "OBS_NAMES", "OBS_INDEX",
+           "OBS_SCALES", "OBS_LOW", "OBS_HIGH", "NOBS", "NOBS_ACTION", "NOBS_ALL", "MAX_COMMANDS", "ALL_SCALES",
+           "ALL_LOW", "ALL_HIGH", "obs_size", "observation_keywords",
            "PREVIEW_TIMES", "PREVIEW_SCALE", "Readings", "decode", "markdown_table"]
 
 PREVIEW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5)   # planned-motion preview horizons [s]
@@ -70,12 +71,28 @@ ACTION_FIELDS: tuple[ObsField, ...] = (
              "task's holding torque)", "τ_max"),
     ObsField("prev_valve", 1.0, -1.0, 1.0, "valve command applied in the last step (0 at reset)", "1"),
 )
-ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS
+# Optional entries after those (``observe_commands=k``, with ``observe_action=True``): the controller's own
+# last k commands as it sent them, newest first. Under an ``action_delay`` of d steps the applied action
+# (entries 24, 25) is the command sent d + 1 steps ago, so a memoryless policy sees the commands still queued
+# and, beside the applied action, the delay itself.
+MAX_COMMANDS = 10   # (as many as the longest action_delay)
+
+
+def _command_fields(k: int) -> tuple[ObsField, ObsField]:
+    when = "in this step" if k == 1 else f"{k - 1} step{'s' if k > 2 else ''} before"
+    return (ObsField(f"cmd_torque_{k}", 1.0, -1.0, 1.0, f"torque command sent {when}, τ3/τ_max, clipped (at "
+                     "reset: the task's holding torque)", "τ_max"),
+            ObsField(f"cmd_valve_{k}", 1.0, -1.0, 1.0, f"valve command sent {when}, clipped (0 at reset)", "1"))
+
+
+COMMAND_FIELDS: tuple[ObsField, ...] = tuple(f for k in range(1, MAX_COMMANDS + 1) for f in _command_fields(k))
+ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS + COMMAND_FIELDS
 
 OBS_NAMES = tuple(f.name for f in OBS_FIELDS)
 OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
 NOBS = len(OBS_FIELDS)
-NOBS_ALL = len(ALL_FIELDS)   # with the action entries (what the compiled encoder always writes)
+NOBS_ACTION = NOBS + len(ACTION_FIELDS)   # with the action entries (observe_action=True)
+NOBS_ALL = len(ALL_FIELDS)   # with every command entry too (what the compiled encoder can write)
 ALL_SCALES = np.array([f.scale for f in ALL_FIELDS], dtype=np.float64)
 ALL_LOW = np.array([f.low for f in ALL_FIELDS], dtype=np.float32)
 ALL_HIGH = np.array([f.high for f in ALL_FIELDS], dtype=np.float32)
@@ -83,9 +100,20 @@ OBS_SCALES, OBS_LOW, OBS_HIGH = ALL_SCALES[:NOBS].copy(), ALL_LOW[:NOBS].copy(),
 NPREVIEW = len(PREVIEW_TIMES)
 
 
-def obs_size(observe_action: bool) -> int:
-    """Entries of the observation: NOBS, or NOBS_ALL with ``observe_action``."""
-    return NOBS_ALL if observe_action else NOBS
+def obs_size(observe_action: bool, observe_commands: int = 0) -> int:
+    """Entries of the observation: NOBS; NOBS_ACTION with ``observe_action``; 2 more per observed command."""
+    return (NOBS_ACTION if observe_action else NOBS) + 2 * int(observe_commands)
+
+
+def observation_keywords(width: int) -> dict[str, object]:
+    """The env keywords whose observation has ``width`` entries ({} for NOBS); ValueError for any other width."""
+    if width == NOBS:
+        return {}
+    k, odd = divmod(width - NOBS_ACTION, 2)
+    if width < NOBS_ACTION or odd or k > MAX_COMMANDS:
+        raise ValueError(f"no BalArm observation has {width} entries: {NOBS}, {NOBS_ACTION} (observe_action=True) "
+                         f"or {NOBS_ACTION} + 2k (observe_commands=k, k <= {MAX_COMMANDS})")
+    return {"observe_action": True, **({"observe_commands": k} if k else {})}
 
 # indices the compiled encoder writes by (one per physical reading; previews start at O_PREVIEW_Q*)
 O_BOUNCE = OBS_INDEX["bounce_dev"]
@@ -106,6 +134,7 @@ O_PREVIEW_Q1 = OBS_INDEX[f"q1_plan_{PREVIEW_TIMES[0]:.1f}s"]
 O_PREVIEW_Q2 = OBS_INDEX[f"q2_plan_{PREVIEW_TIMES[0]:.1f}s"]
 O_PREV_TORQUE = NOBS          # with observe_action=True
 O_PREV_VALVE = NOBS + 1
+O_CMDS = NOBS_ACTION          # with observe_commands=k: (torque, valve) pairs, newest first
 
 
 class Readings:
@@ -145,13 +174,17 @@ class Readings:
 def decode(obs: npt.ArrayLike, fluid_max: float) -> Readings:
     """Physical readings of observations of shape (NOBS,) or (N, NOBS); ``fluid_max`` [kg] of the env's params.
 
-    Observations with the action entries (NOBS_ALL wide, ``observe_action=True``) also give ``prev_torque``
-    and ``prev_valve``. The inverse of the encoder for every value inside its [low, high] bounds.
+    Observations with the action entries (NOBS_ACTION wide, ``observe_action=True``) also give
+    ``prev_torque`` and ``prev_valve``, and with ``observe_commands=k`` ``cmd_torque_1`` ... ``cmd_valve_k``.
+    The inverse of the encoder for every value inside its [low, high] bounds.
     """
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
-    if o.ndim != 2 or o.shape[1] not in (NOBS, NOBS_ALL):
-        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}) (or {NOBS_ALL} entries with "
-                         f"observe_action=True), got {np.shape(obs)}")
+    if o.ndim != 2:
+        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}), got {np.shape(obs)}")
+    try:
+        observation_keywords(o.shape[1])
+    except ValueError as e:
+        raise ValueError(f"observation of shape {np.shape(obs)}: {e}") from None
     phys = o * ALL_SCALES[:o.shape[1]]
     values = {f.name: phys[:, i] for i, f in enumerate(ALL_FIELDS[:o.shape[1]])}
     values["fluid_mass"] = phys[:, O_FILL] * fluid_max
@@ -177,4 +210,8 @@ def markdown_table() -> str:
     for i, f in enumerate(ACTION_FIELDS, NOBS):
         rows.append(f"| {i} | only with `observe_action=True`: {f.description} | {f.scale_unit} | {_num(f.low)} | "
                     f"{_num(f.high)} |")
+    for j, f in enumerate(COMMAND_FIELDS[:2]):
+        what = f.description.replace("in this step", "k − 1 steps before (k = 1: in this step)")
+        rows.append(f"| {O_CMDS + j} + 2(k − 1) | only with `observe_commands=k` (1 … {MAX_COMMANDS}): {what} | "
+                    f"{f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
     return "\n".join(rows)
