@@ -30,7 +30,7 @@ from balarm_env.physics import kernel as K
 
 from .config import MPCConfig
 from .controllers import MPCOracle, _ahead, _MPCBase
-from .solver import _SX, G_NSUB, NA, NU, _backward, _linearize, mpc_solve
+from .solver import _SX, G_NSUB, NA, NU, _backward, _linearize, ground_track, mpc_solve
 
 __all__ = ["Limit"]
 
@@ -141,7 +141,7 @@ class Limit(_MPCBase):
         # free compensating arm under open-loop torques is unstable: rounding would grow into a fall)
         H = U.shape[0]
         Xn, A, B = np.empty((H + 1, K.NX)), np.empty((H, K.NX, K.NX)), np.empty((H, K.NX, NU))
-        YG = np.array([K.ground_under(D[0], t + k * DEFAULT_DT, P[0]) for k in range(H + 1)])
+        YG = ground_track(D, t, P, H)
         _linearize(x.copy(), t, plan, P, D, YG, U, cfg, Xn, A, B)
         dvec, Kg = np.empty((H, NU)), np.empty((H, NU, NA))
         ok = False

@@ -319,6 +319,15 @@ def _line_search(x0, t0, plan, P, D, YG, U, Xn, dvec, Kg, cfg, Unew):
 
 
 @njit(cache=True)
+def ground_track(D, t0, P, H):
+    """The ground under the base at the times t0 + k DT, k = 0..H (the cost measures bounce from it)."""
+    YG = np.empty(H + 1)
+    for k in range(H + 1):
+        YG[k] = K.ground_under(D[0], t0 + k * DT, P[0])
+    return YG
+
+
+@njit(cache=True)
 def mpc_solve(x0, t0, plan, P, D, U, cfg, n_iter, mu):
     """``n_iter`` box-constrained iLQR iterations on the action sequence U (H, 2), in place.
 
@@ -336,9 +345,7 @@ def mpc_solve(x0, t0, plan, P, D, U, cfg, n_iter, mu):
     Kg = np.empty((H, NU, NA))
     Unew = np.empty((_ALPHAS.shape[0], H, NU))
     mu_min, mu_max = cfg[G_MUMIN], cfg[G_MUMAX]
-    YG = np.empty(H + 1)   # the ground under the base at each step's time (bounce is measured from it)
-    for k in range(H + 1):
-        YG[k] = K.ground_under(D[0], t0 + k * DT, P[0])
+    YG = ground_track(D, t0, P, H)
     cost = math.inf
     for _ in range(n_iter):
         cost = _linearize(x0, t0, plan, P, D, YG, U, cfg, Xn, A, B)
