@@ -324,7 +324,7 @@ class BalArmEnv(BalArmBaseEnv):
       given as a string (`stiffness_scale='2'`) is refused like every other; added `sensor_noise`,
       `sensor_bias`, `action_delay`, `torque_lag`, `road_class`, `speed`, `bump_height`, `bump_length`,
       `push_torque` (off by default; transitions unchanged); `oracle_state` gained `levels`, `disturbance`,
-      `pending` and `applied_torque`.
+      `pending` and `applied_torque`; the `observe_commands` keyword (off by default).
     """
 
     def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:

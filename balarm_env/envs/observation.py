@@ -179,12 +179,13 @@ def decode(obs: npt.ArrayLike, fluid_max: float) -> Readings:
     The inverse of the encoder for every value inside its [low, high] bounds.
     """
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
-    if o.ndim != 2:
-        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}), got {np.shape(obs)}")
     try:
-        observation_keywords(o.shape[1])
-    except ValueError as e:
-        raise ValueError(f"observation of shape {np.shape(obs)}: {e}") from None
+        ok = o.ndim == 2 and observation_keywords(o.shape[1]) is not None
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}) (or {NOBS_ACTION} entries with "
+                         f"observe_action=True, {NOBS_ACTION} + 2k with observe_commands=k), got {np.shape(obs)}")
     phys = o * ALL_SCALES[:o.shape[1]]
     values = {f.name: phys[:, i] for i, f in enumerate(ALL_FIELDS[:o.shape[1]])}
     values["fluid_mass"] = phys[:, O_FILL] * fluid_max
@@ -211,7 +212,7 @@ def markdown_table() -> str:
         rows.append(f"| {i} | only with `observe_action=True`: {f.description} | {f.scale_unit} | {_num(f.low)} | "
                     f"{_num(f.high)} |")
     for j, f in enumerate(COMMAND_FIELDS[:2]):
-        what = f.description.replace("in this step", "k − 1 steps before (k = 1: in this step)")
-        rows.append(f"| {O_CMDS + j} + 2(k − 1) | only with `observe_commands=k` (1 … {MAX_COMMANDS}): {what} | "
-                    f"{f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
+        what = f.description.replace("in this step", "j − 1 steps before (j = 1: in this step)")
+        rows.append(f"| {O_CMDS + j} + 2(j − 1) | only with `observe_commands=k`, j = 1 … k (k ≤ {MAX_COMMANDS}): "
+                    f"{what} | {f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
     return "\n".join(rows)
