@@ -131,7 +131,7 @@ def plan(policies, levels: dict[str, tuple], episodes: int, mpc_episodes: int, s
          max_steps: int | None = None) -> list[dict]:
     """The cells to run: per policy the ideal plant once (if any condition has a zero level), then each
     condition's other levels. Each cell is a dict of its settings (what a cell file must match to be reused)."""
-    cells = []
+    cells: list[dict] = []
     for pol in policies:
         n = episodes_of(pol, episodes, mpc_episodes)
         base = {"policy": pol, "env": ENV, "episodes": n, "seed": seed, "max_steps": max_steps}

@@ -88,10 +88,10 @@ def main_arm_constraint(theta: float, q: Sequence[float] | np.ndarray, qd: Seque
     # kinematics (the paper's Eqs. 2-4): a = sum_k l_k (alpha_k e_perp - omega_k^2 e)
 
     def k1(length: float) -> np.ndarray:
-        return length * (al1 * _perp(a1) - w1 * w1 * _e(a1))
+        return np.asarray(length * (al1 * _perp(a1) - w1 * w1 * _e(a1)))
 
     def k2(length: float) -> np.ndarray:
-        return length * (al2 * _perp(a2) - w2 * w2 * _e(a2))
+        return np.asarray(length * (al2 * _perp(a2) - w2 * w2 * _e(a2)))
 
     acc1 = k1(p.link1_com)
     acc2 = k1(p.link1_length) + k2(p.link2_com)
@@ -147,7 +147,7 @@ def comp_arm_constraint(theta: float, q3: float, q3d: float, q3dd: float, fluid_
     m3, mt = p.comp_mass, p.tip_dry_mass + fluid_mass
 
     def kin(length: float) -> np.ndarray:
-        return length * (q3dd * _perp(a3) - q3d * q3d * _e(a3))
+        return np.asarray(length * (q3dd * _perp(a3) - q3d * q3d * _e(a3)))
 
     A = np.zeros((10, 10))
     b = np.zeros(10)

@@ -360,7 +360,7 @@ class Simulator:
 # RK4's amplification factor R(z) = 1 + z + z²/2 + z³/6 + z⁴/24: a mode with eigenvalue λ is integrated
 # stably at step h only if |R(λh)| <= 1 (on the imaginary axis up to |λh| = 2.83, on the real axis 2.79).
 def _rk4_growth(z: np.ndarray) -> np.ndarray:
-    return np.abs(1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24)
+    return np.asarray(np.abs(1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24))
 
 
 def stiffest_modes(q: npt.ArrayLike, fluid_mass: float, params: Params | None = None) -> np.ndarray:
