@@ -50,12 +50,18 @@ def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypa
     import agents.ship
     from agents.distill import main
     from agents.experiment import EVAL_SEED0
-    from agents.policy import load_policy
+    from agents.policy import load_policy, resolve_policy
     from balarm_env.evaluation import evaluate
     run = tmp_path / "dagger"
-    args = [a if a != "0" else "1" for a in TINY] + ["--rounds", "1", "--out", str(run), "--best-by", "rms_pitch"]
+    # a condition in --env-kwargs: the held-out scores and the references are on the env with it
+    cond = {"observe_action": True, "action_delay": 3}
+    args = [a if a != "0" else "1" for a in TINY] + ["--rounds", "1", "--out", str(run), "--best-by", "rms_pitch",
+                                                      "--env-kwargs", json.dumps(cond)]
     assert args[args.index("--eval-episodes") + 1] == "1"
     assert main(args) == 0
+    refs = json.loads((run / "reference.json").read_text())
+    pi = evaluate(resolve_policy("pi-hydraulic", "BalArmRandom-v0"), "BalArmRandom-v0", 1, EVAL_SEED0, cond)
+    assert refs["pi-hydraulic"]["rms_pitch"] == pi["aggregate"]["rms_pitch"]["mean"]
     lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
     scores = [ln["eval"]["rms_pitch"] for ln in lines]
     k = int(np.argmin(scores))
@@ -66,8 +72,10 @@ def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypa
     dest = agents.ship.ship(run, "dagger_mpc")
     cfg = yaml.safe_load((dest / "config.yml").read_text())
     assert cfg["distill"]["shipped_round"] == k and cfg["distill"]["shipped_labels"] == lines[k]["labels"]
-    got = evaluate(load_policy(dest), "BalArmRandom-v0", 1, EVAL_SEED0)["aggregate"]["rms_pitch"]["mean"]
+    got = evaluate(load_policy(dest), "BalArmRandom-v0", 1, EVAL_SEED0, cond)["aggregate"]["rms_pitch"]["mean"]
     assert got == scores[k]
+    ideal = evaluate(load_policy(dest), "BalArmRandom-v0", 1, EVAL_SEED0)["aggregate"]["rms_pitch"]["mean"]
+    assert ideal != got          # the delay changes the episode: the score above was not on the ideal plant
 
 
 def test_the_best_score_so_far_compares_only_rounds_scored_on_as_many_episodes(tmp_path):

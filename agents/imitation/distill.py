@@ -133,7 +133,7 @@ def _main(argv, state: dict) -> int:
         runguard.recover(run)
         runguard.remove_stale_tmp(run)
         if args.plot_only:
-            write_references(run, args.env, args.eval_episodes or 5)
+            write_references(run, args.env, args.eval_episodes or 5, env_kwargs)
             print(plot_progress(run))
             return 0
         with ray_tasks(args.ray_address, args.workers) if args.ray_address else contextlib.nullcontext() as ray:
@@ -161,7 +161,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         obs = acts = normalize = None
         model = None
     if args.eval_episodes:
-        write_references(run, args.env, args.eval_episodes)
+        write_references(run, args.env, args.eval_episodes, env_kwargs)
     wall0 = time.perf_counter() - (last_wall(progress) if first else 0.0)
     best = best_score(progress, args.best_by, args.eval_episodes) if first else None
     for k in range(first, args.rounds + 1):
@@ -192,7 +192,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         stage_round(commit, model, norm_k, obs_k, acts_k, config)
         score = None
         if args.eval_episodes:
-            score = held_out_score(commit.staging, args.env, args.eval_episodes)
+            score = held_out_score(commit.staging, args.env, args.eval_episodes, env_kwargs)
         is_best = score is not None and is_better(score[args.best_by], best, args.best_by)
         if is_best:
             stage_best(commit)

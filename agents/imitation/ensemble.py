@@ -324,7 +324,7 @@ def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None,
         commit.write_text("config.yml", yaml.safe_dump(cfg_out, sort_keys=False))
         score = None
         if args.eval_episodes:
-            score = held_out_score(commit.staging, env_id, args.eval_episodes)
+            score = held_out_score(commit.staging, env_id, args.eval_episodes, env_kwargs)
         inv.fitted, inv.complete = todo, True
         inv.record()
     finally:

@@ -17,12 +17,13 @@ __all__ = ["held_out_score", "stage_round", "stage_best", "references", "write_r
            "plot_progress", "best_score", "is_better", "last_wall"]
 
 
-def held_out_score(policy_dir: Path, env_id: str, episodes: int) -> dict:
-    """The saved policy's mean return, RMS pitch, max bounce and failures on the evaluation seeds EVAL_SEED0 + k."""
+def held_out_score(policy_dir: Path, env_id: str, episodes: int, env_kwargs: dict | None = None) -> dict:
+    """The saved policy's mean return, RMS pitch, max bounce and failures on the evaluation seeds EVAL_SEED0 + k,
+    on ``env_id`` made with ``env_kwargs`` (the run's conditions; the policy adds its observation keywords)."""
     from balarm_env.evaluation import evaluate
 
     from ..policy import load_policy
-    res = evaluate(load_policy(policy_dir), env_id, episodes, EVAL_SEED0)
+    res = evaluate(load_policy(policy_dir), env_id, episodes, EVAL_SEED0, env_kwargs)
     return {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
 
 
@@ -48,11 +49,11 @@ def references(env_id: str, episodes: int, env_kwargs: dict | None = None) -> di
     return out
 
 
-def write_references(run: Path, env_id: str, episodes: int) -> None:
-    """``reference.json`` (:func:`references`), once per run directory."""
+def write_references(run: Path, env_id: str, episodes: int, env_kwargs: dict | None = None) -> None:
+    """``reference.json`` (:func:`references` on the run's env and conditions), once per run directory."""
     if not (run / "reference.json").exists():
         atomic_write(run / "reference.json", lambda p: Path(p).write_text(json.dumps(
-            references(env_id, episodes), indent=1)))
+            references(env_id, episodes, env_kwargs), indent=1)))
 
 
 def read_progress(progress: Path) -> list[dict]:

@@ -25,7 +25,7 @@ Array = K.Array
 
 # the sensor entries of the observation (0..N_SENSORS-1): what sensor_noise and sensor_bias act on. The
 # planned-motion previews after them are a plan, not a measurement, and the action entries the agent's own command.
-MAX_ACTION_DELAY = 10   # [control steps]
+MAX_ACTION_DELAY = MAX_COMMANDS   # [control steps]: the longest delay's queue fits in the observed commands
 
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
