@@ -13,7 +13,7 @@ from balarm_env.evaluation import episode_metrics, run_episode
 from balarm_env.physics import DEFAULT_DT
 from balarm_env.physics import kernel as K
 from baselines import make_controller
-from baselines.mpc import MPC, MPCConfig, MPCOracle, SensorMPCConfig
+from baselines.mpc import MPC, MPCConfig, MPCOracle, OracleMPCConfig, SensorMPCConfig
 from baselines.mpc.controllers import _ahead, filter_gains
 
 STEPS = 300
@@ -109,12 +109,42 @@ def test_data_sheet_and_filter_gains():
     env.close()
 
 
-@pytest.mark.parametrize("cls", [MPCConfig, SensorMPCConfig])
+@pytest.mark.parametrize("cls", [MPCConfig, SensorMPCConfig, OracleMPCConfig])
 def test_switches_are_validated(cls):
     assert cls().delay_compensation is True
     with pytest.raises(ValueError, match="delay_compensation"):
         cls(delay_compensation=1)
+    if cls is OracleMPCConfig:
+        assert cls().push_preview is True
+        with pytest.raises(ValueError, match="push_preview"):
+            cls(push_preview=0)
+    else:
+        with pytest.raises(TypeError, match="push_preview"):   # only the oracle sees a push coming
+            cls.from_kwargs({"push_preview": False})
     if cls is SensorMPCConfig:
         assert cls().noise_filter is True
         with pytest.raises(ValueError, match="noise_filter"):
             cls(noise_filter="yes")
+
+
+def test_oracle_without_push_preview_acts_as_before_until_the_first_pulse():
+    """``push_preview=False``: the oracle's rollouts lose the pulse acting now. Until the episode's first
+    pulse its actions are the default oracle's bit for bit; from the step it first sees one, they differ."""
+    kw = dict(max_episode_steps=STEPS, push_torque=5.0)
+    envs = [gym.make("BalArm-v0", **kw), gym.make("BalArm-v0", **kw)]
+    ctrls = [make_controller("mpc-oracle", envs[0], horizon=30, reset_iterations=5),
+             make_controller("mpc-oracle", envs[1], horizon=30, reset_iterations=5, push_preview=False)]
+    for c, e in zip(ctrls, envs):
+        c.bind(e)
+    obs = [e.reset(seed=3)[0] for e in envs]
+    first = None
+    for n in range(STEPS):
+        pulse = envs[0].unwrapped.oracle_state.disturbance[K.D_PUSH_A] != 0.0
+        acts = [c.predict(o, episode_start=np.array([n == 0]))[0] for c, o in zip(ctrls, obs)]
+        if first is None and pulse:
+            first = n
+            assert not np.array_equal(acts[0], acts[1]), n
+            break
+        np.testing.assert_array_equal(acts[0], acts[1])
+        obs = [e.step(a)[0] for e, a in zip(envs, acts)]
+    assert first is not None and first > 0, "no push pulse in the episode: pick another seed"

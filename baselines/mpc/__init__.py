@@ -57,10 +57,10 @@ One module per job:
 from __future__ import annotations
 
 from .bench import benchmark, demo_table, main
-from .config import MPCConfig, SensorMPCConfig, base_frequencies
+from .config import MPCConfig, OracleMPCConfig, SensorMPCConfig, base_frequencies
 from .controllers import MPC, MPCOracle
 from .plan_fit import fit_plan
 from .solver import mpc_solve
 
-__all__ = ["MPC", "MPCOracle", "MPCConfig", "SensorMPCConfig", "base_frequencies", "fit_plan", "mpc_solve",
-           "benchmark", "demo_table", "main"]
+__all__ = ["MPC", "MPCOracle", "MPCConfig", "OracleMPCConfig", "SensorMPCConfig", "base_frequencies", "fit_plan",
+           "mpc_solve", "benchmark", "demo_table", "main"]

@@ -1,7 +1,8 @@
 """The MPCs' settings: one frozen, validated dataclass per controller, and the cost array they make.
 
 :class:`MPCConfig` holds what both MPCs take as keywords (``make_controller("mpc-oracle", env, horizon=50)``);
-:class:`SensorMPCConfig` adds the estimator's gain and the noise filter's switch of ``mpc``. Construction
+:class:`SensorMPCConfig` adds the estimator's gain and the noise filter's switch of ``mpc``, and
+:class:`OracleMPCConfig` the switch of what ``mpc-oracle`` knows of a push. Construction
 validates every field and raises a one-line ``ValueError`` naming it (as :class:`balarm_env.envs.EnvConfig`
 does); an unknown keyword is a ``TypeError`` listing the valid ones (:meth:`MPCConfig.from_kwargs`);
 :meth:`MPCConfig.replace` derives a variant, validated again.
@@ -25,13 +26,13 @@ from balarm_env.physics import kernel as K
 
 from . import solver as S
 
-__all__ = ["MPCConfig", "SensorMPCConfig", "REWARD_KEYS", "base_frequencies"]
+__all__ = ["MPCConfig", "OracleMPCConfig", "SensorMPCConfig", "REWARD_KEYS", "base_frequencies"]
 
 # the stage cost's weights and scales that default to the bound env's reward (EnvConfig's fields)
 REWARD_KEYS = ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "pitch_scale", "bounce_scale")
 _COUNTS = ("horizon", "iterations", "reset_iterations")   # whole numbers; the horizon > 0, the others >= 0
 _SCALES = ("pitch_scale", "bounce_scale")                 # > 0; every other number is a weight (>= 0)
-_SWITCHES = ("delay_compensation", "noise_filter")         # True or False
+_SWITCHES = ("delay_compensation", "noise_filter", "push_preview")   # True or False
 
 
 @dataclass(frozen=True)
@@ -139,6 +140,14 @@ class MPCConfig:
         g[S.G_WPIT], g[S.G_WBOU] = frequencies
         g[S.G_NSUB] = 1   # one RK4 step per control period (the env's substeps: ``limit``)
         return g
+
+
+@dataclass(frozen=True)
+class OracleMPCConfig(MPCConfig):
+    """:class:`MPCConfig` plus what only ``mpc-oracle`` can be told to forget."""
+
+    push_preview: bool = True       # its rollouts see the push pulse acting now, to its end (False: no pulse;
+                                    # the true state still carries what the pulse has done so far)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from balarm_env.physics import DEFAULT_DT, Params, static_equilibrium
 from balarm_env.physics import kernel as K
 
 from ..controllers import Controller
-from .config import MPCConfig, SensorMPCConfig, base_frequencies
+from .config import MPCConfig, OracleMPCConfig, SensorMPCConfig, base_frequencies
 from .plan_fit import PREVIEW_POINTS, fit_plan
 from .solver import NU, mpc_solve
 
@@ -116,7 +116,9 @@ class MPCOracle(_MPCBase):
     * sensor noise and bias: it reads the true state, not the observation;
     * the ground and the pushes: its rollouts see the episode's true disturbance row
       (``oracle_state.disturbance``: the whole road ahead, the bump, the push pulse acting now; a later
-      pulse is unknown to it too);
+      pulse is unknown to it too). ``push_preview=False`` takes the pulse out of its rollouts: it then
+      knows of a push what a state feedback does, its effect on the state so far (a teacher whose labels
+      a student can learn from its observations);
     * ``action_delay`` k: the command it returns now is applied k steps later, so it steps the true state
       through the k commands still queued (``oracle_state.pending``) with the true parameters, the true
       disturbance row and the env's substeps, and solves from that state at time t + k dt, the cost's
@@ -129,7 +131,9 @@ class MPCOracle(_MPCBase):
 
     name = "mpc-oracle"
     needs_env = True
-    defaults = MPCConfig.defaults()
+    config: OracleMPCConfig
+    config_class = OracleMPCConfig
+    defaults = OracleMPCConfig.defaults()
 
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
@@ -154,6 +158,8 @@ class MPCOracle(_MPCBase):
             n_iter = self.config.iterations
         x0, t0, u_prev = o.state.copy(), o.time, o.action
         D = o.disturbance[None].copy()
+        if not self.config.push_preview:
+            D[0, K.D_PUSH_A] = 0.0
         if self.config.delay_compensation and len(o.pending):
             t0, _ = _ahead(x0, t0, o.plan.copy(), o.params.copy(), D[0], o.pending.copy(), o.applied_torque,
                         o.levels.torque_lag, DEFAULT_DT, self.env_config.n_substeps)
