@@ -137,10 +137,12 @@ def test_oracle_without_push_preview_acts_as_before_until_the_first_pulse():
     for c, e in zip(ctrls, envs):
         c.bind(e)
     obs = [e.reset(seed=3)[0] for e in envs]
+    states: list = [None, None]
     first = None
     for n in range(STEPS):
         pulse = envs[0].unwrapped.oracle_state.disturbance[K.D_PUSH_A] != 0.0
-        acts = [c.predict(o, episode_start=np.array([n == 0]))[0] for c, o in zip(ctrls, obs)]
+        out = [c.predict(o, st, np.array([n == 0])) for c, o, st in zip(ctrls, obs, states)]
+        acts, states = [a for a, _ in out], [st for _, st in out]
         if first is None and pulse:
             first = n
             assert not np.array_equal(acts[0], acts[1]), n
