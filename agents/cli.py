@@ -72,7 +72,8 @@ def _missing(names) -> str | None:
 
 
 def policy_kwargs(text: str | None) -> dict:
-    """``--policy-kwargs``: a JSON object of a controller's gains, each a number; a ValueError says what is wrong."""
+    """``--policy-kwargs``: a JSON object of a controller's options, each a number or (a switch, such as the
+    MPCs' ``delay_compensation``) true/false; the controller validates each; a ValueError says what is wrong."""
     if text is None:
         return {}
     try:
@@ -82,8 +83,8 @@ def policy_kwargs(text: str | None) -> dict:
     if not isinstance(value, dict):
         raise ValueError(f"--policy-kwargs must be a JSON object of gains, got {type(value).__name__}: {text!r}")
     for k, v in value.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ValueError(f"--policy-kwargs: gain {k} must be a number, got {v!r}")
+        if not isinstance(v, (bool, int, float)):
+            raise ValueError(f"--policy-kwargs: gain {k} must be a number (or true/false for a switch), got {v!r}")
     return value
 
 

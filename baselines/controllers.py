@@ -85,6 +85,8 @@ class Controller:
         self._p = self.params.to_array()
         self.gains = {**self.defaults, **gains}
         for k, v in self.gains.items():
+            if isinstance(v, (bool, np.bool_)):
+                raise ValueError(f"gain {k} of {who} must be a number, got {v!r}")
             try:
                 a = np.asarray(v, dtype=float)
             except (TypeError, ValueError):

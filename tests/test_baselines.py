@@ -192,6 +192,7 @@ def _cli_evaluate(*args):
     ('{kp: 100', "--policy-kwargs is not valid JSON"),
     ('{"kp": NaN}', "gain kp of controller 'pi-hydraulic' (PIHydraulic) must be finite"),
     ('{"kp": "stiff"}', "gain kp must be a number"),
+    ('{"kp": true}', "gain kp of controller 'pi-hydraulic' (PIHydraulic) must be a number, got True"),
     ('[100, 20]', "must be a JSON object"),
 ])
 def test_evaluate_policy_kwargs_errors(kwargs, message):
@@ -200,6 +201,14 @@ def test_evaluate_policy_kwargs_errors(kwargs, message):
     lines = rc.stderr.strip().splitlines()
     assert len(lines) == 1, rc.stderr
     assert message in lines[0]
+
+
+def test_policy_kwargs_take_a_switch_as_true_or_false():
+    from agents.cli import policy_kwargs
+    pol = resolve_policy("mpc-oracle", "BalArm-v0", gains=policy_kwargs('{"push_preview": false, "horizon": 20}'))
+    assert pol.config.push_preview is False and pol.config.horizon == 20
+    with pytest.raises(ValueError, match="MPC horizon must be a real number"):
+        resolve_policy("mpc-oracle", "BalArm-v0", gains=policy_kwargs('{"horizon": true}'))
 
 
 def test_policy_kwargs_rejected_for_a_saved_agent():
