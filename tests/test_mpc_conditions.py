@@ -116,11 +116,15 @@ def test_switches_are_validated(cls):
         cls(delay_compensation=1)
     if cls is OracleMPCConfig:
         assert cls().push_preview is True
+        assert cls().road_preview is True
         with pytest.raises(ValueError, match="push_preview"):
             cls(push_preview=0)
+        with pytest.raises(ValueError, match="road_preview"):
+            cls(road_preview="no")
     else:
-        with pytest.raises(TypeError, match="push_preview"):   # only the oracle sees a push coming
-            cls.from_kwargs({"push_preview": False})
+        for k in ("push_preview", "road_preview"):   # only the oracle sees a push or the road coming
+            with pytest.raises(TypeError, match=k):
+                cls.from_kwargs({k: False})
     if cls is SensorMPCConfig:
         assert cls().noise_filter is True
         with pytest.raises(ValueError, match="noise_filter"):
@@ -150,3 +154,32 @@ def test_oracle_without_push_preview_acts_as_before_until_the_first_pulse():
         np.testing.assert_array_equal(acts[0], acts[1])
         obs = [e.step(a)[0] for e, a in zip(envs, acts)]
     assert first is not None and first > 0, "no push pulse in the episode: pick another seed"
+
+
+def test_oracle_without_road_preview_plans_on_the_ground_held_where_it_is(monkeypatch):
+    """``road_preview=False``: each solve's disturbance row is a still ground at the heights the true row
+    gives under each support now, with no road; on a flat ground the oracle is the default, bit for bit."""
+    seen = []
+    solve = MPCOracle._solve
+
+    def spy(self, x0, t0, plan, P, U, cfg, n_iter, mu, D=K.NO_DISTURBANCE):
+        seen.append((t0, D.copy(), self._env.unwrapped.oracle_state.disturbance.copy(), P[0].copy()))
+        return solve(self, x0, t0, plan, P, U, cfg, n_iter, mu, D)
+
+    monkeypatch.setattr(MPCOracle, "_solve", spy)
+    opts = dict(horizon=30, reset_iterations=5)
+    m, _ = _run(make_controller("mpc-oracle", "BalArm-v0", road_preview=False, **opts), steps=60,
+                road_class="B", speed=0.5)
+    assert len(seen) == 60 and m["failures"] == 0
+    fronts = []
+    for t0, D, true, p in seen[::10]:
+        g1, _, g2, _, _ = K.ground_at(true, t0, p)
+        assert D.shape == (1, K.D_TABLE) and D[0, K.D_SPEED] == 0.0 and not D[0, K.D_ROAD]
+        assert (D[0, K.D_OFF1], D[0, K.D_OFF2]) == (g1, g2)
+        fronts.append(g1)
+    assert fronts[0] == 0.0 and fronts[-1] != 0.0   # the road fades in from zero: the ground it holds moves
+    seen.clear()
+    flat, tr = _run(make_controller("mpc-oracle", "BalArm-v0", road_preview=False, **opts), steps=60)
+    monkeypatch.setattr(MPCOracle, "_solve", solve)
+    ref, tr_ref = _run(make_controller("mpc-oracle", "BalArm-v0", **opts), steps=60)
+    np.testing.assert_array_equal(tr["tau3"], tr_ref["tau3"])

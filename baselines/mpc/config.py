@@ -2,7 +2,7 @@
 
 :class:`MPCConfig` holds what both MPCs take as keywords (``make_controller("mpc-oracle", env, horizon=50)``);
 :class:`SensorMPCConfig` adds the estimator's gain and the noise filter's switch of ``mpc``, and
-:class:`OracleMPCConfig` the switch of what ``mpc-oracle`` knows of a push. Construction
+:class:`OracleMPCConfig` the switches of what ``mpc-oracle`` knows ahead (a push, the road). Construction
 validates every field and raises a one-line ``ValueError`` naming it (as :class:`balarm_env.envs.EnvConfig`
 does); an unknown keyword is a ``TypeError`` listing the valid ones (:meth:`MPCConfig.from_kwargs`);
 :meth:`MPCConfig.replace` derives a variant, validated again.
@@ -32,7 +32,7 @@ __all__ = ["MPCConfig", "OracleMPCConfig", "SensorMPCConfig", "REWARD_KEYS", "ba
 REWARD_KEYS = ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "pitch_scale", "bounce_scale")
 _COUNTS = ("horizon", "iterations", "reset_iterations")   # whole numbers; the horizon > 0, the others >= 0
 _SCALES = ("pitch_scale", "bounce_scale")                 # > 0; every other number is a weight (>= 0)
-_SWITCHES = ("delay_compensation", "noise_filter", "push_preview")   # True or False
+_SWITCHES = ("delay_compensation", "noise_filter", "push_preview", "road_preview")   # True or False
 
 
 @dataclass(frozen=True)
@@ -148,6 +148,8 @@ class OracleMPCConfig(MPCConfig):
 
     push_preview: bool = True       # its rollouts see the push pulse acting now, to its end (False: no pulse;
                                     # the true state still carries what the pulse has done so far)
+    road_preview: bool = True       # its rollouts see the road ahead (False: the ground held where it is now,
+                                    # still, under each support)
 
 
 @dataclass(frozen=True)

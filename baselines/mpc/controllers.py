@@ -118,7 +118,8 @@ class MPCOracle(_MPCBase):
       (``oracle_state.disturbance``: the whole road ahead, the bump, the push pulse acting now; a later
       pulse is unknown to it too). ``push_preview=False`` takes the pulse out of its rollouts: it then
       knows of a push what a state feedback does, its effect on the state so far (a teacher whose labels
-      a student can learn from its observations);
+      a student can learn from its observations). ``road_preview=False`` holds the ground in its rollouts
+      where it is now under each support, still (:func:`_held_ground`);
     * ``action_delay`` k: the command it returns now is applied k steps later, so it steps the true state
       through the k commands still queued (``oracle_state.pending``) with the true parameters, the true
       disturbance row and the env's substeps, and solves from that state at time t + k dt, the cost's
@@ -160,6 +161,8 @@ class MPCOracle(_MPCBase):
         D = o.disturbance[None].copy()
         if not self.config.push_preview:
             D[0, K.D_PUSH_A] = 0.0
+        if not self.config.road_preview and D[0, K.D_SPEED] != 0.0:
+            D = _held_ground(D[0], o.time, o.params)
         if self.config.delay_compensation and len(o.pending):
             t0, _ = _ahead(x0, t0, o.plan.copy(), o.params.copy(), D[0], o.pending.copy(), o.applied_torque,
                         o.levels.torque_lag, DEFAULT_DT, self.env_config.n_substeps)
@@ -170,6 +173,16 @@ class MPCOracle(_MPCBase):
         self._U[:-1] = self._U[1:]
         act = np.asarray(a[:self.action_dim], dtype=np.float32)
         return act, np.zeros(1)
+
+
+def _held_ground(d, t, p):
+    """A disturbance row (1 x D_TABLE) whose ground stands still at the heights that row ``d`` gives under
+    each support at time ``t`` (static offsets, no road), with ``d``'s push: the road ahead unknown."""
+    g1, _, g2, _, _ = K.ground_at(d, t, p)
+    out = np.zeros((1, K.D_TABLE))
+    out[0, K.D_OFF1], out[0, K.D_OFF2] = g1, g2
+    out[0, K.D_PUSH_T0:K.D_PUSH_W + 1] = d[K.D_PUSH_T0:K.D_PUSH_W + 1]
+    return out
 
 
 # layout of the sensor-only MPC's state row
