@@ -179,7 +179,7 @@ def test_oracle_without_road_preview_plans_on_the_ground_held_where_it_is(monkey
         fronts.append(g1)
     assert fronts[0] == 0.0 and fronts[-1] != 0.0   # the road fades in from zero: the ground it holds moves
     seen.clear()
-    flat, tr = _run(make_controller("mpc-oracle", "BalArm-v0", road_preview=False, **opts), steps=60)
+    _, tr = _run(make_controller("mpc-oracle", "BalArm-v0", road_preview=False, **opts), steps=60)
     monkeypatch.setattr(MPCOracle, "_solve", solve)
-    ref, tr_ref = _run(make_controller("mpc-oracle", "BalArm-v0", **opts), steps=60)
+    _, tr_ref = _run(make_controller("mpc-oracle", "BalArm-v0", **opts), steps=60)
     np.testing.assert_array_equal(tr["tau3"], tr_ref["tau3"])

@@ -179,9 +179,9 @@ def _held_ground(d, t, p):
     """A disturbance row (1 x D_TABLE) whose ground stands still at the heights that row ``d`` gives under
     each support at time ``t`` (static offsets, no road), with ``d``'s push: the road ahead unknown."""
     g1, _, g2, _, _ = K.ground_at(d, t, p)
-    out = np.zeros((1, K.D_TABLE))
+    out = d[None, :K.D_TABLE].copy()    # the header: the push as it is; the road table is not needed
+    out[0, K.D_ROAD], out[0, K.D_SPEED] = 0.0, 0.0
     out[0, K.D_OFF1], out[0, K.D_OFF2] = g1, g2
-    out[0, K.D_PUSH_T0:K.D_PUSH_W + 1] = d[K.D_PUSH_T0:K.D_PUSH_W + 1]
     return out
 
 
