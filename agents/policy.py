@@ -28,8 +28,8 @@ PICKLE_WARNING = ("balarm: loading {path}: model.zip and vecnormalize.pkl are pi
 
 
 def observation_kwargs_of(model) -> dict:
-    """The env keywords a model's observation needs: ``observe_action=True`` for the 26-entry one, and
-    ``observe_commands=k`` for 26 + 2k entries."""
+    """The env keywords a model's observation needs: ``observe_action=True`` for the 26-entry one,
+    ``observe_commands=k`` for 26 + 2k entries, and ``observe_ground=True`` for 13 more (an odd width)."""
     from balarm_env.envs.observation import observation_keywords
     shape = getattr(model.observation_space, "shape", None)
     return observation_keywords(shape[0]) if shape is not None and len(shape) == 1 else {}

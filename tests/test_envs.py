@@ -288,10 +288,14 @@ def test_observe_commands_vector_equals_single_and_bad_values_are_refused():
 def test_observation_keywords_invert_the_observation_width():
     from balarm_env.envs.observation import MAX_COMMANDS, NOBS, obs_size, observation_keywords
     assert observation_keywords(NOBS) == {}
-    for k in range(MAX_COMMANDS + 1):
-        kw = observation_keywords(obs_size(True, k))
-        assert gym.make("BalArmFixedMass-v0", **kw).observation_space.shape == (obs_size(True, k),)
-    for bad in (NOBS + 1, NOBS + 3, obs_size(True, MAX_COMMANDS + 1)):
+    for ground in (False, True):
+        assert observation_keywords(obs_size(False, 0, ground)) == ({"observe_ground": True} if ground else {})
+        for k in range(MAX_COMMANDS + 1):
+            kw = observation_keywords(obs_size(True, k, ground))
+            assert kw.get("observe_commands", 0) == k and kw.get("observe_ground", False) == ground
+            assert gym.make("BalArmFixedMass-v0", **kw).observation_space.shape == (obs_size(True, k, ground),)
+    for bad in (NOBS + 1, NOBS + 3, obs_size(True, MAX_COMMANDS + 1), obs_size(True, MAX_COMMANDS + 1, True),
+                NOBS + 11):
         with pytest.raises(ValueError, match=f"no BalArm observation has {bad} entries"):
             observation_keywords(bad)
 

@@ -378,3 +378,69 @@ def test_oracle_state_carries_the_levels_the_road_and_the_queue():
         env.step(np.array(c, np.float32))
     assert np.allclose(env.unwrapped.oracle_state.pending, cmds, atol=1e-7)
     assert env.unwrapped.oracle_state.applied_torque != 0.0
+
+
+def _ground_entries(obs, width_before: int) -> np.ndarray:
+    """The ground's entries of observations, in physical units."""
+    from balarm_env.envs.observation import GROUND_FIELDS
+    return np.asarray(obs, np.float64)[..., width_before:] * np.array([f.scale for f in GROUND_FIELDS])
+
+
+def test_observe_ground_reads_the_ground_now_and_ahead_and_changes_nothing_else():
+    from balarm_env.envs.observation import NGROUND, NOBS_ACTION, NPREVIEW, PREVIEW_TIMES, decode
+    kw = dict(road_class="A", speed=0.4, bump_height=0.004, bump_length=0.2, observe_action=True,
+              observe_commands=2)
+    env = gym.make("BalArmRandom-v0", observe_ground=True, **kw)
+    plain = gym.make("BalArmRandom-v0", **kw)
+    before = NOBS_ACTION + 4
+    assert env.observation_space.shape == (before + NGROUND,)
+    o, _ = env.reset(seed=5)
+    q, _ = plain.reset(seed=5)
+    u = env.unwrapped
+    p, lag = u._engine.P[0], 0.4 / 0.4   # (h1 + h2) / v = 1 s: 100 control steps
+    from baselines import make_controller
+    c, st = make_controller("pi-hydraulic", plain), None
+    front, rear = [], []
+    for k in range(300):
+        # the entries before the ground's are the plain env's, bit for bit
+        assert np.array_equal(o[:before], q), k
+        t, d = float(u._engine.T[0]), u._engine.D[0]
+        g1, g1d, g2, g2d, _ = K.ground_at(d, t, p)
+        got = _ground_entries(o, before)
+        assert got[0] == pytest.approx((g1 - g2) / 0.4, rel=1e-6, abs=1e-12)
+        assert got[1:3] == pytest.approx([g1d, g2d], rel=1e-6, abs=1e-12)
+        ahead = [K.ground_at(d, t + h, p) for h in PREVIEW_TIMES]
+        assert got[3:3 + NPREVIEW] == pytest.approx([a[0] - g1 for a in ahead], rel=1e-6, abs=1e-12)
+        front.append(got[3:3 + NPREVIEW])
+        rear.append(got[3 + NPREVIEW:])
+        a, st = c.predict(q, st, np.array([k == 0]))
+        o, *_ = env.step(a)
+        q, *_ = plain.step(a)
+    # the rear's view ahead is the front's, one wheelbase's travel (100 steps) before: a recorded past
+    front, rear = np.array(front), np.array(rear)
+    assert np.abs(front).max() > 1e-5   # (the road moves)
+    np.testing.assert_allclose(rear[100:], front[:-100], rtol=1e-6, atol=1e-12)
+    assert lag == 1.0
+    r = decode(o, u.config.params.fluid_max)
+    assert r.ground_slope[0] == pytest.approx(_ground_entries(o, before)[0])
+
+
+def test_observe_ground_on_still_flat_ground_reads_zero_and_is_validated():
+    from balarm_env.envs.observation import NGROUND, NOBS
+    env = gym.make("BalArm-v0", observe_ground=True)
+    o, _ = env.reset(seed=0)
+    assert o.shape == (NOBS + NGROUND,) and not o[NOBS:].any()
+    with pytest.raises(TypeError, match="observe_ground must be True or False"):
+        gym.make("BalArm-v0", observe_ground="yes")
+
+
+def test_observe_ground_vector_env_equals_single_envs_on_rough():
+    n = 3
+    v = gym.make_vec("BalArmRough-v0", num_envs=n, vectorization_mode="vector_entry_point",
+                     max_episode_steps=60, observe_ground=True)
+    envs = [gym.make("BalArmRough-v0", max_episode_steps=60, observe_ground=True) for _ in range(n)]
+    obs, _ = v.reset(seed=2)
+    for i, e in enumerate(envs):
+        assert np.array_equal(obs[i], e.reset(seed=2 + i)[0])
+    step_vector_beside_singles(v, envs, 150, np.random.default_rng(3), -0.3, 0.3)
+    v.close()

@@ -17,7 +17,7 @@ from ..physics import Params
 from .conditions import CONDITION_KEYWORDS, Levels, RoughLevels
 from .config import episode_seed
 from .core import BatchEngine, EnvConfig, Task
-from .observation import ALL_HIGH, ALL_LOW, markdown_table, obs_size
+from .observation import markdown_table, shown_fields
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
 
 if TYPE_CHECKING:
@@ -87,8 +87,9 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.config = self.config.replace(params=self._adapt_params(self.config.params))
         n_act = 2 if self.hydraulics else 1
         self.action_space: spaces.Box = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
-        n_obs = obs_size(self.config.observe_action, self.config.observe_commands)
-        self.observation_space = spaces.Box(ALL_LOW[:n_obs], ALL_HIGH[:n_obs], dtype=np.float32)
+        shown = shown_fields(self.config.observe_action, self.config.observe_commands, self.config.observe_ground)
+        self.observation_space = spaces.Box(np.array([f.low for f in shown], dtype=np.float32),
+                                            np.array([f.high for f in shown], dtype=np.float32), dtype=np.float32)
         self._engine = BatchEngine(1, self.config, with_road=True if self.draws_roads else None)
         self.levels: Levels = self.config.levels
         self._renderer: Renderer | None = None
@@ -216,7 +217,8 @@ class BalArmEnv(BalArmBaseEnv):
     `Box(low, high, (24,), float32)`: each entry is a sensor reading divided by its scale, kept inside
     [Min, Max] (a safety net: the pitch limit terminates at 5). With `observe_action=True`, 26 entries:
     the controller's own last command follows (what a memoryless policy needs to act smoothly). With
-    `observe_commands=k` too, 26 + 2k: the last k commands it sent follow.
+    `observe_commands=k` too, 26 + 2k: the last k commands it sent follow. With `observe_ground=True`, 13
+    more after all of those: a road sensor's view of the ground under the supports, now and up to 0.5 s ahead.
 
     <observation table>
 
@@ -282,6 +284,7 @@ class BalArmEnv(BalArmBaseEnv):
     | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
     | `observe_commands` | int | 0 | with `observe_action=True`: append the last k commands sent (2 entries each, newest first; 0–10): under an `action_delay` a memoryless policy then sees what is still queued |
+    | `observe_ground` | bool | False | append a road sensor's reading (13 entries, exact): the ground's slope and rates under the supports, and its height ahead under each, 0.1–0.5 s (the front's from a look-ahead sensor, the rear's the front's recorded past) |
     | `sensor_noise` | float or dict | 0.0 | white Gaussian noise on each sensor entry (0–13), its standard deviation in units of the entry's scale (a dict keyed by field names sets some entries; the others 0) |
     | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise` |
     | `action_delay` | int | 0 | control steps (0–10) between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0) |
@@ -324,7 +327,7 @@ class BalArmEnv(BalArmBaseEnv):
       given as a string (`stiffness_scale='2'`) is refused like every other; added `sensor_noise`,
       `sensor_bias`, `action_delay`, `torque_lag`, `road_class`, `speed`, `bump_height`, `bump_length`,
       `push_torque` (off by default; transitions unchanged); `oracle_state` gained `levels`, `disturbance`,
-      `pending` and `applied_torque`; the `observe_commands` keyword (off by default).
+      `pending` and `applied_torque`; the `observe_commands` and `observe_ground` keywords (off by default).
     """
 
     def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:

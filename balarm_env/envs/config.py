@@ -19,6 +19,7 @@ from .observation import (
     MAX_COMMANDS,
     OBS_NAMES,
     PREVIEW_TIMES,
+    obs_size,
 )
 
 Array = K.Array
@@ -31,7 +32,8 @@ MAX_ACTION_DELAY = MAX_COMMANDS   # [control steps]: the longest delay's queue f
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
 _C_PREV = 8  # then len(PREVIEW_TIMES) horizons
 _C_NCMD = _C_PREV + len(PREVIEW_TIMES)   # observe_commands
-NC = _C_NCMD + 1   # (the real conditions' levels are per row: BatchEngine's R_* slots)
+_C_GROUND = _C_NCMD + 1   # observe_ground: where the ground's entries start (0: not observed)
+NC = _C_GROUND + 1   # (the real conditions' levels are per row: BatchEngine's R_* slots)
 
 
 def _positive(name: str, v: object) -> None:
@@ -95,6 +97,7 @@ class EnvConfig:
     substep: float = DEFAULT_SUBSTEP
     observe_action: bool = False
     observe_commands: int = 0
+    observe_ground: bool = False
     # real conditions (all off by default: then the transitions are today's, bit for bit)
     sensor_noise: float | dict[str, float] = 0.0
     sensor_bias: float | dict[str, float] = 0.0
@@ -135,6 +138,9 @@ class EnvConfig:
         if not isinstance(self.observe_action, (bool, np.bool_)):
             raise TypeError(f"observe_action must be True or False, got {self.observe_action!r}")
         object.__setattr__(self, "observe_commands", _observed_commands(self.observe_commands, self.observe_action))
+        if not isinstance(self.observe_ground, (bool, np.bool_)):
+            raise TypeError(f"observe_ground must be True or False, got {self.observe_ground!r}")
+        object.__setattr__(self, "observe_ground", bool(self.observe_ground))
         n = round(DEFAULT_DT / self.substep)
         if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
             raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
@@ -184,7 +190,13 @@ class EnvConfig:
         a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_penalty
         a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
         a[_C_NCMD] = self.observe_commands
+        a[_C_GROUND] = obs_size(self.observe_action, self.observe_commands) if self.observe_ground else 0
         return a
+
+    @property
+    def obs_size(self) -> int:
+        """The observation's entries under these keywords."""
+        return obs_size(self.observe_action, self.observe_commands, self.observe_ground)
 
     def replace(self, **kw: Any) -> EnvConfig:
         return dataclasses.replace(self, **kw)

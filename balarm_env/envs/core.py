@@ -20,6 +20,7 @@ from ..physics.model import check_substep
 from .conditions import N_SENSORS, ROAD_SAMPLES, Levels, disturbance_row
 from .config import (
     _C_FPEN,
+    _C_GROUND,
     _C_NCMD,
     _C_PLIM,
     _C_PREV,
@@ -65,8 +66,8 @@ from .observation import (
     OBS_NAMES,
     OBS_SCALES,
     PREVIEW_TIMES,
-    obs_size,
 )
+from .road_sensor import observe_ground
 
 if TYPE_CHECKING:
     from concurrent.futures import ThreadPoolExecutor
@@ -171,12 +172,14 @@ def _bounce(row: Array) -> float:
 
 
 @_internal
-def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) -> None:
+def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array, d: Array) -> None:
     """Write row's observation: each physical reading at its O_* index, then / ALL_SCALES, clipped.
 
     With sensor noise or bias set, each sensor entry (0..N_SENSORS-1) gets the episode's bias plus white
     Gaussian noise of its standard deviation, in scaled units, before the clipping. The command entries are
-    written only as far as the env shows them (observe_commands, C[_C_NCMD])."""
+    written only as far as the env shows them (observe_commands, C[_C_NCMD]); with observe_ground
+    (C[_C_GROUND]: where they start) the ground's entries follow the last one shown, from the disturbance row
+    d (exact)."""
     x = row[R_X:R_X + K.NX]
     t = row[R_T]
     q1, q1d, _ = K.plan_eval(plan, np.int64(0), t)
@@ -221,6 +224,9 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array) 
                     have = True
                 v += row[R_SIG + j] * z
         o[j] = min(max(v, lo[j]), hi[j])
+    start = int(C[_C_GROUND])   # (0: no ground entries; else the entries before them)
+    if start > 0:
+        observe_ground(o[start:], t, p, C, lo, hi, d)
 
 
 @_internal
@@ -396,7 +402,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
                 row[R_INFO + j] = 0.0
             row[R_REWARD] = 0.0
             row[R_STATUS] = 0.0
-            _observe(row, plans[i], p, C, lo, hi)
+            _observe(row, plans[i], p, C, lo, hi, d)
             _info(row)
             continue
         status = 0.0
@@ -419,7 +425,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             _sum_reward(row)
             continue
         _reward(row, u, C)
-        _observe(row, plans[i], p, C, lo, hi)
+        _observe(row, plans[i], p, C, lo, hi, d)
         _info(row)
 
 
@@ -470,7 +476,7 @@ class BatchEngine:
         self.info = B[:, R_INFO:R_INFO + len(INFO_KEYS)]
         self.terms = B[:, R_INFO:R_INFO + NRW]
         self.reward = B[:, R_REWARD]
-        self.obs = B[:, R_OBS:R_OBS + obs_size(self.config.observe_action, self.config.observe_commands)]
+        self.obs = B[:, R_OBS:R_OBS + self.config.obs_size]
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

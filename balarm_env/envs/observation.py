@@ -18,7 +18,8 @@ import numpy.typing as npt
 __all__ = ["ObsField", "OBS_FIELDS", "ACTION_FIELDS", "COMMAND_FIELDS", "ALL_FIELDS", "OBS_NAMES", "OBS_INDEX",
            "OBS_SCALES", "OBS_LOW", "OBS_HIGH", "NOBS", "NOBS_ACTION", "NOBS_ALL", "MAX_COMMANDS", "ALL_SCALES",
            "ALL_LOW", "ALL_HIGH", "obs_size", "observation_keywords",
-           "PREVIEW_TIMES", "PREVIEW_SCALE", "Readings", "decode", "markdown_table"]
+           "PREVIEW_TIMES", "PREVIEW_SCALE", "GROUND_FIELDS", "NGROUND", "O_GROUND_FIELD", "shown_fields",
+           "Readings", "decode", "markdown_table"]
 
 PREVIEW_TIMES = (0.1, 0.2, 0.3, 0.4, 0.5)   # planned-motion preview horizons [s]
 PREVIEW_SCALE = 0.5                          # [rad]
@@ -86,34 +87,67 @@ def _command_fields(k: int) -> tuple[ObsField, ObsField]:
 
 
 COMMAND_FIELDS: tuple[ObsField, ...] = tuple(f for k in range(1, MAX_COMMANDS + 1) for f in _command_fields(k))
-ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS + COMMAND_FIELDS
+
+
+# Optional entries last of all (``observe_ground=True``): a road sensor's view of the ground under the two
+# supports, x = +h1 (front) and x = -h2 (rear). A look-ahead height sensor at the front reads the road up to
+# v * 0.5 s ahead; the rear's ground is the front's, (h1 + h2) / v later, so its preview is the front's
+# recorded past (BalArmRough-v0's speeds give 0.8-4 s of it). Exact, as the plan is: an ideal road sensor.
+def _ground_preview(where: str, h: float) -> ObsField:
+    g = "g1" if where == "front" else "g2"
+    return ObsField(f"ground_{where}_{h:.1f}s", 1e-3, -100.0, 100.0,
+                    f"ground height ahead under the {where} support {g}(t + h) − {g}(t), h = {h:.1f} s", "1e-3 m")
+
+
+GROUND_FIELDS: tuple[ObsField, ...] = (
+    ObsField("ground_slope", 1e-3, -100.0, 100.0, "ground slope under the supports (g1 − g2) / (h1 + h2)",
+             "1e-3 rad"),
+    ObsField("ground_rate_front", 1e-2, -100.0, 100.0, "ground rate under the front support ġ1", "0.01 m/s"),
+    ObsField("ground_rate_rear", 1e-2, -100.0, 100.0, "ground rate under the rear support ġ2", "0.01 m/s"),
+) + tuple(_ground_preview("front", h) for h in PREVIEW_TIMES) + tuple(_ground_preview("rear", h)
+                                                                     for h in PREVIEW_TIMES)
+NGROUND = len(GROUND_FIELDS)   # (odd: an observation's width tells whether it has them)
+ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS + COMMAND_FIELDS + GROUND_FIELDS
 
 OBS_NAMES = tuple(f.name for f in OBS_FIELDS)
 OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
 NOBS = len(OBS_FIELDS)
 NOBS_ACTION = NOBS + len(ACTION_FIELDS)   # with the action entries (observe_action=True)
-NOBS_ALL = len(ALL_FIELDS)   # with every command entry too (what the compiled encoder can write)
+NOBS_ALL = len(ALL_FIELDS)   # with every command and ground entry too (room for what the encoder can write)
 ALL_SCALES = np.array([f.scale for f in ALL_FIELDS], dtype=np.float64)
 ALL_LOW = np.array([f.low for f in ALL_FIELDS], dtype=np.float32)
 ALL_HIGH = np.array([f.high for f in ALL_FIELDS], dtype=np.float32)
 OBS_SCALES, OBS_LOW, OBS_HIGH = ALL_SCALES[:NOBS].copy(), ALL_LOW[:NOBS].copy(), ALL_HIGH[:NOBS].copy()
 NPREVIEW = len(PREVIEW_TIMES)
+assert NGROUND % 2 == 1 and NOBS % 2 == 0 and len(ACTION_FIELDS) % 2 == 0   # (observation_keywords)
+O_GROUND_FIELD = NOBS_ALL - NGROUND   # the first ground field's index in ALL_FIELDS (its scale and bounds)
 
 
-def obs_size(observe_action: bool, observe_commands: int = 0) -> int:
-    """Entries of the observation: NOBS; NOBS_ACTION with ``observe_action``; 2 more per observed command."""
-    return (NOBS_ACTION if observe_action else NOBS) + 2 * int(observe_commands)
+def obs_size(observe_action: bool = False, observe_commands: int = 0, observe_ground: bool = False) -> int:
+    """Entries of the observation: NOBS; NOBS_ACTION with ``observe_action``; 2 more per observed command;
+    NGROUND more with ``observe_ground``."""
+    return (NOBS_ACTION if observe_action else NOBS) + 2 * int(observe_commands) + (NGROUND if observe_ground else 0)
+
+
+def shown_fields(observe_action: bool = False, observe_commands: int = 0, observe_ground: bool = False) \
+        -> tuple[ObsField, ...]:
+    """The fields of an observation with these keywords, in order (the ground's come after the commands)."""
+    n = obs_size(observe_action, observe_commands)
+    return ALL_FIELDS[:n] + (GROUND_FIELDS if observe_ground else ())
 
 
 def observation_keywords(width: int) -> dict[str, object]:
     """The env keywords whose observation has ``width`` entries ({} for NOBS); ValueError for any other width."""
-    if width == NOBS:
-        return {}
-    k, odd = divmod(width - NOBS_ACTION, 2)
-    if width < NOBS_ACTION or odd or k > MAX_COMMANDS:
+    ground = (width - NOBS) % 2 == 1   # (every width without the ground's NGROUND entries is NOBS + an even number)
+    rest = width - NGROUND if ground else width
+    k, odd = divmod(rest - NOBS_ACTION, 2)
+    if rest != NOBS and (rest < NOBS_ACTION or odd or k > MAX_COMMANDS):
         raise ValueError(f"no BalArm observation has {width} entries: {NOBS}, {NOBS_ACTION} (observe_action=True) "
-                         f"or {NOBS_ACTION} + 2k (observe_commands=k, k <= {MAX_COMMANDS})")
-    return {"observe_action": True, **({"observe_commands": k} if k else {})}
+                         f"or {NOBS_ACTION} + 2k (observe_commands=k, k <= {MAX_COMMANDS}), each {NGROUND} more "
+                         "with observe_ground=True")
+    kw: dict[str, object] = {} if rest == NOBS else {"observe_action": True, **({"observe_commands": k} if k else {})}
+    return {**kw, "observe_ground": True} if ground else kw
+
 
 # indices the compiled encoder writes by (one per physical reading; previews start at O_PREVIEW_Q*)
 O_BOUNCE = OBS_INDEX["bounce_dev"]
@@ -175,19 +209,24 @@ def decode(obs: npt.ArrayLike, fluid_max: float) -> Readings:
     """Physical readings of observations of shape (NOBS,) or (N, NOBS); ``fluid_max`` [kg] of the env's params.
 
     Observations with the action entries (NOBS_ACTION wide, ``observe_action=True``) also give
-    ``prev_torque`` and ``prev_valve``, and with ``observe_commands=k`` ``cmd_torque_1`` ... ``cmd_valve_k``.
-    The inverse of the encoder for every value inside its [low, high] bounds.
+    ``prev_torque`` and ``prev_valve``, and with ``observe_commands=k`` ``cmd_torque_1`` ... ``cmd_valve_k``;
+    with ``observe_ground=True`` the ground's entries by their names (``ground_slope`` [rad], ...). The
+    inverse of the encoder for every value inside its [low, high] bounds.
     """
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
-    try:
-        ok = o.ndim == 2 and observation_keywords(o.shape[1]) is not None
-    except ValueError:
-        ok = False
-    if not ok:
+    kw: dict[str, object] | None = None
+    if o.ndim == 2:
+        try:
+            kw = observation_keywords(o.shape[1])
+        except ValueError:
+            kw = None
+    if kw is None:
         raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}) (or {NOBS_ACTION} entries with "
-                         f"observe_action=True, {NOBS_ACTION} + 2k with observe_commands=k), got {np.shape(obs)}")
-    phys = o * ALL_SCALES[:o.shape[1]]
-    values = {f.name: phys[:, i] for i, f in enumerate(ALL_FIELDS[:o.shape[1]])}
+                         f"observe_action=True, {NOBS_ACTION} + 2k with observe_commands=k, {NGROUND} more with "
+                         f"observe_ground=True), got {np.shape(obs)}")
+    fields = shown_fields(**kw)  # type: ignore[arg-type]
+    phys = o * np.array([f.scale for f in fields])
+    values = {f.name: phys[:, i] for i, f in enumerate(fields)}
     values["fluid_mass"] = phys[:, O_FILL] * fluid_max
     values["preview_q1"] = values["q1"][:, None] + phys[:, O_PREVIEW_Q1:O_PREVIEW_Q1 + NPREVIEW]
     values["preview_q2"] = values["q2"][:, None] + phys[:, O_PREVIEW_Q2:O_PREVIEW_Q2 + NPREVIEW]
@@ -215,4 +254,14 @@ def markdown_table() -> str:
         what = f.description.replace("in this step", "j − 1 steps before (j = 1: in this step)")
         rows.append(f"| {O_CMDS + j} + 2(j − 1) | only with `observe_commands=k`, j = 1 … k (k ≤ {MAX_COMMANDS}): "
                     f"{what} | {f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
+    last = "n"   # (n: the entries before them, 24, 26 or 26 + 2k)
+    for i, f in enumerate(GROUND_FIELDS[:3]):
+        rows.append(f"| {last} + {i} | only with `observe_ground=True`, after all the others: {f.description} | "
+                    f"{f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
+    for j, where in ((3, "front"), (3 + NPREVIEW, "rear")):
+        f = GROUND_FIELDS[j]
+        hs = f"h = {PREVIEW_TIMES[0]:.1f} … {PREVIEW_TIMES[-1]:.1f} s"
+        g = "g1" if where == "front" else "g2"
+        rows.append(f"| {last} + {j}–{j + NPREVIEW - 1} | only with `observe_ground=True`: ground ahead under the "
+                    f"{where} support {g}(t + h) − {g}(t), {hs} | {f.scale_unit} | {_num(f.low)} | {_num(f.high)} |")
     return "\n".join(rows)
