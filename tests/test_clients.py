@@ -125,7 +125,8 @@ def test_module_prefixed_id_imports_the_package():
 
 # ---------------- the shipped agents in plain stable-baselines3 ----------------
 
-SHIPPED = [("dagger_mpc", "BalArm-v0", 0), ("dagger_ensemble", "BalArmRandom-v0", 3)]
+SHIPPED = [("dagger_mpc", "BalArm-v0", 0), ("dagger_ensemble", "BalArmRandom-v0", 3),
+           ("dagger_rough", "BalArmRough-v0", 0)]
 
 
 @pytest.mark.parametrize("name, env_id, seed", SHIPPED)
@@ -150,7 +151,9 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     plain = ns["result"][0]
     assert type(ns["model"].policy) is ActorCriticPolicy     # a plain MlpPolicy: nothing of BalArm's inside
     pol = resolve_policy(d, env_id)
-    assert pol.actor is not None and pol.observation_kwargs == {"observe_action": True}
+    from agents import shipped_agent
+    seen = {k: v for k, v in shipped_agent(f"{env_id}/{name}").env_kwargs.items() if k.startswith("observe_")}
+    assert pol.actor is not None and pol.observation_kwargs == seen and seen["observe_action"] is True
     harness = evaluate(pol, env_id, 1, seed)["per_episode"][0]["return"]
     assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
     if env_id == "BalArm-v0":

@@ -264,7 +264,7 @@ def test_shipped_agents_by_name_with_their_files_and_scores():
     from agents import shipped_agent, shipped_agents
     from agents.policy import resolve_policy
     names = [a.name for a in shipped_agents()]
-    assert names == ["BalArm-v0/dagger_mpc", "BalArmRandom-v0/dagger_ensemble"]
+    assert names == ["BalArm-v0/dagger_mpc", "BalArmRandom-v0/dagger_ensemble", "BalArmRough-v0/dagger_rough"]
     a = shipped_agent("dagger_mpc")
     assert a == shipped_agent("BalArm-v0/dagger_mpc") and a.env_id == "BalArm-v0"
     assert {"model.zip", "vecnormalize.npz", "vecnormalize.pkl", "config.yml", "scores.json"} <= set(a.files)
@@ -286,7 +286,7 @@ def test_shipped_statistics_load_without_pickles_and_match_the_pickles(capsys):
     import balarm_env  # noqa: F401
     from agents import shipped_agent
     from agents.policy import resolve_policy
-    for name in ("BalArm-v0/dagger_mpc", "BalArmRandom-v0/dagger_ensemble"):
+    for name in ("BalArm-v0/dagger_mpc", "BalArmRandom-v0/dagger_ensemble", "BalArmRough-v0/dagger_rough"):
         a = shipped_agent(name)
         pol = resolve_policy(name, a.env_id)
         assert type(pol.obs_rms).__name__ == "_Stats"           # read from vecnormalize.npz
@@ -296,7 +296,7 @@ def test_shipped_statistics_load_without_pickles_and_match_the_pickles(capsys):
         make = lambda a=a: gym.make(a.env_id, **a.env_kwargs)    # noqa: E731
         ours, theirs = a.vecnormalize(DummyVecEnv([make])), VecNormalize.load(str(a.files["vecnormalize.pkl"]),
                                                                            DummyVecEnv([make]))
-        obs = np.random.default_rng(0).normal(size=(5, 26)).astype(np.float32) * 3
+        obs = np.random.default_rng(0).normal(size=(5, len(vn.obs_rms.mean))).astype(np.float32) * 3
         assert np.array_equal(ours.normalize_obs(obs), theirs.normalize_obs(obs))
         assert np.array_equal(ours.normalize_obs(obs)[0], pol.normalize(obs[0]))
         assert not ours.training and not ours.norm_reward
