@@ -397,7 +397,7 @@ def test_observe_ground_reads_the_ground_now_and_ahead_and_changes_nothing_else(
     o, _ = env.reset(seed=5)
     q, _ = plain.reset(seed=5)
     u = env.unwrapped
-    p, lag = u._engine.P[0], 0.4 / 0.4   # (h1 + h2) / v = 1 s: 100 control steps
+    p = u._engine.P[0]   # (h1 + h2) / v = 0.4 m / 0.4 m/s = 1 s: 100 control steps
     from baselines import make_controller
     c, st = make_controller("pi-hydraulic", plain), None
     front, rear = [], []
@@ -420,7 +420,6 @@ def test_observe_ground_reads_the_ground_now_and_ahead_and_changes_nothing_else(
     front, rear = np.array(front), np.array(rear)
     assert np.abs(front).max() > 1e-5   # (the road moves)
     np.testing.assert_allclose(rear[100:], front[:-100], rtol=1e-6, atol=1e-12)
-    assert lag == 1.0
     r = decode(o, u.config.params.fluid_max)
     assert r.ground_slope[0] == pytest.approx(_ground_entries(o, before)[0])
 

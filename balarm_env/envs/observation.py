@@ -9,6 +9,7 @@ env docstrings and the README carry :func:`markdown_table` (a test checks the RE
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -136,6 +137,13 @@ def shown_fields(observe_action: bool = False, observe_commands: int = 0, observ
     return ALL_FIELDS[:n] + (GROUND_FIELDS if observe_ground else ())
 
 
+@functools.cache
+def _layout(width: int) -> tuple[tuple[ObsField, ...], np.ndarray]:
+    """The fields and scales of a valid observation width (decode's, once per width: it runs every step)."""
+    fields = shown_fields(**observation_keywords(width))  # type: ignore[arg-type]
+    return fields, np.array([f.scale for f in fields])
+
+
 def observation_keywords(width: int) -> dict[str, object]:
     """The env keywords whose observation has ``width`` entries ({} for NOBS); ValueError for any other width."""
     ground = (width - NOBS) % 2 == 1   # (every width without the ground's NGROUND entries is NOBS + an even number)
@@ -224,8 +232,8 @@ def decode(obs: npt.ArrayLike, fluid_max: float) -> Readings:
         raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}) (or {NOBS_ACTION} entries with "
                          f"observe_action=True, {NOBS_ACTION} + 2k with observe_commands=k, {NGROUND} more with "
                          f"observe_ground=True), got {np.shape(obs)}")
-    fields = shown_fields(**kw)  # type: ignore[arg-type]
-    phys = o * np.array([f.scale for f in fields])
+    fields, scales = _layout(o.shape[1])
+    phys = o * scales
     values = {f.name: phys[:, i] for i, f in enumerate(fields)}
     values["fluid_mass"] = phys[:, O_FILL] * fluid_max
     values["preview_q1"] = values["q1"][:, None] + phys[:, O_PREVIEW_Q1:O_PREVIEW_Q1 + NPREVIEW]
