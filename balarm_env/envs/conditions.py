@@ -69,10 +69,11 @@ def _number(name: str, v: object) -> float:
     return float(v)
 
 
-def _nonneg(name: str, v: object, unit: str) -> float:
+def _nonneg(name: str, v: object, unit: str = "") -> float:
+    """``v`` as a float, or a one-line ValueError naming the keyword ``name`` (and its ``unit``)."""
     x = _number(name, v)
     if x < 0:
-        raise ValueError(f"{name} must be >= 0 {unit}, got {v!r}")
+        raise ValueError(f"{name} must be >= 0{' ' + unit if unit else ''}, got {v!r}")
     return x
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion
 from ..physics import kernel as K
-from .conditions import CONDITION_KEYWORDS, Levels, check_ground
+from .conditions import CONDITION_KEYWORDS, Levels, _nonneg, check_ground
 from .conditions import N_SENSORS as N_SENSORS  # (re-exported: the sensor entries' one home is .conditions)
 from .conditions import SENSOR_NAMES as SENSOR_NAMES
 from .observation import (
@@ -39,11 +39,6 @@ NC = _C_GROUND + 1   # (the real conditions' levels are per row: BatchEngine's R
 def _positive(name: str, v: object) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-
-
-def _nonneg(name: str, v: object) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
 
 
 def _sensor_sigmas(name: str, v: object) -> np.ndarray:
@@ -154,14 +149,14 @@ class EnvConfig:
             raise ValueError(f"action_delay must be a whole number of control steps from 0 to {MAX_ACTION_DELAY}, "
                              f"got {d!r}")
         object.__setattr__(self, "action_delay", int(d))
-        _nonneg("torque_lag", self.torque_lag)
+        _nonneg("torque_lag", self.torque_lag, "[s]")
         if 0 < self.torque_lag < self.substep:
             raise ValueError(f"torque_lag must be 0 (no lag) or at least the substep ({self.substep} s), the "
                              f"shortest lag the integrator resolves, got {self.torque_lag!r}")
         check_ground(self.road_class, self.speed, self.bump_height, self.bump_length)
         for name in ("speed", "bump_height", "bump_length"):
             object.__setattr__(self, name, float(getattr(self, name)))
-        _nonneg("push_torque", self.push_torque)
+        _nonneg("push_torque", self.push_torque, "[N m]")
 
     @property
     def n_substeps(self) -> int:
