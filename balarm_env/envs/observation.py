@@ -139,9 +139,12 @@ def shown_fields(observe_action: bool = False, observe_commands: int = 0, observ
 
 @functools.cache
 def _layout(width: int) -> tuple[tuple[ObsField, ...], np.ndarray]:
-    """The fields and scales of a valid observation width (decode's, once per width: it runs every step)."""
+    """The fields and scales of an observation width (decode's, once per width: it runs every step);
+    ValueError for a width no keywords give (not cached)."""
     fields = shown_fields(**observation_keywords(width))  # type: ignore[arg-type]
-    return fields, np.array([f.scale for f in fields])
+    scales = np.array([f.scale for f in fields])
+    scales.flags.writeable = False   # (shared by every call)
+    return fields, scales
 
 
 def observation_keywords(width: int) -> dict[str, object]:
@@ -222,17 +225,17 @@ def decode(obs: npt.ArrayLike, fluid_max: float) -> Readings:
     inverse of the encoder for every value inside its [low, high] bounds.
     """
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
-    kw: dict[str, object] | None = None
+    layout = None
     if o.ndim == 2:
         try:
-            kw = observation_keywords(o.shape[1])
+            layout = _layout(o.shape[1])
         except ValueError:
-            kw = None
-    if kw is None:
+            layout = None
+    if layout is None:
         raise ValueError(f"observation must have shape ({NOBS},) or (N, {NOBS}) (or {NOBS_ACTION} entries with "
                          f"observe_action=True, {NOBS_ACTION} + 2k with observe_commands=k, {NGROUND} more with "
                          f"observe_ground=True), got {np.shape(obs)}")
-    fields, scales = _layout(o.shape[1])
+    fields, scales = layout
     phys = o * scales
     values = {f.name: phys[:, i] for i, f in enumerate(fields)}
     values["fluid_mass"] = phys[:, O_FILL] * fluid_max
