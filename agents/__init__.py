@@ -13,6 +13,6 @@ from ._clash import check_siblings
 
 check_siblings()
 
-from .ship import ShippedAgent, shipped_agent, shipped_agents  # noqa: E402
+from .ship import ShippedAgent, shipped_agent, shipped_agents
 
 __all__ = ["ShippedAgent", "shipped_agent", "shipped_agents"]

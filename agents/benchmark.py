@@ -70,7 +70,7 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
     results = []
     for env_id, n in episodes.items():
         for name in BASELINES:
-            if name in MPCS + ("limit",) and not include_mpc:
+            if name in (*MPCS, "limit") and not include_mpc:
                 continue
             k = mpc_episodes(env_id, n) if name in MPCS else n
             if name == "limit" and env_id not in LIMIT_EPISODES:

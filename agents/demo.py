@@ -81,7 +81,7 @@ def held_arm(out: str) -> None:
         print(f"{k:<28}{cv[k]:>12.3f}{v:>12.2f}")
     print(f"static pitch {cv['static_pitch_rad']:.5f} rad; error torque at the pitched equilibrium "
           f"{cv['initial_error_torque_at_equilibrium_Nm']:.2f} N m")
-    eq, r = held_arm_episode()
+    _eq, r = held_arm_episode()
     os.makedirs(out, exist_ok=True)
     import matplotlib
     matplotlib.use("Agg")

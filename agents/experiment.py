@@ -73,7 +73,7 @@ class Setup:
 
 def resolve(hp: dict, n_envs_override: int | None = None) -> Setup:
     """Split a zoo entry into the algorithm's keyword arguments and the run's settings."""
-    import torch.nn as nn  # noqa: F401  (used by policy_kwargs strings)
+    import torch.nn as nn
     hp = dict(hp)
     n_timesteps = int(float(hp.pop("n_timesteps", 1e5)))
     n_envs = int(hp.pop("n_envs", 1))

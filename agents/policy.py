@@ -61,7 +61,7 @@ class MlpActor:
             return None
         acts = {nn.Tanh: "tanh", nn.ReLU: "relu"}
         layers: list[list[Any]] = []   # [weight, bias, activation name or None]
-        for m in list(pol.mlp_extractor.policy_net) + [pol.action_net]:
+        for m in [*list(pol.mlp_extractor.policy_net), pol.action_net]:
             if isinstance(m, nn.Linear):
                 layers.append([m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy(), None])
             elif type(m) in acts and layers and layers[-1][2] is None:

@@ -44,7 +44,7 @@ import yaml
 from . import runguard
 from ._args import nonneg_int, pos_int
 from .checkpoints import atomic_save, atomic_write, cut_monitor, load_newest_complete, save_checkpoint
-from .experiment import (  # noqa: F401
+from .experiment import (
     ALGOS,
     EVAL_SEED0,
     OFF_POLICY,

@@ -107,7 +107,7 @@ def _secrets(url: str) -> list[str]:
         pw = make_url(url).password
         if pw:
             out.append(str(pw))
-    except Exception:  # noqa: BLE001 - any URL SQLAlchemy cannot read: our own split above still applies
+    except Exception:
         pass
     import re
     whole = {*out, *map(unquote, out)}

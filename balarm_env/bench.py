@@ -53,7 +53,7 @@ def time_single(env: gym.Env[Any, Any], n_steps: int, seed: int = 0) -> float:
     if hasattr(space, "n"):
         actions = rng.integers(0, space.n, n_steps)
     else:
-        actions = rng.uniform(space.low, space.high, (n_steps,) + space.shape).astype(space.dtype)
+        actions = rng.uniform(space.low, space.high, (n_steps, *space.shape)).astype(space.dtype)
     env.reset(seed=seed)
     total = 0.0
     step = env.step
@@ -74,7 +74,7 @@ def time_vector(venv: gym.vector.VectorEnv[Any, Any, Any], n_steps: int, seed: i
     if hasattr(space, "n"):
         actions = rng.integers(0, space.n, (n_steps, n))
     else:
-        actions = rng.uniform(space.low, space.high, (n_steps, n) + space.shape).astype(space.dtype)
+        actions = rng.uniform(space.low, space.high, (n_steps, n, *space.shape)).astype(space.dtype)
     venv.reset(seed=seed)
     venv.step(actions[0])
     t0 = time.perf_counter()

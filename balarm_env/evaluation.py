@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import balarm_env  # noqa: F401  (registers the ids)
+import balarm_env
 from balarm_env.envs.core import failure_name
 from balarm_env.physics import DEFAULT_DT as DT
 

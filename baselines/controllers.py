@@ -223,7 +223,7 @@ def lowpass_coefficients(cutoff_hz, dt: float = DT) -> tuple[np.ndarray, ...]:
 
 def lowpass_rest(x0, coeffs) -> tuple[np.ndarray, np.ndarray]:
     """The filter's two states (transposed direct form II) at rest on a constant input ``x0``."""
-    b0, b1, b2, a1, a2 = coeffs
+    _b0, b1, b2, a1, a2 = coeffs
     z2 = (b2 - a2) * x0
     return (b1 - a1) * x0 + z2, z2
 
@@ -395,7 +395,7 @@ class ModelBased(Controller):
         n = r.n
         tau = np.zeros(n)
         valve = np.zeros(n)
-        h = np.array((0.0,) + PREVIEW_TIMES)
+        h = np.array((0.0, *PREVIEW_TIMES))
         hp = PREVIEW_TIMES[0]   # spacing of the preview samples (uniform, from t) [s]
         q1p = np.column_stack([r.q1, r.preview_q1])
         q2p = np.column_stack([r.q2, r.preview_q2])

@@ -129,7 +129,7 @@ def table2(runs: dict, title: str = "") -> dict:
             f"{SETTLE_THRESHOLD} N·m")
     summary = (f"the paper's claim holds for {', '.join(holds) or 'no row'}; fails for {', '.join(fails) or 'no row'}; "
                f"equal for {', '.join(equal) or 'no row'}")
-    notes = list(NOTES) + [f"Measured with {cond}: {summary}."]
+    notes = [*list(NOTES), f"Measured with {cond}: {summary}."]
     return {"title": title, "conditions": cond, "rows": out, "summary": summary,
             "paper_claim_holds": not fails and not equal,
             "holds_for": holds, "fails_for": fails, "equal_for": equal,

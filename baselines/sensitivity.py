@@ -157,11 +157,11 @@ def summarize(res: dict) -> dict:
             v = {k: np.asarray(a)[j] for k, a in case.items()}
             both = (fixed["failures"] == 0) & (v["failures"] == 0)
             row: dict[str, Any]   # counts, and per metric a dict of verdict counts
-            row = {"gain_sets": int(len(both)), "both_ran": int(both.sum()),
+            row = {"gain_sets": len(both), "both_ran": int(both.sum()),
                    "varied_failed_only": int(((fixed["failures"] == 0) & (v["failures"] > 0)).sum()),
                    "fixed_never_settles": int((both & (fixed["settle_s"] >= horizon)).sum()),
                    "varied_never_settles": int((both & (v["settle_s"] >= horizon)).sum())}
-            for m in CLAIM_METRICS + ("rms_pitch",):
+            for m in (*CLAIM_METRICS, "rms_pitch"):
                 verdicts = [verdict(a, b) for a, b in zip(v[m][both], fixed[m][both])]
                 row[m] = {w: verdicts.count(w) for w in ("holds", "fails", "equal")}
             settles = both & (fixed["settle_s"] < horizon)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -217,9 +218,9 @@ def test_policy_kwargs_rejected_for_a_saved_agent():
 
 
 def test_controller_gain_errors_name_the_controller():
-    with pytest.raises(ValueError, match="gain deadband of controller 'pi-hydraulic'.*finite"):
+    with pytest.raises(ValueError, match=r"gain deadband of controller 'pi-hydraulic'.*finite"):
         make_controller("pi-hydraulic", deadband=float("nan"))
-    with pytest.raises(TypeError, match="'pi-hydraulic-lp'.*cutoff_hz"):
+    with pytest.raises(TypeError, match=r"'pi-hydraulic-lp'.*cutoff_hz"):
         make_controller("pi-hydraulic-lp", cutof_hz=1.0)
 
 
@@ -344,7 +345,7 @@ def test_sensitivity_sweep_small_grid(tmp_path):
     grid = {"kp": [100.0, 800.0], "kd": [20.0, 160.0], "kp_t": [0.0], "ki_t": [0.01]}
     res = S.sweep(grid, deadbands=[0.5, 1.0], cutoffs=(0.5,))
     assert len(res["fixed"]["settle_s"]) == 4 and np.shape(res["hydraulic"]["settle_s"]) == (2, 4)
-    i = [k for k in range(4) if (res["pi"]["kp"][k], res["pi"]["kd"][k]) == (800.0, 160.0)][0]
+    i = next(k for k in range(4) if (res["pi"]["kp"][k], res["pi"]["kd"][k]) == (800.0, 160.0))
     assert res["fixed"]["settle_s"][i] == pytest.approx(PIN_STIFF_FIXED_SETTLE_S)        # regression pins
     assert res["hydraulic"]["settle_s"][0][i] == pytest.approx(PIN_STIFF_HYDRAULIC_SETTLE_S)
     from balarm_env.evaluation import run_episode  # the fixed case by the plain harness
@@ -366,7 +367,7 @@ def test_sensitivity_sweep_small_grid(tmp_path):
 
 def test_harness_applies_the_policys_observation_keywords_and_times_decisions():
     class Wide:
-        observation_kwargs = {"observe_action": True}
+        observation_kwargs: ClassVar[dict] = {"observe_action": True}
 
         def predict(self, obs, state=None, episode_start=None, deterministic=True):
             assert obs.shape == (26,)          # the env was made with observe_action=True

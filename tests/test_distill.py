@@ -19,7 +19,7 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     from agents.distill import main, make_student
     from agents.policy import load_policy
     run = tmp_path / "dagger"
-    assert main(TINY + ["--rounds", "1", "--out", str(run), "--workers", "2"]) == 0
+    assert main([*TINY, "--rounds", "1", "--out", str(run), "--workers", "2"]) == 0
     lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1] and [ln["labels"] for ln in lines] == [80, 120]
     assert lines[0]["beta"] == 1.0 and lines[1]["beta"] == 0.5
@@ -40,7 +40,7 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     assert cfg["distill"]["rounds_done"] == 2 and cfg["residual"] is None
     assert cfg["env_kwargs"] == {"observe_action": True} and cfg["distill"]["label_iterations"] == 2
     # resume: one more round, appended to the same data and progress
-    assert main(TINY + ["--rounds", "2", "--out", str(run), "--resume"]) == 0
+    assert main([*TINY, "--rounds", "2", "--out", str(run), "--resume"]) == 0
     lines = [json.loads(x) for x in (run / "progress.json").read_text().splitlines()]
     assert [ln["round"] for ln in lines] == [0, 1, 2] and lines[-1]["labels"] == 160
 

@@ -87,12 +87,12 @@ def test_a_rerun_reuses_the_members_fitted_alike_and_refuses_others(run, tmp_pat
     base = [str(run), "--fits", "1", "--epochs", "2", "--eval-episodes", "0", "--out", str(out)]
     assert main(base) == 0
     blob = (out / "fit_1.zip").read_bytes()
-    assert main(base[:2] + ["2"] + base[3:]) == 2                                 # an existing output: refused
+    assert main([*base[:2], "2", *base[3:]]) == 2                                 # an existing output: refused
     assert "--resume" in capsys.readouterr().err
-    assert main(base[:2] + ["2"] + base[3:] + ["--resume"]) == 0                  # one more member: fit 1 reused
+    assert main([*base[:2], "2", *base[3:], "--resume"]) == 0                  # one more member: fit 1 reused
     assert (out / "fit_1.zip").read_bytes() == blob and (out / "fit_2.zip").exists()
     assert [json.loads(x)["seed"] for x in (out / "fits.json").read_text().splitlines()] == [1, 2]
-    assert main(base[:4] + ["3"] + base[5:] + ["--resume"]) == 2
+    assert main([*base[:4], "3", *base[5:], "--resume"]) == 2
     assert "fitted with" in capsys.readouterr().err
     assert (out / "fit_1.zip").read_bytes() == blob                              # nothing overwritten
     inv = [json.loads(x) for x in (out / "invocations.json").read_text().splitlines()]

@@ -72,7 +72,7 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
         # actions inside and outside [-1, 1] (clipped), then a push that tips the base over the pitch limit
         a = rng.uniform(-1.5, 1.5, env.action_space.shape) if k < 60 else np.full(env.action_space.shape, 1.0)
         a = a.astype(np.float32)
-        _, r, te, tr, info = env.step(a)
+        _, r, te, _tr, info = env.step(a)
         failing = te and FAILURES[info["failure_code"]] == "pitch_limit"
         # info's pitch and bounce are the true state's: theta, and y less the start's static bounce
         assert info["pitch"] == X[0, K.X_TH]

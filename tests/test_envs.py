@@ -68,7 +68,7 @@ def test_reward_is_sum_of_parts(env_id):
     saw_failure = False
     for k in range(300):
         a = np.full(env.action_space.shape, 0.3 if k < 150 else 1.0, np.float32)
-        _, r, te, tr, info = env.step(a)
+        _, r, te, _tr, info = env.step(a)
         assert r == sum(info[p] for p in parts)
         assert all(info[p] <= 0 for p in parts)
         if te:
@@ -81,7 +81,7 @@ def test_reward_is_sum_of_parts(env_id):
 
 def test_passive_penalty_is_order_one():
     env = gym.make("BalArm-v0")
-    _, info = env.reset(seed=0)
+    _, _info = env.reset(seed=0)
     hold = env.unwrapped._engine.act[0, 0]
     _, r, *_ = env.step(np.array([hold, 0.0], np.float32))
     assert 0.3 < -r < 3.0
@@ -91,7 +91,7 @@ def test_non_finite_state_never_reaches_observation_or_reward():
     env = gym.make("BalArm-v0")
     obs0, _ = env.reset(seed=0)
     env.unwrapped._engine.X[0, 1] = np.nan
-    obs, r, te, tr, info = env.step(np.zeros(2, np.float32))
+    obs, r, te, _tr, info = env.step(np.zeros(2, np.float32))
     assert te and FAILURES[info["failure_code"]] == "non_finite"
     assert np.isfinite(obs).all() and np.array_equal(obs, obs0)
     assert r == -env.unwrapped.config.failure_penalty
@@ -261,7 +261,7 @@ def test_observe_commands_show_the_commands_sent_newest_first_and_change_nothing
         a = rng.uniform(-1.5, 1.5, 2).astype(np.float32)
         s0, s1 = plain.step(a), wide.step(a)
         assert np.array_equal(s0[0], s1[0][:NOBS_ACTION]) and s0[1:4] == s1[1:4] and s0[4] == s1[4]
-        sent = [np.clip(a, -1, 1)] + sent[:-1]
+        sent = [np.clip(a, -1, 1), *sent[:-1]]
         assert np.array_equal(s1[0][O_CMDS:], np.concatenate(sent))
         assert np.array_equal(s1[0][NOBS_ACTION - 2:NOBS_ACTION], sent[delay])   # the applied one: d + 1 old
         assert wide.observation_space.contains(s1[0])

@@ -7,6 +7,7 @@ and size; the RK4 step against a tight reference with the ground moving; Rough's
 vector = single and both env checkers."""
 from __future__ import annotations
 
+import itertools
 import math
 
 import gymnasium as gym
@@ -148,7 +149,7 @@ def test_the_rear_support_sees_the_fronts_ground_delayed(speed):
     d = disturbance_row(lv, 123, WIDTH)
     lag = (p[K.P_H1] + p[K.P_H2]) / speed
     for t in np.linspace(0.0, 10.0, 2001):
-        g1, g1d, g2, g2d, _ = K.ground_at(d, float(t), p)
+        _g1, _g1d, g2, g2d, _ = K.ground_at(d, float(t), p)
         f1, f1d, _, _, _ = K.ground_at(d, float(t - lag), p)
         assert abs(g2 - f1) < 1e-12 and abs(g2d - f1d) < 1e-10, t
     # the rate is the height's time derivative (central differences, away from the bump's kinks)
@@ -173,14 +174,14 @@ def test_the_generated_profile_has_its_iso8608_psd_within_10_percent(road_class)
     d = disturbance_row(Levels(road_class=road_class, speed=1.0), 7, WIDTH)
     L = ROAD_SAMPLES * ROAD_SPACING
     ds = 0.01
-    n_pts = int(round(L / ds))
+    n_pts = round(L / ds)
     s0 = 10.0   # (beyond the fade-in)
     g = np.array([K.ground_at(d, s0 + j * ds, p)[0] for j in range(n_pts)])
     spec = np.fft.rfft(g)
     n = np.arange(len(spec)) / L
     psd = 2.0 * np.abs(spec) ** 2 / (n_pts ** 2) * L   # one-sided, [m^3]
     edges = np.geomspace(ROAD_BAND[0] * 1.2, ROAD_BAND[1] * 0.98, 11)
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in itertools.pairwise(edges):
         band = (n >= lo) & (n < hi)
         assert band.sum() >= 1
         ratio = psd[band].mean() / road_psd(road_class, n[band]).mean()
@@ -200,7 +201,7 @@ def test_the_road_table_is_the_sum_of_its_harmonics():
     s = 3.3
     val = (spec[0].real + 2 * np.sum((spec[1:] * np.exp(2j * np.pi * k[1:] * s / L)).real)) / ROAD_SAMPLES
     der = 2 * np.sum((spec[1:] * 2j * np.pi * k[1:] / L * np.exp(2j * np.pi * k[1:] * s / L)).real) / ROAD_SAMPLES
-    j = int(round(s / ROAD_SPACING))
+    j = round(s / ROAD_SPACING)
     assert abs(val - h[j]) < 1e-12 and abs(der - slope[j]) < 1e-10
     # the class's RMS from the PSD integral over the band
     rms = math.sqrt(ROAD_CLASSES["C"] * 0.1 ** 2 * (1 / ROAD_BAND[0] - 1 / ROAD_BAND[1]))
@@ -319,8 +320,8 @@ def test_rough_refuses_fixed_levels_and_scales_its_own():
         gym.make("BalArmRandom-v0", condition_scale=1.0)
     off = gym.make("BalArmRough-v0", condition_scale=0.0)
     ref = gym.make("BalArmRandom-v0")
-    o1, _ = off.reset(seed=4)
-    o2, _ = ref.reset(seed=4)
+    _o1, _ = off.reset(seed=4)
+    _o2, _ = ref.reset(seed=4)
     assert not off.unwrapped.levels.random and off.unwrapped.levels.action_delay == 0
     assert off.unwrapped.task.plan == ref.unwrapped.task.plan
 

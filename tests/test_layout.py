@@ -101,7 +101,7 @@ def test_env_keyword_defaults_live_in_env_config_and_the_docs_show_them():
         else:
             assert rows[name] == f"{type(default).__name__}()", name
     # the env takes exactly these keywords (plus render_mode) and names them when given another
-    with pytest.raises(TypeError, match="valid keywords.*pitch_weight"):
+    with pytest.raises(TypeError, match=r"valid keywords.*pitch_weight"):
         gym.make("BalArm-v0", pitch_wieght=2.0)
     assert gym.make("BalArm-v0", pitch_weight=2.0).unwrapped.config.pitch_weight == 2.0
 

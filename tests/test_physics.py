@@ -379,7 +379,7 @@ def test_profile_derivatives_agree(shape):
                       [Segment(1.0, 3.5, -0.2, 0.5, shape)])
     h = 1e-5
     for t in np.linspace(0, 5, 97):
-        q, qd, qdd = plan.evaluate(t)
+        _q, qd, qdd = plan.evaluate(t)
         qp, qdp, _ = plan.evaluate(t + h)
         qm, qdm, _ = plan.evaluate(t - h)
         np.testing.assert_allclose(qd, (qp - qm) / (2 * h), atol=1e-6)
@@ -506,6 +506,6 @@ def test_energy_function_includes_all_terms():
     q2[0] += 1e-4
     E2 = mechanical_energy(q2, np.zeros(5), 5.0, P)
     dE = (E2 - E1) / 1e-4
-    b = bias_forces(q + [5e-5, 0, 0, 0, 0], np.zeros(5), 5.0, P)
+    b = bias_forces([*q, 5e-05, 0, 0, 0, 0], np.zeros(5), 5.0, P)
     fy = P.spring_k1 * (q[0] + 5e-5 + P.spring_h1 * q[1]) + P.spring_k2 * (q[0] + 5e-5 - P.spring_h2 * q[1])
     assert dE == pytest.approx(b[0] + fy, rel=1e-6)

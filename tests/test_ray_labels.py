@@ -94,8 +94,8 @@ def test_ensemble_on_ray_fits_the_same_members_as_the_worker_processes(runs):
 @pytest.mark.slow
 @needs_ray
 def test_a_failed_ray_task_ends_the_command_in_one_line(tmp_path):
-    bad = ARGS[:ARGS.index("--teacher-kwargs") + 1] + ['{"no_such_option": 1}'] + \
-        ARGS[ARGS.index("--teacher-kwargs") + 2:]
+    at = ARGS.index("--teacher-kwargs")
+    bad = [*ARGS[:at + 1], '{"no_such_option": 1}', *ARGS[at + 2:]]
     t0 = time.perf_counter()
     r = _run(DISTILL + bad + ["--eval-episodes", "0", "--workers", "2", "--ray-address", "local",
                               "--out", str(tmp_path / "d")], timeout=300)
@@ -113,7 +113,7 @@ def _alive(procs) -> list:
         try:
             if p.is_running() and p.status() != "zombie":
                 out.append(f"{p.pid} {p.name()}")
-        except Exception:   # noqa: BLE001 - gone meanwhile
+        except Exception:
             pass
     return out
 
@@ -153,8 +153,8 @@ def test_a_stop_cancels_the_ray_tasks_and_shuts_the_private_instance_down(tmp_pa
 
 def _cmd(p) -> list[str]:
     try:
-        return p.cmdline() + [p.name()]
-    except Exception:   # noqa: BLE001
+        return [*p.cmdline(), p.name()]
+    except Exception:
         return []
 
 

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import balarm_env  # noqa: F401
+import balarm_env
 from balarm_env.envs import FAILURES
 from conftest import ROOT
 
@@ -65,7 +65,7 @@ def test_stiff_springs_are_refused_with_the_substep_that_works():
     stiff.reset(seed=0)
     hold = stiff.unwrapped._engine.act[0].copy()
     for _ in range(100):
-        obs, r, te, tr, info = stiff.step(hold.astype(np.float32))
+        obs, r, te, _tr, _info = stiff.step(hold.astype(np.float32))
         assert np.isfinite(obs).all() and np.isfinite(r) and not te
 
 
@@ -73,7 +73,7 @@ def test_a_state_that_leaves_the_physical_range_is_a_failure_not_a_huge_reward()
     env = gym.make("BalArm-v0")
     obs0, _ = env.reset(seed=0)
     env.unwrapped._engine.X[0, 1] = 2.0            # the base pitched past 90°: no half car does that
-    obs, r, te, tr, info = env.step(np.zeros(2, np.float32))
+    obs, r, te, _tr, info = env.step(np.zeros(2, np.float32))
     assert te and FAILURES[info["failure_code"]] == "diverged"
     assert r == -env.unwrapped.config.failure_penalty and np.array_equal(obs, obs0)
 
@@ -105,9 +105,9 @@ def test_bad_values_name_the_option(make, reset, match):
 
 
 def test_task_ranges_errors_name_the_field():
-    with pytest.raises(ValueError, match="task_ranges.payload_range must be a \\(low, high\\) pair"):
+    with pytest.raises(ValueError, match=r"task_ranges.payload_range must be a \(low, high\) pair"):
         gym.make("BalArmRandom-v0", task_ranges={"payload_range": 3})
-    with pytest.raises(TypeError, match="no field.*payload_rng.*payload_range"):
+    with pytest.raises(TypeError, match=r"no field.*payload_rng.*payload_range"):
         gym.make("BalArmRandom-v0", task_ranges={"payload_rng": (0, 1)})
 
 
@@ -199,11 +199,11 @@ def test_negative_seeds_and_counts_are_refused(args, match):
 def test_evaluate_checks_its_json_path_before_running(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
-    r = subprocess.run(CLI + ["evaluate", "--policy", "passive", "--episodes", "50", "--json",
-                              str(blocker / "out.json")], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    r = subprocess.run([*CLI, "evaluate", "--policy", "passive", "--episodes", "50", "--json",
+                        str(blocker / "out.json")], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "is not a directory" in r.stderr, r.stderr
     assert "| policy |" not in r.stdout              # refused before any episode ran
-    r = subprocess.run(CLI + ["evaluate", "--policy", "passive", "--json", str(tmp_path)], capture_output=True,
+    r = subprocess.run([*CLI, "evaluate", "--policy", "passive", "--json", str(tmp_path)], capture_output=True,
                        text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "is a directory" in r.stderr
 

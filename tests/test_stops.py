@@ -104,7 +104,7 @@ def test_a_stop_in_the_first_steps_saves_a_checkpoint_and_resumes(tmp_path):
     assert rc == 143 and "corrupt" not in out and "Traceback" not in out, out[-4000:]
     assert "SIGTERM: saving a checkpoint at 1 timesteps" in out and "checkpoint saved" in out, out[-4000:]
     assert _checkpoints(run) == [1] and _complete_zip(run / "checkpoints" / "ckpt_1_steps.zip")
-    _ok(_run(TRAIN + ["--resume", str(run), "--timesteps", "64", "--no-progress"], env=env))
+    _ok(_run([*TRAIN, "--resume", str(run), "--timesteps", "64", "--no-progress"], env=env))
     assert (run / "model.zip").exists()
 
 
@@ -135,7 +135,7 @@ def test_sigkill_in_the_final_save_leaves_no_partial_model_and_resume_finishes(t
     assert not (run / "model.zip").exists() and not list(run.rglob("*.tmp"))
     stale = run / "checkpoints" / "ckpt_replay_buffer_9_steps.pkl.tmp"   # as a killed writer leaves one
     stale.write_bytes(b"x" * 2048)
-    r = _ok(_run(TRAIN + ["--resume", str(run), "--no-progress"]))
+    r = _ok(_run([*TRAIN, "--resume", str(run), "--no-progress"]))
     assert "removed a stale temporary file" in r.stdout and not stale.exists(), r.stdout
     assert _complete_zip(run / "model.zip")
 
@@ -167,13 +167,13 @@ def test_a_second_process_on_a_run_directory_is_refused_naming_the_holder(tmp_pa
                   pause_at="checkpoint:2")             # it holds the directory, with one checkpoint written
     try:
         first.wait_line("balarm: paused at checkpoint")
-        r = _run(TRAIN + ["--resume", str(run), "--no-progress"])
+        r = _run([*TRAIN, "--resume", str(run), "--no-progress"])
         assert r.returncode == 2, (r.stdout, r.stderr)
         assert f"is in use by pid {first.p.pid} on {socket.gethostname()}, started 20" in r.stderr, r.stderr
     finally:
         first.kill()
     # the holder is gone (SIGKILL: its flock went with it): the next process takes the lock over, saying so
-    r = _ok(_run(TRAIN + ["--resume", str(run), "--timesteps", "64", "--no-progress"]))
+    r = _ok(_run([*TRAIN, "--resume", str(run), "--timesteps", "64", "--no-progress"]))
     assert f"taking over the lock of pid {first.p.pid}" in r.stdout, r.stdout
 
 
@@ -195,8 +195,8 @@ def _same(a: dict, b: dict) -> None:
         assert a[k] == b[k], (k, a[k], b[k])
 
 
-ARGS = TINY[:TINY.index("--eval-episodes")] + ["--eval-episodes", "1", "--max-steps", "30"] + \
-    TINY[TINY.index("--eval-episodes") + 2:]
+ARGS = [*TINY[:TINY.index("--eval-episodes")], "--eval-episodes", "1", "--max-steps", "30",
+        *TINY[TINY.index("--eval-episodes") + 2:]]
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +282,7 @@ def test_resume_after_sigkill_replays_nothing_into_monitor_and_redoes_a_missed_e
     assert list(np.load(run / "best" / "evaluations.npz")["timesteps"]) == [300]   # due after the checkpoint
     rows_before = (run / "monitor.csv").read_text().splitlines()[2:]
     assert sum(int(float(r.split(",")[1])) for r in rows_before) > 200             # episodes after it
-    r = _ok(_run(TRAIN + ["--resume", str(run), "--no-progress"]))
+    r = _ok(_run([*TRAIN, "--resume", str(run), "--no-progress"]))
     assert "monitor.csv: dropped" in r.stdout, r.stdout
     rows = [ln.split(",") for ln in (run / "monitor.csv").read_text().splitlines()[2:]]
     steps = [int(float(x[1])) for x in rows]

@@ -294,7 +294,7 @@ def test_loading_bad_models_gives_clear_errors(tmp_path):
     nocfg = tmp_path / "nocfg"
     nocfg.mkdir()
     (nocfg / "model.zip").write_bytes(b"PK\x05\x06" + b"\0" * 18)   # an empty zip: no config, no SB3 data
-    with pytest.raises(ValueError, match="cannot read the policy class.*give --algo"):
+    with pytest.raises(ValueError, match=r"cannot read the policy class.*give --algo"):
         load_policy(nocfg)
     # a real model, trained on the fixed-mass env (1 action), does not fit BalArm-v0 (2 actions)
     run = tmp_path / "fm"

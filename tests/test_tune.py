@@ -38,7 +38,7 @@ def test_a_failed_pg_start_raises_with_the_log_and_cleans_up(monkeypatch):
     monkeypatch.setattr(pg_server, "_binary", lambda name: "false" if name == "createdb" else real(name))
     monkeypatch.setattr(pg_server.time, "sleep", lambda s: None)
     server = pg_server.Server()
-    with pytest.raises(RuntimeError, match="(?s)createdb failed 50 times.*server log:"):
+    with pytest.raises(RuntimeError, match=r"(?s)createdb failed 50 times.*server log:"):
         server.start()
     assert not os.path.exists(server.dir)
     deadline = time.time() + 30            # no server left listening on its port
@@ -83,13 +83,13 @@ def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path)
     env = dict(os.environ, BALARM_TUNE_HEARTBEAT_S="1")
     study = "two-workers"
     out = tmp_path / "best.yml"
-    common = TUNE + ["--storage", pg_url, "--study", study, "--out", str(out)]
+    common = [*TUNE, "--storage", pg_url, "--study", study, "--out", str(out)]
     # the test's own storage first: its tables then exist before the test polls (the two workers still
     # race each other to create the study, which `balarm tune` retries)
     optuna.storages.RDBStorage(pg_url)
-    a = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+    a = subprocess.Popen([*common, "--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
-    b = subprocess.Popen(common + ["--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
+    b = subprocess.Popen([*common, "--trials", "6"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
     # kill worker b in the middle of a trial: wait until two trials run at once, then SIGKILL b
     try:
@@ -118,15 +118,15 @@ def test_two_workers_share_a_postgres_study_and_survive_a_kill(pg_url, tmp_path)
 
 
 def test_sqlite_is_refused_with_alternatives(tmp_path):
-    r = subprocess.run(TUNE + ["--storage", f"sqlite:///{tmp_path}/o.db", "--study", "x", "--trials", "1"],
+    r = subprocess.run([*TUNE, "--storage", f"sqlite:///{tmp_path}/o.db", "--study", "x", "--trials", "1"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert "SQLite" in r.stderr and "journal:" in r.stderr and "postgresql://" in r.stderr
 
 
 def test_unreachable_storage_gives_clear_error():
-    r = subprocess.run(TUNE + ["--storage", "postgresql://u:secret@127.0.0.1:1/db", "--study", "x",
-                               "--trials", "1"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([*TUNE, "--storage", "postgresql://u:secret@127.0.0.1:1/db", "--study", "x", "--trials", "1"],
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert "cannot open the storage" in r.stderr and "server running" in r.stderr
     assert "secret" not in r.stderr                                   # the password is not printed
@@ -138,8 +138,8 @@ def test_journal_storage_single_machine_and_its_best_yml_trains(tmp_path):
     import yaml
     log = tmp_path / "optuna.log"
     best_yml = tmp_path / "best.yml"
-    r = subprocess.run(TUNE + ["--storage", f"journal:{log}", "--study", "j", "--trials", "2", "--out",
-                               str(best_yml)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([*TUNE, "--storage", f"journal:{log}", "--study", "j", "--trials", "2", "--out",
+                        str(best_yml)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert log.exists() and best_yml.exists()
     import optuna
@@ -192,10 +192,10 @@ def test_two_workers_share_a_journal_and_survive_a_kill(tmp_path):
     log = tmp_path / "optuna.log"
     study = "journal-two"
     out = tmp_path / "best.yml"
-    common = TUNE + ["--storage", f"journal:{log}", "--study", study, "--out", str(out)]
-    a = subprocess.Popen(common + ["--trials", "6"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    common = [*TUNE, "--storage", f"journal:{log}", "--study", study, "--out", str(out)]
+    a = subprocess.Popen([*common, "--trials", "6"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True)
-    b = subprocess.Popen(common + ["--trials", "6"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+    b = subprocess.Popen([*common, "--trials", "6"], cwd=tmp_path, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
 
     def trials():
@@ -226,7 +226,7 @@ def test_two_workers_share_a_journal_and_survive_a_kill(tmp_path):
 
 
 def test_journal_path_that_is_a_directory_is_refused(tmp_path):
-    r = subprocess.run(TUNE + ["--storage", f"journal:{tmp_path}", "--study", "x", "--trials", "1"],
+    r = subprocess.run([*TUNE, "--storage", f"journal:{tmp_path}", "--study", "x", "--trials", "1"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()

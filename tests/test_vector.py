@@ -154,7 +154,7 @@ def test_same_step_autoreset_mode():
     v = BalArmVectorEnv(balarm_env.envs.BalArmEnv, 2, autoreset_mode="SameStep")
     v.reset(seed=0)
     for _ in range(40):
-        obs, r, te, tr, info = v.step(np.array([[1.0, 0.0], [0.0, 0.0]]))
+        obs, _r, te, _tr, info = v.step(np.array([[1.0, 0.0], [0.0, 0.0]]))
         if te.any():
             break
     assert te[0] and info["_final_obs"][0] and not info["_final_obs"][1]

@@ -259,7 +259,7 @@ class ray_tasks:
                 for ref in list(self.pending):
                     try:
                         self._ray.cancel(ref, force=True)
-                    except Exception:   # noqa: BLE001 - a task that finished meanwhile
+                    except Exception:
                         pass
         finally:
             self.pending.clear()

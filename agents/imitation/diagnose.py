@@ -71,7 +71,7 @@ def diagnose(student_path: str, env_id: str = "BalArmRandom-v0", episodes: int =
         agg = res["aggregate"]
         rows.append({"policy": label, "rms_pitch": agg["rms_pitch"]["mean"],
                      "rms_pitch_after_1s": agg["rms_pitch_after_1s"]["mean"], "return": agg["return"]["mean"],
-                     "failures": int(round(agg["failures"]["mean"] * episodes)),
+                     "failures": round(agg["failures"]["mean"] * episodes),
                      "per_episode_rms_pitch": [m["rms_pitch"] for m in res["per_episode"]]})
     return rows
 

@@ -185,7 +185,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         loss = fit(model, norm_k, obs_k, acts_k, epochs=args.epochs, batch=args.batch_size, seed=args.seed + k)
         config = {"algo": "ppo", "env_id": args.env, "env_kwargs": env_kwargs, "seed": args.seed, "normalize": True,
                   "residual": None, "distill": {"teacher": args.teacher, "teacher_kwargs": teacher_kwargs,
-                                                "rounds_done": k + 1, "labels": int(len(obs_k)),
+                                                "rounds_done": k + 1, "labels": len(obs_k),
                                                 "train_seed0": seed0, "net_width": args.net_width,
                                                 "noise": args.noise, "label_iterations": args.label_iterations}}
         commit = runguard.Commit(run, f"round-{k}")
@@ -196,13 +196,13 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         is_best = score is not None and is_better(score[args.best_by], best, args.best_by)
         if is_best:
             stage_best(commit)
-        line = {"round": k, "beta": beta, "labels": int(len(obs_k)), "fit_mse": loss,
+        line = {"round": k, "beta": beta, "labels": len(obs_k), "fit_mse": loss,
                 "eval_episodes": args.eval_episodes, "rollout_return_mean": float(np.mean(rets)), "eval": score,
                 "best": is_best, "round_s": round(time.perf_counter() - t0, 1),
                 "wall_s": round(time.perf_counter() - wall0, 1)}
         before = progress.read_text() if progress.exists() else ""
         commit.write_text("progress.json", before + json.dumps(line) + "\n")
-        commit.write_text("timing.json", json.dumps({"labels": int(len(obs_k)), "rounds_done": k + 1,
+        commit.write_text("timing.json", json.dumps({"labels": len(obs_k), "rounds_done": k + 1,
                                                      "wall_s": line["wall_s"]}))
         with runguard.critical():
             commit.apply()      # the round is saved in every file, or (a kill before this) in none

@@ -51,7 +51,7 @@ _LRS = (1e-3, 3e-4, 1e-4)   # a fresh member's learning rate over its epochs' ha
 
 def _stages(epochs: int) -> list[tuple[int, float]]:
     e = [epochs // 2, epochs // 4]
-    return [(n, lr) for n, lr in zip(e + [epochs - sum(e)], _LRS) if n > 0]
+    return [(n, lr) for n, lr in zip([*e, epochs - sum(e)], _LRS) if n > 0]
 
 
 def fit_member(env, normalize, obs: np.ndarray, acts: np.ndarray, seed: int, net_width: int, epochs: int,
@@ -87,7 +87,7 @@ def merge(models, env):
         raise ValueError(f"the members' policies differ (widths, activation, observation and action shapes): {arch}; "
                          "merge only students of the same run")
     K = len(models)
-    widths, act_fn, _, _ = arch[0]
+    widths, _act_fn, _, _ = arch[0]
     kw = dict(models[0].policy_kwargs)
     kw["net_arch"] = {"pi": [w * K for w in widths], "vf": list(kw["net_arch"]["vf"])}
     new = PPO("MlpPolicy", env, seed=0, device="cpu", verbose=0, n_steps=models[0].n_steps,

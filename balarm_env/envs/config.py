@@ -114,7 +114,7 @@ class EnvConfig:
             # (torchrl retries without 'frameskip' when it reads it), followed by the valid names
             what = (f"an unexpected keyword argument {unknown[0]!r}" if len(unknown) == 1 else
                     "unexpected keyword arguments " + ", ".join(repr(u) for u in unknown))
-            raise TypeError(f"{env_name}.__init__() got {what}; valid keywords: {['render_mode'] + names}")
+            raise TypeError(f"{env_name}.__init__() got {what}; valid keywords: {['render_mode', *names]}")
         return cls(**kwargs)
 
     def __post_init__(self) -> None:

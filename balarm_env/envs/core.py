@@ -100,8 +100,8 @@ DIVERGED_RATE = 1e4              # any rate [m/s, rad/s]
 
 
 # ---- the engine's row layout: one float64 row per env (one array crosses into compiled code) ----
-INFO_KEYS = REWARD_PARTS + ("pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening",
-                            "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time")
+INFO_KEYS = (*REWARD_PARTS, "pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening",
+             "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time")
 R_X = 0                                   # physics state (kernel layout), NX
 R_T = R_X + K.NX                          # time [s]
 R_Y0 = R_T + 1                            # static bounce of the task's start [m]

@@ -64,7 +64,9 @@ OBS_FIELDS: tuple[ObsField, ...] = (
     ObsField("valve_opening", 1.0, -1.0, 1.0, "valve opening", "1"),
     ObsField("error_torque", 10.0, -50.0, 50.0, "error torque T_arms (the arms' moment on the base)", "10 N·m"),
     ObsField("arm_force", 250.0, -10.0, 10.0, "vertical arm force on the base", "250 N"),
-) + tuple(_preview(1, h) for h in PREVIEW_TIMES) + tuple(_preview(2, h) for h in PREVIEW_TIMES)
+    *(_preview(1, h) for h in PREVIEW_TIMES),
+    *(_preview(2, h) for h in PREVIEW_TIMES),
+)
 
 # Optional entries after the 24 (``observe_action=True``): the controller's own last command, which a
 # memoryless policy needs to act smoothly (and to imitate teachers that penalise changes of the action).
@@ -105,8 +107,9 @@ GROUND_FIELDS: tuple[ObsField, ...] = (
              "1e-3 rad"),
     ObsField("ground_rate_front", 1e-2, -100.0, 100.0, "ground rate under the front support ġ1", "0.01 m/s"),
     ObsField("ground_rate_rear", 1e-2, -100.0, 100.0, "ground rate under the rear support ġ2", "0.01 m/s"),
-) + tuple(_ground_preview("front", h) for h in PREVIEW_TIMES) + tuple(_ground_preview("rear", h)
-                                                                     for h in PREVIEW_TIMES)
+    *(_ground_preview("front", h) for h in PREVIEW_TIMES),
+    *(_ground_preview("rear", h) for h in PREVIEW_TIMES),
+)
 NGROUND = len(GROUND_FIELDS)   # (odd: an observation's width tells whether it has them)
 ALL_FIELDS = OBS_FIELDS + ACTION_FIELDS + COMMAND_FIELDS + GROUND_FIELDS
 

@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-import balarm_env  # noqa: F401  (registers the ids)
+import balarm_env
 
 if TYPE_CHECKING:
     from balarm_env.envs.vector import BalArmVectorEnv

@@ -256,7 +256,7 @@ def _predict_one_step(x, plan, P, tau3, u, dt, n_sub, xs):
     T = np.zeros(n)
     tt = np.full(n, tau3)
     uu = np.full(n, u)
-    plans = np.empty((n,) + plan.shape)
+    plans = np.empty((n, *plan.shape))
     for i in range(n):
         plans[i] = plan
         xs[i] = x

@@ -18,7 +18,7 @@ from balarm_env.physics import kernel as K
 __all__ = ["fit_plan", "PREVIEW_POINTS"]
 
 # the times of the fitted points: now, then the observation's preview horizons [s]
-PREVIEW_POINTS = np.array((0.0,) + tuple(PREVIEW_TIMES))
+PREVIEW_POINTS = np.array((0.0, *tuple(PREVIEW_TIMES)))
 _PREVIEW_END = float(PREVIEW_TIMES[-1])   # how far the preview sees [s]
 
 

@@ -100,7 +100,7 @@ def _bounds(cfg, j):
 def _batch(n, plan):
     """Buffers of a step_batch call on n copies of one system: states, times, torques, valve commands,
     sensors, and the plan repeated n times."""
-    plans = np.empty((n,) + plan.shape)
+    plans = np.empty((n, *plan.shape))
     for i in range(n):
         plans[i] = plan
     return np.empty((n, K.NX)), np.empty(n), np.empty(n), np.empty(n), np.empty((n, K.NS)), plans
@@ -353,7 +353,7 @@ def mpc_solve(x0, t0, plan, P, D, U, cfg, n_iter, mu):
             return cost, mu_max
         ok = False
         for _ in range(8):
-            ok, dv1, dv2 = _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg)
+            ok, _dv1, _dv2 = _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg)
             if ok:
                 break
             mu = min(max(mu * 10.0, mu_min * 10.0), mu_max)
