@@ -6,7 +6,7 @@ task class only says which task it resets to and which action it takes.
 from __future__ import annotations
 
 import textwrap
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -73,7 +73,8 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
     """Shared machinery of the BalArm environments (not registered itself)."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    # (gymnasium.Env declares metadata an instance attribute: ClassVar here would contradict it)
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}  # noqa: RUF012
     hydraulics = True
     draws_roads = False   # True where _make_levels may draw a road (the engine then has room for its table)
 
