@@ -18,8 +18,18 @@ warn_if_mixed()
 
 import json
 from pathlib import Path
+from typing import Any
 
-from .controllers import Controller, ModelBased, Passive, PIFixed, PIHydraulic, PIHydraulicFiltered, action_dim_of
+from .controllers import (
+    Controller,
+    EnvLike,
+    ModelBased,
+    Passive,
+    PIFixed,
+    PIHydraulic,
+    PIHydraulicFiltered,
+    action_dim_of,
+)
 from .mpc import MPC, MPCOracle
 from .mpc.limit import Limit
 
@@ -33,7 +43,7 @@ CONTROLLERS[Limit.name] = Limit   # not a controller: the non-causal optimum, th
 GAINS_FILE = Path(__file__).with_name("gains.json")
 
 
-def tuned_gains(name: str) -> dict:
+def tuned_gains(name: str) -> dict[str, Any]:
     """The gains recorded by the tuning sweep (``balarm tune-baselines``), or {} if none."""
     if not GAINS_FILE.exists():
         return {}
@@ -41,7 +51,7 @@ def tuned_gains(name: str) -> dict:
     return dict(data.get(name, {}).get("gains", {}))
 
 
-def make_controller(name: str, env="BalArm-v0", **gains) -> Controller:
+def make_controller(name: str, env: EnvLike = "BalArm-v0", **gains: Any) -> Controller:
     """A controller by name, for the action space of ``env`` (an env id, an env or an action space), with
     tuned gains overridden by ``gains``."""
     if name not in CONTROLLERS:

@@ -7,14 +7,24 @@ and learned policies alike. They act on the observation only, as a real controll
 ``state`` carries what a controller remembers (its integrators, the start angle), one row per env.
 
 Gains may be scalars or arrays of one value per env (the tuning sweep runs many gain sets in one batch).
+Each controller's gains and their defaults are a frozen dataclass (:class:`PassiveGains`,
+:class:`PIFixedGains`, ...: its ``gains_class``); ``Controller.defaults`` is their read-only mapping.
 The gravity feed-forward of the compensating joint and the model-based controller's static moments come
 from :mod:`balarm_env.physics` (the same kernel the environment runs), on the nominal parameters.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, ClassVar, TypeAlias, TypedDict
 
+import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
+from gymnasium.vector import VectorEnv
 
 from balarm_env.envs import EnvConfig
 from balarm_env.envs.observation import PREVIEW_TIMES, Readings, decode
@@ -23,24 +33,97 @@ from balarm_env.physics import Params
 from balarm_env.physics import kernel as K
 
 __all__ = ["Controller", "Passive", "PIFixed", "PIHydraulic", "PIHydraulicFiltered", "ModelBased",
-           "action_dim_of", "lowpass_coefficients", "lowpass"]
+           "Gains", "PassiveGains", "PIFixedGains", "PIHydraulicGains", "PIHydraulicFilteredGains",
+           "ModelBasedGains", "EnvLike", "action_dim_of", "lowpass_coefficients", "lowpass"]
 
 _REWARD = EnvConfig()   # the env's default reward weights and scales
 
+# what a controller's action dimension is read from: an env id, an env, a vector env or an action space
+EnvLike: TypeAlias = "str | gym.Env[Any, Any] | VectorEnv[Any, Any, Any] | gym.Space[Any]"
+# the filter's (b0, b1, b2, a1, a2): arrays of one value per env, or scalars (numpy's float64)
+LowpassCoeffs: TypeAlias = "tuple[np.ndarray, ...]"
+
+
+# ---- the gains: one frozen dataclass per controller (its fields and their defaults) ----
+
+@dataclass(frozen=True)
+class Gains:
+    """A controller's gains, frozen: one field per gain, its default the controller's (base class: none).
+
+    A controller names its class in ``gains_class``; its ``defaults`` (what the tuned gains of
+    ``make_controller`` and the controller's keywords override) is the read-only mapping that
+    :meth:`defaults` returns, so neither can be changed in place. The controller itself takes each gain as
+    a number or an array of one value per env and validates it (:class:`Controller`)."""
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def defaults(cls) -> Mapping[str, float]:
+        """{gain: default} in the fields' order, read-only (a ``types.MappingProxyType``)."""
+        return MappingProxyType(dataclasses.asdict(cls()))
+
+
+@dataclass(frozen=True)
+class PassiveGains(Gains):
+    """:class:`Passive`: the inner loop's PD on q3 (plus the gravity feed-forward)."""
+
+    kp: float = 400.0    # [N m/rad]
+    kd: float = 40.0     # [N m s/rad]
+
+
+@dataclass(frozen=True)
+class PIFixedGains(PassiveGains):
+    """:class:`PIFixed`: the inner loop's and the PI's on the error torque."""
+
+    kp_t: float = 0.01   # [rad/(N m)]
+    ki_t: float = 0.02   # [rad/(N m s)]
+
+
+@dataclass(frozen=True)
+class PIHydraulicGains(PIFixedGains):
+    """:class:`PIHydraulic`: the PI's and the valve logic's deadband."""
+
+    deadband: float = 0.5   # [N m]
+
+
+@dataclass(frozen=True)
+class PIHydraulicFilteredGains(PIHydraulicGains):
+    """:class:`PIHydraulicFiltered`: :class:`PIHydraulic`'s and the valve logic's low-pass cutoff."""
+
+    cutoff_hz: float = 0.5   # [Hz]
+
+
+@dataclass(frozen=True)
+class ModelBasedGains(Gains):
+    """:class:`ModelBased`: its preview lead, LQR weights, feed-forward gain and reference rates."""
+
+    lead: float = 0.2                              # [s]
+    q3_weight: float = 1.0
+    fluid_weight: float = 1.0
+    torque_weight: float = _REWARD.torque_weight   # the reward's
+    valve_weight: float = _REWARD.valve_weight     # the reward's
+    rate_weight: float = 0.0
+    ff_gain: float = 1.0
+    relin_steps: float = 50.0                      # control steps between relinearisations
+    max_rate: float = 100.0                        # [rad/s]
+    fill_rate: float = 0.8                         # x the pumps' flow
+
 
 @functools.cache
-def _action_space_of_id(env_id: str):
+def _action_space_of_id(env_id: str) -> gym.Space[Any]:
     """For callers that hold only an id: one env is made (once per id) to read its space. A caller that
     holds an env, a vector env or a space passes that instead (ResidualVecEnv passes its venv's)."""
-    import gymnasium as gym
     e = gym.make(env_id)
     space = e.action_space
     e.close()
     return space
 
 
-def action_dim_of(env) -> int:
+def action_dim_of(env: EnvLike) -> int:
     """The action dimension of an env id, an env or an action space (1: fixed mass, 2: with valves)."""
+    space: object   # a space, or what an env-like object without one is (the error message shows it)
     if isinstance(env, str):
         import balarm_env  # noqa: F401  (registers the ids)
         space = _action_space_of_id(env)
@@ -52,7 +135,9 @@ def action_dim_of(env) -> int:
     return int(shape[0])
 
 
-def static_loads(params_array: np.ndarray, theta, q1, q2, q3, fluid) -> np.ndarray:
+def static_loads(params_array: np.ndarray, theta: float | np.ndarray, q1: Sequence[float] | np.ndarray,
+                 q2: Sequence[float] | np.ndarray, q3: Sequence[float] | np.ndarray,
+                 fluid: float | np.ndarray) -> np.ndarray:
     """(N, kernel.NST) statics rows from the physics kernel (columns ``ST_*``: T_main, T_comp, the
     compensating arm's gravity torque, the servo torques, ...), the base at rest at pitch ``theta``."""
     n = len(q3)
@@ -67,13 +152,22 @@ def static_loads(params_array: np.ndarray, theta, q1, q2, q3, fluid) -> np.ndarr
 
 
 class Controller:
-    """Base class: batching, state handling, gains and the action format."""
+    """Base class: batching, state handling, gains and the action format.
+
+    A subclass declares its gains as ``gains_class`` (a frozen :class:`Gains` dataclass); ``defaults``, the
+    gains' read-only {name: default} that ``__init__`` checks the keywords against, follows it."""
 
     name = "controller"
-    defaults: dict = {}
+    gains_class: ClassVar[type[Gains]] = Gains
+    defaults: ClassVar[Mapping[str, Any]] = Gains.defaults()
     state_size = 1
 
-    def __init__(self, action_dim: int = 2, params: Params | None = None, **gains) -> None:
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "gains_class" in vars(cls):   # it declares its gains: its defaults are theirs
+            cls.defaults = cls.gains_class.defaults()
+
+    def __init__(self, action_dim: int = 2, params: Params | None = None, **gains: npt.ArrayLike) -> None:
         if action_dim not in (1, 2):
             raise ValueError(f"action_dim must be 1 (fixed mass) or 2, got {action_dim}")
         who = f"controller {self.name!r} ({type(self).__name__})"
@@ -83,8 +177,8 @@ class Controller:
         self.action_dim = action_dim
         self.params = Params() if params is None else params
         self._p = self.params.to_array()
-        self.gains = {**self.defaults, **gains}
-        for k, v in self.gains.items():
+        self.gains: dict[str, np.ndarray] = {}
+        for k, v in {**self.defaults, **gains}.items():
             if isinstance(v, (bool, np.bool_)):
                 raise ValueError(f"gain {k} of {who} must be a number, got {v!r}")
             try:
@@ -101,30 +195,33 @@ class Controller:
     def initial_state(self, r: Readings) -> np.ndarray:
         return np.zeros((r.n, self.state_size))
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+    def predict(self, observation: npt.ArrayLike, state: npt.ArrayLike | None = None,
+                episode_start: npt.ArrayLike | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
         single = np.ndim(observation) == 1
         r = decode(observation, self.params.fluid_max)
         fresh = self.initial_state(r)
         if state is None:
-            state = fresh
+            s = fresh
         else:
-            state = np.array(state, dtype=np.float64).reshape(fresh.shape)
+            s = np.array(state, dtype=np.float64).reshape(fresh.shape)
             if episode_start is not None:
                 starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-                state[starts] = fresh[starts]
-        tau, valve, state = self._act(r, state)
+                s[starts] = fresh[starts]
+        tau, valve, s = self._act(r, s)
         act = np.empty((len(tau), self.action_dim), dtype=np.float32)
         act[:, 0] = np.clip(tau / self.params.tau_max, -1.0, 1.0)
         if self.action_dim == 2:
             act[:, 1] = np.clip(valve, -1.0, 1.0)
-        return (act[0] if single else act), state
+        return (act[0] if single else act), s
 
     def _hold(self, r: Readings, q3_ref: np.ndarray, n: int) -> np.ndarray:
         """Inner loop: PD on q3 plus the gravity feed-forward of the compensating arm [N m]."""
         grav = static_loads(self._p, r.pitch, r.q1, r.q2, r.q3, r.fluid_mass)[:, K.ST_HOLD]
         return grav + self.g("kp", n) * (q3_ref - r.q3) - self.g("kd", n) * r.q3_rate
 
-    def _act(self, r: Readings, state: np.ndarray):
+    def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(torque [N m], valve command, new state) for the readings ``r`` and the state rows."""
         raise NotImplementedError
 
 
@@ -132,12 +229,12 @@ class Passive(Controller):
     """Holds the compensating arm at its start angle (PD + gravity feed-forward); valves closed."""
 
     name = "passive"
-    defaults = {"kp": 400.0, "kd": 40.0}
+    gains_class = PassiveGains
 
-    def initial_state(self, r):
+    def initial_state(self, r: Readings) -> np.ndarray:
         return r.q3[:, None].copy()
 
-    def _act(self, r, state):
+    def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = r.n
         return self._hold(r, state[:, 0], n), np.zeros(n), state
 
@@ -152,15 +249,15 @@ class PIFixed(Controller):
     """
 
     name = "pi-fixed"
-    defaults = {"kp": 400.0, "kd": 40.0, "kp_t": 0.01, "ki_t": 0.02}
+    gains_class = PIFixedGains
     state_size = 2  # [q3_start, integral of e]
 
-    def initial_state(self, r):
+    def initial_state(self, r: Readings) -> np.ndarray:
         s = np.zeros((r.n, self.state_size))
         s[:, 0] = r.q3
         return s
 
-    def _pi(self, r, state):
+    def _pi(self, r: Readings, state: np.ndarray) -> np.ndarray:
         n = r.n
         e = r.error_torque
         ki = self.g("ki_t", n)
@@ -174,7 +271,7 @@ class PIFixed(Controller):
         q3_ref = np.clip(state[:, 0] - (self.g("kp_t", n) * e + ki * state[:, 1]), lo, hi)
         return self._hold(r, q3_ref, n)
 
-    def _act(self, r, state):
+    def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self._pi(r, state), np.zeros(r.n), state
 
 
@@ -189,15 +286,15 @@ class PIHydraulic(PIFixed):
     """
 
     name = "pi-hydraulic"
-    defaults = {**PIFixed.defaults, "deadband": 0.5}
+    gains_class = PIHydraulicGains
     state_size = 3  # [q3_start, integral of e, previous e]
 
-    def initial_state(self, r):
+    def initial_state(self, r: Readings) -> np.ndarray:
         s = super().initial_state(r)
         s[:, 2] = r.error_torque
         return s
 
-    def _act(self, r, state):
+    def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = r.n
         e = r.error_torque
         prev = state[:, 2].copy()
@@ -213,7 +310,7 @@ def detect_valves(e: np.ndarray, prev: np.ndarray, deadband: np.ndarray) -> np.n
     return np.where((e < -deadband) & (e <= prev), 1.0, np.where((e > deadband) & (e >= prev), -1.0, 0.0))
 
 
-def lowpass_coefficients(cutoff_hz, dt: float = DT) -> tuple[np.ndarray, ...]:
+def lowpass_coefficients(cutoff_hz: npt.ArrayLike, dt: float = DT) -> LowpassCoeffs:
     """(b0, b1, b2, a1, a2) of a second-order Butterworth low-pass (bilinear transform, pre-warped)."""
     k = np.tan(np.pi * np.asarray(cutoff_hz, dtype=float) * dt)
     norm = 1.0 / (1.0 + np.sqrt(2.0) * k + k * k)
@@ -221,21 +318,22 @@ def lowpass_coefficients(cutoff_hz, dt: float = DT) -> tuple[np.ndarray, ...]:
     return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - np.sqrt(2.0) * k + k * k) * norm
 
 
-def lowpass_rest(x0, coeffs) -> tuple[np.ndarray, np.ndarray]:
+def lowpass_rest(x0: float | np.ndarray, coeffs: LowpassCoeffs) -> tuple[np.ndarray, np.ndarray]:
     """The filter's two states (transposed direct form II) at rest on a constant input ``x0``."""
     _b0, b1, b2, a1, a2 = coeffs
     z2 = (b2 - a2) * x0
     return (b1 - a1) * x0 + z2, z2
 
 
-def lowpass_step(x, z1, z2, coeffs):
+def lowpass_step(x: float | np.ndarray, z1: float | np.ndarray, z2: float | np.ndarray,
+                coeffs: LowpassCoeffs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One sample of the filter: (output, new z1, new z2)."""
     b0, b1, b2, a1, a2 = coeffs
     y = b0 * x + z1
     return y, b1 * x - a1 * y + z2, b2 * x - a2 * y
 
 
-def lowpass(signal, cutoff_hz: float, dt: float = DT) -> np.ndarray:
+def lowpass(signal: npt.ArrayLike, cutoff_hz: float, dt: float = DT) -> np.ndarray:
     """A whole signal through the filter of :class:`PIHydraulicFiltered`, starting at rest on its first
     sample."""
     x = np.asarray(signal, dtype=float)
@@ -260,24 +358,32 @@ class PIHydraulicFiltered(PIHydraulic):
     """
 
     name = "pi-hydraulic-lp"
-    defaults = {**PIHydraulic.defaults, "cutoff_hz": 0.5}
+    gains_class = PIHydraulicFilteredGains
     state_size = 5  # [q3_start, integral of e, previous filtered e, filter state z1, z2]
 
-    def _coeffs(self, n: int):
+    def _coeffs(self, n: int) -> LowpassCoeffs:
         return lowpass_coefficients(self.g("cutoff_hz", n))
 
-    def initial_state(self, r):
+    def initial_state(self, r: Readings) -> np.ndarray:
         s = super().initial_state(r)   # s[:, 2] = e at the start (the filter starts at rest on it)
         s[:, 3], s[:, 4] = lowpass_rest(r.error_torque, self._coeffs(r.n))
         return s
 
-    def _act(self, r, state):
+    def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = r.n
         tau = self._pi(r, state)
         ef, state[:, 3], state[:, 4] = lowpass_step(r.error_torque, state[:, 3], state[:, 4], self._coeffs(n))
         valve = detect_valves(ef, state[:, 2], self.g("deadband", n))
         state[:, 2] = ef
         return tau, valve, state
+
+
+class _PayloadModel(TypedDict):
+    """:class:`ModelBased`'s model for one payload estimate: its parameter array and LQR gains by
+    (env row, relinearisation)."""
+
+    p: np.ndarray
+    K: dict[tuple[int, int], np.ndarray]
 
 
 class ModelBased(Controller):
@@ -304,17 +410,14 @@ class ModelBased(Controller):
     """
 
     name = "model-based"
-    defaults = {"lead": 0.2, "q3_weight": 1.0, "fluid_weight": 1.0, "torque_weight": _REWARD.torque_weight,
-                "valve_weight": _REWARD.valve_weight,
-                "rate_weight": 0.0, "ff_gain": 1.0, "relin_steps": 50.0, "max_rate": 100.0,
-                "fill_rate": 0.8}
+    gains_class = ModelBasedGains
     state_size = 5  # [q3_start, payload estimate, steps since start, q3 reference, fill reference]
 
-    def __init__(self, *args, **kw) -> None:
-        super().__init__(*args, **kw)
-        self._gains_cache: dict = {}
+    def __init__(self, action_dim: int = 2, params: Params | None = None, **gains: npt.ArrayLike) -> None:
+        super().__init__(action_dim, params, **gains)
+        self._gains_cache: dict[float, _PayloadModel] = {}   # by the payload estimate (to 1 g)
 
-    def initial_state(self, r):
+    def initial_state(self, r: Readings) -> np.ndarray:
         s = np.zeros((r.n, self.state_size))
         s[:, 0] = r.q3
         g = self.params.gravity
@@ -331,7 +434,7 @@ class ModelBased(Controller):
             self._gains_cache[key] = {"p": self.params.replace(payload_mass=key).to_array(), "K": {}}
         return self._gains_cache[key]["p"]
 
-    def _equilibrium(self, p, q1, q2, q3_start):
+    def _equilibrium(self, p: np.ndarray, q1: float, q2: float, q3_start: float) -> tuple[float, float, float]:
         """(q3*, m*, tau3*) of the balanced equilibrium (level base) for main-arm angles q1, q2."""
         fmax = p[K.P_MFMAX]
         one = lambda q3, mf: static_loads(p, 0.0, [q1], [q2], [q3], mf)[0]  # noqa: E731
@@ -352,7 +455,8 @@ class ModelBased(Controller):
         tau = one(q3, m)[K.ST_HOLD]
         return q3, m, tau
 
-    def _lqr(self, p, q1, q2, x_eq, tau_eq, gw):
+    def _lqr(self, p: np.ndarray, q1: float, q2: float, x_eq: np.ndarray, tau_eq: float,
+             gw: Callable[[str], float]) -> np.ndarray:
         from scipy.linalg import expm, solve_discrete_are
         plan = np.zeros((2, 1, 5))
         plan[0, 0] = (np.inf, np.inf, q1, q1, 0.0)
@@ -360,7 +464,7 @@ class ModelBased(Controller):
         nx, nu = 8, 2
         f = np.empty(nx)
 
-        def rhs(x, u):
+        def rhs(x: np.ndarray, u: np.ndarray) -> np.ndarray:
             K.derivative(0.0, x, u[0], u[1], plan, p, f)
             return f.copy()
 
@@ -391,7 +495,7 @@ class ModelBased(Controller):
             return np.zeros((nu, nx))
         return np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
 
-    def _act(self, r, state):
+    def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = r.n
         tau = np.zeros(n)
         valve = np.zeros(n)
@@ -421,7 +525,8 @@ class ModelBased(Controller):
             key = (i, int(step // relin[i]))
             cache = self._gains_cache[round(float(state[i, 1]), 3)]["K"]
             if key not in cache:
-                cache.clear() if len(cache) > 4 * n + 16 else None
+                if len(cache) > 4 * n + 16:
+                    cache.clear()
                 x_lin = x_eq.copy()
                 x_lin[0] = -self.params.total_mass * self.params.gravity / (p[K.P_K1] + p[K.P_K2])
                 weights = {k: float(self.g(k, n)[i]) for k in ("q3_weight", "fluid_weight", "torque_weight",

@@ -18,6 +18,7 @@ agree with the paper.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import gymnasium as gym
@@ -159,7 +160,7 @@ def _gains_text(g: dict) -> str:
     return "(" + ", ".join(f"{k} {v:g}" for k, v in g.items()) + ")"
 
 
-def _fmt(v, unit):
+def _fmt(v: float | None, unit: str) -> str:
     if v is None:
         return "–"
     if unit == "m":
@@ -402,7 +403,7 @@ def sensitivity(out: Path, record: bool) -> dict:
     return res
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     import argparse
 
     from balarm_env._paths import dir_arg

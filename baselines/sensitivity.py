@@ -16,15 +16,18 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from balarm_env.envs.balarm import BalArmEnv
 from balarm_env.envs.vector import BalArmVectorEnv
 from balarm_env.evaluation import SETTLE_THRESHOLD
 
-from .controllers import PIFixed, PIHydraulic, PIHydraulicFiltered
+from .controllers import Controller, PIFixed, PIHydraulic, PIHydraulicFiltered
 
 PI_KEYS = ("kp", "kd", "kp_t", "ki_t")   # the PI and its inner loop: identical in both cases
 
@@ -40,7 +43,8 @@ CRITERION = ("the PI gains (kp, kd, kp_t, ki_t) on the criterion grid that settl
              "without them")
 
 
-def paper_batch(controller_cls, gains: dict, keep_t_arms: bool = False) -> dict:
+def paper_batch(controller_cls: type[Controller], gains: Mapping[str, npt.ArrayLike],
+                keep_t_arms: bool = False) -> dict[str, np.ndarray]:
     """Metrics of the paper's scenario for every gain set in ``gains`` (arrays of one length, or scalars).
 
     One batch of ``BalArmVectorEnv(BalArmEnv, N)``; the metrics are those of ``episode_metrics``:
@@ -51,7 +55,7 @@ def paper_batch(controller_cls, gains: dict, keep_t_arms: bool = False) -> dict:
     n = max((len(a) for a in arrays.values()), default=1)
     arrays = {k: np.broadcast_to(a, (n,)).copy() for k, a in arrays.items()}
     venv = BalArmVectorEnv(BalArmEnv, n)
-    ctrl = controller_cls(action_dim=2, **arrays)
+    ctrl = controller_cls(action_dim=2, params=None, **arrays)
     obs, info = venv.reset(seed=0)
     t_arms0 = info["t_arms"].copy()
     fluid = info["fluid_mass"].copy()
@@ -87,7 +91,7 @@ def paper_batch(controller_cls, gains: dict, keep_t_arms: bool = False) -> dict:
     return out
 
 
-def pi_grid(grid: dict) -> dict:
+def pi_grid(grid: Mapping[str, Sequence[float]]) -> dict[str, np.ndarray]:
     """The grid's combinations as arrays, one entry per combination (itertools.product order)."""
     keys = list(grid)
     combos = np.array(list(itertools.product(*(grid[k] for k in keys))), dtype=float)
@@ -106,7 +110,8 @@ def choose_same_gain(fixed: dict) -> int:
     return int(rank_fixed(fixed)[0])
 
 
-def sweep(grid: dict | None = None, deadbands=None, cutoffs=(0.5,)) -> dict:
+def sweep(grid: dict[str, list[float]] | None = None, deadbands: Sequence[float] | None = None,
+          cutoffs: Sequence[float] = (0.5,)) -> dict[str, Any]:
     """Both cases over the PI grid x the deadbands (and the filtered logic over the cutoffs), in batches.
 
     Returns plain lists (JSON-ready): the PI combinations, the fixed case's metrics per combination, and
@@ -121,7 +126,7 @@ def sweep(grid: dict | None = None, deadbands=None, cutoffs=(0.5,)) -> dict:
     tile = {k: np.tile(v, len(deadbands)) for k, v in pis.items()}
     db = np.repeat(deadbands, m)
     hyd = paper_batch(PIHydraulic, {**tile, "deadband": db})
-    res = {"grid": grid, "deadbands": deadbands, "pi": {k: v.tolist() for k, v in pis.items()},
+    res: dict[str, Any] = {"grid": grid, "deadbands": deadbands, "pi": {k: v.tolist() for k, v in pis.items()},
            "fixed": {k: v.tolist() for k, v in fixed.items()},
            "hydraulic": {k: v.reshape(len(deadbands), m).tolist() for k, v in hyd.items()}}
     if cutoffs:
@@ -222,7 +227,7 @@ def _index(res: dict) -> dict:
     return {tuple(pi[k][i] for k in PI_KEYS): i for i in range(len(pi["kp"]))}
 
 
-def _lines(res: dict, anchor: dict, key: str):
+def _lines(res: dict[str, Any], anchor: Mapping[str, float], key: str) -> tuple[np.ndarray, np.ndarray]:
     """Grid indices and x values varying ``key`` around ``anchor`` ("stiffness": kp and kd together at the
     anchor's kd/kp)."""
     idx = _index(res)
@@ -243,7 +248,7 @@ def _lines(res: dict, anchor: dict, key: str):
     return np.array(xs), np.array(ids, dtype=int)
 
 
-def _metric(case: dict, metric: str, ids, j=None) -> np.ndarray:
+def _metric(case: Mapping[str, Any], metric: str, ids: np.ndarray, j: int | None = None) -> np.ndarray:
     a = np.asarray(case[metric], dtype=float)
     f = np.asarray(case["failures"])
     if j is not None:
@@ -251,13 +256,12 @@ def _metric(case: dict, metric: str, ids, j=None) -> np.ndarray:
     return np.where(f[ids] > 0, np.nan, a[ids])
 
 
-def figures(res: dict, anchors: dict, out, deadband: float = 0.5, cutoff: str = "0.5") -> list:
+def figures(res: dict[str, Any], anchors: Mapping[str, Mapping[str, float]], out: str | Path,
+            deadband: float = 0.5, cutoff: str = "0.5") -> list[Path]:
     """``sensitivity.png`` (settling time and RMS pitch against each gain, both cases, around each anchor)
     and ``sensitivity_map.png`` (settling times over kp x kd at each anchor's PI gains)."""
     import matplotlib
     matplotlib.use("Agg")
-    from pathlib import Path
-
     import matplotlib.pyplot as plt
 
     out = Path(out)
@@ -318,7 +322,8 @@ def figures(res: dict, anchors: dict, out, deadband: float = 0.5, cutoff: str = 
     return [p1, _map_figure(res, anchors, out, deadband, j)]
 
 
-def _map_figure(res: dict, anchors: dict, out, deadband: float, j: int):
+def _map_figure(res: dict[str, Any], anchors: Mapping[str, Mapping[str, float]], out: Path, deadband: float,
+                j: int) -> Path:
     """``sensitivity_map.png``: settling times over kp x kd at each anchor's PI gains (deadband index ``j``)."""
     import matplotlib.pyplot as plt
     idx = _index(res)

@@ -12,16 +12,20 @@ from __future__ import annotations
 import itertools
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from balarm_env.envs.balarm import BalArmEnv, BalArmRandomEnv
+from balarm_env.envs.balarm import BalArmBaseEnv, BalArmEnv, BalArmRandomEnv
 from balarm_env.envs.vector import BalArmVectorEnv
 
 from . import CONTROLLERS, GAINS_FILE
+from .controllers import Controller
 
-GRIDS = {
+GRIDS: dict[str, dict[str, list[float]]] = {
     "passive": {"kp": [200.0, 400.0, 800.0, 1600.0, 3200.0], "kd": [20.0, 40.0, 80.0, 160.0, 320.0]},
     "pi-fixed": {"kp_t": [0.0, 0.0005, 0.001, 0.002], "ki_t": [0.005, 0.01, 0.02, 0.04, 0.08, 0.16],
                  "kp": [400.0, 800.0, 1600.0], "kd": [40.0, 80.0, 160.0]},
@@ -33,12 +37,16 @@ GRIDS = {
 SEED0 = 10_000
 
 
-def _run_batch(env_cls, controller_cls, combos, keys, seeds, fixed_gains, options=None):
+def _run_batch(env_cls: type[BalArmBaseEnv], controller_cls: type[Controller], combos: list[tuple[float, ...]],
+               keys: list[str], seeds: list[int], fixed_gains: dict[str, float],
+               options: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(RMS pitch, failed) of every combination (rows) on every seed's task (columns), in one batch."""
     n_t = len(seeds)
     n = len(combos) * n_t
     venv = BalArmVectorEnv(env_cls, n)
     gains = {k: np.repeat([c[j] for c in combos], n_t) for j, k in enumerate(keys)}
-    ctrl = controller_cls(action_dim=2, **{**fixed_gains, **gains})
+    all_gains: dict[str, npt.ArrayLike] = {**fixed_gains, **gains}
+    ctrl = controller_cls(action_dim=2, params=None, **all_gains)
     obs, _ = venv.reset(seed=[s for _ in combos for s in seeds], options=options)
     sq = np.zeros(n)
     steps = np.zeros(n)
@@ -59,7 +67,8 @@ def _run_batch(env_cls, controller_cls, combos, keys, seeds, fixed_gains, option
     return rms.reshape(len(combos), n_t), failed.reshape(len(combos), n_t)
 
 
-def sweep(name: str, n_random: int = 16, grid: dict | None = None, fixed: dict | None = None) -> dict:
+def sweep(name: str, n_random: int = 16, grid: dict[str, list[float]] | None = None,
+          fixed: dict[str, float] | None = None) -> dict[str, Any]:
     grid = grid or GRIDS[name]
     fixed = fixed or {}
     keys = list(grid)
@@ -86,7 +95,7 @@ def sweep(name: str, n_random: int = 16, grid: dict | None = None, fixed: dict |
     }
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(prog="balarm tune-baselines", description=__doc__)
     ap.add_argument("--controllers", nargs="*", default=list(GRIDS), choices=list(GRIDS))

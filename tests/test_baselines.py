@@ -83,6 +83,35 @@ def test_controller_errors():
         make_controller("passive").predict(np.zeros(7))
 
 
+def test_classical_controllers_default_gains_are_frozen():
+    """Each classical controller's gains are a frozen dataclass and its ``defaults`` their read-only
+    mapping: neither changes in place, and a controller made with other gains leaves them as they were."""
+    import dataclasses
+
+    from baselines import controllers as C
+    pairs = [(C.Passive, C.PassiveGains), (C.PIFixed, C.PIFixedGains), (C.PIHydraulic, C.PIHydraulicGains),
+             (C.PIHydraulicFiltered, C.PIHydraulicFilteredGains), (C.ModelBased, C.ModelBasedGains)]
+    for cls, gains_cls in pairs:
+        assert cls.gains_class is gains_cls and CONTROLLERS[cls.name] is cls
+        assert dict(cls.defaults) == dataclasses.asdict(gains_cls())
+        first = gains_cls.names()[0]
+        with pytest.raises(TypeError):
+            cls.defaults[first] = 1.0
+        with pytest.raises(TypeError):
+            del cls.defaults[first]
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(gains_cls(), first, 1.0)
+    # the defaults as they were when they were class-level dicts, in the same order (self.gains keeps it)
+    assert list(C.PIHydraulicFiltered.defaults.items()) == [("kp", 400.0), ("kd", 40.0), ("kp_t", 0.01),
+                                                            ("ki_t", 0.02), ("deadband", 0.5), ("cutoff_hz", 0.5)]
+    assert dict(C.Passive.defaults) == {"kp": 400.0, "kd": 40.0}
+    assert C.ModelBased.defaults["torque_weight"] == C.ModelBased.defaults["valve_weight"] == 0.01
+    c = make_controller("pi-fixed", kp=123.0)
+    c.gains["kd"] = np.asarray(1.0)
+    assert C.PIFixed.defaults["kp"] == 400.0 and C.PIFixed.defaults["kd"] == 40.0
+    assert make_controller("pi-fixed").gains.keys() == C.PIFixed.defaults.keys()
+
+
 def test_metrics_on_synthetic_trajectory():
     n = 1000
     t = 0.01 * np.arange(1, n + 1)

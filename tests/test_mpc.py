@@ -147,12 +147,51 @@ def test_rms_pitch_after_1s_metric():
     assert m["rms_pitch"] > 0.003
 
 
-# ---- the estimator of `mpc` against the true task ----
+# ---- the estimator of `mpc`: its state row's layout, and its estimates against the true task ----
+
+@pytest.mark.parametrize("nx", [None, 5, 13])
+@pytest.mark.parametrize("horizon", [1, 20, 100])
+def test_state_layout_slots_are_contiguous_and_disjoint(nx, horizon):
+    """Every slot of the sensor-only MPC's state row starts where the one before it ends (no gap, no
+    overlap), from 0 to the row's size, for the kernel's NX and for other state sizes; the sized slots
+    follow NX, MAX_ACTION_DELAY and the horizon."""
+    from balarm_env.envs.config import MAX_ACTION_DELAY
+    from balarm_env.physics import kernel as K
+    from baselines.mpc.estimator import MAIN_STATES, PLAN_NUMBERS, StateLayout, state_layout
+    from baselines.mpc.solver import NU
+    n = K.NX if nx is None else nx
+    L = state_layout(horizon) if nx is None else StateLayout.build(horizon, nx=nx)
+    slots = L.slots()
+    assert list(slots) == [f for f in StateLayout.__dataclass_fields__ if f != "size"]   # every slot, in order
+    end = 0
+    for name, s in slots.items():
+        assert s.start == end and s.stop >= s.start and s.step is None, (name, s, end)
+        end = s.stop
+    assert end == L.size
+    covered = np.zeros(L.size, int)
+    for s in slots.values():
+        covered[s] += 1
+    assert np.all(covered == 1)   # each number of the row in exactly one slot
+    sizes = {k: s.stop - s.start for k, s in slots.items()}
+    assert sizes["xprev"] == sizes["gain"] == n
+    assert sizes["mgain"] == MAIN_STATES and sizes["plan"] == 2 * PLAN_NUMBERS
+    assert sizes["queue"] == 2 * MAX_ACTION_DELAY and sizes["u"] == NU * horizon
+    assert all(v == 1 for k, v in sizes.items() if k not in ("xprev", "gain", "mgain", "plan", "queue", "u"))
+    if nx is None:   # the controller's row is this layout's
+        c = make_controller("mpc", "BalArm-v0", horizon=horizon)
+        assert c.layout == L and c.state_size == L.size
+    else:            # another NX moves every slot after the first sized by it
+        ref = state_layout(horizon)
+        shift = nx - K.NX
+        assert L.yoff == ref.yoff + shift and L.mgain.start == ref.mgain.start + 2 * shift
+        assert L.size == ref.size + 2 * shift
+
+
 
 def _estimates_over(env, ctl, steps, seed, options, perturb=None):
     """(true task, static bounce, [(payload, delta, model bounce) after each step's estimate update])."""
     from balarm_env.physics import kernel as K
-    from baselines.mpc import controllers as M
+    L = ctl.layout
     obs, info = env.reset(seed=seed, options=options)
     y_static = env.unwrapped._engine.X[0, K.X_Y] - info["bounce"]    # the true static bounce of the start
     state, out = None, []
@@ -160,9 +199,9 @@ def _estimates_over(env, ctl, steps, seed, options, perturb=None):
         a, state = ctl.predict(obs, state)
         s = state[0]
         if k == 0 and perturb:
-            s[M._S_DELTA] += perturb[0]
-            s[M._S_YOFF] += perturb[1]
-        out.append((s[M._S_PAYLOAD], s[M._S_DELTA], s[M._S_Y0] + s[M._S_YOFF]))
+            s[L.delta] += perturb[0]
+            s[L.yoff] += perturb[1]
+        out.append((s[L.payload], s[L.delta], s[L.y0] + s[L.yoff]))
         obs, _, te, _, _ = env.step(a)
         assert not te
     return env.unwrapped.task, y_static, np.array(out)

@@ -14,7 +14,7 @@ from balarm_env.physics import DEFAULT_DT
 from balarm_env.physics import kernel as K
 from baselines import make_controller
 from baselines.mpc import MPC, MPCConfig, MPCOracle, OracleMPCConfig, SensorMPCConfig
-from baselines.mpc.controllers import _ahead, filter_gains
+from baselines.mpc.estimator import ahead, filter_gains
 
 STEPS = 300
 ROUGH_NOISE = dict(zip(SENSOR_NAMES, ROUGH_SENSOR_NOISE))   # BalArmRough-v0's top noise on every sensor
@@ -59,8 +59,8 @@ def test_oracle_prediction_through_the_queue_is_the_envs_future():
         if n % 10 == 9:
             o = env.unwrapped.oracle_state
             x = o.state.copy()
-            t, _ = _ahead(x, o.time, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
-                          o.applied_torque, o.levels.torque_lag, DEFAULT_DT, env.unwrapped.config.n_substeps)
+            t, _ = ahead(x, o.time, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
+                         o.applied_torque, o.levels.torque_lag, DEFAULT_DT, env.unwrapped.config.n_substeps)
             for _ in range(k):
                 env.step(rng.uniform(-1, 1, 2).astype(np.float32))
             truth = env.unwrapped.oracle_state

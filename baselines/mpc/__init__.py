@@ -50,7 +50,10 @@ One module per job:
   and is stuck there (RMS pitch above pi-hydraulic's on seeds 12, 35 and 36). With it, the static balance
   shifts to the bellows;
 * :mod:`.plan_fit` — :func:`fit_plan`, the main-arm plan from the preview;
-* :mod:`.controllers` — :class:`MPCOracle`, and :class:`MPC` with its estimator;
+* :mod:`.estimator` — the estimator of ``mpc`` (:class:`~.estimator.SensorEstimator`: payload and springs,
+  the predictor-corrector, the command queue of the delay) and the layout of its state row
+  (:class:`~.estimator.StateLayout`), apart from the controller;
+* :mod:`.controllers` — :class:`MPCOracle`, and :class:`MPC`, which runs its estimator and solves;
 * :mod:`.bench` — :func:`benchmark`, :func:`demo_table` and the command line (``python -m baselines.mpc
   --bench`` prints the time per control step).
 """

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -10,14 +11,15 @@ from .solver import DT
 __all__ = ["benchmark", "demo_table", "main"]
 
 
-def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=("mpc", "mpc-oracle")) -> dict:
+def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0,
+              names: Sequence[str] = ("mpc", "mpc-oracle")) -> dict[str, dict[str, float]]:
     """Milliseconds per control step (the whole ``predict``: estimation, plan fit and one iLQR iteration;
     the reset's iterations and the first steps excluded) over ``steps`` steps of an episode, on one core."""
     import gymnasium as gym
 
     from .. import make_controller
     from .controllers import _MPCBase
-    out = {}
+    out: dict[str, dict[str, float]] = {}
     for name in names:
         env = gym.make(env_id)
         pol = make_controller(name, env)   # the env's action space, no second env
@@ -44,7 +46,7 @@ def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0, names=
     return out
 
 
-def demo_table(random_tasks: int = 3, policies=("mpc-oracle", "mpc", "pi-hydraulic")) -> str:
+def demo_table(random_tasks: int = 3, policies: Sequence[str] = ("mpc-oracle", "mpc", "pi-hydraulic")) -> str:
     """The MPCs beside pi-hydraulic on the paper's scenario and a few BalArmRandom-v0 tasks (seeds 0...)."""
     from balarm_env.evaluation import evaluate, format_table
 
@@ -58,7 +60,7 @@ def demo_table(random_tasks: int = 3, policies=("mpc-oracle", "mpc", "pi-hydraul
     return format_table(res) + "\n\n" + note
 
 
-def main(argv=None, prog: str = "balarm mpc-bench") -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "balarm mpc-bench") -> int:
     """The command line: ``--bench`` (ms per control step), ``--demo`` (the table; also without flags)."""
     import argparse
     ap = argparse.ArgumentParser(prog=prog, description="MPC baselines of BalArm.")

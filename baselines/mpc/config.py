@@ -16,7 +16,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -55,16 +57,16 @@ class MPCConfig:
     delay_compensation: bool = True   # with an action_delay: solve from the state predicted through the queue
 
     @classmethod
-    def names(cls) -> tuple:
+    def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @classmethod
-    def defaults(cls) -> dict:
+    def defaults(cls) -> dict[str, Any]:
         """{field: default} (what ``MPC_DEFAULTS`` was)."""
         return {f.name: f.default for f in dataclasses.fields(cls)}
 
     @classmethod
-    def from_kwargs(cls, kwargs: dict, owner: str | None = None) -> MPCConfig:
+    def from_kwargs(cls, kwargs: dict[str, Any], owner: str | None = None) -> MPCConfig:
         """The config of a controller's keywords; an unknown one is a TypeError listing the valid ones."""
         unknown = sorted(set(kwargs) - set(cls.names()))
         if unknown:
@@ -103,20 +105,20 @@ class MPCConfig:
                     raise ValueError(f"MPC {k} must be >= 0 (a weight), got {v!r}")
                 object.__setattr__(self, k, float(v))
 
-    def replace(self, **kw) -> MPCConfig:
+    def replace(self, **kw: Any) -> MPCConfig:
         unknown = sorted(set(kw) - set(self.names()))
         if unknown:
             raise TypeError(f"{type(self).__name__} has no option(s) {unknown}; valid options: "
                             f"{sorted(self.names())}")
         return dataclasses.replace(self, **kw)
 
-    def stage_weights(self, env_config: EnvConfig) -> dict:
+    def stage_weights(self, env_config: EnvConfig) -> dict[str, float]:
         """The stage cost's weights and scales: this config's where given, else the env's reward's."""
         return {k: float(getattr(env_config, k) if getattr(self, k) is None else getattr(self, k))
                 for k in REWARD_KEYS}
 
-    def cost_array(self, env_config: EnvConfig, action_dim: int, frequencies, y_ref: float,
-                   u_prev=(0.0, 0.0), q3_home: float = 0.0) -> np.ndarray:
+    def cost_array(self, env_config: EnvConfig, action_dim: int, frequencies: tuple[float, float], y_ref: float,
+                   u_prev: Sequence[float] | np.ndarray = (0.0, 0.0), q3_home: float = 0.0) -> np.ndarray:
         """The solver's float64 config array (layout ``solver.G_*``).
 
         ``env_config``: the reward whose weights and scales fill the stage weights left None;

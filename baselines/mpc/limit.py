@@ -21,15 +21,20 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+import numpy.typing as npt
 
-from balarm_env.physics import DEFAULT_DT
+from balarm_env.physics import DEFAULT_DT, Params
 from balarm_env.physics import kernel as K
 
 from .config import MPCConfig
-from .controllers import MPCOracle, _ahead, _MPCBase
+from .controllers import MPCOracle, _MPCBase
+from .estimator import ahead
 from .solver import _SX, G_NSUB, NA, NU, _backward, _linearize, ground_track, mpc_solve
 
 __all__ = ["Limit"]
@@ -47,31 +52,32 @@ class Limit(_MPCBase):
 
     name = "limit"
     needs_env = True
-    defaults = {"iterations": 100, "tolerance": 1e-7, "warm_start": {}}
+    # read-only, as the other controllers' (the warm start's options too)
+    defaults = MappingProxyType({"iterations": 100, "tolerance": 1e-7, "warm_start": MappingProxyType({})})
 
-    def __init__(self, action_dim: int = 2, params=None, iterations: int = 100, tolerance: float = 1e-7,
-                 warm_start: dict | None = None) -> None:
+    def __init__(self, action_dim: int = 2, params: Params | None = None, iterations: int = 100,
+                 tolerance: float = 1e-7, warm_start: Mapping[str, Any] | None = None) -> None:
         super().__init__(action_dim, params)
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
             raise ValueError(f"limit iterations must be a whole number >= 1, got {iterations!r}")
         if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not 0 <= tolerance < 1:
             raise ValueError(f"limit tolerance must be a number in [0, 1), got {tolerance!r}")
-        if warm_start is not None and not isinstance(warm_start, dict):
+        if warm_start is not None and not isinstance(warm_start, Mapping):
             raise ValueError(f"limit warm_start must be a dict of mpc-oracle options, got {warm_start!r}")
         self.iterations = int(iterations)
         self.tolerance = float(tolerance)
         self.warm_start = dict(warm_start or {})
         MPCConfig.from_kwargs(self.warm_start, "limit warm_start")   # (validated now, not mid-benchmark)
-        self._env: Any = None
+        self._env = None
         self._U: np.ndarray | None = None
         self._X: np.ndarray = np.zeros(0)
         self._Kg: np.ndarray = np.zeros(0)
         self._prev: np.ndarray = np.zeros(0)
         self._delay = 0
         self._k = 0
-        self.last_plan: dict = {}
+        self.last_plan: dict[str, Any] = {}
 
-    def bind(self, env) -> None:
+    def bind(self, env: gym.Env[Any, Any]) -> None:
         super().bind(env)
         self._env = env
         self._U = None
@@ -83,42 +89,45 @@ class Limit(_MPCBase):
                              f"steps; got max_episode_steps={steps!r})")
         return int(steps)
 
-    def _warm_start(self, n: int) -> np.ndarray:
-        """The applied actions of ``mpc-oracle`` over the episode, on a copy of the env (n, 2)."""
-        twin = copy.deepcopy(self._env.unwrapped)
+    def _warm_start(self, n: int, observation: npt.ArrayLike) -> np.ndarray:
+        """The applied actions of ``mpc-oracle`` over the episode, on a copy of the env (n, 2), read from
+        the copy's ``oracle_state``. The oracle is handed the episode's first ``observation`` (the copy's
+        too: it is the env's now), then the copy's; it acts on the copy's ``oracle_state`` alone."""
+        twin = copy.deepcopy(self._bound())
         oracle = MPCOracle(self.action_dim, self.params, **self.warm_start)
         oracle.bind(twin)
-        e = twin._engine
-        obs = e.obs[0].astype(np.float32)
+        obs = np.asarray(observation)
         U = np.zeros((n, 2))
-        hold = e.act[0].copy()
-        delay = twin.levels.action_delay
-        state, start, ret, queued = None, True, 0.0, 0.0
+        o = twin.oracle_state
+        hold = o.action.copy()
+        delay = o.levels.action_delay
+        state: np.ndarray | None = None
+        start, ret, queued = True, 0.0, 0.0
         for k in range(n):
             a, state = oracle.predict(obs, state=state, episode_start=np.array([start]))
             start = False
             obs, r, term, _, _ = twin.step(a)
             ret += r
             queued += r if k < delay else 0.0   # (the steps the queue fills: the same whatever is commanded)
-            U[k] = e.act[0]   # the applied action (the command given delay steps before)
+            U[k] = twin.oracle_state.action   # the applied action (the command given delay steps before)
             if term:
                 U[k + 1:] = hold
                 break
         self.last_plan = {"warm_start_return": ret, "queued_return": queued}
         return U
 
-    def _plan(self) -> None:
+    def _plan(self, observation: npt.ArrayLike) -> None:
         t_start = time.perf_counter()
-        o = self._env.unwrapped.oracle_state
+        o = self._oracle_state()
         n = self._episode_steps()
         delay = o.levels.action_delay
-        U_all = self._warm_start(n)
+        U_all = self._warm_start(n, observation)
         # the first `delay` applied actions are the queue's: plan the rest from the state they lead to
         x = o.state.copy()
         t = o.time
         if delay:
-            t, _ = _ahead(x, t, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
-                          o.applied_torque, o.levels.torque_lag, DEFAULT_DT, self.env_config.n_substeps)
+            t, _ = ahead(x, t, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
+                         o.applied_torque, o.levels.torque_lag, DEFAULT_DT, self.env_config.n_substeps)
         U = U_all[delay:].copy()
         u_prev = o.pending[-1] if delay else o.action
         cost_cfg = MPCConfig(terminal_weight=0.0, q3_rate_weight=0.0, action_rate_weight=0.0, q3_home_weight=0.0)
@@ -129,7 +138,7 @@ class Limit(_MPCBase):
         plan = o.plan.copy()
         mu = 1e-6
         cost = math.inf
-        history = []
+        history: list[float] = []
         for it in range(self.iterations):
             new, mu = mpc_solve(x.copy(), t, plan, P, D, U, cfg, 1, mu)
             history.append(new)
@@ -166,11 +175,11 @@ class Limit(_MPCBase):
         assert U is not None
         if k >= U.shape[0]:
             return U[-1].copy()
-        o = self._env.unwrapped.oracle_state
+        o = self._oracle_state()
         x = o.state.copy()
         if delay:
-            _ahead(x, o.time, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
-                   o.applied_torque, o.levels.torque_lag, DEFAULT_DT, self.env_config.n_substeps)
+            ahead(x, o.time, o.plan.copy(), o.params.copy(), o.disturbance.copy(), o.pending.copy(),
+                  o.applied_torque, o.levels.torque_lag, DEFAULT_DT, self.env_config.n_substeps)
         prev = o.pending[-1] if delay else o.action
         a = U[k].copy()
         dx = (x - X[k]) / _SX
@@ -180,10 +189,12 @@ class Limit(_MPCBase):
         a[1] = min(max(a[1], -1.0), 1.0) if self.action_dim == 2 else 0.0
         return a
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+    def predict(self, observation: npt.ArrayLike, state: npt.ArrayLike | None = None,
+                episode_start: npt.ArrayLike | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
         fresh = self._bound_start(observation, state, episode_start)
         if fresh or self._U is None:
-            self._plan()
+            self._plan(observation)
         a = self._command()
         self._k += 1
         return np.asarray(a[:self.action_dim], dtype=np.float32), np.zeros(1)

@@ -23,7 +23,8 @@ _PREVIEW_END = float(PREVIEW_TIMES[-1])   # how far the preview sees [s]
 
 
 @njit(cache=True)
-def _fit_candidate(unit, pos, vel, t0, T, w, wv, coef):
+def _fit_candidate(unit: np.ndarray, pos: np.ndarray, vel: np.ndarray, t0: float, T: float, w: np.ndarray, wv: float,
+                   coef: np.ndarray) -> float:
     """Least-squares (c, D) of q = c + D f((t - t0)/T) per joint for one timing; returns the residual."""
     n = pos.shape[1]
     F = np.empty(n)
@@ -57,7 +58,7 @@ def _fit_candidate(unit, pos, vel, t0, T, w, wv, coef):
 
 
 @njit(cache=True)
-def _moving(pos, vel):
+def _moving(pos: np.ndarray, vel: np.ndarray) -> bool:
     """Whether the preview or the joint rates show any motion."""
     for j in range(2):
         if abs(vel[j]) > 1e-6:
@@ -69,7 +70,7 @@ def _moving(pos, vel):
 
 
 @njit(cache=True)
-def fit_plan(pos, vel, out):
+def fit_plan(pos: np.ndarray, vel: np.ndarray, out: np.ndarray) -> float:
     """Fit one rest-to-rest move of both main joints to the preview (the env's plans are made of such
     moves, quintic or cycloidal, both joints on the same clock).
 

@@ -47,7 +47,7 @@ NA = K.NX + NU   # the backward pass's state: the physics state and the previous
 
 
 @njit(cache=True)
-def _state_cost(x, cfg, terminal, yg):
+def _state_cost(x: np.ndarray, cfg: np.ndarray, terminal: bool, yg: float) -> float:
     """Cost of a state after a step (the reward's pitch and bounce terms), and the terminal extra; yg is the
     ground's height under the base at the state's time (the env measures bounce from it; 0 on a still ground)."""
     th = x[K.X_TH] / cfg[G_PS]
@@ -64,7 +64,8 @@ def _state_cost(x, cfg, terminal, yg):
 
 
 @njit(cache=True)
-def _state_cost_derivs(x, cfg, terminal, gx, hxx, yg):
+def _state_cost_derivs(x: np.ndarray, cfg: np.ndarray, terminal: bool, gx: np.ndarray, hxx: np.ndarray,
+                       yg: float) -> None:
     """Gradient and (diagonal) Hessian of :func:`_state_cost` in scaled states, added into gx, hxx."""
     wp = cfg[G_WP] / (cfg[G_PS] * cfg[G_PS])
     wb = cfg[G_WB] / (cfg[G_YS] * cfg[G_YS])
@@ -90,14 +91,14 @@ def _state_cost_derivs(x, cfg, terminal, gx, hxx, yg):
 
 
 @njit(cache=True)
-def _bounds(cfg, j):
+def _bounds(cfg: np.ndarray, j: int) -> tuple[float, float]:
     if j == 0:
         return -1.0, 1.0
     return cfg[G_LO1], cfg[G_HI1]
 
 
 @njit(cache=True)
-def _batch(n, plan):
+def _batch(n: int, plan: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Buffers of a step_batch call on n copies of one system: states, times, torques, valve commands,
     sensors, and the plan repeated n times."""
     plans = np.empty((n, *plan.shape))
@@ -107,7 +108,8 @@ def _batch(n, plan):
 
 
 @njit(cache=True)
-def _linearize(x0, t0, plan, P, D, YG, U, cfg, Xn, A, B):
+def _linearize(x0: np.ndarray, t0: float, plan: np.ndarray, P: np.ndarray, D: np.ndarray, YG: np.ndarray, U: np.ndarray,
+               cfg: np.ndarray, Xn: np.ndarray, A: np.ndarray, B: np.ndarray) -> float:
     """Nominal rollout of U from x0 and its Jacobians (scaled states), one step_batch call per MPC step.
 
     Returns the nominal cost, or inf if any rollout turned non-finite."""
@@ -166,7 +168,8 @@ def _linearize(x0, t0, plan, P, D, YG, U, cfg, Xn, A, B):
 
 
 @njit(cache=True)
-def _box_qp(Quu, Qu, lo0, hi0, lo1, hi1, d, free):
+def _box_qp(Quu: np.ndarray, Qu: np.ndarray, lo0: float, hi0: float, lo1: float, hi1: float, d: np.ndarray,
+            free: np.ndarray) -> None:
     """min 0.5 d'Quu d + Qu'd subject to lo <= d <= hi (2-D box QP, Quu positive definite), exactly:
     the interior solution if feasible, else the best of the four edges (each a clipped 1-D minimum)."""
     lo = (lo0, lo1)
@@ -199,7 +202,8 @@ def _box_qp(Quu, Qu, lo0, hi0, lo1, hi1, d, free):
 
 
 @njit(cache=True)
-def _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg):
+def _backward(Xn: np.ndarray, YG: np.ndarray, U: np.ndarray, A: np.ndarray, B: np.ndarray, cfg: np.ndarray, mu: float,
+              dvec: np.ndarray, Kg: np.ndarray) -> tuple[bool, float, float]:
     """Box-constrained iLQR backward pass; fills feed-forward dvec (H, 2) and gains Kg (H, 2, NA) on the
     state augmented by the previous action (for the action-rate cost). Returns (ok, dV1, dV2)."""
     H = U.shape[0]
@@ -261,8 +265,8 @@ def _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg):
         dvec[k, 0] = d[0]
         dvec[k, 1] = d[1]
         Kg[k] = Kk
-        dv1 += d @ Qu
-        dv2 += 0.5 * d @ (Quu0 @ d)
+        dv1 += float(d @ Qu)              # (a scalar: float() for the type checker, which sees an array)
+        dv2 += float(0.5 * d @ (Quu0 @ d))
         Vx = Qx + Kk.T @ (Quu0 @ d) + Kk.T @ Qu + Qux.T @ d
         Vxx = Qxx + Kk.T @ (Quu0 @ Kk) + Kk.T @ Qux + Qux.T @ Kk
         Vxx = 0.5 * (Vxx + Vxx.T)
@@ -272,7 +276,9 @@ def _backward(Xn, YG, U, A, B, cfg, mu, dvec, Kg):
 
 
 @njit(cache=True)
-def _line_search(x0, t0, plan, P, D, YG, U, Xn, dvec, Kg, cfg, Unew):
+def _line_search(x0: np.ndarray, t0: float, plan: np.ndarray, P: np.ndarray, D: np.ndarray, YG: np.ndarray,
+                 U: np.ndarray, Xn: np.ndarray, dvec: np.ndarray, Kg: np.ndarray, cfg: np.ndarray,
+                 Unew: np.ndarray) -> tuple[float, int]:
     """Forward passes for every step size of _ALPHAS at once; returns (best cost, its index)."""
     H = U.shape[0]
     na = _ALPHAS.shape[0]
@@ -319,7 +325,7 @@ def _line_search(x0, t0, plan, P, D, YG, U, Xn, dvec, Kg, cfg, Unew):
 
 
 @njit(cache=True)
-def ground_track(D, t0, P, H):
+def ground_track(D: np.ndarray, t0: float, P: np.ndarray, H: int) -> np.ndarray:
     """The ground under the base at the times t0 + k DT, k = 0..H (the cost measures bounce from it)."""
     YG = np.empty(H + 1)
     for k in range(H + 1):
@@ -328,7 +334,8 @@ def ground_track(D, t0, P, H):
 
 
 @njit(cache=True)
-def mpc_solve(x0, t0, plan, P, D, U, cfg, n_iter, mu):
+def mpc_solve(x0: np.ndarray, t0: float, plan: np.ndarray, P: np.ndarray, D: np.ndarray, U: np.ndarray,
+              cfg: np.ndarray, n_iter: int, mu: float) -> tuple[float, float]:
     """``n_iter`` box-constrained iLQR iterations on the action sequence U (H, 2), in place.
 
     x0: start state (kernel layout) at time t0; plan: main-arm plan (2, K, 5) on the same clock; P: (1, NP)
