@@ -6,23 +6,24 @@ finds is another project's (both are generic names; docs/layout.md, "Package nam
 from __future__ import annotations
 
 import sys
+from types import ModuleType
 
 
-def _clash_module():
+def _clash_module() -> ModuleType | None:
     """BalArm's ``agents/_clash.py``, loaded by its path beside this file (importing it through the name
     ``agents`` would import whichever ``agents`` comes first, which is what is to be checked)."""
     import importlib.util
     from pathlib import Path
     path = Path(__file__).resolve().parent / "agents" / "_clash.py"
     spec = importlib.util.spec_from_file_location("_balarm_clash", path)
-    if spec is None or not path.exists():
+    if spec is None or spec.loader is None or not path.exists():
         return None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     clash = _clash_module()
     try:
         if clash is not None:

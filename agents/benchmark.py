@@ -290,7 +290,7 @@ ENV_EPISODES = (("BalArm-v0", "balarm_episodes"), ("BalArmRandom-v0", "random_ep
                 ("BalArmRough-v0", "rough_episodes"))
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="balarm benchmark", description=__doc__)
     ap.add_argument("--out", default="results/benchmark")
     ap.add_argument("--balarm-episodes", type=int, default=20)

@@ -2,9 +2,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    import optuna
 
 __all__ = ["SaveVecNormalize", "SeededEvalCallback", "AtomicCheckpointCallback", "TrialEvalCallback"]
 
@@ -40,7 +46,7 @@ class SeededEvalCallback(EvalCallback):
     after the checkpoint and lost with a kill is done again.
     """
 
-    def __init__(self, eval_env, seed: int, resume: bool = False, **kw):
+    def __init__(self, eval_env: gym.Env[Any, Any] | VecEnv, seed: int, resume: bool = False, **kw: Any):
         super().__init__(eval_env, **kw)
         self._eval_seed = seed
         self._resume = resume
@@ -99,7 +105,7 @@ class TrialEvalCallback(BaseCallback):
     The evaluation env shares the training env's normalisation statistics at each evaluation.
     """
 
-    def __init__(self, trial, eval_env, every: int, seed: int, n_episodes: int):
+    def __init__(self, trial: optuna.Trial, eval_env: VecEnv, every: int, seed: int, n_episodes: int):
         super().__init__()
         self.trial, self.eval_env, self.every = trial, eval_env, every
         self.seed, self.n_episodes = seed, n_episodes

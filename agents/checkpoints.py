@@ -13,16 +13,23 @@ the parts of that checkpoint it had written.
 """
 from __future__ import annotations
 
+import io
 import os
 import re
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
 
 __all__ = ["atomic_write", "atomic_save", "Checkpoint", "save_checkpoint", "list_checkpoints", "prune_checkpoints",
            "load_newest_complete", "cut_monitor"]
 
 _NAME = re.compile(r"ckpt_(\d+)_steps\.zip$")
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -39,7 +46,7 @@ def _paths(ck_dir: Path, steps: int) -> Checkpoint:
                       ck_dir / f"ckpt_replay_buffer_{steps}_steps.pkl", ck_dir / f"ckpt_{steps}_steps.json")
 
 
-def atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write: Callable[[Path], object]) -> None:
     """``write(tmp_path)`` then fsync and rename onto ``path``; a leftover ``*.tmp`` never counts."""
     tmp = path.with_name(path.name + ".tmp")
     try:
@@ -52,18 +59,20 @@ def atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
-def atomic_save(path: Path, save) -> None:
+def atomic_save(path: Path, save: Callable[[io.BufferedWriter], object]) -> None:
     """``save(fh)`` into a binary file, atomically (:func:`atomic_write`): SB3's ``model.save``,
     ``save_replay_buffer`` and ``np.savez`` take a file handle, so the temporary name needs no ``.zip``."""
-    def write(p):
+    def write(p: Path) -> None:
         with open(p, "wb") as fh:
             save(fh)
     atomic_write(path, write)
 
 
-def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
+def save_checkpoint(model: BaseAlgorithm, run: Path, off_policy: bool, keep: int = 3) -> Path:
     """Write a complete checkpoint of ``model`` atomically (signals held back), then prune to the newest ``keep``."""
     import json
+
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
     from . import runguard
     ck_dir = run / "checkpoints"
@@ -77,7 +86,7 @@ def save_checkpoint(model, run: Path, off_policy: bool, keep: int = 3) -> Path:
         try:
             if venv is not None:
                 atomic_write(ck.vecnormalize, lambda p: venv.save(str(p)))
-            if off_policy and getattr(model, "replay_buffer", None) is not None:
+            if off_policy and isinstance(model, OffPolicyAlgorithm) and model.replay_buffer is not None:
                 atomic_save(ck.replay_buffer, model.save_replay_buffer)
             atomic_write(ck.meta, lambda p: Path(p).write_text(json.dumps(meta)))
             atomic_save(ck.model, model.save)
@@ -157,7 +166,8 @@ def _problem(ck: Checkpoint, normalize: bool) -> str | None:
     return None
 
 
-def load_newest_complete(ck_dir: Path, load, normalize: bool, off_policy: bool, log=print):
+def load_newest_complete(ck_dir: Path, load: Callable[[Checkpoint], T], normalize: bool, off_policy: bool,
+                         log: Callable[[str], object] = print) -> tuple[Checkpoint, T]:
     """``load(checkpoint)`` on the newest checkpoint that is complete and loads; returns (checkpoint, result).
 
     Each checkpoint skipped is reported through ``log`` with the reason. A checkpoint without its replay

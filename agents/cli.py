@@ -32,6 +32,8 @@ import argparse
 import importlib.util
 import json
 import sys
+from collections.abc import Callable, Iterable
+from typing import Any
 
 from ._args import json_object, nonneg_int, pos_int, writable_path
 
@@ -61,7 +63,7 @@ def needs_extra(cmd: str, module: str) -> str:
     return line
 
 
-def _missing(names) -> str | None:
+def _missing(names: Iterable[str]) -> str | None:
     for m in names:
         try:
             if importlib.util.find_spec(m) is None:
@@ -71,7 +73,7 @@ def _missing(names) -> str | None:
     return None
 
 
-def policy_kwargs(text: str | None) -> dict:
+def policy_kwargs(text: str | None) -> dict[str, Any]:
     """``--policy-kwargs``: a JSON object of a controller's options, each a number or (a switch, such as the
     MPCs' ``delay_compensation``) true/false; the controller validates each; a ValueError says what is wrong."""
     if text is None:
@@ -88,7 +90,7 @@ def policy_kwargs(text: str | None) -> dict:
     return value
 
 
-def cmd_evaluate(argv) -> int:
+def cmd_evaluate(argv: list[str]) -> int:
     from balarm_env.evaluation import check_env_id, evaluate, format_table, save_json
 
     from .policy import resolve_policy
@@ -125,7 +127,7 @@ def cmd_evaluate(argv) -> int:
     return 0
 
 
-def cmd_video(argv) -> int:
+def cmd_video(argv: list[str]) -> int:
     from balarm_env.evaluation import check_env_id
     from balarm_env.video import check_video_path, record, save
 
@@ -151,7 +153,7 @@ def cmd_video(argv) -> int:
     return 0
 
 
-def cmd_agents(argv) -> int:
+def cmd_agents(argv: list[str]) -> int:
     from .ship import shipped_agents
     ap = argparse.ArgumentParser(prog="balarm agents", description="The shipped agents by name (give one to "
                                  "--policy), with their scores on the benchmark's held-out seeds.")
@@ -167,7 +169,7 @@ def cmd_agents(argv) -> int:
     for x in agents:
         sc = x.scores
 
-        def f(key, fmt, sc=sc):
+        def f(key: str, fmt: str, sc: dict[str, Any] = sc) -> str:
             return format(sc[key], fmt) if sc.get(key) is not None else "–"
         rows.append((x.name, x.env_id, f("episodes", "d"), f("return", ".3f"), f("rms_pitch", ".3e"),
                      f("rms_pitch_vs_pi_hydraulic", ".3f") + "×", f("rms_pitch_vs_mpc_oracle", ".3f") + "×",
@@ -182,41 +184,44 @@ def cmd_agents(argv) -> int:
     return 0
 
 
-def cmd_reproduce(argv) -> int:
+def cmd_reproduce(argv: list[str]) -> int:
     from baselines.reproduce import main
     return main(argv)
 
 
-def cmd_tune_baselines(argv) -> int:
+def cmd_tune_baselines(argv: list[str]) -> int:
     from baselines.tune import main
     return main(argv)
 
 
-def cmd_bench(argv) -> int:
+def cmd_bench(argv: list[str]) -> int:
     from balarm_env.bench import main
     return main(argv)
 
 
-def cmd_train(argv) -> int:
+def cmd_train(argv: list[str]) -> int:
     from .train import main
     return main(argv)
 
 
-def cmd_tune(argv) -> int:
+def cmd_tune(argv: list[str]) -> int:
     from .tune import main
     return main(argv)
 
 
-def _module_main(module: str):
+Command = Callable[[list[str]], int]   # a subcommand: its arguments in, the exit status out
+
+
+def _module_main(module: str) -> Command:
     """A subcommand that is the ``main(argv)`` of ``module`` (its ``python -m`` entry point works as well)."""
-    def run(argv) -> int:
+    def run(argv: list[str]) -> int:
         import importlib
         return importlib.import_module(module).main(argv)
     run.__doc__ = f"``{module}.main``"
     return run
 
 
-COMMANDS = {"evaluate": cmd_evaluate, "agents": cmd_agents, "reproduce": cmd_reproduce,
+COMMANDS: dict[str, Command] = {"evaluate": cmd_evaluate, "agents": cmd_agents, "reproduce": cmd_reproduce,
             "tune-baselines": cmd_tune_baselines, "video": cmd_video, "bench": cmd_bench, "train": cmd_train,
             "tune": cmd_tune,
             "distill": _module_main("agents.imitation.distill"),
@@ -229,7 +234,7 @@ COMMANDS = {"evaluate": cmd_evaluate, "agents": cmd_agents, "reproduce": cmd_rep
             "mpc-bench": _module_main("baselines.mpc")}
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)

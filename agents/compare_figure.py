@@ -9,7 +9,9 @@ through the evaluation harness on the same seed.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -21,7 +23,7 @@ from .policy import resolve_policy
 DEFAULT = ("mpc-oracle", "mpc", "agents/trained/BalArmRandom-v0/dagger_ensemble", "pi-hydraulic")
 
 
-def traces(policies, env_id: str, seed: int) -> dict:
+def traces(policies: Iterable[str], env_id: str, seed: int) -> dict[str, dict[str, Any]]:
     out = {}
     for name in policies:
         policy = resolve_policy(name, env_id)
@@ -32,7 +34,7 @@ def traces(policies, env_id: str, seed: int) -> dict:
     return out
 
 
-def figure(trs: dict, title: str, path: Path) -> None:
+def figure(trs: dict[str, dict[str, Any]], title: str, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -60,7 +62,7 @@ def figure(trs: dict, title: str, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="balarm compare-figure", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="BalArmRandom-v0")

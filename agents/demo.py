@@ -13,14 +13,16 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from balarm_env.physics import Params, Simulator, arm_moments, paper_scenario, static_equilibrium
+from balarm_env.physics import Equilibrium, Params, Simulator, arm_moments, paper_scenario, static_equilibrium
 from balarm_env.physics import kernel as K
 
 
-def held_arm_episode(params: Params | None = None, kp: float = 400.0, kd: float = 40.0):
+def held_arm_episode(params: Params | None = None, kp: float = 400.0, kd: float = 40.0
+                     ) -> tuple[Equilibrium, np.ndarray]:
     """Run the paper's 10 s scenario holding q3 at its start by PD + gravity feed-forward; return arrays."""
     sc = paper_scenario()
     sim = Simulator(params)
@@ -37,7 +39,7 @@ def held_arm_episode(params: Params | None = None, kp: float = 400.0, kd: float 
     return eq, np.array(rows)
 
 
-def check_values(params: Params | None = None) -> dict:
+def check_values(params: Params | None = None) -> dict[str, Any]:
     params = params or Params()
     sc = paper_scenario()
     q1, q2 = sc.plan.starts
@@ -48,7 +50,7 @@ def check_values(params: Params | None = None) -> dict:
             "initial_error_torque_at_equilibrium_Nm": eq.t_main + eq.t_comp}
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="results", help="output directory")
     ap.add_argument("--random-episodes", type=int, default=20, help="BalArmRandom-v0 tasks in the table")

@@ -8,11 +8,17 @@ Optuna sweep (``agents/tune.py``) call the same functions, so their set-ups cann
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.vec_env import VecEnv
 
 __all__ = ["ALGOS", "OFF_POLICY", "HYPERPARAMS_DIR", "TRAIN_SEED0", "EVAL_SEED0", "Setup", "algo_class",
            "load_hyperparams", "resolve", "make_vec", "make_envs", "make_model"]
@@ -24,7 +30,7 @@ TRAIN_SEED0 = 200_000   # training env i of seed s: TRAIN_SEED0 + 1000 s + i
 EVAL_SEED0 = 500_000    # evaluation episodes: EVAL_SEED0 + k (disjoint from the benchmark's 0, 1, ...)
 
 
-def algo_class(name: str):
+def algo_class(name: str) -> type[BaseAlgorithm]:
     name = name.lower()
     if name in ("ppo", "sac", "td3"):
         import stable_baselines3 as sb3
@@ -38,7 +44,7 @@ def algo_class(name: str):
     raise ValueError(f"unknown algorithm {name!r}; choose from {ALGOS}")
 
 
-def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict:
+def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict[str, Any]:
     """The rl-zoo3 style entry of ``env_id`` in ``agents/hyperparams/<algo>.yml`` (or ``path``)."""
     path = Path(path) if path else HYPERPARAMS_DIR / f"{algo}.yml"
     if not path.exists():
@@ -49,7 +55,7 @@ def load_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> 
     return dict(data[env_id])
 
 
-def _linear(initial: float):
+def _linear(initial: float) -> Callable[[float], float]:
     def schedule(progress_remaining: float) -> float:
         return progress_remaining * initial
     return schedule
@@ -59,10 +65,10 @@ def _linear(initial: float):
 class Setup:
     """A resolved zoo entry: the algorithm's keyword arguments and the run's settings."""
 
-    algo_kwargs: dict            # passed to the algorithm's constructor
+    algo_kwargs: dict[str, Any]  # passed to the algorithm's constructor
     n_timesteps: int             # the entry's budget
     n_envs: int
-    normalize: dict | None       # VecNormalize keyword arguments, or None for no normalisation
+    normalize: dict[str, Any] | None   # VecNormalize keyword arguments, or None for no normalisation
     noise_type: str | None       # action noise of TD3-style entries ('normal'), or None
     noise_std: float
 
@@ -71,7 +77,7 @@ class Setup:
         return self.algo_kwargs.get("gamma", 0.99)
 
 
-def resolve(hp: dict, n_envs_override: int | None = None) -> Setup:
+def resolve(hp: dict[str, Any], n_envs_override: int | None = None) -> Setup:
     """Split a zoo entry into the algorithm's keyword arguments and the run's settings."""
     import torch.nn as nn
     hp = dict(hp)
@@ -94,8 +100,8 @@ def resolve(hp: dict, n_envs_override: int | None = None) -> Setup:
     return Setup(hp, n_timesteps, n_envs, norm, noise_type, noise_std)
 
 
-def make_vec(env_id: str, n_envs: int, env_kwargs: dict, seed: int, monitor_path=None, residual: str | None = None,
-             residual_scale: float = 1.0, append_monitor: bool = False):
+def make_vec(env_id: str, n_envs: int, env_kwargs: dict[str, Any], seed: int, monitor_path: str | Path | None = None,
+             residual: str | None = None, residual_scale: float = 1.0, append_monitor: bool = False) -> VecEnv:
     """An SB3 VecEnv of ``n_envs`` envs seeded ``seed + i``, monitored, optionally a residual on a controller.
 
     ``append_monitor`` continues an existing ``monitor_path`` (a resumed run) instead of starting it anew.
@@ -119,9 +125,9 @@ def make_vec(env_id: str, n_envs: int, env_kwargs: dict, seed: int, monitor_path
     return venv
 
 
-def make_envs(setup: Setup, env_id: str, env_kwargs: dict, train_seed: int, eval_episodes: int,
-              monitor_path=None, residual: str | None = None, residual_scale: float = 1.0,
-              append_monitor: bool = False):
+def make_envs(setup: Setup, env_id: str, env_kwargs: dict[str, Any], train_seed: int, eval_episodes: int,
+              monitor_path: str | Path | None = None, residual: str | None = None, residual_scale: float = 1.0,
+              append_monitor: bool = False) -> tuple[VecEnv, VecEnv]:
     """(training env, evaluation env): the same env kwargs and residual prior for both; the evaluation env
     has one env per episode, seeded from EVAL_SEED0, and, when normalising, frozen observation statistics
     (it reads the training env's) and raw rewards."""
@@ -136,7 +142,7 @@ def make_envs(setup: Setup, env_id: str, env_kwargs: dict, train_seed: int, eval
     return venv, eval_env
 
 
-def make_model(algo: str, setup: Setup, venv, total_timesteps: int, seed: int, **kwargs):
+def make_model(algo: str, setup: Setup, venv: VecEnv, total_timesteps: int, seed: int, **kwargs: Any) -> BaseAlgorithm:
     """A new model of ``algo`` on ``venv``: action noise where the entry asks for it, and ``learning_starts``
     capped at half the budget so that short runs (smoke tests, sweep trials) still learn."""
     hp = dict(setup.algo_kwargs)
@@ -144,6 +150,8 @@ def make_model(algo: str, setup: Setup, venv, total_timesteps: int, seed: int, *
         hp["learning_starts"] = min(hp["learning_starts"], total_timesteps // 2)
     if setup.noise_type:
         from stable_baselines3.common.noise import NormalActionNoise
-        n_act = venv.action_space.shape[0]
+        shape = venv.action_space.shape
+        assert shape is not None, "action noise needs a Box action space"
+        n_act = shape[0]
         hp["action_noise"] = NormalActionNoise(np.zeros(n_act), setup.noise_std * np.ones(n_act))
     return algo_class(algo)(env=venv, seed=seed, device="cpu", verbose=0, **hp, **kwargs)

@@ -17,17 +17,25 @@ import pickle
 import sys
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+import numpy.typing as npt
 
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    from baselines.controllers import Controller
+
+    from .residual import ResidualPolicyMixin
 __all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy", "PICKLE_WARNING"]
 
 PICKLE_WARNING = ("balarm: loading {path}: model.zip and vecnormalize.pkl are pickles and can run code; "
                   "load only files you trust")
 
 
-def observation_kwargs_of(model) -> dict:
+def observation_kwargs_of(model: BaseAlgorithm) -> dict[str, Any]:
     """The env keywords a model's observation needs: ``observe_action=True`` for the 26-entry one,
     ``observe_commands=k`` for 26 + 2k entries, and ``observe_ground=True`` for 13 more (an odd width)."""
     from balarm_env.envs.observation import observation_keywords
@@ -42,12 +50,13 @@ class MlpActor:
     instead of about 100–200 µs). :meth:`of` gives None for any other policy (those use ``model.predict``).
     """
 
-    def __init__(self, layers, low, high) -> None:
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray, str | None]], low: np.ndarray,
+                 high: np.ndarray) -> None:
         self.layers = layers          # [(W (out, in), b (out,), activation name or None), ...]
         self.low, self.high = low, high
 
     @classmethod
-    def of(cls, model) -> MlpActor | None:
+    def of(cls, model: BaseAlgorithm) -> MlpActor | None:
         import torch.nn as nn
         from gymnasium import spaces
         from stable_baselines3.common.distributions import DiagGaussianDistribution
@@ -89,12 +98,13 @@ class SB3Policy:
     """predict() of a saved model, with its VecNormalize observation statistics applied (plain MLP
     actor-critic policies through :class:`MlpActor`, the rest through ``model.predict``)."""
 
-    def __init__(self, model, obs_rms=None, clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "sb3",
-                 residual: str | None = None, residual_scale: float = 1.0, env_id: str = "BalArm-v0"):
+    def __init__(self, model: BaseAlgorithm, obs_rms: RunningMeanStd | _Stats | None = None, clip_obs: float = 10.0,
+                 epsilon: float = 1e-8, name: str = "sb3", residual: str | None = None, residual_scale: float = 1.0,
+                 env_id: str = "BalArm-v0"):
         from .residual import ResidualPolicyMixin
         self.model = model
         self.embedded = isinstance(model.policy, ResidualPolicyMixin)
-        if self.embedded:   # the model's own prior wins; a config that names another is an error
+        if isinstance(model.policy, ResidualPolicyMixin):   # the model's own prior wins; a config naming another errs
             prior = model.policy.prior
             if residual and (residual, float(residual_scale)) != (prior["controller"], float(prior["scale"])):
                 raise ValueError(f"{name}: the config names the residual prior {residual!r} x {residual_scale}, "
@@ -119,11 +129,14 @@ class SB3Policy:
         return np.clip((obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon),
                        -self.clip_obs, self.clip_obs).astype(np.float32)
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+    def predict(self, observation: npt.ArrayLike, state: np.ndarray | None = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """The agent's action; ``state`` carries the residual base controller's memory (None otherwise)."""
         obs = np.asarray(observation, dtype=np.float32)
         if self.embedded:   # the prior travels in the model: give it the raw observation we have
-            return self.model.policy.predict_with_raw(self.normalize(obs), obs, state, episode_start, deterministic)
+            policy = cast("ResidualPolicyMixin", self.model.policy)
+            return policy.predict_with_raw(self.normalize(obs), obs, state, episode_start, deterministic)
         if self.actor is not None and deterministic:
             return self.actor(self.normalize(obs)), None
         action, _ = self.model.predict(self.normalize(obs), deterministic=deterministic)
@@ -272,7 +285,7 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
 class _Stats:
     """Observation statistics read from a ``vecnormalize.npz`` (the attributes of SB3's RunningMeanStd)."""
 
-    def __init__(self, mean, var, count) -> None:
+    def __init__(self, mean: np.ndarray, var: np.ndarray, count: float) -> None:
         self.mean, self.var, self.count = mean, var, float(count)
 
 
@@ -288,7 +301,9 @@ class RLlibPolicy:
         self.module = RLModule.from_checkpoint(str(mod_dir))
         self.name = f"rllib:{path}"
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+    def predict(self, observation: npt.ArrayLike, state: np.ndarray | None = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:
         import torch
         obs = np.asarray(observation, dtype=np.float32)
         single = obs.ndim == 1
@@ -301,7 +316,7 @@ class RLlibPolicy:
         return (act[0] if single else act), None
 
 
-def load_any(path: str | Path, env_id: str | None = None, algo: str | None = None):
+def load_any(path: str | Path, env_id: str | None = None, algo: str | None = None) -> SB3Policy | RLlibPolicy:
     """A saved stable-baselines3 agent or an RLlib checkpoint (``rllib_checkpoint.json``) as a policy."""
     path = Path(path)
     if path.is_dir() and (path / "rllib_checkpoint.json").exists():
@@ -320,7 +335,8 @@ def shipped_summary() -> str:
     return ", ".join(parts) or "none"
 
 
-def resolve_policy(name_or_path: str, env_id: str, gains: dict | None = None, algo: str | None = None):
+def resolve_policy(name_or_path: str, env_id: str, gains: dict[str, Any] | None = None,
+                   algo: str | None = None) -> Controller | SB3Policy | RLlibPolicy:
     """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), a saved
     stable-baselines3 agent or RLlib checkpoint by path, or a shipped agent by name (``BalArm-v0/dagger_mpc``,
     or ``dagger_mpc`` where only one env has it; ``gains`` must then be empty). An existing path wins

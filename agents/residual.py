@@ -9,10 +9,18 @@ learned part always sees and acts on exactly what it was trained on.
 """
 from __future__ import annotations
 
-from typing import Any, cast
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnvWrapper
+import numpy.typing as npt
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.policies import BasePolicy
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
 
 
 def combine(base_action: np.ndarray, residual: np.ndarray, scale: float) -> np.ndarray:
@@ -22,7 +30,7 @@ def combine(base_action: np.ndarray, residual: np.ndarray, scale: float) -> np.n
 class ResidualVecEnv(VecEnvWrapper):
     """SB3 VecEnv wrapper: the agent's actions are residuals on top of a baseline controller."""
 
-    def __init__(self, venv, base: str, env_id: str | None = None, scale: float = 1.0) -> None:
+    def __init__(self, venv: VecEnv, base: str, env_id: str | None = None, scale: float = 1.0) -> None:
         """``env_id`` names the env for the record only: the controller is built for ``venv``'s action space."""
         from baselines import make_controller
         super().__init__(venv)
@@ -31,22 +39,23 @@ class ResidualVecEnv(VecEnvWrapper):
         self.env_id = env_id
         self.controller = make_controller(base, venv.action_space)
         self.scale = float(scale)
-        self._obs = None
-        self._state = None
+        self._obs: VecEnvObs | None = None
+        self._state: np.ndarray | None = None
         self._starts = np.ones(venv.num_envs, dtype=bool)
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
         self._obs = self.venv.reset()
         self._state = None
         self._starts[:] = True
         return self._obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        base, self._state = self.controller.predict(self._obs, state=self._state, episode_start=self._starts)
+        obs = cast(np.ndarray, self._obs)   # (set by reset: BalArm's observations are one Box, an array)
+        base, self._state = self.controller.predict(obs, state=self._state, episode_start=self._starts)
         self._starts[:] = False
         self.venv.step_async(combine(base, actions, self.scale))
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         self._obs = obs
         self._starts = np.asarray(dones, dtype=bool).copy()
@@ -74,7 +83,7 @@ class ResidualPolicyMixin:
     :class:`ResidualVecEnv` (``balarm train --residual``).
     """
 
-    def __init__(self, *args, prior: dict | None = None, **kwargs) -> None:
+    def __init__(self, *args: Any, prior: dict[str, Any] | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         if not prior or "controller" not in prior:
             raise ValueError(f"{type(self).__name__} needs prior={{'controller': ..., 'scale': ..., 'env_id': ...}}")
@@ -87,18 +96,22 @@ class ResidualPolicyMixin:
         eps = float(prior.get("epsilon", 1e-8))
         self._std = None if var is None else np.sqrt(np.asarray(var, dtype=np.float64) + eps)
 
-    def raw_observation(self, observation) -> np.ndarray:
+    def raw_observation(self, observation: npt.ArrayLike) -> np.ndarray:
         """The raw observation behind a VecNormalize-normalised one (itself when there are no statistics)."""
         obs = np.asarray(observation, dtype=np.float64)
         if self._mean is None:
             return obs.astype(np.float32)
         return (obs * self._std + self._mean).astype(np.float32)  # type: ignore[operator]  # _std is set with _mean
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+    def predict(self, observation: np.ndarray, state: np.ndarray | None = None,
+                episode_start: np.ndarray | None = None,
+                deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         return self.predict_with_raw(observation, self.raw_observation(observation), state, episode_start,
                                      deterministic)
 
-    def predict_with_raw(self, observation, raw, state=None, episode_start=None, deterministic: bool = False):
+    def predict_with_raw(self, observation: np.ndarray, raw: np.ndarray, state: np.ndarray | None = None,
+                         episode_start: np.ndarray | None = None,
+                         deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """As ``predict``, with the raw observation given (the harness has it): no reconstruction."""
         learned, _ = super().predict(observation, None, episode_start, deterministic)  # type: ignore[misc]  # (a mixin)
         base, state = self.prior_controller.predict(raw, state=state, episode_start=episode_start)
@@ -112,11 +125,12 @@ class ResidualPolicyMixin:
         super().set_training_mode(mode)  # type: ignore[misc]  # (a mixin: the SB3 policy class after it has it)
 
 
-def _residual_classes() -> dict:
+def _residual_classes() -> dict[type[BasePolicy], type[ResidualPolicyMixin]]:
     from stable_baselines3.common.policies import ActorCriticPolicy
     from stable_baselines3.sac.policies import SACPolicy
     from stable_baselines3.td3.policies import TD3Policy
-    classes = {ActorCriticPolicy: ResidualActorCriticPolicy, SACPolicy: ResidualSACPolicy, TD3Policy: ResidualTD3Policy}
+    classes: dict[type[BasePolicy], type[ResidualPolicyMixin]] = {
+        ActorCriticPolicy: ResidualActorCriticPolicy, SACPolicy: ResidualSACPolicy, TD3Policy: ResidualTD3Policy}
     if ResidualTQCPolicy is not None:
         from sb3_contrib.tqc.policies import TQCPolicy
         classes[TQCPolicy] = ResidualTQCPolicy
@@ -127,45 +141,52 @@ from stable_baselines3.common.policies import ActorCriticPolicy as _ACP  # noqa:
 from stable_baselines3.sac.policies import SACPolicy as _SACP  # noqa: E402
 from stable_baselines3.td3.policies import TD3Policy as _TD3P  # noqa: E402
 
+# (each ignore[misc] below: the mixin's ``predict`` passes the prior controller's state, an array, in the place
+# where SB3's BasePolicy.predict declares a tuple of recurrent states; SB3 hands it back untouched)
 
-class ResidualActorCriticPolicy(ResidualPolicyMixin, _ACP):
+
+class ResidualActorCriticPolicy(ResidualPolicyMixin, _ACP):  # type: ignore[misc]
     """PPO's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
 
 
-class ResidualSACPolicy(ResidualPolicyMixin, _SACP):
+class ResidualSACPolicy(ResidualPolicyMixin, _SACP):  # type: ignore[misc]
     """SAC's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
 
 
-class ResidualTD3Policy(ResidualPolicyMixin, _TD3P):
+class ResidualTD3Policy(ResidualPolicyMixin, _TD3P):  # type: ignore[misc]
     """TD3's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
 
 
 try:
     from sb3_contrib.tqc.policies import TQCPolicy as _TQCP
 
-    class ResidualTQCPolicy(ResidualPolicyMixin, _TQCP):
+    class ResidualTQCPolicy(ResidualPolicyMixin, _TQCP):  # type: ignore[misc]  # (as above)
         """TQC's MlpPolicy with its prior (see :class:`ResidualPolicyMixin`)."""
 except ImportError:   # sb3-contrib is optional
     ResidualTQCPolicy = None  # type: ignore[misc, assignment]  # (no TQC variant without sb3-contrib)
 
 
-def prior_settings(controller: str, scale: float, env_id: str, vecnormalize=None) -> dict:
+def prior_settings(controller: str, scale: float, env_id: str,
+                   vecnormalize: VecNormalize | str | Path | None = None) -> dict[str, Any]:
     """The ``prior`` keyword of the classes above; ``vecnormalize``: a VecNormalize, or the path of its pickle."""
     prior = {"controller": controller, "scale": float(scale), "env_id": env_id, "obs_mean": None, "obs_var": None,
              "epsilon": 1e-8, "clip_obs": 10.0}
     if vecnormalize is not None:
-        if not hasattr(vecnormalize, "obs_rms"):
+        vn: VecNormalize
+        if isinstance(vecnormalize, (str, Path)):
             import pickle
             with open(vecnormalize, "rb") as fh:
-                vecnormalize = pickle.load(fh)
-        if vecnormalize.norm_obs:
-            prior.update(obs_mean=[float(x) for x in vecnormalize.obs_rms.mean],
-                         obs_var=[float(x) for x in vecnormalize.obs_rms.var], epsilon=float(vecnormalize.epsilon),
-                         clip_obs=float(vecnormalize.clip_obs))
+                vn = pickle.load(fh)
+        else:
+            vn = vecnormalize
+        if vn.norm_obs:
+            rms = cast("RunningMeanStd", vn.obs_rms)   # (a Box observation space: one RunningMeanStd, no dict)
+            prior.update(obs_mean=[float(x) for x in rms.mean], obs_var=[float(x) for x in rms.var],
+                         epsilon=float(vn.epsilon), clip_obs=float(vn.clip_obs))
     return prior
 
 
-def embed_prior(model_zip, prior: dict, out_zip=None) -> None:
+def embed_prior(model_zip: str | Path, prior: dict[str, Any], out_zip: str | Path | None = None) -> None:
     """Re-save ``model_zip`` (to ``out_zip``, default in place) with its policy class swapped for the
     residual one carrying ``prior``; the weights and every other entry stay as they are."""
     from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file

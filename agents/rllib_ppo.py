@@ -15,9 +15,13 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ray.rllib.algorithms.ppo import PPOConfig
 
 
-def build_config(env_id: str, env_runners: int, seed: int, batch: int):
+def build_config(env_id: str, env_runners: int, seed: int, batch: int) -> PPOConfig:
     from ray.rllib.algorithms.ppo import PPOConfig
     return (PPOConfig()
             .environment(env_id, env_config={"seed": seed})
@@ -28,7 +32,7 @@ def build_config(env_id: str, env_runners: int, seed: int, batch: int):
             .debugging(seed=seed))
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.rllib_ppo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="BalArm-v0")
@@ -52,8 +56,12 @@ def main(argv=None) -> int:
             res = algo.train()
             ret = res.get("env_runners", {}).get("episode_return_mean")
             print(f"iteration {i + 1}: episode_return_mean {ret}")
-        seeds = algo.env_runner_group.foreach_env_runner(
-            lambda r: [e.get_wrapper_attr("context_seed") for e in r.env.unwrapped.envs], local_env_runner=False)
+        group = algo.env_runner_group
+        assert group is not None, "build_algo() made no env runners"
+        # (ray declares EnvRunner.env as None; a SingleAgentEnvRunner's is its gymnasium vector env)
+        seeds = group.foreach_env_runner(
+            lambda r: [e.get_wrapper_attr("context_seed") for e in r.env.unwrapped.envs],  # type: ignore[attr-defined]
+            local_env_runner=False)
         out = Path(a.out).resolve()
         algo.save_to_path(str(out))
         (out / "balarm.json").write_text(json.dumps({"framework": "rllib", "algo": "ppo", "env_id": a.env,

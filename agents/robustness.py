@@ -38,9 +38,13 @@ import re
 import shutil
 import sys
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 from ._args import pos_int, writable_dir, writable_path
+
+Level = float | str | None   # a condition's level: a number (int or float), a road class, or None (no road)
 
 ENV = "BalArmRandom-v0"
 FIT_ENVS = ("BalArmRandom-v0", "BalArmRough-v0")   # a shipped agent trained on one of these fits the tasks
@@ -67,7 +71,7 @@ SHORT = {"sensor_noise": "noise ×", "sensor_bias": "bias ×", "action_delay": "
          "road_class": "road ", "push_torque": "push "}
 
 
-def rough_top() -> dict:
+def rough_top() -> dict[str, Level]:
     """``BalArmRough-v0``'s top level of each condition, in the sweep's units (marked in the figure)."""
     from balarm_env.envs import RoughLevels
     r = RoughLevels()
@@ -75,22 +79,22 @@ def rough_top() -> dict:
             "road_class": r.road_class, "push_torque": r.push_top}
 
 
-def is_zero(level) -> bool:
+def is_zero(level: Level) -> bool:
     return level is None or (not isinstance(level, str) and level == 0)
 
 
-def label(level) -> str:
+def label(level: Level) -> str:
     """A level as it appears in file names and tables: ``none``, ``A``, ``2``, ``0.5``, ``0.005``."""
     if level is None:
         return "none"
     return level if isinstance(level, str) else f"{level:g}"
 
 
-def level_kwargs(condition: str, level) -> dict:
+def level_kwargs(condition: str, level: Level) -> dict[str, Any]:
     """The env keywords of one condition at one level (the zero level: none, the ideal plant)."""
     if condition not in LEVELS:
         raise ValueError(f"unknown condition {condition!r}; conditions: {', '.join(CONDITIONS)}")
-    if is_zero(level):
+    if level is None or is_zero(level):
         return {}
     if condition in ("sensor_noise", "sensor_bias"):
         from balarm_env.envs import RoughLevels
@@ -127,7 +131,7 @@ def episodes_of(policy: str, episodes: int, mpc_episodes: int) -> int:
     return min(episodes, mpc_episodes) if is_mpc(policy) else episodes
 
 
-def plan(policies, levels: dict[str, tuple], episodes: int, mpc_episodes: int, seed: int = 0,
+def plan(policies: Iterable[str], levels: dict[str, tuple], episodes: int, mpc_episodes: int, seed: int = 0,
          max_steps: int | None = None) -> list[dict]:
     """The cells to run: per policy the ideal plant once (if any condition has a zero level), then each
     condition's other levels. Each cell is a dict of its settings (what a cell file must match to be reused)."""
@@ -199,7 +203,7 @@ def _line(done: dict, k: int, total: int, what: str) -> str:
             f"{done['episodes']} ({what})")
 
 
-def sweep(cells: list[dict], out: Path, workers: int = 2, log=print) -> dict[tuple, dict]:
+def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], object] = print) -> dict[tuple, dict]:
     """Every cell, from its file where one with the same settings is there, else computed (in a process pool
     of ``workers``; 1: in this process); by (policy, condition, level)."""
     done, todo = {}, []
@@ -238,8 +242,8 @@ def sweep(cells: list[dict], out: Path, workers: int = 2, log=print) -> dict[tup
     return done
 
 
-def assemble(done: dict[tuple, dict], policies, levels: dict[str, tuple], episodes: int, mpc_episodes: int,
-             seed: int = 0, max_steps: int | None = None) -> dict:
+def assemble(done: dict[tuple, dict], policies: Sequence[str], levels: dict[str, tuple], episodes: int,
+             mpc_episodes: int, seed: int = 0, max_steps: int | None = None) -> dict:
     """The sweep's JSON: per policy and condition, one row per level (means and spreads over the episodes)."""
     results: dict = {}
     for pol in policies:
@@ -270,7 +274,7 @@ def assemble(done: dict[tuple, dict], policies, levels: dict[str, tuple], episod
             "results": results, "degradation": degradation(results)}
 
 
-def note(policies, episodes: int, mpc_episodes: int) -> str:
+def note(policies: Iterable[str], episodes: int, mpc_episodes: int) -> str:
     slow = [p for p in policies if is_mpc(p)]
     n = min(episodes, mpc_episodes)
     head = (f"The MPCs ({', '.join(slow)}: 2-3 s per episode) run {n} episode(s) per cell, on the first "
@@ -418,9 +422,9 @@ def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
     return paths
 
 
-def run(policies=None, levels: dict[str, tuple] | None = None, episodes: int = 20, mpc_episodes: int = 10,
-        seed: int = 0, out: str | Path = "robustness", workers: int = 2, max_steps: int | None = None,
-        fig_copy: str | None = None, log=print) -> dict:
+def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None = None, episodes: int = 20,
+        mpc_episodes: int = 10, seed: int = 0, out: str | Path = "robustness", workers: int = 2,
+        max_steps: int | None = None, fig_copy: str | None = None, log: Callable[[str], object] = print) -> dict:
     """The sweep (resuming from ``out``'s cells), assembled and written; returns the JSON's content."""
     from .policy import resolve_policy
     policies = list(default_policies() if policies is None else policies)
@@ -442,7 +446,7 @@ def run(policies=None, levels: dict[str, tuple] | None = None, episodes: int = 2
     return data
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="balarm robustness", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policies", nargs="+", default=None, metavar="POLICY",

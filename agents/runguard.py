@@ -1,6 +1,6 @@
 """What keeps a run directory whole: stops that always stop, one writer per directory, commits, one-line faults.
 
-Every long command (``balarm train``, ``agents.distill``, ``agents.ensemble``) uses the same pieces:
+Every long command (``balarm train``, ``balarm distill``, ``balarm ensemble``) uses the same pieces:
 
 * :class:`StopSignals` turns SIGINT and SIGTERM into :class:`Stop`, a ``BaseException`` (as
   ``KeyboardInterrupt`` is), so that no ``except Exception`` on the way (a cache's recovery, a library's
@@ -37,7 +37,10 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 __all__ = ["Stop", "StopSignals", "RunLock", "RunDirError", "open_run_dir", "Commit", "recover",
            "remove_stale_tmp", "os_error_line", "point", "exit_code", "run_command"]
@@ -73,7 +76,7 @@ class StopSignals:
         self.waited: int | None = None
         self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
 
-    def _handle(self, signum, frame) -> None:
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self.waiting:
             self.waited = signum
             return
@@ -85,7 +88,7 @@ class StopSignals:
         raise Stop(signum)
 
     @contextlib.contextmanager
-    def critical(self):
+    def critical(self) -> Iterator[None]:
         """A section that a signal does not interrupt; a signal that came meanwhile is raised at its end."""
         self.depth += 1
         try:
@@ -113,7 +116,7 @@ def install() -> StopSignals:
     return _current
 
 
-def critical():
+def critical() -> contextlib.AbstractContextManager[None]:
     """:meth:`StopSignals.critical` of the installed handler (a plain no-op context when none is installed)."""
     return _current.critical() if _current is not None else contextlib.nullcontext()
 
@@ -143,7 +146,8 @@ def point(name: str) -> None:
     guard._handle(signum, None)      # as if it came now: Stop, or held back inside a critical section
 
 
-def run_command(name: str, body, argv, refused: tuple = ()) -> int:
+def run_command(name: str, body: Callable[[list[str] | None, dict[str, Any]], int], argv: list[str] | None,
+                refused: tuple[type[Exception], ...] = ()) -> int:
     """A long command's ``main``: ``body(argv, state)`` with SIGINT and SIGTERM turned into :class:`Stop`.
 
     Exit status: what ``body`` returns; 128 + the signal after a stop, with one line saying what was saved
@@ -153,7 +157,7 @@ def run_command(name: str, body, argv, refused: tuple = ()) -> int:
     """
     refused = (RunDirError, ValueError, *refused)
     guard = install()
-    state: dict = {"run": None, "saved": "nothing was saved"}
+    state: dict[str, Any] = {"run": None, "saved": "nothing was saved"}
     try:
         return int(body(argv, state))
     except Stop as e:
@@ -220,7 +224,7 @@ class RunLock:
         self.path = self.run / self.NAME
         self._fd: int | None = None
 
-    def acquire(self, log=print) -> RunLock:
+    def acquire(self, log: Callable[[str], object] = print) -> RunLock:
         import fcntl
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -244,7 +248,7 @@ class RunLock:
         return self
 
     @staticmethod
-    def _read(fd: int) -> dict:
+    def _read(fd: int) -> dict[str, Any]:
         try:
             data = os.pread(fd, 4096, 0).decode()
             return json.loads(data) if data.strip() else {}
@@ -259,7 +263,7 @@ class RunLock:
     def __enter__(self) -> RunLock:
         return self.acquire() if self._fd is None else self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.release()
 
 
@@ -268,7 +272,7 @@ def _holds_a_run(run: Path) -> bool:
 
 
 def open_run_dir(run: Path, *, resume: bool, move_aside: bool = False, what: str = "run",
-                 resume_hint: str = "--resume", log=print) -> RunLock:
+                 resume_hint: str = "--resume", log: Callable[[str], object] = print) -> RunLock:
     """Create (or, resuming, reuse) the run directory ``run`` and lock it; returns the held lock.
 
     A directory that already holds a run is refused unless ``resume``; ``move_aside`` renames it to
@@ -299,7 +303,7 @@ def open_run_dir(run: Path, *, resume: bool, move_aside: bool = False, what: str
     return lock
 
 
-def remove_stale_tmp(run: Path, log=print) -> list[Path]:
+def remove_stale_tmp(run: Path, log: Callable[[str], object] = print) -> list[Path]:
     """Delete the ``*.tmp`` files an interrupted writer left under ``run`` (call it holding the lock)."""
     gone = []
     for p in sorted(Path(run).rglob("*.tmp")):
@@ -330,7 +334,7 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
-def recover(run: Path, log=print) -> str | None:
+def recover(run: Path, log: Callable[[str], object] = print) -> str | None:
     """Finish or discard a commit that was interrupted in ``run``; returns what was done, or None."""
     run = Path(run)
     journal, staging = run / JOURNAL, run / STAGING

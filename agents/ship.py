@@ -26,12 +26,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, cast
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 __all__ = ["ShippedAgent", "shipped_agent", "shipped_agents", "load_normalization", "write_normalization",
            "ship"]
@@ -42,7 +45,7 @@ PACKAGED = TRAINED   # the agents that come with the package: loading them print
 SCORES = "scores.json"   # the benchmark's numbers of a shipped agent (written by python -m agents.benchmark)
 
 
-def _yaml():
+def _yaml() -> ModuleType:
     import yaml
     return yaml
 
@@ -64,29 +67,29 @@ class ShippedAgent:
         return self.path / "model.zip"
 
     @property
-    def config(self) -> dict:
+    def config(self) -> dict[str, Any]:
         """Its ``config.yml`` (needs pyyaml, in the [train] extra)."""
         return _yaml().safe_load((self.path / "config.yml").read_text()) or {}
 
     @property
-    def env_kwargs(self) -> dict:
+    def env_kwargs(self) -> dict[str, Any]:
         """The env keywords it was trained with (``gym.make(agent.env_id, **agent.env_kwargs)``)."""
         return dict(self.config.get("env_kwargs") or {})
 
     @property
-    def scores(self) -> dict:
+    def scores(self) -> dict[str, Any]:
         """The benchmark's numbers (``scores.json``), or {} if none were recorded."""
         f = self.path / SCORES
         return json.loads(f.read_text()) if f.exists() else {}
 
-    def load(self):
+    def load(self) -> tuple[BaseAlgorithm, dict[str, Any]]:
         """(the stable-baselines3 model, its env keywords): ``model.predict`` wants observations normalised
         by :meth:`vecnormalize` (or by ``agents.policy.load_policy(agent.path)``, which does both)."""
         from .experiment import algo_class
         algo = self.config.get("algo", "ppo")
         return algo_class(algo).load(self.model, device="cpu"), self.env_kwargs
 
-    def vecnormalize(self, venv):
+    def vecnormalize(self, venv: VecEnv) -> VecNormalize:
         """``venv`` wrapped in SB3's ``VecNormalize`` with this agent's frozen statistics, read from
         ``vecnormalize.npz`` (no pickle: nothing in the file runs code), not training, raw rewards."""
         return vecnormalize_from(self.path / "vecnormalize.npz", venv)
@@ -120,12 +123,13 @@ _NPZ_FIELDS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_c
                "gamma", "epsilon", "norm_obs", "norm_reward")
 
 
-def write_normalization(vn, path: Path) -> Path:
+def write_normalization(vn: VecNormalize, path: Path) -> Path:
     """The numbers of a ``VecNormalize`` (its statistics and settings) as a plain ``.npz`` (no objects)."""
     if getattr(vn, "norm_obs_keys", None):
         raise ValueError("dict observations (norm_obs_keys) have no .npz form here")
-    arrays = {"obs_mean": np.asarray(vn.obs_rms.mean, np.float64), "obs_var": np.asarray(vn.obs_rms.var, np.float64),
-              "obs_count": np.float64(vn.obs_rms.count), "ret_mean": np.asarray(vn.ret_rms.mean, np.float64),
+    obs_rms = cast("RunningMeanStd", vn.obs_rms)   # (no norm_obs_keys: one RunningMeanStd, not a dict of them)
+    arrays = {"obs_mean": np.asarray(obs_rms.mean, np.float64), "obs_var": np.asarray(obs_rms.var, np.float64),
+              "obs_count": np.float64(obs_rms.count), "ret_mean": np.asarray(vn.ret_rms.mean, np.float64),
               "ret_var": np.asarray(vn.ret_rms.var, np.float64), "ret_count": np.float64(vn.ret_rms.count),
               "clip_obs": np.float64(vn.clip_obs), "clip_reward": np.float64(vn.clip_reward),
               "gamma": np.float64(vn.gamma), "epsilon": np.float64(vn.epsilon),
@@ -135,7 +139,7 @@ def write_normalization(vn, path: Path) -> Path:
     return path
 
 
-def load_normalization(path: Path) -> dict:
+def load_normalization(path: Path) -> dict[str, Any]:
     """The numbers :func:`write_normalization` wrote, read with ``allow_pickle=False`` (runs no code)."""
     with np.load(path, allow_pickle=False) as z:
         missing = [k for k in _NPZ_FIELDS if k not in z.files]
@@ -144,7 +148,7 @@ def load_normalization(path: Path) -> dict:
         return {k: (z[k].copy() if z[k].ndim else z[k][()]) for k in _NPZ_FIELDS}
 
 
-def vecnormalize_from(path: Path, venv):
+def vecnormalize_from(path: Path, venv: VecEnv) -> VecNormalize:
     """SB3's ``VecNormalize`` on ``venv`` with the frozen statistics of an ``.npz`` (not training)."""
     from stable_baselines3.common.vec_env import VecNormalize
     s = load_normalization(path)
@@ -221,7 +225,7 @@ def embed_shipped_prior(dest: Path) -> bool:
     return True
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="balarm ship", description=__doc__)
     ap.add_argument("--embed-prior", action="store_true",
                     help="RUN is a shipped agent's directory: only embed its residual prior in its model.zip")

@@ -28,6 +28,7 @@ path (agents/runguard.py).
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
@@ -37,18 +38,20 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import yaml
 
 from . import runguard
 from ._args import nonneg_int, pos_int
-from .checkpoints import atomic_save, atomic_write, cut_monitor, load_newest_complete, save_checkpoint
+from .checkpoints import Checkpoint, atomic_save, atomic_write, cut_monitor, load_newest_complete, save_checkpoint
 from .experiment import (
     ALGOS,
     EVAL_SEED0,
     OFF_POLICY,
     TRAIN_SEED0,
+    Setup,
     algo_class,
     load_hyperparams,
     make_envs,
@@ -56,6 +59,12 @@ from .experiment import (
     resolve,
 )
 from .runguard import RunDirError, Stop, exit_code
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+    from stable_baselines3.common.vec_env import VecEnv
 
 
 def plot_learning_curve(run: Path, title: str) -> Path | None:
@@ -145,29 +154,29 @@ class RunConfig:
 
     algo: str
     env_id: str
-    env_kwargs: dict
+    env_kwargs: dict[str, Any]
     seed: int
     total: int                   # timesteps to reach
-    hp_raw: dict                 # the zoo entry as written (what config.yml records)
+    hp_raw: dict[str, Any]       # the zoo entry as written (what config.yml records)
     n_envs_override: int | None
     run: Path
     residual: str | None
     residual_scale: float
     resume: bool
-    schedule: dict               # SCHEDULE_DEFAULTS' keys: evaluation and checkpoint frequencies
+    schedule: dict[str, int]     # SCHEDULE_DEFAULTS' keys: evaluation and checkpoint frequencies
 
     @property
     def train_seed(self) -> int:
         return TRAIN_SEED0 + 1000 * self.seed
 
 
-def _schedule(args, saved: dict) -> dict:
+def _schedule(args: argparse.Namespace, saved: dict[str, int]) -> dict[str, int]:
     """Command line first, then the resumed run's saved value, then the default."""
     return {k: getattr(args, k) if getattr(args, k) is not None else saved.get(k, d)
             for k, d in SCHEDULE_DEFAULTS.items()}
 
 
-def configure(args) -> RunConfig:
+def configure(args: argparse.Namespace) -> RunConfig:
     """The run's configuration: from the command line, or from the run directory for ``--resume``."""
     import balarm_env
     if args.resume:
@@ -192,18 +201,19 @@ def configure(args) -> RunConfig:
                      args.residual_scale, False, _schedule(args, {}))
 
 
-def load_model(rc: RunConfig, setup, venv):
+def load_model(rc: RunConfig, setup: Setup, venv: VecEnv) -> tuple[BaseAlgorithm, VecEnv]:
     """The newest complete checkpoint of a run (model, normalisation statistics, replay buffer) on ``venv``;
     checkpoints that are incomplete or do not load are skipped, each with its reason."""
     from stable_baselines3.common.vec_env import VecNormalize
     normalize = setup.normalize is not None
     off = rc.algo in OFF_POLICY
 
-    def load(ck):
-        env = VecNormalize.load(str(ck.vecnormalize), venv.venv) if normalize else venv
+    def load(ck: Checkpoint) -> tuple[BaseAlgorithm, VecEnv]:
+        # (normalising: venv is make_envs' VecNormalize; the checkpoint's statistics go on the env inside it)
+        env = VecNormalize.load(str(ck.vecnormalize), cast(VecNormalize, venv).venv) if normalize else venv
         model = algo_class(rc.algo).load(ck.model, env=env, device="cpu", tensorboard_log=str(rc.run / "tb"))
         if off and ck.replay_buffer.exists():
-            model.load_replay_buffer(ck.replay_buffer)
+            cast("OffPolicyAlgorithm", model).load_replay_buffer(ck.replay_buffer)   # (off: SAC, TD3 or TQC)
         return model, env
 
     try:
@@ -218,7 +228,7 @@ def load_model(rc: RunConfig, setup, venv):
     return model, venv
 
 
-def write_config(rc: RunConfig, setup, threads: int) -> None:
+def write_config(rc: RunConfig, setup: Setup, threads: int) -> None:
     config = {"algo": rc.algo, "env_id": rc.env_id, "env_kwargs": rc.env_kwargs, "seed": rc.seed,
               "n_envs": setup.n_envs, "n_timesteps": rc.total, "hyperparams": rc.hp_raw,
               "normalize": setup.normalize is not None, "train_seed0": rc.train_seed, "eval_seed0": EVAL_SEED0,
@@ -227,7 +237,7 @@ def write_config(rc: RunConfig, setup, threads: int) -> None:
     atomic_write(rc.run / "config.yml", lambda p: Path(p).write_text(yaml.safe_dump(config, sort_keys=False)))
 
 
-def make_callbacks(rc: RunConfig, setup, eval_env):
+def make_callbacks(rc: RunConfig, setup: Setup, eval_env: VecEnv) -> CallbackList:
     from stable_baselines3.common.callbacks import CallbackList
 
     from .callbacks import AtomicCheckpointCallback, SaveVecNormalize, SeededEvalCallback
@@ -245,7 +255,7 @@ def make_callbacks(rc: RunConfig, setup, eval_env):
     return CallbackList([ck_cb, eval_cb])
 
 
-def learn(model, rc: RunConfig, callbacks, progress_bar: bool) -> tuple[int | None, float]:
+def learn(model: BaseAlgorithm, rc: RunConfig, callbacks: BaseCallback, progress_bar: bool) -> tuple[int | None, float]:
     """Train up to ``rc.total`` timesteps. SIGINT and SIGTERM (:class:`runguard.Stop`) save a checkpoint and
     stop; further signals are held back while that checkpoint is written. Returns (the stopping signal or
     None, wall seconds)."""
@@ -269,7 +279,7 @@ def learn(model, rc: RunConfig, callbacks, progress_bar: bool) -> tuple[int | No
     return stopped, time.perf_counter() - t0
 
 
-def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> None:
+def save_run(model: BaseAlgorithm, rc: RunConfig, setup: Setup, interrupted: bool, wall: float) -> None:
     """The final model and statistics (unless interrupted), timing and the learning curve. The files are
     written as checkpoints are (temporary names, renamed; the statistics first, the model last), with
     signals held back until they are all in place."""
@@ -279,15 +289,16 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
             runguard.point("final-save")
             if setup.normalize is not None:
                 vn = model.get_vec_normalize_env()
+                assert vn is not None, "setup.normalize: the model's env is a VecNormalize"
                 atomic_write(rc.run / "vecnormalize.pkl", lambda p: vn.save(str(p)))
 
-            def write_model(fh):
+            def write_model(fh: io.BufferedWriter) -> None:
                 model.save(fh)
             if rc.residual:   # the prior travels inside model.zip (plain SB3 loads base + residual)
                 from .residual import embed_prior, prior_settings
                 prior = prior_settings(rc.residual, rc.residual_scale, rc.env_id, model.get_vec_normalize_env())
 
-                def write_residual_model(p):
+                def write_residual_model(p: Path) -> None:
                     model.save(p)
                     embed_prior(p, prior)
                 atomic_write(rc.run / "model.zip", write_residual_model)
@@ -299,12 +310,12 @@ def save_run(model, rc: RunConfig, setup, interrupted: bool, wall: float) -> Non
     plot_learning_curve(rc.run, f"{rc.algo.upper()} on {rc.env_id}")
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """``balarm train``: 0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
     return runguard.run_command("balarm train", _main, argv, refused=(ImportError,))
 
 
-def _main(argv, state: dict) -> int:
+def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     runguard.point("parsed")
@@ -346,7 +357,7 @@ def _main(argv, state: dict) -> int:
         lock.release()
 
 
-def _versions() -> dict:
+def _versions() -> dict[str, str]:
     import gymnasium
     import stable_baselines3
     import torch

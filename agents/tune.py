@@ -21,12 +21,18 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from ._args import pos_int
 from .experiment import ALGOS, EVAL_SEED0, TRAIN_SEED0, load_hyperparams, make_envs, make_model, resolve
+
+if TYPE_CHECKING:
+    import optuna
+    from optuna.storages import BaseStorage
 
 HEARTBEAT_S = int(os.environ.get("BALARM_TUNE_HEARTBEAT_S", "10"))  # tests shorten it
 
@@ -35,7 +41,7 @@ class StorageError(ValueError):
     pass
 
 
-def make_storage(url: str):
+def make_storage(url: str) -> BaseStorage:
     """An Optuna storage from a URL: ``journal:PATH`` (or a ``.log`` path), or an RDB URL (not SQLite)."""
     from optuna.storages import JournalStorage, RDBStorage
     from optuna.storages.journal import JournalFileBackend
@@ -76,6 +82,7 @@ def make_storage(url: str):
             first = _scrub(str(e).splitlines()[0] if str(e) else "", url)
             raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: {first} -- is the "
                                "server running and reachable, and the database created?") from None
+    raise AssertionError("unreachable: the last attempt returns or raises")
 
 
 def _stale_callback() -> dict:
@@ -163,7 +170,7 @@ def _alive(worker: dict) -> bool:
     return worker.get("start") is None or start is None or start == worker["start"]
 
 
-def fail_stale_trials(study, log=print) -> list[int]:
+def fail_stale_trials(study: optuna.Study, log: Callable[[str], object] = print) -> list[int]:
     """Mark FAIL, and retry once, every RUNNING trial whose worker on this host is gone.
 
     Journal files serve the workers of one machine, and a journal storage has no heartbeats: each trial
@@ -193,7 +200,7 @@ def fail_stale_trials(study, log=print) -> list[int]:
     return failed
 
 
-def sample(trial, algo: str, base: dict) -> dict:
+def sample(trial: optuna.Trial | _Fixed, algo: str, base: dict[str, Any]) -> dict[str, Any]:
     """Hyperparameters of one trial, on top of the yml entry ``base``."""
     hp = dict(base)
     hp["learning_rate"] = trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True)
@@ -215,10 +222,10 @@ def sample(trial, algo: str, base: dict) -> dict:
     return hp
 
 
-def objective_factory(args, base: dict):
+def objective_factory(args: argparse.Namespace, base: dict[str, Any]) -> Callable[[optuna.Trial], float]:
     from .callbacks import TrialEvalCallback
 
-    def objective(trial):
+    def objective(trial: optuna.Trial) -> float:
         import torch
         torch.set_num_threads(args.threads)
         trial.set_user_attr("worker", worker_identity())
@@ -243,7 +250,7 @@ def objective_factory(args, base: dict):
     return objective
 
 
-def write_best(study, env_id: str, algo: str, base: dict, out: Path, timesteps: int) -> Path:
+def write_best(study: optuna.Study, env_id: str, algo: str, base: dict[str, Any], out: Path, timesteps: int) -> Path:
     best = study.best_trial
     hp = dict(best.user_attrs.get("hyperparams", {})) or sample(_Fixed(best.params), algo, base)
     hp["n_timesteps"] = float(base.get("n_timesteps", timesteps))
@@ -257,16 +264,16 @@ def write_best(study, env_id: str, algo: str, base: dict, out: Path, timesteps: 
 class _Fixed:
     """A stand-in trial that answers with fixed parameters (to rebuild a config from best.params)."""
 
-    def __init__(self, params):
+    def __init__(self, params: dict[str, Any]) -> None:
         self.params = params
 
-    def suggest_float(self, name, *a, **k):
+    def suggest_float(self, name: str, *a: object, **k: object) -> Any:   # (a parameter's value, of any kind)
         return self.params[name]
 
     suggest_categorical = suggest_float
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog="balarm tune", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

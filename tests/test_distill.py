@@ -1,4 +1,4 @@
-"""DAgger from the mpc-oracle teacher (agents/distill.py) on a tiny budget: labels, fit, save, resume."""
+"""DAgger from the mpc-oracle teacher (agents/imitation/distill.py) on a tiny budget: labels, fit, save, resume."""
 from __future__ import annotations
 
 import json
@@ -16,7 +16,8 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from agents.distill import main, make_student
+    from agents.imitation.distill import main
+    from agents.imitation.student import make_student
     from agents.policy import load_policy
     run = tmp_path / "dagger"
     assert main([*TINY, "--rounds", "1", "--out", str(run), "--workers", "2"]) == 0
@@ -48,8 +49,8 @@ def test_dagger_labels_fits_saves_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypatch):
     import agents.ship
-    from agents.distill import main
     from agents.experiment import EVAL_SEED0
+    from agents.imitation.distill import main
     from agents.policy import load_policy, resolve_policy
     from balarm_env.evaluation import evaluate
     run = tmp_path / "dagger"
@@ -79,7 +80,7 @@ def test_the_best_round_on_held_out_seeds_is_kept_and_shipped(tmp_path, monkeypa
 
 
 def test_the_best_score_so_far_compares_only_rounds_scored_on_as_many_episodes(tmp_path):
-    from agents.distill import best_score as _best_score
+    from agents.imitation.rundir import best_score as _best_score
     lines = [{"round": 0}, {"round": 1, "eval_episodes": 5, "eval": {"rms_pitch": 1e-3, "return": -10.0}},
              {"round": 2, "eval_episodes": 30, "eval": {"rms_pitch": 3e-3, "return": -50.0}},
              {"round": 3, "eval_episodes": 30, "eval": {"rms_pitch": 2e-3, "return": -60.0}}]
@@ -91,7 +92,7 @@ def test_the_best_score_so_far_compares_only_rounds_scored_on_as_many_episodes(t
 
 @pytest.mark.slow
 def test_an_episode_is_the_same_whichever_worker_collects_it():
-    from agents.distill import collect, collect_parallel
+    from agents.imitation.collect import collect, collect_parallel
     kw = {"horizon": 20, "reset_iterations": 5}
     seeds = [11, 12, 13]
     one = collect("BalArmRandom-v0", seeds, 1.0, (0, 0), None, None, kw, 30, log=lambda s: None, noise=0.2)
@@ -103,7 +104,8 @@ def test_an_episode_is_the_same_whichever_worker_collects_it():
 
 @pytest.mark.slow
 def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch, capsys):
-    from agents.distill import main, plot_progress
+    from agents.imitation.distill import main
+    from agents.imitation.rundir import plot_progress
     lines = [{"round": k, "labels": 1000 * (k + 1), "wall_s": 60.0 * (k + 1), "eval_episodes": 5,
               "eval": {"return": -100.0 / (k + 1), "rms_pitch": 1e-3 / (k + 1)}} for k in range(3)]
     (tmp_path / "progress.json").write_text("".join(json.dumps(x) + "\n" for x in lines))
@@ -131,17 +133,18 @@ def test_learning_curve_is_drawn_from_the_rounds_progress(tmp_path, monkeypatch,
 
 @pytest.mark.slow
 def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_path):
-    from agents.diagnose import Hybrid, diagnose, main
+    from agents.imitation.diagnose import Hybrid, diagnose, main
     from agents.policy import load_policy
     from balarm_env.evaluation import evaluate
     from baselines import make_controller
     student, kw = "agents/trained/BalArmRandom-v0/dagger_ensemble", {"horizon": 20, "reset_iterations": 5}
-    rows = diagnose(student, "BalArmRandom-v0", 1, 600_000, kw)
+    cap = {"max_episode_steps": 150}   # the mechanism, not a score: 1.5 s episodes (past the 1 s of the metric)
+    rows = diagnose(student, "BalArmRandom-v0", 1, 600_000, kw, cap)
     by = {r["policy"]: r for r in rows}
-    ek = {"observe_action": True}
+    ek = {"observe_action": True, **cap}
     alone = evaluate(make_controller("mpc-oracle", "BalArmRandom-v0", **kw), "BalArmRandom-v0", 1, 600_000, ek)
     assert by["teacher (mpc-oracle)"]["per_episode_rms_pitch"] == [alone["per_episode"][0]["rms_pitch"]]
-    stu = evaluate(load_policy(student), "BalArmRandom-v0", 1, 600_000)
+    stu = evaluate(load_policy(student), "BalArmRandom-v0", 1, 600_000, cap)
     assert by["student"]["per_episode_rms_pitch"] == [stu["per_episode"][0]["rms_pitch"]]
     for hybrid in ("student torque, teacher valve", "teacher torque, student valve"):
         v = by[hybrid]["rms_pitch"]
@@ -164,8 +167,9 @@ def test_diagnose_swaps_one_action_component_between_student_and_teacher(tmp_pat
         assert a[1] == np.float32(np.asarray(a_t).reshape(-1)[1]) and a[0] != np.float32(a_t[0]), (k, a, a_t)
         obs, *_ = env.step(a)
     out = tmp_path / "d.json"
-    assert main([student, "--episodes", "1", "--teacher-kwargs", json.dumps(kw), "--json", str(out)]) == 0
-    assert [r["policy"] for r in json.loads(out.read_text())] == [r["policy"] for r in rows]
+    assert main([student, "--episodes", "1", "--teacher-kwargs", json.dumps(kw), "--env-kwargs", json.dumps(cap),
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text()) == rows         # the command's rows are the function's
 
 
 def _children(pid: int) -> list[int]:
@@ -215,7 +219,7 @@ def test_collecting_workers_exit_when_the_distill_process_is_killed(tmp_path):
     root = ROOT
     args = [a for a in TINY if a != "--max-steps" and a != "40"]
     args[args.index("--bc-episodes") + 1] = "40"           # a round 0 that outlasts the test
-    p = subprocess.Popen([sys.executable, "-m", "agents.distill", *args, "--rounds", "1", "--workers", "2",
+    p = subprocess.Popen([sys.executable, "-m", "agents.cli", "distill", *args, "--rounds", "1", "--workers", "2",
                           "--out", str(tmp_path / "run")], cwd=root, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

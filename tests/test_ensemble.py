@@ -1,4 +1,5 @@
-"""agents/ensemble.py: fresh students of a distill run merged with its DAgger student into one plain PPO model."""
+"""agents/imitation/ensemble.py: fresh students of a distill run merged with its DAgger student into one plain PPO
+model."""
 from __future__ import annotations
 
 import json
@@ -10,12 +11,12 @@ import yaml
 
 from conftest import TINY
 
-pytestmark = pytest.mark.slow     # every test here runs agents.distill (the module fixture) first
+pytestmark = pytest.mark.slow     # every test here runs balarm distill (the module fixture) first
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    from agents.distill import main
+    from agents.imitation.distill import main
     run = tmp_path_factory.mktemp("ens") / "dagger"
     args = [a if a != "0" else "1" for a in TINY] + ["--rounds", "1", "--out", str(run), "--best-by", "rms_pitch"]
     t0 = time.perf_counter()
@@ -39,8 +40,8 @@ def test_the_merged_model_averages_its_members_and_ships(run, tmp_path, monkeypa
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     import agents.ship
-    from agents.ensemble import main
     from agents.experiment import EVAL_SEED0
+    from agents.imitation.ensemble import main
     from agents.policy import load_policy
     from balarm_env.evaluation import evaluate
     out = run / "ensemble"
@@ -75,14 +76,14 @@ def test_the_merged_model_averages_its_members_and_ships(run, tmp_path, monkeypa
     monkeypatch.setattr(agents.ship, "TRAINED", tmp_path / "trained")
     dest = agents.ship.ship(out, "dagger_ensemble", final=True)
     cmds = (dest / "command.txt").read_text()
-    assert "agents.distill" in cmds and "agents.ensemble" in cmds and (dest / "learning_curve.png").exists()
+    assert "balarm distill" in cmds and "balarm ensemble" in cmds and (dest / "learning_curve.png").exists()
     cfg = yaml.safe_load((dest / "config.yml").read_text())
     assert cfg["ensemble"]["members"] == 3 and cfg["ensemble"]["fit_seeds"] == [1, 2]
     assert load_policy(dest).predict(obs[0])[0].tolist() == got[0].tolist()
 
 
 def test_a_rerun_reuses_the_members_fitted_alike_and_refuses_others(run, tmp_path, capsys):
-    from agents.ensemble import main
+    from agents.imitation.ensemble import main
     out = tmp_path / "e"
     base = [str(run), "--fits", "1", "--epochs", "2", "--eval-episodes", "0", "--out", str(out)]
     assert main(base) == 0
@@ -102,10 +103,10 @@ def test_a_rerun_reuses_the_members_fitted_alike_and_refuses_others(run, tmp_pat
 def test_bad_input_is_refused_with_the_fix(run, tmp_path, capsys):
     import gymnasium as gym
 
-    from agents.distill import make_student
-    from agents.ensemble import main, merge
+    from agents.imitation.ensemble import main, merge
+    from agents.imitation.student import make_student
     assert main([str(tmp_path)]) == 2
-    assert "not a finished agents.distill run" in capsys.readouterr().err
+    assert "not a finished balarm distill run" in capsys.readouterr().err
     assert main([str(run), "--fits", "0", "--no-student", "--out", str(tmp_path / "x")]) == 2
     assert "no members" in capsys.readouterr().err
     env = gym.make("BalArmRandom-v0", observe_action=True)

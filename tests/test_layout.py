@@ -165,3 +165,22 @@ print("ok", res["per_episode"][0]["return"] < 0)
 def test_balarm_env_works_with_baselines_and_agents_hidden():
     r = subprocess.run([sys.executable, "-c", _HIDDEN], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok True"), (r.stdout[-2000:], r.stderr[-3000:])
+
+
+@pytest.mark.parametrize("name", ["distill", "ensemble", "diagnose"])
+def test_an_imitation_command_starts_as_its_balarm_subcommand_or_its_module(name, capsys, monkeypatch):
+    """``balarm NAME`` runs ``agents/imitation/NAME.py`` (also ``python -m agents.imitation.NAME``); the
+    ``agents/NAME.py`` shims that re-exported it under a third name are gone."""
+    import importlib
+    import importlib.util
+
+    from agents.cli import COMMANDS, main
+    assert not (ROOT / "agents" / f"{name}.py").exists() and importlib.util.find_spec(f"agents.{name}") is None
+    assert 'if __name__ == "__main__":' in (ROOT / "agents" / "imitation" / f"{name}.py").read_text()
+    with pytest.raises(SystemExit) as e:
+        main([name, "--help"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith(f"usage: balarm {name} ")
+    module = importlib.import_module(f"agents.imitation.{name}")
+    seen: list[list[str]] = []
+    monkeypatch.setattr(module, "main", lambda argv: seen.append(argv) or 0)
+    assert name in COMMANDS and main([name, "RUN", "--x"]) == 0 and seen == [["RUN", "--x"]]

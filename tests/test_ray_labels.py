@@ -16,8 +16,8 @@ from conftest import HAVE_RAY, PY, ROOT, Child
 
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="ray is not installed")
 
-DISTILL = [PY, "-m", "agents.distill"]
-ENSEMBLE = [PY, "-m", "agents.ensemble"]
+DISTILL = [PY, "-m", "agents.cli", "distill"]      # = balarm distill
+ENSEMBLE = [PY, "-m", "agents.cli", "ensemble"]    # = balarm ensemble
 # a tiny distill run: two BC episodes, one DAgger round of two episodes (so each of two workers gets a seed)
 ARGS = ["--env", "BalArmRandom-v0", "--rounds", "1", "--bc-episodes", "2", "--episodes", "2", "--max-steps", "30",
         "--epochs", "1", "--eval-episodes", "1", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',

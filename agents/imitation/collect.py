@@ -7,20 +7,37 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .. import runguard
 from .student import load_student
 
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ray import ObjectRef
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.vec_env import VecNormalize
+
+# (observations, the teacher's actions, each episode's return of the executed mixture)
+Episodes = tuple[np.ndarray, np.ndarray, list[float]]
+# a runguard.run_command body: (argv, state) -> exit status
+Body = Callable[[list[str] | None, dict[str, Any]], int]
+
 __all__ = ["collect", "collect_parallel", "worker_pool", "exit_with_parent", "ray_tasks", "RemoteTaskError",
            "task_errors_are_one_line", "student_bytes"]
 
 
-def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=None,
-            teacher_kwargs: dict | None = None, max_steps: int | None = None, log=print,
-            teacher: str = "mpc-oracle", noise: float = 0.0, env_kwargs: dict | None = None):
+def collect(env_id: str, seeds: Iterable[int], beta: float, rng_key: Sequence[int],
+            student: BaseAlgorithm | None = None, normalize: VecNormalize | None = None,
+            teacher_kwargs: dict[str, Any] | None = None, max_steps: int | None = None,
+            log: Callable[[str], object] = print, teacher: str = "mpc-oracle", noise: float = 0.0,
+            env_kwargs: dict[str, Any] | None = None) -> Episodes:
     """Roll out one episode per seed and label every visited state with the teacher's action.
 
     The executed action is the teacher's with probability ``beta`` (each step), else the student's
@@ -35,7 +52,9 @@ def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=No
     import balarm_env  # noqa: F401
     from baselines import make_controller
     env = gym.make(env_id, **(env_kwargs or {}))
-    obs_l, act_l, rets = [], [], []
+    obs_l: list[np.ndarray] = []
+    act_l: list[np.ndarray] = []
+    rets: list[float] = []
     for seed in seeds:
         rng = np.random.default_rng([*rng_key, int(seed)])
         sigma = noise * rng.random()
@@ -50,6 +69,7 @@ def collect(env_id: str, seeds, beta: float, rng_key, student=None, normalize=No
             obs_l.append(obs)
             act_l.append(np.asarray(a_t, np.float32))
             if student is not None and rng.random() >= beta:
+                assert normalize is not None, "a student comes with its normalisation"
                 a, _ = student.predict(normalize.normalize_obs(obs[None]), deterministic=True)
                 a = a[0]
             else:
@@ -72,14 +92,14 @@ def exit_with_parent(parent: int) -> None:
     has died."""
     import threading
 
-    def watch():
+    def watch() -> None:
         while os.getppid() == parent:
             time.sleep(0.2)
         os._exit(1)
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _collect_worker(job: dict):
+def _collect_worker(job: dict[str, Any]) -> tuple[Episodes, list[str]]:
     """One worker process's share of a round (spawned: it loads the student from the run directory)."""
     import torch
     torch.set_num_threads(1)
@@ -103,10 +123,11 @@ class worker_pool:
         self.pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
                                         initargs=(os.getpid(),))
 
-    def __enter__(self):
+    def __enter__(self) -> ProcessPoolExecutor:
         return self.pool
 
-    def __exit__(self, kind, exc, tb) -> None:
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         if kind is None:
             self.pool.shutdown(wait=True)
             return
@@ -119,7 +140,7 @@ class worker_pool:
             proc.join(5)
 
 
-def _collect_task(job: dict, student: tuple[bytes, bytes] | None):
+def _collect_task(job: dict[str, Any], student: tuple[bytes, bytes] | None) -> tuple[Episodes, list[str]]:
     """A Ray task's share of a round: the student comes by value (``model.zip`` and ``vecnormalize.pkl``, as
     bytes: a remote node does not see the run directory), written to a private directory and loaded as a
     spawned worker loads it from the run, so the task labels exactly what that worker would."""
@@ -136,9 +157,10 @@ def student_bytes(run: Path) -> tuple[bytes, bytes]:
     return (run / "model.zip").read_bytes(), (run / "vecnormalize.pkl").read_bytes()
 
 
-def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run: Path | None, model, normalize,
-                     teacher_kwargs: dict, max_steps, teacher: str, noise: float, env_kwargs: dict | None = None,
-                     ray: ray_tasks | None = None):
+def collect_parallel(workers: int, env_id: str, seeds: Iterable[int], beta: float, rng_key: Sequence[int],
+                     run: Path | None, model: BaseAlgorithm | None, normalize: VecNormalize | None,
+                     teacher_kwargs: dict[str, Any] | None, max_steps: int | None, teacher: str, noise: float,
+                     env_kwargs: dict[str, Any] | None = None, ray: ray_tasks | None = None) -> Episodes:
     """:func:`collect` over ``seeds``, split across ``workers`` spawned processes (one: in this process), or
     with ``ray`` across ``workers`` Ray tasks (the same split; one task if ``workers`` is 1). The student (if
     any) is the one saved in ``run``; results come back in the order of ``seeds``."""
@@ -158,7 +180,9 @@ def collect_parallel(workers: int, env_id: str, seeds, beta: float, rng_key, run
     else:
         with worker_pool(len(jobs)) as pool:
             results = list(pool.map(_collect_worker, jobs))
-    obs, acts, rets = [], [], []
+    obs: list[np.ndarray] = []
+    acts: list[np.ndarray] = []
+    rets: list[float] = []
     for (o, a, r), lines in results:
         obs.append(o)
         acts.append(a)
@@ -191,7 +215,7 @@ class ray_tasks:
 
     def __init__(self, address: str, cpus: int) -> None:
         self.address, self.cpus = address, cpus
-        self.pending: dict = {}      # object ref -> what the task does
+        self.pending: dict[ObjectRef[Any], str] = {}      # object ref -> what the task does
 
     def __enter__(self) -> ray_tasks:
         import logging
@@ -218,15 +242,15 @@ class ray_tasks:
         print(f"ray: tasks run on {where} ({ray.cluster_resources().get('CPU', 0):g} CPUs)", flush=True)
         return self
 
-    def put(self, value):
+    def put(self, value: object) -> ObjectRef[Any]:
         return self._ray.put(value)
 
-    def submit(self, fn, *args, what: str):
+    def submit(self, fn: Callable[..., object], *args: object, what: str) -> ObjectRef[Any]:
         ref = self._ray.remote(num_cpus=1)(fn).remote(*args)
         self.pending[ref] = what
         return ref
 
-    def as_completed(self, refs):
+    def as_completed(self, refs: Iterable[ObjectRef[Any]]) -> Iterator[tuple[ObjectRef[Any], Any]]:
         """``(ref, value)`` of each task of ``refs`` as it finishes."""
         left = list(refs)
         if left:
@@ -236,12 +260,12 @@ class ray_tasks:
             for ref in done:
                 yield ref, self._value(ref)
 
-    def get(self, refs) -> list:
+    def get(self, refs: Sequence[ObjectRef[Any]]) -> list[Any]:
         """The values of ``refs``, in their order."""
         values = dict(self.as_completed(refs))
         return [values[r] for r in refs]
 
-    def _value(self, ref):
+    def _value(self, ref: ObjectRef[Any]) -> Any:
         from ray.exceptions import RayError, RayTaskError
         what = self.pending.pop(ref, "a task")
         try:
@@ -253,7 +277,8 @@ class ray_tasks:
         except RayError as e:
             raise RemoteTaskError(_one_line(f"{what} failed on a Ray worker: {type(e).__name__}: {e}")) from None
 
-    def __exit__(self, kind, exc, tb) -> None:
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         try:
             if kind is not None:
                 for ref in list(self.pending):
@@ -266,12 +291,12 @@ class ray_tasks:
             self._ray.shutdown()
 
 
-def task_errors_are_one_line(name: str, body):
+def task_errors_are_one_line(name: str, body: Body) -> Body:
     """``body(argv, state)`` (a :func:`runguard.run_command` body) whose failed Ray task ends the command with
     one line on stderr, ``<name>: error: ...``, and exit status 1."""
     import sys
 
-    def wrapped(argv, state):
+    def wrapped(argv: list[str] | None, state: dict[str, Any]) -> int:
         try:
             return body(argv, state)
         except RemoteTaskError as e:

@@ -1,4 +1,4 @@
-"""``python -m agents.distill``: DAgger from the ``mpc-oracle`` teacher into a plain stable-baselines3 policy.
+"""``balarm distill``: DAgger from the ``mpc-oracle`` teacher into a plain stable-baselines3 policy.
 
 The student is an SB3 ``PPO`` ``MlpPolicy`` that acts from the observation only (normalised by fixed
 VecNormalize statistics); the teacher is the MPC that knows the true task (``baselines.mpc.MPCOracle``):
@@ -25,7 +25,7 @@ tasks on a private loopback instance of ``--workers`` CPUs, ``--ray-address auto
 cluster (``--workers`` tasks a round; the student travels by value): the same labels, bit for bit. A failed task
 ends the command in one line; a stop cancels the tasks and shuts a private instance down.
 
-    python -m agents.distill --env BalArmRandom-v0 --rounds 8 --episodes 10 --out ~/runs/dagger_random
+    balarm distill --env BalArmRandom-v0 --rounds 8 --episodes 10 --out ~/runs/dagger_random
 """
 from __future__ import annotations
 
@@ -37,6 +37,8 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 import yaml
@@ -105,13 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault or a failed Ray
     task."""
     return runguard.run_command("balarm distill", task_errors_are_one_line("balarm distill", _main), argv)
 
 
-def _main(argv, state: dict) -> int:
+def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     teacher_kwargs, env_kwargs = args.teacher_kwargs, args.env_kwargs
@@ -142,9 +144,11 @@ def _main(argv, state: dict) -> int:
         lock.release()
 
 
-def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state: dict, gym, ray=None) -> int:
+def _rounds(args: argparse.Namespace, argv: list[str], run: Path, env_kwargs: dict[str, Any],
+            teacher_kwargs: dict[str, Any], state: dict[str, Any], gym: ModuleType,
+            ray: ray_tasks | None = None) -> int:
     with (run / "command.txt").open("a") as fh:
-        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.distill {shlex.join(argv)}\n")
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm distill {shlex.join(argv)}\n")
     env = gym.make(args.env, **env_kwargs)
     seed0 = TRAIN_SEED0 + 1000 * args.seed
     progress = run / "progress.json"
@@ -182,6 +186,7 @@ def _rounds(args, argv, run: Path, env_kwargs: dict, teacher_kwargs: dict, state
         if k == 0:
             norm_k = fixed_normalizer(args.env, obs_k, env_kwargs=env_kwargs)
             model = make_student(env, args.net_width, args.seed)
+        assert model is not None and norm_k is not None   # made in round 0, or loaded by a resume
         loss = fit(model, norm_k, obs_k, acts_k, epochs=args.epochs, batch=args.batch_size, seed=args.seed + k)
         config = {"algo": "ppo", "env_id": args.env, "env_kwargs": env_kwargs, "seed": args.seed, "normalize": True,
                   "residual": None, "distill": {"teacher": args.teacher, "teacher_kwargs": teacher_kwargs,

@@ -1,4 +1,4 @@
-"""``python -m agents.ensemble RUN``: an ensemble of students of a finished distill run, as one plain PPO model.
+"""``balarm ensemble RUN``: an ensemble of students of a finished distill run, as one plain PPO model.
 
 A distilled student's error on tasks it was not trained on is mostly variance: students fitted to the same
 teacher labels from different initialisations err differently there, and their average errs less. This
@@ -21,7 +21,7 @@ locked while in use; an existing one is refused without ``--resume`` (``--move-a
 CPUs, or a running cluster; the labels and statistics travel by value, each member comes back as its zip): the
 same members, parameter for parameter, as the worker processes fit.
 
-    python -m agents.ensemble ~/runs/dagger_random --fits 2 --workers 2
+    balarm ensemble ~/runs/dagger_random --fits 2 --workers 2
 """
 from __future__ import annotations
 
@@ -32,7 +32,9 @@ import shlex
 import shutil
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import yaml
@@ -44,6 +46,12 @@ from .collect import ray_tasks, task_errors_are_one_line, worker_pool
 from .rundir import held_out_score, last_wall, plot_progress, read_progress, references
 from .student import fit, load_normalize, make_student
 
+if TYPE_CHECKING:
+    import gymnasium as gym
+    import torch.nn as nn
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
 __all__ = ["fit_member", "merge", "main"]
 
 _LRS = (1e-3, 3e-4, 1e-4)   # a fresh member's learning rate over its epochs' halves, quarter, and the rest
@@ -54,8 +62,8 @@ def _stages(epochs: int) -> list[tuple[int, float]]:
     return [(n, lr) for n, lr in zip([*e, epochs - sum(e)], _LRS) if n > 0]
 
 
-def fit_member(env, normalize, obs: np.ndarray, acts: np.ndarray, seed: int, net_width: int, epochs: int,
-               batch: int):
+def fit_member(env: gym.Env[Any, Any], normalize: VecNormalize, obs: np.ndarray, acts: np.ndarray, seed: int,
+               net_width: int, epochs: int, batch: int) -> tuple[PPO, float]:
     """A fresh student (``make_student``, seed ``seed``) fitted to all labels with a stepped learning rate;
     returns (model, final fit MSE)."""
     model = make_student(env, net_width, seed)
@@ -65,7 +73,7 @@ def fit_member(env, normalize, obs: np.ndarray, acts: np.ndarray, seed: int, net
     return model, loss
 
 
-def _policy_layers(model) -> tuple[list, list[int], type]:
+def _policy_layers(model: PPO) -> tuple[list[nn.Linear], list[int], type[nn.Module]]:
     """The Linear layers of a tanh/ReLU MLP policy's actor, its widths and its activation."""
     import torch.nn as nn
     pol = model.policy
@@ -73,7 +81,7 @@ def _policy_layers(model) -> tuple[list, list[int], type]:
     return linears, [m.out_features for m in linears], pol.activation_fn
 
 
-def merge(models, env):
+def merge(models: Sequence[PPO], env: gym.Env[Any, Any]) -> PPO:
     """One PPO whose action mean is the average of ``models``' (all the same MLP architecture, on ``env``'s
     spaces): hidden layers side by side, the first stacked, the deeper ones block-diagonal."""
     import torch as th
@@ -98,8 +106,10 @@ def merge(models, env):
             ws = [ls[i].weight for ls in linears]
             lin.weight.copy_(th.cat(ws, 0) if i == 0 else th.block_diag(*ws))
             lin.bias.copy_(th.cat([ls[i].bias for ls in linears], 0))
-        new.policy.action_net.weight.copy_(th.cat([m.policy.action_net.weight for m in models], 1) / K)
-        new.policy.action_net.bias.copy_(sum(m.policy.action_net.bias for m in models) / K)
+        # (the action-mean layer of a Gaussian policy is a Linear; SB3 declares it a Module)
+        heads, head = [cast("nn.Linear", m.policy.action_net) for m in models], cast("nn.Linear", new.policy.action_net)
+        head.weight.copy_(th.cat([h.weight for h in heads], 1) / K)
+        head.bias.copy_(cast(th.Tensor, sum(h.bias for h in heads)) / K)
         src = models[0].policy
         new.policy.value_net.load_state_dict(src.value_net.state_dict())
         new.policy.mlp_extractor.value_net.load_state_dict(src.mlp_extractor.value_net.state_dict())
@@ -107,7 +117,8 @@ def merge(models, env):
     return new
 
 
-def _fit_line(job: dict, normalize, obs: np.ndarray, acts: np.ndarray):
+def _fit_line(job: dict[str, Any], normalize: VecNormalize, obs: np.ndarray,
+              acts: np.ndarray) -> tuple[PPO, dict[str, Any]]:
     """Fit one member (one torch thread); returns (model, its fits.json line)."""
     import gymnasium as gym
     import torch
@@ -121,7 +132,7 @@ def _fit_line(job: dict, normalize, obs: np.ndarray, acts: np.ndarray):
                    "net_width": job["net_width"], "fit_mse": loss, "fit_s": round(time.perf_counter() - t0, 1)}
 
 
-def _fit_worker(job: dict) -> dict:
+def _fit_worker(job: dict[str, Any]) -> dict[str, Any]:
     """Fit one member in a spawned process and save it atomically; returns its fits.json line."""
     run = Path(job["run"])
     d = np.load(run / "data.npz")
@@ -130,7 +141,7 @@ def _fit_worker(job: dict) -> dict:
     return line
 
 
-def _fit_task(job: dict, files: tuple[bytes, bytes]) -> tuple[dict, bytes]:
+def _fit_task(job: dict[str, Any], files: tuple[bytes, bytes]) -> tuple[dict[str, Any], bytes]:
     """Fit one member as a Ray task from the run's ``data.npz`` and ``vecnormalize.pkl`` by value (a remote node
     does not see the run directory); returns its fits.json line and the member's zip."""
     import io
@@ -145,14 +156,15 @@ def _fit_task(job: dict, files: tuple[bytes, bytes]) -> tuple[dict, bytes]:
     return line, buf.getvalue()
 
 
-def _fits_done(out: Path) -> dict[int, dict]:
+def _fits_done(out: Path) -> dict[int, dict[str, Any]]:
     p = out / "fits.json"
     lines = [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
     return {int(ln["seed"]): ln for ln in lines if (out / f"fit_{ln['seed']}.zip").exists()}
 
 
-def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs: dict, width: int, labels: int,
-                 epochs: int, batch: int, workers: int, on_member=lambda seed: None,
+def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs: dict[str, Any], width: int,
+                 labels: int, epochs: int, batch: int, workers: int,
+                 on_member: Callable[[int], object] = lambda seed: None,
                  ray_address: str | None = None) -> list[int]:
     """Fit the fresh members of ``seeds`` not yet in ``out`` (``workers`` at once, each saved as it finishes
     and recorded in fits.json; with ``ray_address`` as Ray tasks there); refuse a member that exists with other
@@ -170,7 +182,7 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
         print(f"fitting {len(jobs)} member(s) (seeds {todo}) on {labels} labels; reusing "
               f"{sorted(set(seeds) - set(todo))}", flush=True)
 
-    def record(line):
+    def record(line: dict[str, Any]) -> None:
         with runguard.critical():
             with (out / "fits.json").open("a") as fh:
                 fh.write(json.dumps(line) + "\n")
@@ -181,7 +193,9 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
             files = ray.put(((run / "data.npz").read_bytes(), (run / "vecnormalize.pkl").read_bytes()))
             refs = {ray.submit(_fit_task, j, files, what=f"fitting member {j['seed']}"): j for j in jobs}
             for ref, (line, zipped) in ray.as_completed(list(refs)):
-                atomic_write(Path(str(refs[ref]["path"])), lambda p, b=zipped: Path(p).write_bytes(b))
+                def write(p: Path, b: bytes = zipped) -> None:
+                    Path(p).write_bytes(b)
+                atomic_write(Path(str(refs[ref]["path"])), write)
                 record(line)
         return todo
     if workers <= 1 or len(jobs) < 2:
@@ -198,7 +212,7 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm ensemble", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run", help="a distill run directory (agents.distill --out)")
+    ap.add_argument("run", help="a distill run directory (balarm distill --out)")
     ap.add_argument("--fits", type=nonneg_int, default=2, help="fresh students fitted to all the run's labels")
     ap.add_argument("--seed0", type=pos_int, default=1, help="the first fresh student's seed (then +1 each)")
     ap.add_argument("--epochs", type=pos_int, default=32,
@@ -233,7 +247,7 @@ class _Invocation:
         self.fitted: list[int] = []
         self.complete = False
 
-    def lines(self) -> list[dict]:
+    def lines(self) -> list[dict[str, Any]]:
         return [json.loads(x) for x in self.path.read_text().splitlines() if x.strip()] if self.path.exists() else []
 
     def record(self) -> None:
@@ -246,24 +260,24 @@ class _Invocation:
         return round(sum(ln["wall_s"] for ln in self.lines()), 1)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault or a failed Ray
     task."""
     return runguard.run_command("balarm ensemble", task_errors_are_one_line("balarm ensemble", _main), argv)
 
 
-def _main(argv, state: dict) -> int:
+def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     run = Path(args.run).expanduser()
     missing = [f for f in ("data.npz", "config.yml", "vecnormalize.pkl", "model.zip") if not (run / f).exists()]
     if missing:
-        raise ValueError(f"{run} is not a finished agents.distill run directory (no {', '.join(missing)}); "
-                         "give the --out of an agents.distill run")
+        raise ValueError(f"{run} is not a finished balarm distill run directory (no {', '.join(missing)}); "
+                         "give the --out of a balarm distill run")
     cfg = yaml.safe_load((run / "config.yml").read_text())
     if "distill" not in cfg:
-        raise ValueError(f"{run}/config.yml has no distill section: agents.ensemble merges students of an "
-                         "agents.distill run")
+        raise ValueError(f"{run}/config.yml has no distill section: balarm ensemble merges students of a "
+                         "balarm distill run")
     student = None
     if not args.no_student:
         student = run / "model.zip" if args.no_best or not (run / "best" / "best_model.zip").exists() \
@@ -281,7 +295,8 @@ def _main(argv, state: dict) -> int:
         lock.release()
 
 
-def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None, state: dict) -> int:
+def _ensemble(args: argparse.Namespace, argv: list[str], run: Path, out: Path, cfg: dict[str, Any],
+              student: Path | None, state: dict[str, Any]) -> int:
     import gymnasium as gym
     import torch
     torch.set_num_threads(1)
@@ -292,12 +307,12 @@ def _ensemble(args, argv, run: Path, out: Path, cfg: dict, student: Path | None,
     width = int(cfg["distill"]["net_width"])
     labels = int(cfg["distill"]["labels"])
     with (out / "command.txt").open("a") as fh:
-        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  python -m agents.ensemble {shlex.join(argv)}\n")
+        fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm ensemble {shlex.join(argv)}\n")
     inv = _Invocation(out)
     inv.record()
     seeds = [args.seed0 + i for i in range(args.fits)]
 
-    def member_done(seed: int):
+    def member_done(seed: int) -> None:
         inv.fitted.append(seed)
         inv.record()
         state["saved"] = f"members {sorted(_fits_done(out))} are saved in {out}; rerun with --resume to go on"

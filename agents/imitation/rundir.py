@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.vec_env import VecNormalize
 
 from .. import runguard
 from ..checkpoints import atomic_write
@@ -27,7 +31,8 @@ def held_out_score(policy_dir: Path, env_id: str, episodes: int, env_kwargs: dic
     return {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
 
 
-def stage_round(commit: runguard.Commit, model, normalize, obs, acts, config: dict) -> None:
+def stage_round(commit: runguard.Commit, model: BaseAlgorithm, normalize: VecNormalize, obs: np.ndarray,
+                acts: np.ndarray, config: dict[str, Any]) -> None:
     """Data, model, statistics and config of a round, written into the round's commit."""
     with open(commit.path("data.npz"), "wb") as fh:
         np.savez(fh, obs=obs, acts=acts)

@@ -3,17 +3,20 @@ statistics, and its fit to a teacher's labels (the mean squared error of its Gau
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 if TYPE_CHECKING:
+    import gymnasium as gym
+    from stable_baselines3 import PPO
     from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
 
 __all__ = ["make_student", "fixed_normalizer", "load_normalize", "load_student", "fit"]
 
 
-def make_student(env, net_width: int = 128, seed: int = 0, log_std_init: float = -2.0):
+def make_student(env: gym.Env[Any, Any], net_width: int = 128, seed: int = 0, log_std_init: float = -2.0) -> PPO:
     """A fresh PPO with a tanh MLP policy (what PPO fine-tuning starts from), on ``env``."""
     import torch.nn as nn
     from stable_baselines3 import PPO
@@ -22,7 +25,8 @@ def make_student(env, net_width: int = 128, seed: int = 0, log_std_init: float =
                                   activation_fn=nn.Tanh, log_std_init=log_std_init, ortho_init=False))
 
 
-def fixed_normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0, env_kwargs: dict | None = None):
+def fixed_normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0,
+                     env_kwargs: dict[str, Any] | None = None) -> VecNormalize:
     """VecNormalize with statistics fixed from ``obs`` (observations only; rewards are not normalised)."""
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -36,7 +40,7 @@ def fixed_normalizer(env_id: str, obs: np.ndarray, clip_obs: float = 10.0, env_k
     return vn
 
 
-def load_normalize(run: Path, env_id: str, env_kwargs: dict):
+def load_normalize(run: Path, env_id: str, env_kwargs: dict[str, Any]) -> VecNormalize:
     """The frozen VecNormalize statistics saved in ``run``."""
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -47,13 +51,14 @@ def load_normalize(run: Path, env_id: str, env_kwargs: dict):
     return normalize
 
 
-def load_student(run: Path, env_id: str, env_kwargs: dict, env=None):
+def load_student(run: Path, env_id: str, env_kwargs: dict[str, Any],
+                 env: gym.Env[Any, Any] | None = None) -> tuple[PPO, VecNormalize]:
     """The student saved in ``run`` and its frozen VecNormalize statistics (``env``: the model's env, if any)."""
     from stable_baselines3 import PPO
     return PPO.load(run / "model.zip", env=env, device="cpu"), load_normalize(run, env_id, env_kwargs)
 
 
-def fit(model, normalize, obs: np.ndarray, acts: np.ndarray, epochs: int = 30, batch: int = 256,
+def fit(model: PPO, normalize: VecNormalize, obs: np.ndarray, acts: np.ndarray, epochs: int = 30, batch: int = 256,
         lr: float = 1e-3, seed: int = 0) -> float:
     """Fit the policy's action mean to the teacher's actions (MSE, Adam); returns the final mean loss."""
     import torch as th
@@ -71,7 +76,7 @@ def fit(model, normalize, obs: np.ndarray, acts: np.ndarray, epochs: int = 30, b
         total = 0.0
         for k in range(0, len(x), batch):
             idx = perm[k:k + batch]
-            features = policy.extract_features(x[idx])
+            features = cast(th.Tensor, policy.extract_features(x[idx]))   # (a shared features extractor: one)
             latent_pi = policy.mlp_extractor.forward_actor(features)
             mean = policy.action_net(latent_pi)
             loss = th.mean((mean - y[idx]) ** 2)
