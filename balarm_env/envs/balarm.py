@@ -16,7 +16,7 @@ from gymnasium import spaces
 from ..physics import Params
 from .conditions import CONDITION_KEYWORDS, Levels, RoughLevels
 from .config import episode_seed
-from .core import BatchEngine, EnvConfig, Task
+from .core import FAILURE_NONE, BatchEngine, EnvConfig, Task
 from .observation import markdown_table, shown_fields
 from .tasks import RandomTaskRanges, check_options, draw_random_task, paper_task
 
@@ -150,7 +150,7 @@ class BalArmBaseEnv(gym.Env[np.ndarray, np.ndarray]):
                              "must be finite (values outside [-1, 1] are clipped)")
         info = e.info_row(0)
         reward = float(e.reward[0])
-        terminated = e.status[0] != 0.0
+        terminated = e.status[0] != FAILURE_NONE
         self._ended = terminated
         if self.render_mode == "human":
             self.render()
@@ -286,17 +286,19 @@ class BalArmEnv(BalArmBaseEnv):
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
     | `observe_commands` | int | 0 | with `observe_action=True`: append the last k commands sent (2 entries each, newest first; 0–10): under an `action_delay` a memoryless policy then sees what is still queued |
     | `observe_ground` | bool | False | append a road sensor's reading (13 entries, exact): the ground's slope and rates under the supports, and its height ahead under each, 0.1–0.5 s (the front's from a look-ahead sensor, the rear's the front's recorded past) |
-    | `sensor_noise` | float or dict | 0.0 | white Gaussian noise on each sensor entry (0–13), its standard deviation in units of the entry's scale (a dict keyed by field names sets some entries; the others 0) |
-    | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise` |
-    | `action_delay` | int | 0 | control steps (0–10) between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0) |
-    | `torque_lag` | float | 0.0 | time constant [s] of a first-order lag from the applied torque command to the compensating joint's torque: 0 (none) or at least `substep` |
+    | `sensor_noise` | float or dict | 0.0 | white Gaussian noise on each sensor entry (0–13), its standard deviation in units of the entry's scale (a dict keyed by field names sets some entries; the others 0); range 0–5 entry scales per entry |
+    | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise`; range 0–5 entry scales per entry |
+    | `action_delay` | int | 0 | control steps between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0); range 0–10 control steps (the queue's slots) |
+    | `torque_lag` | float | 0.0 | time constant [s] of a first-order lag from the applied torque command to the compensating joint's torque: 0 (none) or at least `substep`; range 0–1 s |
     | `road_class` | str or None | None | moving ground: an ISO 8608 road class `"A"` (very good) to `"E"` (very poor) under the springs, a new profile each episode; needs `speed` |
-    | `speed` | float | 0.0 | travel speed [m/s] over the road (the rear support sees the front's ground (h1 + h2) / speed later) |
-    | `bump_height` | float | 0.0 | one half-sine bump [m] (negative: a dip) reached at a random time in 1–8 s; needs `speed` and `bump_length` |
-    | `bump_length` | float | 0.0 | the bump's length [m] |
-    | `push_torque` | float | 0.0 | external torque pulses on the base: each a half-sine of 0.1 s whose peak is N(0, push_torque²) [N·m], arriving at 0.5 per second |
+    | `speed` | float | 0.0 | travel speed [m/s] over the road (the rear support sees the front's ground (h1 + h2) / speed later); range 0–30 m/s (a vehicle at motorway speed) |
+    | `bump_height` | float | 0.0 | one half-sine bump [m] (negative: a dip) reached at a random time in 1–8 s; needs `speed` and `bump_length`; range −0.3–0.3 m (a kerb or a log) |
+    | `bump_length` | float | 0.0 | the bump's length [m]: at least 0.01 m (a cable's width) with a bump; range 0–10 m |
+    | `push_torque` | float | 0.0 | external torque pulses on the base: each a half-sine of 0.1 s whose peak is N(0, push_torque²) [N·m], arriving at 0.5 per second; range 0–500 N·m (about three times the main arm's largest moment on the base) |
 
-    Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field.
+    Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field. The
+    real conditions' ranges are a real machine's (`balarm_env.envs.conditions.CONDITION_RANGES`); a value
+    outside its range raises `ValueError` naming the keyword, the value, the range and its unit.
 
     The real conditions (`sensor_noise` to `push_torque`) are off by default, and then the transitions are
     exactly those without them. They are computed in the compiled step, seeded from the env's generator (a
@@ -328,7 +330,9 @@ class BalArmEnv(BalArmBaseEnv):
       given as a string (`stiffness_scale='2'`) is refused like every other; added `sensor_noise`,
       `sensor_bias`, `action_delay`, `torque_lag`, `road_class`, `speed`, `bump_height`, `bump_length`,
       `push_torque` (off by default; transitions unchanged); `oracle_state` gained `levels`, `disturbance`,
-      `pending` and `applied_torque`; the `observe_commands` and `observe_ground` keywords (off by default).
+      `pending` and `applied_torque`; the `observe_commands` and `observe_ground` keywords (off by default);
+      the condition keywords are refused outside their physical ranges (the Arguments table; before:
+      `speed=1e300` or a push of 1e300 N·m were accepted).
     """
 
     def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
@@ -473,10 +477,11 @@ class BalArmRoughEnv(BalArmRandomEnv):
 
     | Parameter | Type | Default | Description |
     |-----------|------|---------|-------------|
-    | `condition_scale` | float | 1.0 | multiplies every top level above (0: `BalArmRandom-v0`'s ideal plant; the delay's top is rounded to whole steps) |
+    | `condition_scale` | float | 1.0 | multiplies every top level above (0: `BalArmRandom-v0`'s ideal plant; the delay's top is rounded to whole steps); range 0–5: at 5 the delay's top is the queue's 10 steps, and every draw stays inside its keyword's range |
 
     ## Version History
-    - v0: initial version.
+    - v0: initial version. Within v0: `condition_scale` is refused above 5 (before: above 5 a delay beyond the
+      queue's 10 slots could be drawn, which corrupted the episode or crashed the process).
     """
 
     draws_roads = True

@@ -10,17 +10,57 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
 from ..physics import kernel as K
-from .observation import O_PREVIEW_Q1, OBS_NAMES
+from .observation import MAX_COMMANDS, O_PREVIEW_Q1, OBS_NAMES
 
 __all__ = ["Levels", "RoughLevels", "ROAD_CLASSES", "road_profile", "road_psd", "disturbance_row",
-           "PUSH_RATE", "PUSH_WIDTH", "ROUGH_SENSOR_NOISE"]
+           "PUSH_RATE", "PUSH_WIDTH", "ROUGH_SENSOR_NOISE", "CONDITION_RANGES", "Range", "BUMP_LENGTH_MIN",
+           "MAX_ACTION_DELAY"]
 
 N_SENSORS = O_PREVIEW_Q1
 SENSOR_NAMES = OBS_NAMES[:N_SENSORS]
+MAX_ACTION_DELAY = MAX_COMMANDS   # [control steps]: the delay queue's slots (the observed commands' too)
+
+
+class Range(NamedTuple):
+    """A condition keyword's accepted range [low, high] (inclusive), its unit and why it ends there."""
+
+    low: float
+    high: float
+    unit: str
+    why: str
+
+    def text(self) -> str:
+        """The range as the docs write it, e.g. ``0–30 m/s`` (the Arguments table carries this text)."""
+        return f"{self.low:g}".replace("-", "−") + f"–{self.high:g} {self.unit}"
+
+
+# ---- each condition's physical range: what a real machine has, a margin above BalArmRough-v0's top ----
+# (the env keywords refuse a value outside it, naming the keyword, the value, the range and its unit; every
+# per-episode level, BalArmRough-v0's draws included, is a Levels, which holds only values inside them)
+CONDITION_RANGES: dict[str, Range] = {
+    # per sensor entry: 5 of its scales is already a sensor that reads mostly noise (the pitch's: 0.05 rad,
+    # the pitch limit itself); Rough's top is 0.1 at most
+    "sensor_noise": Range(0.0, 5.0, "entry scales", "a standard deviation in units of each entry's scale"),
+    "sensor_bias": Range(0.0, 5.0, "entry scales", "a standard deviation in units of each entry's scale"),
+    "action_delay": Range(0, MAX_ACTION_DELAY, "control steps", "the delay queue's slots"),
+    # a servo drive's torque loop, even a slow hydraulic one, settles within a second (Rough: 2.5-10 ms)
+    "torque_lag": Range(0.0, 1.0, "s", "0 or from the substep to a slow drive's second"),
+    # a vehicle at motorway speed, 108 km/h (Rough: walking pace, 0.1-0.5 m/s)
+    "speed": Range(0.0, 30.0, "m/s", "a vehicle at motorway speed"),
+    # a kerb or a log, well inside the model's 1 m of bounce (Rough: 5 mm)
+    "bump_height": Range(-0.3, 0.3, "m", "a kerb or a log, either way"),
+    # from a cable's width (BUMP_LENGTH_MIN, with a bump) to a long ramp (Rough: 0.1-0.3 m)
+    "bump_length": Range(0.0, 10.0, "m", "a cable's width to a long ramp"),
+    # about three times the main arm's largest gravity moment on the base (160 N m at full reach with the
+    # 10 kg payload) and the error torque's observed range (Rough: 5 N m)
+    "push_torque": Range(0.0, 500.0, "N·m", "about three times the main arm's largest moment on the base"),
+}
+BUMP_LENGTH_MIN = 0.01   # [m]: the shortest bump (a cable's width); 0 only without a bump
 
 # ---- ISO 8608 road profiles ----
 # displacement PSD G_d(n) = G_d(n0) (n / n0)^-2, n0 = 0.1 cycles/m; the classes' geometric means G_d(n0) [m^3]
@@ -77,6 +117,24 @@ def _nonneg(name: str, v: object, unit: str = "") -> float:
     return x
 
 
+def _in_range(name: str, v: object, condition: str | None = None) -> float:
+    """``v`` as a float inside the range of ``condition`` (default: ``name``; :data:`CONDITION_RANGES`), or
+    a one-line ValueError naming the keyword ``name``, the value, the range and its unit."""
+    r = CONDITION_RANGES[condition or name]
+    x = _number(name, v)
+    if not r.low <= x <= r.high:
+        raise ValueError(f"{name} must lie in [{r.low:g}, {r.high:g}] [{r.unit}] ({r.why}), got {v!r}")
+    return x
+
+
+def check_delay(d: object) -> int:
+    """action_delay as an int; ValueError naming the keyword and its range otherwise."""
+    if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or not 0 <= d <= MAX_ACTION_DELAY:
+        raise ValueError(f"action_delay must be a whole number in [0, {MAX_ACTION_DELAY}] [control steps] "
+                         f"({CONDITION_RANGES['action_delay'].why}), got {d!r}")
+    return int(d)
+
+
 @dataclass(frozen=True)
 class Levels:
     """One episode's real conditions (all off by default): what the env keywords of the same names say,
@@ -92,6 +150,22 @@ class Levels:
     bump_height: float = 0.0
     bump_length: float = 0.0
     push_torque: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Every level inside its range (CONDITION_RANGES): what the compiled step's slots are sized for."""
+        for name in ("sensor_noise", "sensor_bias"):
+            v = getattr(self, name)
+            if len(v) != N_SENSORS:
+                raise ValueError(f"Levels.{name} must hold {N_SENSORS} levels (one per sensor entry), got {len(v)}")
+            for key, x in zip(SENSOR_NAMES, v):
+                _in_range(f"{name}[{key!r}]", x, name)
+        check_delay(self.action_delay)
+        _in_range("torque_lag", self.torque_lag)
+        if self.road_class is not None and self.road_class not in ROAD_CLASSES:
+            raise ValueError(f"road_class must be None or an ISO 8608 class {sorted(ROAD_CLASSES)}, "
+                             f"got {self.road_class!r}")
+        for name in ("speed", "bump_height", "bump_length", "push_torque"):
+            _in_range(name, getattr(self, name))
 
     @property
     def moving(self) -> bool:
@@ -113,11 +187,12 @@ def check_ground(road_class: object, speed: object, bump_height: object, bump_le
     """ValueError naming the keyword for a bad moving-ground setting."""
     if road_class is not None and (not isinstance(road_class, str) or road_class not in ROAD_CLASSES):
         raise ValueError(f"road_class must be None or an ISO 8608 class {sorted(ROAD_CLASSES)}, got {road_class!r}")
-    v = _nonneg("speed", speed, "[m/s]")
-    h = _number("bump_height", bump_height)
-    ln = _nonneg("bump_length", bump_length, "[m]")
-    if h != 0.0 and ln == 0.0:
-        raise ValueError(f"bump_length must be > 0 [m] with a bump (bump_height={bump_height!r})")
+    v = _in_range("speed", speed)
+    h = _in_range("bump_height", bump_height)
+    ln = _in_range("bump_length", bump_length)
+    if h != 0.0 and ln < BUMP_LENGTH_MIN:
+        raise ValueError(f"bump_length must be at least {BUMP_LENGTH_MIN:g} [m] (a cable's width) with a bump "
+                         f"(bump_height={bump_height!r}), got {bump_length!r}")
     if (road_class is not None or h != 0.0) and v == 0.0:
         what = f"road_class={road_class!r}" if road_class is not None else f"bump_height={bump_height!r}"
         raise ValueError(f"speed must be > 0 [m/s] with {what}: the ground moves under the base only as it "
@@ -211,8 +286,45 @@ class RoughLevels:
     push_top: float = 5.0           # push standard deviation U(0, 5 N·m): 10 N of contact at half a metre
 
     def __post_init__(self) -> None:
-        s = _nonneg("condition_scale", self.scale, "(a factor on every top level)")
+        for field, name in (("speed_range", "speed"), ("bump_length_range", "bump_length")):
+            for x in getattr(self, field):
+                _in_range(f"RoughLevels.{field}", x, name)
+        if self.bump_length_range[0] < BUMP_LENGTH_MIN:
+            raise ValueError(f"RoughLevels.bump_length_range must start at {BUMP_LENGTH_MIN:g} [m] or more (a "
+                             f"cable's width), got {self.bump_length_range!r}")
+        v = self.scale
+        s = _number("condition_scale", v)
+        top = self.max_scale
+        # (the second test is exact where the first rounds: no top times s may pass its range's end)
+        over = [k for k, x in self._tops(s).items() if x > CONDITION_RANGES[k].high]
+        if not 0.0 <= s <= top or over:
+            why = "a factor on every top level"
+            if s > 0.0:
+                k = self._binding() if s > top else over[0]
+                why += f": beyond {top:g} BalArmRough-v0 would draw {k} beyond its range, {CONDITION_RANGES[k].text()}"
+            raise ValueError(f"condition_scale must lie in [0, {top:g}] ({why}), got {v!r}")
         object.__setattr__(self, "scale", s)
+
+    def _tops(self, s: float) -> dict[str, float]:
+        """The largest level each scaled condition draws at scale ``s`` (the others do not scale)."""
+        return {"sensor_noise": s * max(self.noise_top), "sensor_bias": s * max(self.bias_top),
+                "action_delay": float(round(self.delay_top * s)), "torque_lag": s * self.lag_range[1],
+                "bump_height": s * abs(self.bump_height_top), "push_torque": s * self.push_top}
+
+    def _limits(self) -> dict[str, float]:
+        """Per scaled condition: the largest scale that keeps its draws inside its range (the delay's: its
+        range over delay_top, so that the rounded top is whole steps inside it)."""
+        return {k: CONDITION_RANGES[k].high / x for k, x in self._tops(1.0).items() if x > 0}
+
+    def _binding(self) -> str:
+        limits = self._limits()
+        return min(limits, key=limits.__getitem__) if limits else "action_delay"
+
+    @property
+    def max_scale(self) -> float:
+        """The largest ``scale`` accepted: every draw stays inside its range (:data:`CONDITION_RANGES`).
+        With the default tops, 5: the delay's top is then the queue's 10 slots."""
+        return min(self._limits().values(), default=math.inf)
 
     def draw(self, rng: np.random.Generator) -> Levels:
         """One episode's levels; every draw from ``rng`` (the env's generator, right after the task)."""

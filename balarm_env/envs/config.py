@@ -12,8 +12,9 @@ import numpy as np
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion
 from ..physics import kernel as K
-from .conditions import CONDITION_KEYWORDS, Levels, _nonneg, check_ground
-from .conditions import N_SENSORS as N_SENSORS  # (re-exported: the sensor entries' one home is .conditions)
+from .conditions import CONDITION_KEYWORDS, CONDITION_RANGES, Levels, _in_range, _nonneg, check_delay, check_ground
+from .conditions import MAX_ACTION_DELAY as MAX_ACTION_DELAY  # (re-exported: the conditions' one home is .conditions)
+from .conditions import N_SENSORS as N_SENSORS
 from .conditions import SENSOR_NAMES as SENSOR_NAMES
 from .observation import (
     MAX_COMMANDS,
@@ -26,7 +27,7 @@ Array = K.Array
 
 # the sensor entries of the observation (0..N_SENSORS-1): what sensor_noise and sensor_bias act on. The
 # planned-motion previews after them are a plan, not a measurement, and the action entries the agent's own command.
-MAX_ACTION_DELAY = MAX_COMMANDS   # [control steps]: the longest delay's queue fits in the observed commands
+# (MAX_ACTION_DELAY, the delay queue's slots, and every condition's range: .conditions.CONDITION_RANGES)
 
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
@@ -54,14 +55,13 @@ def _sensor_sigmas(name: str, v: object) -> np.ndarray:
         if unknown:
             raise ValueError(f"{name}: unknown field(s) {unknown}; sensor fields: {list(SENSOR_NAMES)}")
         for key, value in v.items():
-            _nonneg(f"{name}[{key!r}]", value)
-            sig[SENSOR_NAMES.index(key)] = float(value)
+            sig[SENSOR_NAMES.index(key)] = _in_range(f"{name}[{key!r}]", value, name)
         return sig
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(v) or v < 0:
+            or not math.isfinite(v):
         raise ValueError(f"{name} must be a finite number >= 0 (a standard deviation in units of each entry's "
                          f"scale) or a dict of them keyed by sensor field names, got {v!r}")
-    sig[:] = float(v)
+    sig[:] = _in_range(name, v)
     return sig
 
 
@@ -144,19 +144,16 @@ class EnvConfig:
             _sensor_sigmas(name, v)
             if isinstance(v, dict):   # (a copy: the caller's dict may change later)
                 object.__setattr__(self, name, {k: float(x) for k, x in v.items()})
-        d = self.action_delay
-        if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or not 0 <= d <= MAX_ACTION_DELAY:
-            raise ValueError(f"action_delay must be a whole number of control steps from 0 to {MAX_ACTION_DELAY}, "
-                             f"got {d!r}")
-        object.__setattr__(self, "action_delay", int(d))
-        _nonneg("torque_lag", self.torque_lag, "[s]")
+        object.__setattr__(self, "action_delay", check_delay(self.action_delay))
+        _in_range("torque_lag", self.torque_lag)
         if 0 < self.torque_lag < self.substep:
-            raise ValueError(f"torque_lag must be 0 (no lag) or at least the substep ({self.substep} s), the "
-                             f"shortest lag the integrator resolves, got {self.torque_lag!r}")
+            raise ValueError(f"torque_lag must be 0 (no lag) or from the substep ({self.substep} s), the "
+                             f"shortest lag the integrator resolves, to {CONDITION_RANGES['torque_lag'].high:g} s, "
+                             f"got {self.torque_lag!r}")
         check_ground(self.road_class, self.speed, self.bump_height, self.bump_length)
         for name in ("speed", "bump_height", "bump_length"):
             object.__setattr__(self, name, float(getattr(self, name)))
-        _nonneg("push_torque", self.push_torque, "[N m]")
+        _in_range("push_torque", self.push_torque)
 
     @property
     def n_substeps(self) -> int:

@@ -75,7 +75,8 @@ if TYPE_CHECKING:
 Array = K.Array   # float64 arrays (the compiled functions' annotations are for the type checker only)
 
 __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SCALES", "OBS_LOW", "OBS_HIGH",
-           "FAILURES", "failure_name", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
+           "FAILURES", "FAILURE_NONE", "FAILURE_PITCH_LIMIT", "FAILURE_NON_FINITE", "FAILURE_DIVERGED",
+           "failure_name", "REWARD_PARTS", "PREVIEW_TIMES", "INFO_KEYS"]
 
 # compiled helpers called only from compiled code: no Python wrapper to build (a faster cold compile)
 _internal = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
@@ -84,8 +85,9 @@ _internal = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 REWARD_PARTS = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve", "reward_failure")
 RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE, RW_FAILURE = range(len(REWARD_PARTS))
 NRW = len(REWARD_PARTS)
-# info["failure_code"] k means FAILURES[k]: 0 none, 1 |pitch| > pitch_limit, 2 non-finite state, 3 diverged
-FAILURES = ("", "pitch_limit", "non_finite", "diverged")
+# info["failure_code"] k means FAILURES[k]: 0 none, 1 |pitch| > pitch_limit, 2 non-finite state, 3 diverged;
+FAILURES = ("", "pitch_limit", "non_finite", "diverged")   # the codes by name: what a row's R_STATUS holds
+FAILURE_NONE, FAILURE_PITCH_LIMIT, FAILURE_NON_FINITE, FAILURE_DIVERGED = range(len(FAILURES))
 
 
 def failure_name(code: SupportsInt) -> str:
@@ -107,11 +109,10 @@ R_T = R_X + K.NX                          # time [s]
 R_Y0 = R_T + 1                            # static bounce of the task's start [m]
 R_ACT = R_Y0 + 1                          # normalised action [tau3/tau_max, valve], 2
 R_S = R_ACT + 2                           # sensors (kernel layout), NS
-R_STATUS = R_S + K.NS                     # index into FAILURES: 0 ok, 1 pitch limit, 2 non-finite state
+R_STATUS = R_S + K.NS                     # index into FAILURES: the FAILURE_* codes (0 ok)
 R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
 R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
-R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows NOBS of them
-                                          # unless observe_action)
+R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows its part)
 R_SEED = R_OBS + NOBS_ALL                 # the episode's noise seed, an integer < 2**53 (splitmix64 key)
 R_CTR = R_SEED + 1                        # draws made from it so far (splitmix64 counter)
 R_TAUA = R_CTR + 1                        # the applied torque [N m] (with torque_lag: the lag's state)
@@ -261,9 +262,9 @@ def _reward(row: Array, u: float, C: Array) -> None:
     terms[RW_TORQUE] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
     terms[RW_VALVE] = -C[_C_WV] * u * u
     terms[RW_FAILURE] = 0.0
-    row[R_STATUS] = 0.0
+    row[R_STATUS] = FAILURE_NONE
     if abs(row[R_X + K.X_TH]) > C[_C_PLIM]:
-        row[R_STATUS] = 1.0
+        row[R_STATUS] = FAILURE_PITCH_LIMIT
         terms[RW_FAILURE] = -C[_C_FPEN]
     _sum_reward(row)
 
@@ -278,21 +279,24 @@ def _sum_reward(row: Array) -> None:
 
 @_internal
 def _start_conditions(row: Array, tau: float, delay: int, n_cmd: int) -> None:
-    """At a reset: the delay queue and the observed commands full of the holding action (valve 0), the
-    applied torque (the lag's state) at the holding torque tau, and the episode's sensor bias drawn (the
-    first draws of its seed)."""
+    """At a reset: the delay queue and the observed commands full of the holding action (valve 0), the lag's
+    torque at the holding torque tau, the episode's sensor bias drawn (its seed's first draws). Each block is
+    written through its own view: under NUMBA_BOUNDSCHECK a write past its slots is an IndexError."""
+    queue = row[R_QUEUE:R_QUEUE + 2 * MAX_ACTION_DELAY]
     for j in range(delay):
-        row[R_QUEUE + 2 * j] = row[R_ACT]
-        row[R_QUEUE + 2 * j + 1] = 0.0
+        queue[2 * j] = row[R_ACT]
+        queue[2 * j + 1] = 0.0
+    cmds = row[R_CMDS:R_CMDS + 2 * MAX_COMMANDS]
     for j in range(n_cmd):
-        row[R_CMDS + 2 * j] = row[R_ACT]
-        row[R_CMDS + 2 * j + 1] = 0.0
+        cmds[2 * j] = row[R_ACT]
+        cmds[2 * j + 1] = 0.0
     row[R_QHEAD] = 0.0
     row[R_TAUA] = tau
     row[R_CTR] = 0.0
     if row[R_RANDOM] != 0.0:
+        bias = row[R_BIAS:R_BIAS + N_SENSORS]
         for j in range(N_SENSORS):
-            row[R_BIAS + j] = row[R_BSIG + j] * _normal(row) if row[R_BSIG + j] > 0.0 else 0.0
+            bias[j] = row[R_BSIG + j] * _normal(row) if row[R_BSIG + j] > 0.0 else 0.0
 
 
 @_internal
@@ -313,22 +317,23 @@ def _sent(row: Array, a0: float, a1: float, n_cmd: int) -> None:
     """The command (a0, a1) becomes the newest of the row's n_cmd observed commands (none: nothing)."""
     if n_cmd == 0:
         return
+    cmds = row[R_CMDS:R_CMDS + 2 * MAX_COMMANDS]   # (its own view: see _start_conditions)
     for j in range(n_cmd - 1, 0, -1):
-        row[R_CMDS + 2 * j] = row[R_CMDS + 2 * j - 2]
-        row[R_CMDS + 2 * j + 1] = row[R_CMDS + 2 * j - 1]
-    row[R_CMDS] = a0
-    row[R_CMDS + 1] = a1
+        cmds[2 * j] = cmds[2 * j - 2]
+        cmds[2 * j + 1] = cmds[2 * j - 1]
+    cmds[0] = a0
+    cmds[1] = a1
 
 
 @_internal
 def _delayed(row: Array, a0: float, a1: float, delay: int) -> tuple[float, float]:
     """The command (a0, a1) joins the row's queue of delay commands; returns the oldest, which it replaces."""
     h = int(row[R_QHEAD])
-    q = R_QUEUE + 2 * h
-    c0 = row[q]
-    c1 = row[q + 1]
-    row[q] = a0
-    row[q + 1] = a1
+    queue = row[R_QUEUE:R_QUEUE + 2 * MAX_ACTION_DELAY]   # (its own view: see _start_conditions)
+    c0 = queue[2 * h]
+    c1 = queue[2 * h + 1]
+    queue[2 * h] = a0
+    queue[2 * h + 1] = a1
     row[R_QHEAD] = float((h + 1) % delay)
     return c0, c1
 
@@ -369,7 +374,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
         d = D[i]
-        delay = int(row[R_DELAY])
+        delay = int(row[R_DELAY])   # (0..MAX_ACTION_DELAY: conditions.Levels holds no other)
         lag = row[R_LAG]
         n_cmd = int(C[_C_NCMD])
         refresh = n_sub == 0   # after a reset: sensors at the state as it is, under the held torque
@@ -401,23 +406,24 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             for j in range(NRW):
                 row[R_INFO + j] = 0.0
             row[R_REWARD] = 0.0
-            row[R_STATUS] = 0.0
+            row[R_STATUS] = FAILURE_NONE
             _observe(row, plans[i], p, C, lo, hi, d)
             _info(row)
             continue
-        status = 0.0
+        status = FAILURE_NONE
         for j in range(K.NX):
             if not math.isfinite(row[R_X + j]):
-                status = 2.0
+                status = FAILURE_NON_FINITE
         for j in range(K.NS):
             if not math.isfinite(row[R_S + j]):
-                status = 2.0
-        if status == 0.0 and (abs(row[R_X + K.X_TH]) > DIVERGED_PITCH
-                              or abs(row[R_X + K.X_Y] - row[R_Y0]) > DIVERGED_BOUNCE
-                              or abs(row[R_X + K.X_YD]) > DIVERGED_RATE or abs(row[R_X + K.X_THD]) > DIVERGED_RATE
-                              or abs(row[R_X + K.X_Q3D]) > DIVERGED_RATE):
-            status = 3.0
-        if status != 0.0:
+                status = FAILURE_NON_FINITE
+        if status == FAILURE_NONE and (abs(row[R_X + K.X_TH]) > DIVERGED_PITCH
+                                       or abs(row[R_X + K.X_Y] - row[R_Y0]) > DIVERGED_BOUNCE
+                                       or abs(row[R_X + K.X_YD]) > DIVERGED_RATE
+                                       or abs(row[R_X + K.X_THD]) > DIVERGED_RATE
+                                       or abs(row[R_X + K.X_Q3D]) > DIVERGED_RATE):
+            status = FAILURE_DIVERGED
+        if status != FAILURE_NONE:
             row[R_STATUS] = status
             for j in range(NRW):
                 row[R_INFO + j] = 0.0

@@ -18,7 +18,7 @@ from gymnasium.vector.utils import batch_space
 
 from .balarm import BalArmBaseEnv, BalArmEnv, BalArmFixedMassEnv, BalArmRandomEnv, BalArmRoughEnv, check_action
 from .config import episode_seed
-from .core import INFO_KEYS, BatchEngine, EnvConfig
+from .core import FAILURE_NONE, INFO_KEYS, BatchEngine, EnvConfig
 
 __all__ = ["BalArmVectorEnv", "make_balarm_vec", "make_fixed_mass_vec", "make_random_vec"]
 
@@ -144,7 +144,7 @@ class BalArmVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
                              f"{a[bad].tolist()}; actions must be finite (values outside [-1, 1] are clipped)")
         self._elapsed += 1
         rewards = e.reward.copy()
-        terminated = e.status != 0.0
+        terminated = e.status != FAILURE_NONE
         truncated = self._elapsed >= self.max_episode_steps   # as TimeLimit: also on a terminating step
         if self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP:
             pending = np.nonzero(self._needs_reset)[0]
