@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml constraints.txt
 	# torch first, pinned to the CPU build (constraints.txt), so nothing pulls a CUDA build.
 	$(BIN)/python -m pip install -q -c constraints.txt torch
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,plot,render,train,tune,zoo,ray,docs]'
+	# the physics and the MPCs compiled into numba's cache once, here (about 2 minutes), not in the first command
+	$(BIN)/python -m agents.warmup >/dev/null
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -24,15 +26,17 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 
+# The suite on every core (pytest-xdist), after the lint. The 25 slowest tests are listed at the end: the
+# suite's budget is 15 minutes on a quiet 2-core machine (docs/install.md).
 test: lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --durations=25
 
-# The quick loop (about a minute): everything but the `slow` and `expensive` tests.
+# The quick loop: everything but the `slow` and `expensive` tests.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m 'not expensive and not slow'
+	$(BIN)/python -m pytest -q -n auto -m 'not expensive and not slow'
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m ''
+	$(BIN)/python -m pytest -q -n auto --durations=25 -m ''
 
 # The documentation site (docs/_build/html): Sphinx + MyST, every warning an error (tests/test_docs.py builds it too).
 docs: $(STAMP)

@@ -17,15 +17,25 @@ A distilled agent whose teacher ran with other options (its config.yml's ``disti
 that teacher as a row of its own, ``mpc-oracle key=value``, and its ratio to it.
 On the deterministic ``BalArm-v0`` every seed gives the same episode, so the two MPCs (much slower than
 the other baselines) run ``MPC_DETERMINISTIC_EPISODES`` episodes there.
+
+SIGINT and SIGTERM stop it at any moment with one line and exit 130 or 143 (agents/runguard.py). Each finished
+row is kept in ``<out>/benchmark.partial.json`` (:class:`Rows`), so a rerun of the same command resumes: it
+reuses every row computed alike and computes the rest; the file goes once the outputs are written. Every
+output is written whole (a temporary file, then a rename), so an earlier result is never torn.
 """
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
+from typing import Any
 
+from balarm_env._paths import atomic_write
 from balarm_env.evaluation import evaluate, format_table
 
+from . import runguard
 from .policy import resolve_policy
 
 TRAINED = Path(__file__).with_name("trained")
@@ -60,28 +70,85 @@ def teacher_name(teacher: str, kwargs: dict) -> str:
     return f"{teacher} " + ",".join(f"{k}={v}" for k, v in sorted(kwargs.items()))
 
 
-def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
-        include_mpc: bool = True) -> list[dict]:
-    """Every baseline, then (``include_agents``) every shipped agent, and the teacher of a distilled agent
-    where it ran with other options than the ``mpc-oracle`` row's (named ``mpc-oracle key=value``)."""
+PARTIAL = "benchmark.partial.json"
+
+
+class Rows:
+    """The rows finished so far, by what they were computed from (env, policy, episodes, seed, options and, for a
+    shipped agent, its model file's size and time), kept in ``path`` (rewritten whole after each row) so that a
+    stopped benchmark resumes; no ``path``: in memory only."""
+
+    def __init__(self, path: Path | None = None, log: Callable[[str], object] = print,
+                 saved: Callable[[str], object] = lambda what: None) -> None:
+        self.path, self.saved = path, saved
+        self.rows: dict[str, dict] = {}
+        if path is not None and path.exists():
+            try:
+                self.rows = {r["key"]: r["row"] for r in json.loads(path.read_text())["rows"]}
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                log(f"{path}: unreadable ({type(e).__name__}); its rows are computed again")
+            if self.rows:
+                log(f"resuming: {len(self.rows)} finished rows in {path} (each reused where computed alike)")
+                self._saved()
+
+    def _saved(self) -> None:
+        self.saved(f"{len(self.rows)} finished rows are kept in {self.path}; rerun the same command to resume")
+
+    def get(self, key: list[Any], compute: Callable[[], dict]) -> dict:
+        """The row of ``key``: the one kept, else ``compute()`` (then kept, and a test point ``row``)."""
+        k = json.dumps(key, sort_keys=True)
+        if k not in self.rows:
+            self.rows[k] = {f: v for f, v in compute().items() if f != "traces"}
+            if self.path is not None:
+                atomic_write(self.path, json.dumps({"rows": [{"key": q, "row": r} for q, r in self.rows.items()]})
+                             + "\n")
+                self._saved()
+                runguard.point("row")
+        return dict(self.rows[k])
+
+
+def _model_id(path: Path) -> list[int] | None:
+    """A shipped agent's model file, as the size and time that tell a retrained one apart."""
+    f = path / "model.zip"
+    return [f.stat().st_size, f.stat().st_mtime_ns] if f.exists() else None
+
+
+def _row(name: str, env_id: str, episodes: int, seed: int, kwargs: dict | None = None,
+         row_name: str | None = None) -> dict:
+    """One row: the policy ``name`` (with the options ``kwargs``) on ``env_id``, named ``row_name`` (default
+    ``name``; a shipped agent's is its directory's)."""
+    r = evaluate(resolve_policy(name, env_id, kwargs), env_id, episodes, seed,
+                 policy_name=None if row_name else name)
+    if row_name:
+        r["policy"] = row_name
+    return r
+
+
+def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True, include_mpc: bool = True,
+        baselines: Sequence[str] = BASELINES, rows: Rows | None = None) -> list[dict]:
+    """Every baseline (of ``baselines``), then (``include_agents``) every shipped agent, and the teacher of a
+    distilled agent where it ran with other options than the ``mpc-oracle`` row's (named ``mpc-oracle
+    key=value``). ``rows``: the rows kept by an earlier, stopped run (:class:`Rows`), reused where alike."""
     def mpc_episodes(env_id: str, n: int) -> int:   # the slow MPCs on the deterministic task
         return min(n, MPC_DETERMINISTIC_EPISODES) if env_id == "BalArm-v0" else n
 
+    rows = Rows() if rows is None else rows
     results = []
     for env_id, n in episodes.items():
-        for name in BASELINES:
+        for name in baselines:
             if name in (*MPCS, "limit") and not include_mpc:
                 continue
             k = mpc_episodes(env_id, n) if name in MPCS else n
             if name == "limit" and env_id not in LIMIT_EPISODES:
                 continue
             k = min(n, LIMIT_EPISODES[env_id]) if name == "limit" else k
-            results.append(evaluate(resolve_policy(name, env_id), env_id, k, seed, policy_name=name))
+            results.append(rows.get([env_id, name, k, seed], partial(_row, name, env_id, k, seed)))
         if include_agents:
             teachers = []
             for path in shipped_agents(env_id):
-                r = evaluate(resolve_policy(str(path), env_id), env_id, n, seed)
-                r["policy"] = f"{path.name} (agents/trained/{env_id}/{path.name})"
+                r = rows.get([env_id, str(path), n, seed, _model_id(path)],
+                             partial(_row, str(path), env_id, n, seed, None,
+                                     f"{path.name} (agents/trained/{env_id}/{path.name})"))
                 results.append(r)
                 t = teacher_of(path)
                 if t is not None and include_mpc:
@@ -89,8 +156,9 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True,
                     if t not in teachers:
                         teachers.append(t)
             for name, kw in teachers:
-                results.append(evaluate(resolve_policy(name, env_id, kw), env_id, mpc_episodes(env_id, n), seed,
-                                        policy_name=teacher_name(name, kw)))
+                k = mpc_episodes(env_id, n)
+                results.append(rows.get([env_id, name, k, seed, kw],
+                                        partial(_row, name, env_id, k, seed, kw, teacher_name(name, kw))))
     return results
 
 
@@ -180,12 +248,47 @@ def ratios(results: list[dict]) -> list[str]:
     return lines
 
 
+def _seeds(n: int) -> str:
+    return f"{n} held-out seed{'' if n == 1 else 's'}"
+
+
+def bar_labels(results: list[dict]) -> dict[str, dict[str, Any]]:
+    """What the bar chart writes, per env: its ``title`` and, per policy, the ``label`` over its RMS-pitch bar
+    (its RMS pitch as a multiple of the floor's, where the results have one, and of pi-hydraulic's)."""
+    vs = against_limit(results)
+    out: dict[str, dict[str, Any]] = {}
+    for env in dict.fromkeys(r["env"] for r in results):
+        rs = [r for r in results if r["env"] == env]
+        ref = next(r for r in rs if r["policy"] == "pi-hydraulic")["aggregate"]["rms_pitch"]["mean"]
+        # the floor: limit (on its own seeds, as its table), else mpc-oracle's mean; none without the MPCs
+        floor = next((r for r in rs if r["policy"] == "limit"), None) or next(
+            (r for r in rs if r["policy"] == "mpc-oracle"), None)
+        labels = {}
+        for r in rs:
+            rms = r["aggregate"]["rms_pitch"]["mean"]
+            text = f"{rms / ref:.2f}×"
+            if floor is not None:
+                lim = vs.get((env, r["policy"]))
+                q = lim["rms_pitch_vs_limit"] if lim is not None else rms / floor["aggregate"]["rms_pitch"]["mean"]
+                text = f"{q:.2f}×\n{text}"
+            labels[r["policy"]] = text
+        n = rs[0]["episodes"]
+        if floor is None:
+            what = "labels: RMS pitch / pi-hydraulic's"
+        else:
+            on = f" on its {_seeds(floor['episodes'])}" if floor["policy"] == "limit" else ""
+            what = f"labels: RMS pitch / {floor['policy']}'s{on}, / pi-hydraulic's"
+        out[env] = {"title": f"{env}, {_seeds(n)} ({what})", "labels": labels}
+    return out
+
+
 def bar_chart(results: list[dict], path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
     envs = list(dict.fromkeys(r["env"] for r in results))
+    text = bar_labels(results)
     fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4.2), squeeze=False)
     for ax, env in zip(axes[0], envs):
         rs = [r for r in results if r["env"] == env]
@@ -199,23 +302,12 @@ def bar_chart(results: list[dict], path: Path) -> None:
         ref = next(r for r in rs if r["policy"] == "pi-hydraulic")["aggregate"]["rms_pitch"]["mean"] * 1e3
         ax.axhline(TARGETS[env] * ref, color="k", ls="--", lw=1,
                    label=f"target: {TARGETS[env]}× pi-hydraulic RMS")
-        floor = next((r for r in rs if r["policy"] == "limit"), None) or next(
-            (r for r in rs if r["policy"] == "mpc-oracle"), None)
-        fname = floor["policy"] if floor is not None else "mpc-oracle"
-        f = 1e3 * floor["aggregate"]["rms_pitch"]["mean"] if floor is not None else float("nan")
-        vs = against_limit(results)
-        for r, xi, v, e in zip(rs, x, rms, rms_e):   # RMS pitch as a multiple of the floor's and of pi-hydraulic's
-            # (against limit on limit's own seeds, as its table; else against the floor's mean)
-            lim = vs.get((env, r["policy"]))
-            q = lim["rms_pitch_vs_limit"] if lim is not None else v / f
-            ax.annotate(f"{q:.2f}×\n{v / ref:.2f}×", (xi - 0.2, v + e), textcoords="offset points",
+        for r, xi, v, e in zip(rs, x, rms, rms_e):
+            ax.annotate(text[env]["labels"][r["policy"]], (xi - 0.2, v + e), textcoords="offset points",
                         xytext=(0, 2), ha="center", fontsize=6)
         ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("pitch [mrad]")
-        n = rs[0]["episodes"]
-        on = f" on its {floor['episodes']} seeds" if floor is not None and fname == "limit" else ""
-        ax.set_title(f"{env}, {n} held-out seeds (labels: RMS pitch / {fname}'s{on}, / pi-hydraulic's)",
-                     fontsize=9)
+        ax.set_title(text[env]["title"], fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -224,8 +316,9 @@ def bar_chart(results: list[dict], path: Path) -> None:
 
 
 def write(results: list[dict], out: Path) -> str:
+    """``benchmark.json`` (first: the numbers are kept whatever follows), ``.md`` and ``.png``, each written whole."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "benchmark.json").write_text(json.dumps(   # (first: the numbers are kept whatever follows)
+    atomic_write(out / "benchmark.json", json.dumps(
         [{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2) + "\n")
     md = "\n\n".join(format_table([r for r in results if r["env"] == env])
                      for env in dict.fromkeys(r["env"] for r in results))
@@ -235,10 +328,8 @@ def write(results: list[dict], out: Path) -> str:
     lt = limit_table(results)
     if lt:
         md += "\n\n" + lt
-    (out / "benchmark.md").write_text(md + "\n")
-    (out / "benchmark.json").write_text(json.dumps(
-        [{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2) + "\n")
-    bar_chart(results, out / "benchmark.png")
+    atomic_write(out / "benchmark.md", md + "\n")
+    atomic_write(out / "benchmark.png", lambda p: bar_chart(results, p))   # (p ends in benchmark.png)
     return md
 
 
@@ -281,7 +372,7 @@ def write_scores(results: list[dict], seed: int = 0, root: Path | None = None) -
     for name, d in agent_scores(results, seed).items():
         if (root / name).is_dir():
             p = root / name / "scores.json"
-            p.write_text(json.dumps(d, indent=2) + "\n")
+            atomic_write(p, json.dumps(d, indent=2) + "\n")
             paths.append(p)
     return paths
 
@@ -291,29 +382,49 @@ ENV_EPISODES = (("BalArm-v0", "balarm_episodes"), ("BalArmRandom-v0", "random_ep
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="balarm benchmark", description=__doc__)
+    """0 done, 130/143 stopped by SIGINT/SIGTERM (the finished rows kept: a rerun resumes), 2 a refused request,
+    1 a filesystem fault."""
+    return runguard.run_command("balarm benchmark", _main, argv, refused=(TypeError, FileNotFoundError))
+
+
+def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
+    ap = argparse.ArgumentParser(prog="balarm benchmark", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results/benchmark")
     ap.add_argument("--balarm-episodes", type=int, default=20)
     ap.add_argument("--random-episodes", type=int, default=50)
     ap.add_argument("--rough-episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-agents", action="store_true", help="baselines only")
+    ap.add_argument("--baselines", nargs="+", default=list(BASELINES), choices=BASELINES, metavar="NAME",
+                    help=f"these baselines only (default: all: {', '.join(BASELINES)}; the shipped agents' scores "
+                         "are written only with all of them)")
     ap.add_argument("--envs", nargs="+", default=[e for e, _ in ENV_EPISODES], choices=[e for e, _ in ENV_EPISODES],
                     help="run these envs only (parts of one benchmark can run in parallel, then --merge)")
     ap.add_argument("--merge", nargs="+", default=None, metavar="DIR",
                     help="run nothing: merge the benchmark.json of these --out directories into --out")
     a = ap.parse_args(argv)
+    out = Path(a.out)
     if a.merge:
         res = [r for d in a.merge for r in json.loads((Path(d) / "benchmark.json").read_text())
                if r["policy"] != "limit" or r["env"] in LIMIT_EPISODES]
     else:
-        import torch
-        torch.set_num_threads(1)   # decision times on one core
-        res = run({e: getattr(a, k) for e, k in ENV_EPISODES if e in a.envs}, a.seed, not a.no_agents)
-    print(write(res, Path(a.out)))
+        if not a.no_agents:
+            import torch
+            torch.set_num_threads(1)   # decision times on one core
+        out.mkdir(parents=True, exist_ok=True)
+
+        def saved(what: str) -> None:
+            state["saved"] = what
+        res = run({e: getattr(a, k) for e, k in ENV_EPISODES if e in a.envs}, a.seed, not a.no_agents,
+                  baselines=[b for b in BASELINES if b in a.baselines], rows=Rows(out / PARTIAL, saved=saved))
+    print(write(res, out))
+    (out / PARTIAL).unlink(missing_ok=True)     # the outputs are whole: the next run starts afresh
+    state["saved"] = f"the benchmark is complete in {out}"
     print(f"wrote {a.out}/benchmark.md, benchmark.json, benchmark.png")
     episodes = {r["env"]: r["episodes"] for r in res if r["policy"] == "passive"}
-    defaults = episodes == {e: ap.get_default(k) for e, k in ENV_EPISODES} and all(r["seed"] == 0 for r in res)
+    defaults = (episodes == {e: ap.get_default(k) for e, k in ENV_EPISODES} and all(r["seed"] == 0 for r in res)
+                and sorted(a.baselines) == sorted(BASELINES))
     if defaults and not a.no_agents:   # the benchmark's own seeds and episodes: the shipped agents' scores
         for p in write_scores(res, 0):
             print(f"wrote {p}")

@@ -170,9 +170,11 @@ def load_newest_complete(ck_dir: Path, load: Callable[[Checkpoint], T], normaliz
                          log: Callable[[str], object] = print) -> tuple[Checkpoint, T]:
     """``load(checkpoint)`` on the newest checkpoint that is complete and loads; returns (checkpoint, result).
 
-    Each checkpoint skipped is reported through ``log`` with the reason. A checkpoint without its replay
+    Each checkpoint skipped is reported through ``log`` with the reason; ``load`` refusing an untrusted
+    checkpoint (``agents.policy.UntrustedFileError``) ends the search. A checkpoint without its replay
     buffer (pruned, or an older run) is usable, but resuming from it says that the buffer starts empty.
     """
+    from .policy import UntrustedFileError
     cks = list_checkpoints(ck_dir)
     if not cks:
         raise FileNotFoundError(f"no checkpoint found in {ck_dir}; nothing to resume")
@@ -182,6 +184,8 @@ def load_newest_complete(ck_dir: Path, load: Callable[[Checkpoint], T], normaliz
         if why is None:
             try:
                 result = load(ck)
+            except UntrustedFileError:   # refused before anything was unpickled: not a checkpoint to skip
+                raise
             except Exception as e:  # a truncated pickle, a zip SB3 cannot read, ...
                 why = f"it does not load ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
         if why is not None:

@@ -28,6 +28,13 @@ only the base install. `balarm COMMAND --help` for a command's options.
 """
 from __future__ import annotations
 
+if __name__ == "__main__":   # python -m agents.cli: SIGINT and SIGTERM first, then this module as agents.cli (its
+    # imports included) inside the entry point's frame, so that a stop at any moment is one line (runguard.entry)
+    import importlib
+
+    from agents import runguard as _runguard
+    raise SystemExit(_runguard.entry(lambda: importlib.import_module("agents.cli").main()))
+
 import argparse
 import importlib.util
 import json
@@ -35,6 +42,7 @@ import sys
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from . import runguard
 from ._args import json_object, nonneg_int, pos_int, writable_path
 
 ALGOS = ("ppo", "sac", "td3", "tqc")   # agents.experiment.ALGOS (not imported here: it needs pyyaml, [train])
@@ -51,6 +59,11 @@ NEEDS = {"reproduce": ("matplotlib",), "video": ("pygame", "imageio"), "train": 
          "diagnose": _SB3, "ship": _SB3, "benchmark": (*_SB3, "matplotlib"), "compare-figure": ("matplotlib",),
          "robustness": ("matplotlib",)}
 TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
+# The commands under the stop contract (agents/runguard.py, docs/reliability.md): a stop at any moment exits
+# 130/143 with one line, leaves no process and no torn file, and a rerun resumes. The others get SIGINT and
+# SIGTERM back as they were once their imports are done (runguard.hand_over).
+CONTRACT = ("train", "distill", "ensemble", "robustness", "benchmark", "reproduce", "tune-baselines",
+            "compare-figure")
 
 
 def needs_extra(cmd: str, module: str) -> str:
@@ -93,7 +106,8 @@ def policy_kwargs(text: str | None) -> dict[str, Any]:
 def cmd_evaluate(argv: list[str]) -> int:
     from balarm_env.evaluation import check_env_id, evaluate, format_table, save_json
 
-    from .policy import resolve_policy
+    from .policy import TRUST_HELP, resolve_policy
+    runguard.hand_over()
     ap = argparse.ArgumentParser(prog="balarm evaluate", description="Score a policy with the common harness.")
     ap.add_argument("--policy", required=True, help="controller name (passive, pi-fixed, pi-hydraulic, "
                     "pi-hydraulic-lp, model-based, mpc, mpc-oracle), a shipped agent's name (BalArm-v0/dagger_mpc; "
@@ -110,10 +124,11 @@ def cmd_evaluate(argv: list[str]) -> int:
                     help='JSON object overriding a controller\'s tuned gains, e.g. \'{"kp": 100, "kd": 20}\'')
     ap.add_argument("--json", type=writable_path, default=None,
                     help="write the results as JSON to this file (checked before the evaluation runs)")
+    ap.add_argument("--trust", action="store_true", help=TRUST_HELP)
     a = ap.parse_args(argv)
     try:
         gains = policy_kwargs(a.policy_kwargs)
-        policy = resolve_policy(a.policy, check_env_id(a.env), gains=gains, algo=a.algo)
+        policy = resolve_policy(a.policy, check_env_id(a.env), gains=gains, algo=a.algo, trust=a.trust)
         res = evaluate(policy, a.env, a.episodes, a.seed, a.env_kwargs, policy_name=a.policy)
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"balarm evaluate: error: {e}", file=sys.stderr)
@@ -131,7 +146,8 @@ def cmd_video(argv: list[str]) -> int:
     from balarm_env.evaluation import check_env_id
     from balarm_env.video import check_video_path, record, save
 
-    from .policy import resolve_policy
+    from .policy import TRUST_HELP, resolve_policy
+    runguard.hand_over()
     ap = argparse.ArgumentParser(prog="balarm video", description="Write a GIF or MP4 of one episode of a policy.")
     ap.add_argument("--policy", default="pi-hydraulic",
                     help="controller name, shipped agent (BalArm-v0/dagger_mpc) or saved-model path")
@@ -140,11 +156,13 @@ def cmd_video(argv: list[str]) -> int:
     ap.add_argument("--every", type=pos_int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
     ap.add_argument("--out", default="results/episode.gif", help=".gif or .mp4 (mp4 needs imageio-ffmpeg)")
     ap.add_argument("--algo", default=None, choices=ALGOS, help="algorithm of a saved model (default: detected)")
+    ap.add_argument("--trust", action="store_true", help=TRUST_HELP)
     a = ap.parse_args(argv)
     fps = 100 / a.every
     try:
         check_video_path(a.out)
-        frames = record(resolve_policy(a.policy, check_env_id(a.env), algo=a.algo), a.env, a.seed, a.every)
+        frames = record(resolve_policy(a.policy, check_env_id(a.env), algo=a.algo, trust=a.trust), a.env, a.seed,
+                        a.every)
         out = save(frames, a.out, fps)
     except (ValueError, TypeError, FileNotFoundError, OSError) as e:
         print(f"balarm video: error: {e}", file=sys.stderr)
@@ -155,6 +173,7 @@ def cmd_video(argv: list[str]) -> int:
 
 def cmd_agents(argv: list[str]) -> int:
     from .ship import shipped_agents
+    runguard.hand_over()
     ap = argparse.ArgumentParser(prog="balarm agents", description="The shipped agents by name (give one to "
                                  "--policy), with their scores on the benchmark's held-out seeds.")
     ap.add_argument("--json", action="store_true", help="print the scores as JSON")
@@ -184,18 +203,31 @@ def cmd_agents(argv: list[str]) -> int:
     return 0
 
 
+def with_stops(name: str, main: Callable[..., int], argv: list[str]) -> int:
+    """``main(argv, progress=...)`` of a ``baselines`` command (a layer that cannot import ``agents``) under the stop
+    contract (:func:`runguard.run_command`): the command calls ``progress(point, saved)`` after each unit of work,
+    which records what is saved (the stop's line says it) and is a test point (``runguard.point``)."""
+    def body(args: list[str] | None, state: dict[str, Any]) -> int:
+        def progress(where: str, saved: str) -> None:
+            state["saved"] = saved
+            runguard.point(where)
+        return main(args, progress=progress)
+    return runguard.run_command(name, body, argv)
+
+
 def cmd_reproduce(argv: list[str]) -> int:
     from baselines.reproduce import main
-    return main(argv)
+    return with_stops("balarm reproduce", main, argv)
 
 
 def cmd_tune_baselines(argv: list[str]) -> int:
     from baselines.tune import main
-    return main(argv)
+    return with_stops("balarm tune-baselines", main, argv)
 
 
 def cmd_bench(argv: list[str]) -> int:
     from balarm_env.bench import main
+    runguard.hand_over()
     return main(argv)
 
 
@@ -206,17 +238,22 @@ def cmd_train(argv: list[str]) -> int:
 
 def cmd_tune(argv: list[str]) -> int:
     from .tune import main
+    runguard.hand_over()
     return main(argv)
 
 
 Command = Callable[[list[str]], int]   # a subcommand: its arguments in, the exit status out
 
 
-def _module_main(module: str) -> Command:
-    """A subcommand that is the ``main(argv)`` of ``module`` (its ``python -m`` entry point works as well)."""
+def _module_main(module: str, contract: bool = True) -> Command:
+    """A subcommand that is the ``main(argv)`` of ``module`` (its ``python -m`` entry point works as well);
+    ``contract``: its ``main`` keeps the stop contract (else :func:`runguard.hand_over` once it is imported)."""
     def run(argv: list[str]) -> int:
         import importlib
-        return importlib.import_module(module).main(argv)
+        main = importlib.import_module(module).main
+        if not contract:
+            runguard.hand_over()
+        return main(argv)
     run.__doc__ = f"``{module}.main``"
     return run
 
@@ -226,12 +263,12 @@ COMMANDS: dict[str, Command] = {"evaluate": cmd_evaluate, "agents": cmd_agents, 
             "tune": cmd_tune,
             "distill": _module_main("agents.imitation.distill"),
             "ensemble": _module_main("agents.imitation.ensemble"),
-            "diagnose": _module_main("agents.imitation.diagnose"),
-            "ship": _module_main("agents.ship"),
+            "diagnose": _module_main("agents.imitation.diagnose", contract=False),
+            "ship": _module_main("agents.ship", contract=False),
             "benchmark": _module_main("agents.benchmark"),
             "compare-figure": _module_main("agents.compare_figure"),
             "robustness": _module_main("agents.robustness"),
-            "mpc-bench": _module_main("baselines.mpc")}
+            "mpc-bench": _module_main("baselines.mpc", contract=False)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,6 +295,3 @@ def main(argv: list[str] | None = None) -> int:
         print(needs_extra(cmd, top), file=sys.stderr)
         return 2
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -5,6 +5,10 @@
 Default policies: ``mpc-oracle`` (knows the true task: the floor), ``mpc`` (sensors only), the best shipped
 agent for the env (``agents/trained/BalArmRandom-v0/dagger_ensemble``) and ``pi-hydraulic``; every one runs
 through the evaluation harness on the same seed.
+
+SIGINT and SIGTERM stop it at any moment with one line, exit 130 or 143 (agents/runguard.py). Nothing is kept
+from a stopped run (its episodes take seconds: rerun the same command), and the figure is written whole (a
+temporary file, then a rename), so an earlier one is never torn.
 """
 from __future__ import annotations
 
@@ -16,8 +20,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from balarm_env._paths import atomic_write
 from balarm_env.evaluation import episode_metrics, run_episode, with_observation_kwargs
 
+from . import runguard
 from .policy import resolve_policy
 
 DEFAULT = ("mpc-oracle", "mpc", "agents/trained/BalArmRandom-v0/dagger_ensemble", "pi-hydraulic")
@@ -31,6 +37,7 @@ def traces(policies: Iterable[str], env_id: str, seed: int) -> dict[str, dict[st
         tr = run_episode(env, policy, seed)
         out[Path(name).name if "/" in name else name] = tr
         env.close()
+        runguard.point("trace")
     return out
 
 
@@ -58,11 +65,16 @@ def figure(trs: dict[str, dict[str, Any]], title: str, path: Path) -> None:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    atomic_write(path, lambda p: fig.savefig(p, dpi=100))   # (p ends in path's name: the same format)
     plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
+    return runguard.run_command("balarm compare-figure", _main, argv, refused=(TypeError, FileNotFoundError))
+
+
+def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     ap = argparse.ArgumentParser(prog="balarm compare-figure", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="BalArmRandom-v0")
@@ -70,9 +82,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policies", nargs="+", default=list(DEFAULT))
     ap.add_argument("--out", default="docs/img/mpc_compare.png")
     a = ap.parse_args(argv)
+    state["saved"] = (f"nothing was saved ({a.out} is as it was; the episodes take seconds: rerun the same "
+                      "command)")
     trs = traces(a.policies, a.env, a.seed)
     figure(trs, f"{a.env}, seed {a.seed} (mpc-oracle knows the true task; the others act from the sensors)",
            Path(a.out))
+    state["saved"] = f"{a.out} is complete"
     for name, tr in trs.items():
         m = episode_metrics(tr)
         print(f"{name}: rms_pitch {m['rms_pitch']:.3e} rad, after 1 s {m['rms_pitch_after_1s']:.3e}, "

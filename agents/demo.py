@@ -1,17 +1,23 @@
-"""``make demo``: the project's main job.
+"""``make demo``: the project's main job, in about 2 minutes on a quiet 2-core machine (after the install,
+which compiles the physics once).
 
 1. The paper's scenario with the compensating arm held still and the valves closed: the model's check
    values and a PNG of pitch, bounce deviation and error torque.
 2. ``balarm reproduce``: the paper's Table 2 and Figs. 10-16 on the corrected model.
-3. The evaluation table of every baseline and every shipped agent on the paper's scenario and on 20
-   ``BalArmRandom-v0`` tasks.
-4. The MPCs (``mpc-oracle``, the floor, and the sensor-only ``mpc``) beside ``pi-hydraulic`` on the paper's
-   scenario and 3 random tasks.
+3. The evaluation table of every classical baseline and every shipped agent on the paper's scenario, on
+   ``--random-episodes`` ``BalArmRandom-v0`` tasks and on ``--rough-episodes`` ``BalArmRough-v0`` tasks
+   (seeds 0, 1, ...), with its bar chart.
+4. The MPCs (``mpc-oracle``, which knows the true task, and the sensor-only ``mpc``) beside ``pi-hydraulic``
+   on the paper's scenario and ``--mpc-episodes`` random tasks.
+
+Each part says when it starts and how long it took; each row of the evaluation prints as it finishes.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +25,8 @@ import numpy as np
 
 from balarm_env.physics import Equilibrium, Params, Simulator, arm_moments, paper_scenario, static_equilibrium
 from balarm_env.physics import kernel as K
+
+from .benchmark import Rows
 
 
 def held_arm_episode(params: Params | None = None, kp: float = 400.0, kd: float = 40.0
@@ -51,26 +59,52 @@ def check_values(params: Params | None = None) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(prog="make demo", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results", help="output directory")
-    ap.add_argument("--random-episodes", type=int, default=20, help="BalArmRandom-v0 tasks in the table")
+    ap.add_argument("--random-episodes", type=int, default=5, help="BalArmRandom-v0 tasks in the table")
+    ap.add_argument("--rough-episodes", type=int, default=5, help="BalArmRough-v0 tasks in the table")
+    ap.add_argument("--mpc-episodes", type=int, default=2, help="BalArmRandom-v0 tasks in the MPC table")
     ap.add_argument("--held-arm-only", action="store_true", help="only the check values and the held-arm run")
     args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    parts = 1 if args.held_arm_only else 4
+
+    def part(k: int, what: str) -> None:
+        print(f"\n== [{k}/{parts}] {what} (at {time.perf_counter() - t0:.0f} s) ==", flush=True)
+
+    part(1, "the paper's scenario with the compensating arm held still")
     held_arm(args.out)
     if args.held_arm_only:
         return 0
     from baselines.reproduce import main as reproduce
-    print("\n== balarm reproduce: the paper's study on the corrected model ==")
+    part(2, "balarm reproduce: the paper's study on the corrected model")
     reproduce(["--out", os.path.join(args.out, "reproduce")])
-    print("\n== evaluation: baselines and shipped agents (paper's scenario; "
-          f"{args.random_episodes} BalArmRandom-v0 tasks, seeds 0..{args.random_episodes - 1}) ==")
+    episodes = {"BalArm-v0": 1, "BalArmRandom-v0": args.random_episodes, "BalArmRough-v0": args.rough_episodes}
+    episodes = {e: n for e, n in episodes.items() if n > 0}
+    part(3, "evaluation: the classical baselines and every shipped agent, on "
+         + ", ".join(f"{e} ({n} episode{'s' if n > 1 else ''}, seeds 0-{n - 1})" for e, n in episodes.items()))
     from .benchmark import run, write
-    res = run({"BalArm-v0": 1, "BalArmRandom-v0": args.random_episodes}, include_mpc=False)
+    res = run(episodes, include_mpc=False, rows=_Shown())
     print(write(res, Path(args.out) / "demo_benchmark"))
-    print("\n== MPC: the oracle (knows the true task: the floor) and the sensor-only MPC, beside pi-hydraulic ==")
+    print(f"wrote {Path(args.out) / 'demo_benchmark'}/benchmark.md, benchmark.json, benchmark.png")
+    part(4, "MPC: the oracle (knows the true task: the floor) and the sensor-only MPC, beside pi-hydraulic")
     from baselines.mpc import demo_table
-    print(demo_table(random_tasks=3))
+    print(demo_table(random_tasks=args.mpc_episodes))
+    print(f"\ndone in {time.perf_counter() - t0:.0f} s; outputs in {args.out}/")
     return 0
+
+
+class _Shown(Rows):
+    """The benchmark's rows, each printed as it finishes (the demo's progress)."""
+
+    def get(self, key: list[Any], compute: Callable[[], dict]) -> dict:
+        t = time.perf_counter()
+        row = super().get(key, compute)
+        n = key[2]
+        print(f"  {row['policy'].split(' (')[0]:<18} {key[0]:<16} {n} episode{'s' if n > 1 else ''} "
+              f"in {time.perf_counter() - t:.1f} s", flush=True)
+        return row
 
 
 def held_arm(out: str) -> None:

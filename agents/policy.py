@@ -8,14 +8,21 @@ beside it if there is one). A residual agent's prior travels inside its zip (``a
 A shipped agent is found by its name, ``<env-id>/<name>`` (``agents.ship.shipped_agent``); its
 statistics are read from ``vecnormalize.npz``, which runs no code, where one is beside the model.
 
-``model.zip`` and ``vecnormalize.pkl`` are pickles: loading one can run any code its author put in it, so
-loading a model from outside the shipped agents prints one line saying so (load only files you trust).
+``model.zip`` and ``vecnormalize.pkl`` are pickles: loading one can run any code its author put in it.
+:func:`check_pickles` decides on every load of one (docs/security.md, "Loading model files"): a shipped agent,
+and a file in the command's own run directory that only this user can write, load without a word; anything
+else is refused (:class:`UntrustedFileError`, naming ``--trust``) where the caller says ``trust=False`` (a
+command without ``--trust``), and loads after one warning line per file and process otherwise (``--trust``, or
+``trust=None``: a Python caller of :func:`load_policy`, as before).
 """
 from __future__ import annotations
 
+import os
 import pickle
 import sys
 import zipfile
+from collections.abc import Sequence
+from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
@@ -29,10 +36,92 @@ if TYPE_CHECKING:
     from baselines.controllers import Controller
 
     from .residual import ResidualPolicyMixin
-__all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy", "PICKLE_WARNING"]
+__all__ = ["MlpActor", "SB3Policy", "load_policy", "load_any", "resolve_policy", "check_pickles", "UntrustedFileError",
+           "TRUST_HELP", "PICKLE_WARNING"]
 
-PICKLE_WARNING = ("balarm: loading {path}: model.zip and vecnormalize.pkl are pickles and can run code; "
-                  "load only files you trust")
+PICKLE_WARNING = ("balarm: warning: loading {path} ({names}): pickles can run any code their author put in them, "
+                  "and this is neither a shipped agent nor this command's own run; load only files you trust")
+TRUST_HELP = ("load model files (model.zip, vecnormalize.pkl, checkpoints: pickles, which can run any code their "
+              "author put in them) from outside the shipped agents and this command's own run directory, after one "
+              "warning line; without it they are refused. Only for files you trust")
+
+
+# ---------------- pickles: which load without a word, which after one warning line, which are refused ----------------
+
+class UntrustedFileError(ValueError):
+    """A pickle from outside the shipped agents and the command's own run directories, without ``--trust``."""
+
+
+_warned: set[Path] = set()     # what this process has warned about already (one line each)
+
+
+@cache
+def _private_group(gid: int) -> bool:
+    """True for this user's own group (its name is the user's and it has no other member: the user private
+    group of a ``umask 002`` system), where group write permission lets no one else write."""
+    import grp
+    import pwd
+    try:
+        me = pwd.getpwuid(os.getuid()).pw_name
+        g = grp.getgrgid(gid)
+    except KeyError:
+        return False
+    return g.gr_name == me and set(g.gr_mem) <= {me}
+
+
+def _only_mine(path: Path, top: Path) -> bool:
+    """True if ``path`` and each directory from it up to ``top`` belong to this user and no one else can write
+    them (no write permission for others, and for the group only where it is this user's private group)."""
+    uid = os.getuid()
+    p = path
+    while True:
+        try:
+            st = p.stat()
+        except OSError:
+            return False
+        if st.st_uid != uid or st.st_mode & 0o002 or (st.st_mode & 0o020 and not _private_group(st.st_gid)):
+            return False
+        if p == top or p == p.parent:
+            return p == top
+        p = p.parent
+
+
+def _own(path: Path, own: Sequence[Path]) -> bool:
+    """True for a file in one of the command's own run directories ``own`` that only this user can write."""
+    try:
+        real = path.resolve()
+        return any(real.is_relative_to(d.resolve()) and _only_mine(real, d.resolve()) for d in own)
+    except OSError:
+        return False
+
+
+def check_pickles(paths: Sequence[Path], trust: bool | None = None, own: Sequence[Path] = (),
+                  shown: Path | None = None) -> None:
+    """Decide whether the pickles ``paths`` (SB3 ``model.zip``, ``vecnormalize.pkl``, a replay buffer, a
+    checkpoint) may be loaded; those that do not exist are left out.
+
+    * Without a word: a file of the shipped agents (``agents/trained``), or a file inside one of ``own``, the
+      command's own run directories (its ``--out``, the run it resumes), where the file and the directories
+      down to it belong to this user and no one else can write them.
+    * Otherwise, ``trust`` False (a command without ``--trust``): :class:`UntrustedFileError`, one line that
+      says why and names ``--trust``.
+    * ``trust`` True (``--trust``) or None (a Python caller): loaded after one warning line on stderr, naming
+      ``shown`` (default the first such file), once per process for each ``shown``.
+    """
+    doubtful = [p for p in paths if p.exists() and not _packaged(p) and not _own(p, own)]
+    if not doubtful:
+        return
+    where = shown or doubtful[0]
+    names = ", ".join(dict.fromkeys(p.name for p in doubtful))
+    if trust is False:
+        raise UntrustedFileError(
+            f"refusing to load {where} ({names}): pickles can run any code their author put in them, and this is "
+            "neither a shipped agent nor this command's own run directory (one that only you can write); pass "
+            "--trust to load it anyway, if you trust its source")
+    key = where.absolute()
+    if key not in _warned:
+        _warned.add(key)
+        print(PICKLE_WARNING.format(path=where, names=names), file=sys.stderr, flush=True)
 
 
 def observation_kwargs_of(model: BaseAlgorithm) -> dict[str, Any]:
@@ -221,10 +310,12 @@ def algo_of_zip(path: Path) -> str:
                      f"(one of {', '.join(ALGOS)})")
 
 
-def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = None) -> SB3Policy:
+def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = None, *, trust: bool | None = None,
+                own: Sequence[Path] = ()) -> SB3Policy:
     """A :class:`SB3Policy` from a saved agent: a run directory of ``balarm train`` or rl-zoo3, or any
     stable-baselines3 ``.zip`` (the algorithm from ``algo``, the run's config or the zip's own data; the
-    VecNormalize statistics from beside it). Errors name the problem and the file."""
+    VecNormalize statistics from beside it). Errors name the problem and the file. ``trust`` and ``own``:
+    :func:`check_pickles` (before anything of the model is unpickled)."""
     import gymnasium as gym
     import yaml
 
@@ -232,8 +323,8 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
     from agents.experiment import algo_class
 
     model_path, cfg_path, vn_path = _find(Path(path))
-    if not _packaged(model_path):
-        print(PICKLE_WARNING.format(path=model_path.parent if Path(path).is_dir() else model_path), file=sys.stderr)
+    pickles = [model_path] + ([vn_path] if vn_path is not None and vn_path.suffix == ".pkl" else [])
+    check_pickles(pickles, trust, own, shown=model_path.parent if Path(path).is_dir() else model_path)
     cfg: dict = {}
     if cfg_path is not None:
         try:
@@ -316,12 +407,15 @@ class RLlibPolicy:
         return (act[0] if single else act), None
 
 
-def load_any(path: str | Path, env_id: str | None = None, algo: str | None = None) -> SB3Policy | RLlibPolicy:
-    """A saved stable-baselines3 agent or an RLlib checkpoint (``rllib_checkpoint.json``) as a policy."""
+def load_any(path: str | Path, env_id: str | None = None, algo: str | None = None, *,
+             trust: bool | None = None) -> SB3Policy | RLlibPolicy:
+    """A saved stable-baselines3 agent or an RLlib checkpoint (``rllib_checkpoint.json``; its module state is
+    pickled too) as a policy; ``trust``: :func:`check_pickles`."""
     path = Path(path)
     if path.is_dir() and (path / "rllib_checkpoint.json").exists():
+        check_pickles(sorted(path.rglob("*.pkl")) or [path / "rllib_checkpoint.json"], trust, shown=path)
         return RLlibPolicy(path)
-    return load_policy(path, env_id, algo)
+    return load_policy(path, env_id, algo, trust=trust)
 
 
 def shipped_summary() -> str:
@@ -336,11 +430,11 @@ def shipped_summary() -> str:
 
 
 def resolve_policy(name_or_path: str, env_id: str, gains: dict[str, Any] | None = None,
-                   algo: str | None = None) -> Controller | SB3Policy | RLlibPolicy:
+                   algo: str | None = None, *, trust: bool | None = None) -> Controller | SB3Policy | RLlibPolicy:
     """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), a saved
     stable-baselines3 agent or RLlib checkpoint by path, or a shipped agent by name (``BalArm-v0/dagger_mpc``,
     or ``dagger_mpc`` where only one env has it; ``gains`` must then be empty). An existing path wins
-    over a shipped agent's name."""
+    over a shipped agent's name. ``trust``: for a path, :func:`check_pickles` (a command passes its ``--trust``)."""
     from baselines import CONTROLLERS, make_controller
 
     from .ship import shipped_agent
@@ -352,7 +446,7 @@ def resolve_policy(name_or_path: str, env_id: str, gains: dict[str, Any] | None 
                          f"not to {name_or_path!r}")
     path = Path(name_or_path)
     if path.exists():
-        return load_any(path, env_id, algo)
+        return load_any(path, env_id, algo, trust=trust)
     try:
         agent = shipped_agent(name_or_path)
     except KeyError as e:

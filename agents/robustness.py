@@ -23,10 +23,13 @@ The zero level of every condition is the same ideal plant: it is computed once p
 Each (policy, condition, level) cell runs in a pool of ``--workers`` processes and is written, complete
 or not at all, to ``<out>/cells/<policy>__<condition>__<level>.json``; a rerun skips every cell already
 there with the same settings (a stopped sweep resumes where it was; a cell written with other episodes,
-seed or episode length is computed again). Then ``<out>/robustness.json`` (every cell's means and spreads,
-pitch in rad), ``robustness.md`` (RMS pitch in mrad, policy by condition and level, failures marked, and
-which policy each condition degrades most) and ``robustness.png`` (one panel per condition: RMS pitch
-against the level, one line per policy, failures marked; ``--figure`` writes a copy elsewhere).
+seed or episode length is computed again). SIGINT and SIGTERM stop it at any moment (agents/runguard.py):
+the workers are terminated at once (they ignore SIGINT: a Ctrl-C is the command's to handle), and it exits
+130 or 143 with one line saying how many cells are saved. Then ``<out>/robustness.json`` (every cell's
+means and spreads, pitch in rad), ``robustness.md`` (RMS pitch in mrad, policy by condition and level,
+failures marked, and which policy each condition degrades most) and ``robustness.png`` (one panel per
+condition: RMS pitch against the level, one line per policy, failures marked; ``--figure`` writes a copy
+elsewhere), each written whole (a temporary file, then a rename: an earlier result is never torn).
 """
 from __future__ import annotations
 
@@ -42,6 +45,9 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from balarm_env._paths import atomic_write
+
+from . import runguard
 from ._args import pos_int, writable_dir, writable_path
 
 Level = float | str | None   # a condition's level: a number (int or float), a road class, or None (no road)
@@ -177,7 +183,6 @@ def run_cell(cell: dict, out: str) -> dict:
     """Evaluate one cell and write its file atomically; return the file's content. (Runs in a worker.)"""
     from balarm_env.evaluation import evaluate
 
-    from .checkpoints import atomic_write
     from .policy import resolve_policy
     pol = cell["policy"]
     if pol not in _POLICIES:
@@ -192,7 +197,7 @@ def run_cell(cell: dict, out: str) -> dict:
     done = dict(cell, result={k: v for k, v in res.items() if k != "traces"}, wall_s=time.perf_counter() - t0)
     path = cell_path(Path(out), cell)
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda p: p.write_text(json.dumps(done, indent=1) + "\n"))
+    atomic_write(path, json.dumps(done, indent=1) + "\n")
     return done
 
 
@@ -203,9 +208,11 @@ def _line(done: dict, k: int, total: int, what: str) -> str:
             f"{done['episodes']} ({what})")
 
 
-def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], object] = print) -> dict[tuple, dict]:
+def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], object] = print,
+          saved: Callable[[str], object] = lambda what: None) -> dict[tuple, dict]:
     """Every cell, from its file where one with the same settings is there, else computed (in a process pool
-    of ``workers``; 1: in this process); by (policy, condition, level)."""
+    of ``workers``, :class:`runguard.process_pool`; 1: in this process); by (policy, condition, level).
+    ``saved(what)`` after each cell: what a stop now leaves (the stop's line)."""
     done, todo = {}, []
     for c in cells:
         d = load_cell(cell_path(out, c), c)
@@ -217,28 +224,26 @@ def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], o
     log(f"{len(done)} of {total} cells already in {out / 'cells'} (kept); {len(todo)} to run on {workers} worker(s)")
     todo.sort(key=lambda c: -c["episodes"] * (25 if is_mpc(c["policy"]) else 1))   # the slowest first
     k = len(done)
+
+    def finished(d: dict) -> None:
+        nonlocal k
+        k += 1
+        done[(d["policy"], d["condition"], d["level"])] = d
+        log(_line(d, k, total, f"{d['wall_s']:.1f} s"))
+        saved(f"the finished cells are saved in {out / 'cells'} ({k} of {total} reported); rerun the same "
+              "command to resume")
+        runguard.point("cell")
+    if done:
+        saved(f"the {len(done)} cells already in {out / 'cells'} are kept; rerun the same command to resume")
     if workers == 1 or len(todo) <= 1:
         for c in todo:
-            d = run_cell(c, str(out))
-            k += 1
-            done[(c["policy"], c["condition"], c["level"])] = d
-            log(_line(d, k, total, f"{d['wall_s']:.1f} s"))
+            finished(run_cell(c, str(out)))
         return done
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    ctx = multiprocessing.get_context("spawn")   # no fork of a process that may hold torch's threads
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
-        futures = [pool.submit(run_cell, c, str(out)) for c in todo]
-        try:
-            for f in as_completed(futures):
-                d = f.result()
-                k += 1
-                done[(d["policy"], d["condition"], d["level"])] = d
-                log(_line(d, k, total, f"{d['wall_s']:.1f} s"))
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    from concurrent.futures import as_completed
+    # spawned (no fork of a process that may hold torch's threads); a stop terminates the workers at once
+    with runguard.process_pool(workers, initializer=_worker_init) as pool:
+        for f in as_completed([pool.submit(run_cell, c, str(out)) for c in todo]):
+            finished(f.result())
     return done
 
 
@@ -410,22 +415,25 @@ def figure(data: dict, path: Path) -> None:
 
 
 def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
+    """The JSON, the Markdown and the figure (and its copy), each written whole (``atomic_write``)."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "robustness.json", out / "robustness.md", out / "robustness.png"]
-    paths[0].write_text(json.dumps(data, indent=1) + "\n")
-    paths[1].write_text(markdown(data))
-    figure(data, paths[2])
+    atomic_write(paths[0], json.dumps(data, indent=1) + "\n")
+    atomic_write(paths[1], markdown(data))
+    atomic_write(paths[2], lambda p: figure(data, p))
     if fig_copy and Path(fig_copy).resolve() != paths[2].resolve():   # (--figure may name the out dir's own)
         Path(fig_copy).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(paths[2], fig_copy)
+        atomic_write(fig_copy, lambda p: shutil.copyfile(paths[2], p))
         paths.append(Path(fig_copy))
     return paths
 
 
 def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None = None, episodes: int = 20,
         mpc_episodes: int = 10, seed: int = 0, out: str | Path = "robustness", workers: int = 2,
-        max_steps: int | None = None, fig_copy: str | None = None, log: Callable[[str], object] = print) -> dict:
-    """The sweep (resuming from ``out``'s cells), assembled and written; returns the JSON's content."""
+        max_steps: int | None = None, fig_copy: str | None = None, log: Callable[[str], object] = print,
+        saved: Callable[[str], object] = lambda what: None) -> dict:
+    """The sweep (resuming from ``out``'s cells), assembled and written; returns the JSON's content. ``saved``:
+    what a stop would leave, kept up to date (:func:`sweep`)."""
     from .policy import resolve_policy
     policies = list(default_policies() if policies is None else policies)
     levels = LEVELS if levels is None else levels
@@ -439,14 +447,21 @@ def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None =
     cells = plan(policies, levels, episodes, mpc_episodes, seed, max_steps)
     log(note(policies, episodes, mpc_episodes))
     t0 = time.perf_counter()
-    done = sweep(cells, out, workers, log)
+    done = sweep(cells, out, workers, log, saved)
     data = assemble(done, policies, levels, episodes, mpc_episodes, seed, max_steps)
     paths = write(data, out, fig_copy)
+    saved(f"the sweep is complete in {out}")
     log(f"{len(cells)} cells in {time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in paths))
     return data
 
 
 def main(argv: list[str] | None = None) -> int:
+    """0 done, 130/143 stopped by SIGINT/SIGTERM (the finished cells kept: a rerun resumes), 2 a refused request,
+    1 a filesystem fault."""
+    return runguard.run_command("balarm robustness", _main, argv, refused=(TypeError, FileNotFoundError))
+
+
+def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     ap = argparse.ArgumentParser(prog="balarm robustness", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policies", nargs="+", default=None, metavar="POLICY",
@@ -472,15 +487,11 @@ def main(argv: list[str] | None = None) -> int:
     levels = QUICK_LEVELS if a.quick else LEVELS
     if a.conditions:
         levels = {c: levels[c] for c in CONDITIONS if c in a.conditions}
-    try:
-        run(a.policies, levels, a.episodes, a.mpc_episodes, a.seed, a.out, a.workers, a.max_steps, a.figure)
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        print(f"balarm robustness: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"balarm robustness: stopped; the finished cells are in {a.out}/cells: rerun the same command to "
-              "resume", file=sys.stderr)
-        return 130
+
+    def saved(what: str) -> None:
+        state["saved"] = what
+    run(a.policies, levels, a.episodes, a.mpc_episodes, a.seed, a.out, a.workers, a.max_steps, a.figure,
+        saved=saved)
     return 0
 
 

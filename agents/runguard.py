@@ -1,13 +1,18 @@
 """What keeps a run directory whole: stops that always stop, one writer per directory, commits, one-line faults.
 
-Every long command (``balarm train``, ``balarm distill``, ``balarm ensemble``) uses the same pieces:
+Every long command (``balarm train``, ``distill``, ``ensemble``, ``robustness``, ``benchmark``, ``reproduce``,
+``tune-baselines``, ``compare-figure``) uses the same pieces:
 
 * :class:`StopSignals` turns SIGINT and SIGTERM into :class:`Stop`, a ``BaseException`` (as
   ``KeyboardInterrupt`` is), so that no ``except Exception`` on the way (a cache's recovery, a library's
   retry) can swallow it. Inside :meth:`StopSignals.critical` (a checkpoint, the final save, a round's
   commit) a signal is held back and raised when the section ends, so what is being written is finished
   first. The command then exits with ``128 + signal`` (130 for SIGINT, 143 for SIGTERM) and one line
-  saying what was saved.
+  saying what was saved. The ``balarm`` entry point installs them first of all (:func:`entry`), so a stop
+  during the imports is one line too. SIGINT stops a run from its first line to its last, also where the
+  run inherited it ignored (a background job of a script): one choice for the whole run.
+* :class:`process_pool`: spawned workers that ignore SIGINT (only the command acts on a Ctrl-C), exit when the
+  command is gone, and are terminated and joined at once when it stops.
 * :class:`RunLock` holds ``<run>/.lock`` (an ``flock`` that the kernel drops when the holder dies, so a
   lock left by a dead process is taken over, saying so). A second process is refused in one line naming
   the holder: pid, host and start time.
@@ -18,18 +23,21 @@ Every long command (``balarm train``, ``balarm distill``, ``balarm ensemble``) u
   interrupted after that point and discards one interrupted before it, so a step is either complete in
   every file or absent from all of them.
 * :func:`os_error_line` turns a filesystem fault into one line that names the path and the cause
-  (read-only, full: how much is free, permission).
+  (read-only, full: how much is free on that file's filesystem, over the file-size limit, permission).
+  Single output files are written whole by ``balarm_env._paths.atomic_write`` (a temporary file beside it,
+  then ``os.replace``), which names its file in the OSError of a failed write.
 
 Test hook: with ``BALARM_PAUSE_AT=<point>[:<n>]`` in the environment, :func:`point` prints ``balarm: paused
 at <point>`` to stderr (at its n-th pass, default the first) and waits for one signal there, so that a test
-stops a child at a moment the child reports. The points: ``parsed``, ``learn``, ``first-step``,
-``checkpoint``, ``final-save`` (``balarm train``), ``collect-<round>`` and ``commit <what>`` (a commit
-after its commit point; distill's rounds are ``round-<k>``).
+stops a child at a moment the child reports. The points: ``entry`` (the ``balarm`` entry point, before
+any import), ``parsed``, ``learn``, ``first-step``, ``checkpoint``, ``final-save`` (``balarm train``),
+``collect-<round>`` and ``commit <what>`` (a commit after its commit point; distill's rounds are
+``round-<k>``), ``member`` (ensemble), ``cell`` (robustness), ``row`` (benchmark), ``study`` and ``tables``
+(reproduce), ``controller`` (tune-baselines), ``trace`` (compare-figure): each after one unit of work.
 """
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import os
 import shutil
@@ -39,11 +47,15 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from types import FrameType
-from typing import Any
+from types import FrameType, TracebackType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 __all__ = ["Stop", "StopSignals", "RunLock", "RunDirError", "open_run_dir", "Commit", "recover",
-           "remove_stale_tmp", "os_error_line", "point", "exit_code", "run_command"]
+           "remove_stale_tmp", "os_error_line", "point", "exit_code", "run_command", "entry", "hand_over",
+           "handling", "process_pool"]
 
 
 class Stop(BaseException):
@@ -62,19 +74,23 @@ def exit_code(signum: int) -> int:
 class StopSignals:
     """SIGINT and SIGTERM raise :class:`Stop`, except inside :meth:`critical`, which holds them back.
 
-    Installed for the process (whatever the parent did with the signals: a background job of a
-    non-interactive shell starts with SIGINT ignored); :meth:`restore` puts the old handlers back.
+    Installed for the process, both of them, also where SIGINT came ignored (a background job of a script:
+    a Ctrl-C stops it too); :meth:`restore` puts the old handlers back (``previous``: the ones to put back where
+    an entry point's own recorder of the first moments is installed now).
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, previous: dict[int, Any] | None = None) -> None:
         self.depth = 0
         self.pending: int | None = None
         self.stopping = False        # after the first Stop: further signals are only recorded
         self.waiting = False         # a test point waits for a signal (:func:`point`)
         self.waited: int | None = None
         self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        for s, h in (previous or {}).items():
+            if s in self._old:
+                self._old[signal.Signals(s)] = h
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self.waiting:
@@ -106,6 +122,7 @@ class StopSignals:
 
 
 _current: StopSignals | None = None
+_started = False      # a command's work has begun (run_command's body, or a command outside the contract)
 
 
 def install() -> StopSignals:
@@ -114,6 +131,58 @@ def install() -> StopSignals:
     if _current is None:
         _current = StopSignals()
     return _current
+
+
+@contextlib.contextmanager
+def handling(previous: dict[int, Any] | None = None) -> Iterator[StopSignals]:
+    """The process's :class:`StopSignals` for the block: the outermost block (the entry point's, or a command's
+    ``main`` called on its own) installs it and puts the old handlers back at its end."""
+    global _current
+    if _current is not None:
+        yield _current
+        return
+    guard = _current = StopSignals(previous)
+    try:
+        yield guard
+    finally:
+        if _current is guard:
+            _current = None
+        guard.restore()
+
+
+def hand_over() -> None:
+    """For a command outside the stop contract (``evaluate``, ``tune``, ...), once its imports are done: SIGINT
+    and SIGTERM get back the handlers they had before the entry point, so that the command's own work stops as
+    it always did; a SIGINT that came ignored becomes Python's own (``KeyboardInterrupt``), so that SIGINT stops
+    the run throughout, as in the commands of the contract."""
+    global _current, _started
+    _started = True
+    if _current is not None:
+        guard, _current = _current, None
+        guard.restore()
+        if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def entry(body: Callable[[], int], previous: dict[int, Any] | None = None,
+          pending: Callable[[], int | None] = lambda: None) -> int:
+    """The ``balarm`` entry point around ``body`` (the dispatch to a command, with its imports): SIGINT and SIGTERM
+    become :class:`Stop` from here on, so a stop at any moment, the first second's imports included, ends in one
+    line with ``128 + signal``. ``previous`` and ``pending``: what the entry point recorded before it could import
+    this module (the handlers to restore, a signal that came meanwhile)."""
+    global _started
+    _started = False
+    with handling(previous) as guard:
+        try:
+            early = pending()
+            if early is not None:
+                guard._handle(early, None)
+            point("entry")
+            return int(body())
+        except Stop as e:
+            what = "stopped" if _started else "stopped before the work started; nothing was saved"
+            print(f"balarm: {e}: {what}", flush=True)
+            return exit_code(e.signum)
 
 
 def critical() -> contextlib.AbstractContextManager[None]:
@@ -155,48 +224,32 @@ def run_command(name: str, body: Callable[[list[str] | None, dict[str, Any]], in
     request (a :class:`RunDirError`, a ``ValueError``, and the exception types in ``refused``), 1 for a
     filesystem fault, each in one line on stderr prefixed with ``name``.
     """
+    global _started
     refused = (RunDirError, ValueError, *refused)
-    guard = install()
     state: dict[str, Any] = {"run": None, "saved": "nothing was saved"}
-    try:
-        return int(body(argv, state))
-    except Stop as e:
-        where = f" ({state['run']})" if state.get("run") else ""
-        print(f"\n{e}: stopped; {state['saved']}{where}", flush=True)
-        return exit_code(e.signum)
-    except refused as e:
-        print(f"{name}: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"{name}: error: {os_error_line(e)}", file=sys.stderr)
-        return 1
-    finally:
-        guard.restore()
+    with handling():
+        _started = True
+        try:
+            return int(body(argv, state))
+        except Stop as e:
+            where = f" ({state['run']})" if state.get("run") else ""
+            print(f"\n{e}: stopped; {state['saved']}{where}", flush=True)
+            return exit_code(e.signum)
+        except refused as e:
+            print(f"{name}: error: {e}", file=sys.stderr)
+            return 2
+        except OSError as e:
+            print(f"{name}: error: {os_error_line(e)}", file=sys.stderr)
+            return 1
 
 
 # ---------------- one-line faults ----------------
 
 def os_error_line(e: OSError, path: Path | str | None = None) -> str:
-    """``cannot write PATH: CAUSE`` for a filesystem fault (read-only, full with the free space, permission)."""
-    where = path or getattr(e, "filename", None) or "?"
-    if e.errno == errno.EROFS:
-        cause = "the filesystem is read-only"
-    elif e.errno in (errno.ENOSPC, errno.EDQUOT):
-        try:
-            d = Path(where)
-            while not d.exists() and d != d.parent:
-                d = d.parent
-            free = shutil.disk_usage(d).free
-            cause = f"no space left on the device ({free / 2**20:.1f} MB free)"
-        except OSError:
-            cause = "no space left on the device"
-        if e.errno == errno.EDQUOT:
-            cause = "disk quota exceeded"
-    elif e.errno in (errno.EACCES, errno.EPERM):
-        cause = "permission denied"
-    else:
-        cause = e.strerror or type(e).__name__
-    return f"cannot write {where}: {cause}"
+    """``cannot write PATH: CAUSE`` for a filesystem fault (``balarm_env._paths.os_error_line``: read-only; full,
+    with the space free on PATH's filesystem; over the file-size limit; permission)."""
+    from balarm_env._paths import os_error_line as line
+    return line(e, path)
 
 
 # ---------------- the lock ----------------
@@ -271,6 +324,19 @@ def _holds_a_run(run: Path) -> bool:
     return run.is_dir() and any(p.name != RunLock.NAME for p in run.iterdir())
 
 
+# what a balarm command leaves in every directory it writes a run into (the lock first of all)
+_RUN_MARKS = (RunLock.NAME, "command.txt", "config.yml", "progress.json", "model.zip", "checkpoints", "fits.json",
+              "invocations.json", ".staging", ".commit.json")
+
+
+def _other_content(run: Path) -> str | None:
+    """For an existing directory that is not a balarm run: what it holds (``notes.txt, a.csv and 2 more``)."""
+    names = sorted(p.name for p in run.iterdir())
+    if any(n in _RUN_MARKS for n in names):
+        return None
+    return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+
 def open_run_dir(run: Path, *, resume: bool, move_aside: bool = False, what: str = "run",
                  resume_hint: str = "--resume", log: Callable[[str], object] = print) -> RunLock:
     """Create (or, resuming, reuse) the run directory ``run`` and lock it; returns the held lock.
@@ -283,6 +349,10 @@ def open_run_dir(run: Path, *, resume: bool, move_aside: bool = False, what: str
     if resume and not run.is_dir():
         raise RunDirError(f"{run} does not exist: nothing to resume")
     if not resume and _holds_a_run(run):
+        other = _other_content(run)
+        if not move_aside and other is not None:
+            raise RunDirError(f"{run} is an existing directory that is not a balarm run (it holds {other}); choose "
+                              "another directory, or pass --move-aside to rename it (nothing is deleted)")
         if not move_aside:
             raise RunDirError(f"{run} already holds a {what}; continue it with {resume_hint}, choose another "
                               "directory, or pass --move-aside to rename the old one (nothing is deleted)")
@@ -380,6 +450,21 @@ class Commit:
     def write_text(self, name: str, text: str) -> None:
         self.path(name).write_text(text)
 
+    @contextlib.contextmanager
+    def staging_faults(self) -> Iterator[Commit]:
+        """The block that stages (and applies) this commit. A failure before the commit point removes
+        ``.staging`` at once, so that no truncated file stays there until the next start; an OSError names the
+        file being staged (the last :meth:`path`: a write into an open file raises without a name)."""
+        try:
+            yield self
+        except BaseException as e:
+            if isinstance(e, OSError) and self.names:
+                from balarm_env._paths import name_the_file
+                name_the_file(e, self.staging / self.names[-1])
+            if not (self.run / JOURNAL).exists():
+                self.discard()
+            raise
+
     def apply(self) -> None:
         """fsync every staged file, write the commit point, then rename each into place."""
         for name in self.names:
@@ -397,3 +482,57 @@ class Commit:
 
     def discard(self) -> None:
         shutil.rmtree(self.staging, ignore_errors=True)
+
+
+# ---------------- worker processes ----------------
+
+def _worker_start(parent: int, initializer: Callable[..., object] | None, initargs: tuple[Any, ...]) -> None:
+    """A :class:`process_pool` worker's start: SIGINT ignored (a Ctrl-C reaches the whole process group; the
+    command alone acts on it), an exit as soon as the command ``parent`` is gone (a SIGKILL of it alone), then
+    ``initializer``."""
+    import threading
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(1)
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+    if initializer is not None:
+        initializer(*initargs)
+
+
+class process_pool:
+    """A spawned ``ProcessPoolExecutor`` of ``n`` workers (:func:`_worker_start`). Leaving the block normally
+    waits for the jobs; leaving it by an exception (a :class:`Stop`, a failed job) terminates the workers at once
+    and joins them, so that no process outlives the command."""
+
+    def __init__(self, n: int, initializer: Callable[..., object] | None = None,
+                 initargs: tuple[Any, ...] = ()) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        self.pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_worker_start,
+                                        initargs=(os.getpid(), initializer, initargs))
+
+    def __enter__(self) -> ProcessPoolExecutor:
+        return self.pool
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if kind is None:
+            self.pool.shutdown(wait=True)
+            return
+        with critical():          # a second Ctrl-C is not to interrupt the clean-up
+            self.terminate()
+
+    def terminate(self) -> None:
+        procs = list((getattr(self.pool, "_processes", None) or {}).values())
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.join(5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1)

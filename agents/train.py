@@ -17,7 +17,10 @@ written atomically; a checkpoint that is incomplete or does not load is skipped,
 count, the learning-rate schedule, the TensorBoard curve, ``monitor.csv`` (appended), the evaluation
 history and best score (``best/evaluations.npz``), and the evaluation/checkpoint settings of
 ``config.yml`` all carry on; ``monitor.csv`` is cut back to the checkpoint (a kill after it replays
-nothing), and an evaluation that fell due after the checkpoint is done again.
+nothing), and an evaluation that fell due after the checkpoint is done again. A checkpoint is a set of pickles,
+which can run any code their author put in them: a run directory that only you can write resumes without a
+word; one that someone else could have written into (another user's, or writable by others) is refused unless
+``--trust`` is given, and then loads after one warning line (docs/security.md).
 
 A stop at any moment (SIGINT, Ctrl-C, or SIGTERM, a scheduler's) exits promptly with 130 or 143 and one line
 saying what was saved: a checkpoint when it comes during training; a checkpoint or the final save under way
@@ -129,6 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue the run in DIR from its newest complete checkpoint")
     ap.add_argument("--move-aside", action="store_true",
                     help="if --out already holds a run, rename it to <out>.old-<time> first (nothing is deleted)")
+    ap.add_argument("--trust", action="store_true",
+                    help="--resume a run whose checkpoints (pickles, which can run any code their author put in "
+                         "them) someone else could have written: another user's, or one others can write into; "
+                         "it loads after one warning line (without --trust it is refused). A run only you can write "
+                         "resumes without it")
     ap.add_argument("--hyperparams", default=None, help="yml file (default agents/hyperparams/<algo>.yml)")
     d = SCHEDULE_DEFAULTS
     ap.add_argument("--eval-freq", type=pos_int, default=None,
@@ -201,14 +209,20 @@ def configure(args: argparse.Namespace) -> RunConfig:
                      args.residual_scale, False, _schedule(args, {}))
 
 
-def load_model(rc: RunConfig, setup: Setup, venv: VecEnv) -> tuple[BaseAlgorithm, VecEnv]:
+def load_model(rc: RunConfig, setup: Setup, venv: VecEnv, trust: bool = False) -> tuple[BaseAlgorithm, VecEnv]:
     """The newest complete checkpoint of a run (model, normalisation statistics, replay buffer) on ``venv``;
-    checkpoints that are incomplete or do not load are skipped, each with its reason."""
+    checkpoints that are incomplete or do not load are skipped, each with its reason. The checkpoint's pickles
+    load without a word from a run directory that only this user can write, else only with ``trust`` (after
+    one warning line; ``agents.policy.check_pickles``): refused otherwise, naming ``--trust``."""
     from stable_baselines3.common.vec_env import VecNormalize
+
+    from .policy import check_pickles
     normalize = setup.normalize is not None
     off = rc.algo in OFF_POLICY
 
     def load(ck: Checkpoint) -> tuple[BaseAlgorithm, VecEnv]:
+        check_pickles([ck.model, *([ck.vecnormalize] if normalize else []), *([ck.replay_buffer] if off else [])],
+                      trust, own=[rc.run], shown=ck.model.parent)
         # (normalising: venv is make_envs' VecNormalize; the checkpoint's statistics go on the env inside it)
         env = VecNormalize.load(str(ck.vecnormalize), cast(VecNormalize, venv).venv) if normalize else venv
         model = algo_class(rc.algo).load(ck.model, env=env, device="cpu", tensorboard_log=str(rc.run / "tb"))
@@ -338,7 +352,7 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
         venv, eval_env = make_envs(setup, rc.env_id, rc.env_kwargs, rc.train_seed, rc.schedule["eval_episodes"],
                                    rc.run / "monitor.csv", rc.residual, rc.residual_scale, append_monitor=rc.resume)
         if rc.resume:
-            model, venv = load_model(rc, setup, venv)
+            model, venv = load_model(rc, setup, venv, args.trust)
         else:
             model = make_model(rc.algo, setup, venv, rc.total, rc.seed, tensorboard_log=str(rc.run / "tb"))
             write_config(rc, setup, args.threads)

@@ -1,7 +1,7 @@
 """``balarm tune``: Optuna hyperparameter search for ``balarm train``, shared by any number of workers.
 
     balarm tune --algo sac --env BalArm-v0 --trials 20 --storage journal:./optuna.log --study sac-balarm
-    balarm tune ... --storage postgresql://user:password@host:5432/optuna      (many machines)
+    balarm tune ... --storage postgresql://user@host:5432/optuna --storage-password-file ~/.balarm-db   (many machines)
 
 Every worker runs the same command against the same storage and study; Optuna hands each a different
 trial. Trials are pruned on the evaluation metric (the mean evaluation return, reported every
@@ -11,6 +11,13 @@ A journal file has no heartbeats; there each trial records its worker (host, pid
 and retries the trials of dead workers on its machine before each of its trials (:func:`fail_stale_trials`).
 The best trial's hyperparameters are written in the ``agents/hyperparams`` format.
 
+The database password: a password in the ``--storage`` URL shows in ``ps`` and in the shell's history, so
+give the URL without one and the password in a file (``--storage-password-file PATH``: its first line, the
+file mode 0600) or in the environment variable ``BALARM_STORAGE_PASSWORD``; it is put into the URL with
+SQLAlchemy's ``URL.set(password=...)``, so it needs no percent-encoding. A password kept in the URL must be
+percent-encoded where it holds ``@ : / ? # & %``. Every URL printed has its password hidden; a storage lost
+during the sweep ends it with one line (exit status 1) and keeps the trials recorded so far.
+
 SQLite is refused: it serialises writers with file locks, which parallel workers turn into "database is
 locked" errors and lost trials (and it is not safe on network file systems). Use a journal file for one
 machine, PostgreSQL (or MySQL) for many.
@@ -18,10 +25,11 @@ machine, PostgreSQL (or MySQL) for many.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,18 +49,67 @@ class StorageError(ValueError):
     pass
 
 
-def make_storage(url: str) -> BaseStorage:
-    """An Optuna storage from a URL: ``journal:PATH`` (or a ``.log`` path), or an RDB URL (not SQLite)."""
+PASSWORD_ENV = "BALARM_STORAGE_PASSWORD"
+
+
+def _is_journal(url: str) -> bool:
+    return url.startswith("journal:") or url.endswith(".log")
+
+
+def storage_password(url: str, password_file: str | None, environ: Mapping[str, str] | None = None) -> str | None:
+    """The database password given apart from ``url`` (which then shows in ``ps``): the first line of
+    ``password_file`` (``--storage-password-file``), else ``$BALARM_STORAGE_PASSWORD``, else None. A password
+    given both ways, or also in the URL, is refused (StorageError), as is a password file for a journal."""
+    env = os.environ if environ is None else environ
+    if password_file is None and not env.get(PASSWORD_ENV):
+        return None
+    if _is_journal(url) or "://" not in url:
+        if password_file is not None:
+            raise StorageError(f"--storage-password-file is for a database URL (postgresql://user@host/db), "
+                               f"not for the storage {_redact(url)}")
+        return None          # (the variable, set for another sweep, does not concern a journal file)
+    if password_file is not None and env.get(PASSWORD_ENV):
+        raise StorageError(f"the storage password is given twice: by --storage-password-file and by ${PASSWORD_ENV}; "
+                           "give one")
+    u = _parsed(url)
+    if u is None or u.password is not None:
+        raise StorageError(f"the storage URL {_redact(url)} already holds a password (or does not parse); with "
+                           f"--storage-password-file or ${PASSWORD_ENV} give it without one: "
+                           "postgresql://user@host:5432/db")
+    if password_file is None:
+        return env[PASSWORD_ENV]
+    try:
+        with open(os.path.expanduser(password_file), encoding="utf-8") as fh:
+            pw = fh.readline().rstrip("\r\n")
+    except (OSError, UnicodeDecodeError) as e:
+        raise StorageError(f"cannot read the storage password file {password_file}: "
+                           f"{getattr(e, 'strerror', None) or e}") from None
+    if not pw:
+        raise StorageError(f"the storage password file {password_file} is empty (its first line is the password)")
+    return pw
+
+
+def with_password(url: str, password: str | None) -> str:
+    """``url`` with ``password`` put in by SQLAlchemy (``URL.set(password=...)``, percent-encoded as it needs)."""
+    if password is None:
+        return url
+    from sqlalchemy.engine import make_url
+    return str(make_url(url).set(password=password).render_as_string(hide_password=False))
+
+
+def make_storage(url: str, password: str | None = None) -> BaseStorage:
+    """An Optuna storage from a URL: ``journal:PATH`` (or a ``.log`` path), or an RDB URL (not SQLite), its
+    password (if given apart from the URL: :func:`storage_password`) put in."""
     from optuna.storages import JournalStorage, RDBStorage
     from optuna.storages.journal import JournalFileBackend
 
     if url.startswith("sqlite"):
         raise StorageError(
-            f"SQLite storage ({url}) is refused for `balarm tune`: parallel workers contend for its file lock "
+            f"SQLite storage ({_redact(url)}) is refused for `balarm tune`: parallel workers contend for its file lock "
             "('database is locked'), lose trials, and it is unsafe on network file systems. Use "
             "`--storage journal:PATH` for workers on one machine, or a PostgreSQL URL "
             "(postgresql://user:password@host:5432/db) for workers on many machines.")
-    if url.startswith("journal:") or url.endswith(".log"):
+    if _is_journal(url):
         path = url[len("journal:"):] if url.startswith("journal:") else url
         if not path or Path(path).is_dir():
             raise StorageError(f"journal path {path!r} is a directory (or empty): give a file path, e.g. "
@@ -63,8 +120,10 @@ def make_storage(url: str) -> BaseStorage:
         except OSError as e:
             raise StorageError(f"cannot open the journal file {path}: {e.strerror or e}") from None
     if "://" not in url:
-        raise StorageError(f"unknown storage {url!r}: give journal:PATH or an RDB URL such as "
+        shown = url if "@" not in url else "***@" + url.rsplit("@", 1)[1]
+        raise StorageError(f"unknown storage {shown!r}: give journal:PATH or an RDB URL such as "
                            "postgresql://user:password@host:5432/db")
+    url = with_password(url, password)
     import time
     import warnings
     for attempt in range(6):
@@ -79,6 +138,11 @@ def make_storage(url: str) -> BaseStorage:
             if type(e).__name__ in ("IntegrityError", "ProgrammingError") and attempt < 5:
                 time.sleep(0.5 * (attempt + 1))
                 continue
+            if _parsed(url) is None:   # (the parser's message may quote a piece of the password)
+                raise StorageError(f"cannot open the storage {_redact(url)}: SQLAlchemy does not read the URL as "
+                                   f"written ({type(e).__name__}): percent-encode @ : / ? # & % in the password "
+                                   f"(%40 %3A %2F %3F %23 %26 %25), or give it with --storage-password-file or "
+                                   f"${PASSWORD_ENV}") from None
             first = _scrub(str(e).splitlines()[0] if str(e) else "", url)
             raise StorageError(f"cannot open the storage {_redact(url)}: {type(e).__name__}: {first} -- is the "
                                "server running and reachable, and the database created?") from None
@@ -98,13 +162,13 @@ def _connect_args(url: str) -> dict:
 
 
 def _secrets(url: str) -> list[str]:
-    """The secret parts of a database URL: everything after the user name up to the *last* '@' before the
-    query (a password may hold '@', ':' or '/'), the password as SQLAlchemy reads it (which stops at the
-    first '@'), their percent-decoded forms and their pieces."""
+    """The secret parts of a database URL: everything between '://' and the *last* '@' after the user name
+    (a password may hold '@', ':', '/', '?', '#' or '&', raw or percent-encoded), the password as SQLAlchemy
+    reads it (which stops at the first '@'), their percent-decoded forms and their pieces."""
     from urllib.parse import unquote
     if "://" not in url:
         return []
-    rest = url.split("://", 1)[1].split("?", 1)[0]
+    rest = url.split("://", 1)[1]
     if "@" not in rest:
         return []
     userinfo = rest.rsplit("@", 1)[0]
@@ -118,22 +182,38 @@ def _secrets(url: str) -> list[str]:
         pass
     import re
     whole = {*out, *map(unquote, out)}
-    # and each piece between '@', ':' and '/': a driver that read the URL otherwise may print one as a host name
-    pieces = {p for w in whole for p in re.split(r"[@:/]", w) if len(p) >= 3}
+    # and each piece between '@', ':', '/', '?', '#' and '&': a driver that read the URL otherwise may print one
+    # as a host name, a port or a database
+    pieces = {p for w in whole for p in re.split(r"[@:/?#&]", w) if len(p) >= 3}
     return [s for s in whole | pieces if s]
 
 
+def _parsed(url: str) -> Any:
+    """SQLAlchemy's own reading of ``url`` (``sqlalchemy.engine.make_url``: what the storage connects with), or
+    None where it does not parse or reads a raw '@' of the password into the host, port, database or query
+    (``postgresql://u:p@ss@host/db``: SQLAlchemy's password ends at the first '@')."""
+    try:
+        from sqlalchemy.engine import make_url
+        u = make_url(url)
+    except Exception:   # ArgumentError (no URL), ValueError (a port that is no number), ImportError
+        return None
+    rest = [u.host, u.database, *u.query.keys(), *(str(v) for v in u.query.values())]
+    return None if any("@" in str(x) for x in rest if x) else u
+
+
 def _redact(url: str) -> str:
-    """``scheme://user:***@host/db``: the user info up to the last '@' is hidden, whatever it holds."""
+    """``scheme://user:***@host/db``: SQLAlchemy's parse of the URL with the password hidden
+    (``render_as_string(hide_password=True)``); a URL it does not parse, or parses with a raw '@' of the
+    password left in the host or beyond, has everything between '://' and the last '@' hidden."""
     if "://" not in url:
         return url
+    u = _parsed(url)
+    if u is not None:
+        return str(u.render_as_string(hide_password=True))
     scheme, rest = url.split("://", 1)
-    authority, sep, query = rest.partition("?")
-    if "@" not in authority:
+    if "@" not in rest:
         return url
-    userinfo, host = authority.rsplit("@", 1)
-    user = userinfo.split(":", 1)[0]
-    return f"{scheme}://{user}:***@{host}{sep}{query}"
+    return f"{scheme}://***@{rest.rsplit('@', 1)[1]}"
 
 
 def _scrub(text: str, url: str) -> str:
@@ -273,14 +353,84 @@ class _Fixed:
     suggest_categorical = suggest_float
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+# ---- a storage lost mid-sweep: one line, not Optuna's and SQLAlchemy's tracebacks ----
+
+def _storage_fault(e: BaseException) -> BaseException | None:
+    """The storage error behind ``e`` (``e`` itself or one in its chain of causes and contexts: Optuna's
+    bookkeeping after a failed write can raise another error, an ``UnboundLocalError`` even): the first
+    SQLAlchemy error (``OperationalError``, ``DBAPIError``, ...: it names the driver's cause) if there is one,
+    else Optuna's ``StorageInternalError``; None for any other error."""
+    import optuna
+    try:
+        from sqlalchemy.exc import SQLAlchemyError
+        kinds: tuple[type[BaseException], ...] = (SQLAlchemyError,)
+    except ImportError:
+        kinds = ()
+    chain: list[BaseException] = [e]
+    for x in chain:     # (breadth first; the list grows as it is read)
+        chain += [c for c in (x.__cause__, x.__context__) if c is not None and all(c is not y for y in chain)]
+    return next((x for x in chain if isinstance(x, kinds)),
+                next((x for x in chain if isinstance(x, optuna.exceptions.StorageInternalError)), None))
+
+
+def _fault_line(fault: BaseException, url: str) -> str:
+    text = str(fault).strip()
+    return _scrub(f"{type(fault).__name__}: {text.splitlines()[0] if text else ''}", url)
+
+
+class _StorageLost(BaseException):
+    """A storage error inside a trial, carried past Optuna's handling of a failed trial (which would log it with
+    its traceback, then fail on the lost storage again): a ``BaseException``, as ``KeyboardInterrupt`` is. The
+    trial stays RUNNING in the storage; heartbeats (or, for a journal file, :func:`fail_stale_trials`) fail
+    it and retry it once when the storage is back."""
+
+    def __init__(self, fault: BaseException) -> None:
+        super().__init__(str(fault))
+        self.fault = fault
+
+
+def _storage_faults_end_the_sweep(objective: Callable[[optuna.Trial], float]) -> Callable[[optuna.Trial], float]:
+    def run(trial: optuna.Trial) -> float:
+        try:
+            return objective(trial)
+        except Exception as e:
+            fault = _storage_fault(e)
+            if fault is not None:
+                raise _StorageLost(fault) from e
+            raise
+    return run
+
+
+@contextlib.contextmanager
+def _quiet_heartbeat_faults() -> Iterator[None]:
+    """While the sweep runs, a storage error in Optuna's heartbeat thread is not printed: the sweep's own thread
+    meets the lost storage too, and says so in one line."""
+    import threading
+    previous = threading.excepthook
+
+    def hook(a: threading.ExceptHookArgs) -> None:
+        if a.exc_value is None or _storage_fault(a.exc_value) is None:
+            previous(a)
+    threading.excepthook = hook
+    try:
+        yield
+    finally:
+        threading.excepthook = previous
+
+
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm tune", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=ALGOS, default="sac")
     ap.add_argument("--env", default="BalArm-v0")
     ap.add_argument("--trials", type=pos_int, default=20, help="trials this worker runs")
-    ap.add_argument("--storage", required=True, help="journal:PATH or postgresql://... (SQLite is refused)")
+    ap.add_argument("--storage", required=True,
+                    help="journal:PATH or postgresql://user@host:5432/db (SQLite is refused); a password in the "
+                         "URL shows in `ps`: give it with --storage-password-file or $" + PASSWORD_ENV + " instead")
+    ap.add_argument("--storage-password-file", default=None, metavar="PATH",
+                    help="read the database password from the first line of this file (make it mode 0600) and put "
+                         "it into the --storage URL, which then holds none; or set $" + PASSWORD_ENV + " (giving "
+                         "both, or a URL that holds a password too, is refused)")
     ap.add_argument("--study", required=True, help="study name; workers with the same name share it")
     ap.add_argument("--timesteps", type=pos_int, default=20_000, help="training budget of one trial")
     ap.add_argument("--eval-freq", type=int, default=5_000)
@@ -288,13 +438,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-envs", type=int, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="best config file (default runs/tune/<study>/best_<algo>.yml)")
-    args = ap.parse_args(argv)
-    import optuna
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """0 done; 2 a storage that cannot be used (refused, unreachable); 1 a storage lost mid-sweep (one line)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
     try:
-        storage = make_storage(args.storage)
+        password = storage_password(args.storage, args.storage_password_file)
+        storage = make_storage(args.storage, password)
     except StorageError as e:
         print(f"balarm tune: error: {e}", file=sys.stderr)
         return 2
+    url = args.storage if _is_journal(args.storage) else with_password(args.storage, password)
+    try:
+        with _quiet_heartbeat_faults():
+            return _sweep(args, storage)
+    except (Exception, _StorageLost) as e:
+        fault = e.fault if isinstance(e, _StorageLost) else _storage_fault(e)
+        if fault is None:
+            raise
+        shown = url if _is_journal(url) else _redact(url)
+        print(f"balarm tune: error: lost the storage {shown} during the sweep: {_fault_line(fault, url)} -- is the "
+              "server still running and reachable? The trials recorded so far are kept; rerun the same command "
+              "to go on with the study", file=sys.stderr)
+        return 1
+
+
+def _sweep(args: argparse.Namespace, storage: BaseStorage) -> int:
+    import optuna
     base = load_hyperparams(args.algo, args.env)
     study = optuna.create_study(study_name=args.study, storage=storage, direction="maximize", load_if_exists=True,
                                 sampler=optuna.samplers.TPESampler(n_startup_trials=5),
@@ -302,7 +475,8 @@ def main(argv: list[str] | None = None) -> int:
     args.journal = not isinstance(storage, optuna.storages.RDBStorage)   # RDB storages have heartbeats
     if args.journal:
         fail_stale_trials(study)
-    study.optimize(objective_factory(args, base), n_trials=args.trials, catch=(ValueError,))
+    study.optimize(_storage_faults_end_the_sweep(objective_factory(args, base)), n_trials=args.trials,
+                   catch=(ValueError,))
     if args.journal:
         fail_stale_trials(study)
     out = Path(args.out or f"runs/tune/{args.study}/best_{args.algo}.yml")

@@ -14,16 +14,23 @@ Three comparisons of the paper's scenario, each a row of Table 2 with a verdict 
 (``sensitivity.json``, ``sensitivity.png``, ``sensitivity_map.png``); ``--record-gains`` then writes the
 criterion's choice to ``gains.json``. The numbers are what the corrected model gives; nothing is tuned to
 agree with the paper.
+
+Every file is written whole (``balarm_env._paths.atomic_write``: a temporary file, then a rename), so a stop, a
+kill or a full disk never tears an earlier result. As ``balarm reproduce`` it keeps the stop contract (a stop
+at any moment: one line, exit 130 or 143; ``agents.cli.with_stops``); a stopped run resumes by running again
+(the study takes seconds; ``--sensitivity`` is computed again too, a few minutes).
 """
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from balarm_env._paths import atomic_write
 from balarm_env.evaluation import SETTLE_THRESHOLD, episode_metrics, run_episode
 from balarm_env.physics import paper_scenario, static_equilibrium
 
@@ -230,6 +237,11 @@ def report_markdown(tables: dict) -> str:
     return "\n".join(parts) + "\n"
 
 
+def _savefig(fig: Any, path: Path, dpi: int) -> None:
+    """``fig`` saved whole to ``path`` (its temporary file ends in the same name: the same format)."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi))
+
+
 def figures(runs: dict, out: Path, overview: str = "reproduce_overview.png", per_figure: bool = True,
             title: str = "The paper's study on the corrected model") -> list[Path]:
     """The per-figure analogues of Figs. 10-16 (if ``per_figure``) and one overview of a comparison."""
@@ -277,7 +289,7 @@ def figures(runs: dict, out: Path, overview: str = "reproduce_overview.png", per
             ax.legend(fontsize=8)
         fig.tight_layout()
         p = out / fname
-        fig.savefig(p, dpi=100)
+        _savefig(fig, p, 100)
         plt.close(fig)
         paths.append(p)
     # one overview for the docs (docs/paper-study.md)
@@ -297,7 +309,7 @@ def figures(runs: dict, out: Path, overview: str = "reproduce_overview.png", per
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     p = out / overview
-    fig.savefig(p, dpi=100)
+    _savefig(fig, p, 100)
     plt.close(fig)
     paths.append(p)
     return paths
@@ -340,7 +352,7 @@ def limit_cycle_figure(runs: dict, out: Path) -> Path:
                  f"{runs['filtered']['gains']['cutoff_hz']:g} Hz", fontsize=10)
     fig.tight_layout()
     p = out / "limit_cycle.png"
-    fig.savefig(p, dpi=90)
+    _savefig(fig, p, 90)
     plt.close(fig)
     return p
 
@@ -386,9 +398,9 @@ def sensitivity(out: Path, record: bool) -> dict:
                                       "the error torque is inside the band the settling time counts as settled",
                      "fixed_settle_s": round(res["fixed"]["settle_s"][best], 6),
                      "fixed_rms_pitch": res["fixed"]["rms_pitch"][best], "top10": top}
-    (out / "sensitivity.json").write_text(json.dumps(res, indent=1) + "\n")
+    atomic_write(out / "sensitivity.json", json.dumps(res, indent=1) + "\n")
     md = S.summary_markdown(res["summary"])
-    (out / "sensitivity.md").write_text(md)
+    atomic_write(out / "sensitivity.md", md)
     print(md)
     anchors = {"same-gain choice": pick, "RMS-tuned pi-fixed": {k: tuned_gains("pi-fixed")[k] for k in PI_KEYS}}
     S.figures(res, anchors, out)
@@ -398,12 +410,13 @@ def sensitivity(out: Path, record: bool) -> dict:
                            "failures_in_grid": int(sum(res["fixed"]["failures"])),
                            "command": "balarm reproduce --sensitivity --record-gains", "seconds": res["seconds"]}
         del data[SAME_GAIN]["top10"]
-        GAINS_FILE.write_text(json.dumps(data, indent=2) + "\n")
+        atomic_write(GAINS_FILE, json.dumps(data, indent=2) + "\n")
         print(f"wrote the {SAME_GAIN!r} entry of {GAINS_FILE}")
     return res
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, progress: Callable[[str, str], object] = lambda where, saved: None) -> int:
+    """``progress(point, saved)`` after each unit of work: what a stop now leaves (``agents.cli.with_stops``)."""
     import argparse
 
     from balarm_env._paths import dir_arg
@@ -420,22 +433,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error("--record-gains needs --sensitivity")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    again = "rerun the same command (the study takes seconds" + (
+        "; the sensitivity sweep is computed again, a few minutes)" if args.sensitivity else ")")
     if args.sensitivity:
         sensitivity(out, args.record_gains)
+        progress("sensitivity", f"the sensitivity sweep is written in {out}, the study not: {again}")
     runs = run_study()
+    progress("study", f"nothing of the study was written yet: {again}")
     tables = {"same_gain": table2(runs["same_gain"], "Same PI gains in both cases"),
               "separately_tuned": table2(runs["separately_tuned"], "Each case with its own RMS-tuned gains"),
               "valve_logic": valve_logic_table(runs["valve_logic"]),
               "pitch_oscillation_hz": pitch_oscillation_hz(runs["valve_logic"]["varying"]["trace"]),
               "settle_threshold": SETTLE_THRESHOLD, "scenario": "the paper's (BalArm-v0 / BalArmFixedMass-v0, seed 0)"}
-    (out / "table2.json").write_text(json.dumps(tables, indent=2) + "\n")
+    atomic_write(out / "table2.json", json.dumps(tables, indent=2) + "\n")
     md = report_markdown(tables)
-    (out / "table2.md").write_text(md)
+    atomic_write(out / "table2.md", md)
+    progress("tables", f"table2.json and table2.md are written in {out}, the figures not: {again}")
     paths = figures(runs["same_gain"], out, title="The paper's study on the corrected model: the same PI gains, "
                     "tip mass fixed and varied")
     paths += figures(runs["separately_tuned"], out, "reproduce_overview_tuned.png", per_figure=False,
                      title="Each case with its own RMS-tuned gains")
     paths.append(limit_cycle_figure(runs["valve_logic"], out))
+    progress("figures", f"the study is complete in {out}")
     print(md)
     print(f"wrote {out / 'table2.md'}, {out / 'table2.json'} and {len(paths)} figures in {out}")
     return 0

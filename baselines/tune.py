@@ -6,19 +6,26 @@ evaluation seeds, which start at 0, and from the agents' seeds). All combination
 batch of the native vector env. The objective is the mean RMS pitch over the tasks, where an episode
 that fails counts as ``pitch_limit`` (the worst RMS it could have). The best combination is written to
 ``baselines/gains.json`` with the grid, the task set and the objective, so the choice can be checked.
+
+The gains file is rewritten whole after each controller (a temporary file, then a rename): a stop, a kill or a
+full disk never tears it. As ``balarm tune-baselines`` it keeps the stop contract (one line, exit 130 or 143;
+``agents.cli.with_stops``), and a stopped run resumes: ``<out>.partial`` records the controllers this
+command has finished, and a rerun with the same arguments skips them (a sweep itself is one batch: a
+controller stopped half-way is swept again). The record goes once every controller is done.
 """
 from __future__ import annotations
 
 import itertools
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from balarm_env._paths import atomic_write
 from balarm_env.envs.balarm import BalArmBaseEnv, BalArmEnv, BalArmRandomEnv
 from balarm_env.envs.vector import BalArmVectorEnv
 
@@ -95,22 +102,48 @@ def sweep(name: str, n_random: int = 16, grid: dict[str, list[float]] | None = N
     }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _finished(partial: Path, request: dict[str, Any]) -> list[str]:
+    """The controllers an earlier, stopped run of the same request finished (``partial``'s record), else none."""
+    try:
+        rec = json.loads(partial.read_text())
+    except (OSError, ValueError):
+        return []
+    return list(rec.get("done", [])) if isinstance(rec, dict) and rec.get("request") == request else []
+
+
+def main(argv: Sequence[str] | None = None, progress: Callable[[str, str], object] = lambda where, saved: None) -> int:
+    """``progress(point, saved)`` after each controller: what a stop now leaves (``agents.cli.with_stops``)."""
     import argparse
-    ap = argparse.ArgumentParser(prog="balarm tune-baselines", description=__doc__)
+    ap = argparse.ArgumentParser(prog="balarm tune-baselines", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--controllers", nargs="*", default=list(GRIDS), choices=list(GRIDS))
     ap.add_argument("--n-random", type=int, default=16, help="number of BalArmRandom-v0 tuning tasks")
     ap.add_argument("--out", default=str(GAINS_FILE), help="gains file to write")
     args = ap.parse_args(argv)
     out = Path(args.out)
+    partial = out.with_name(out.name + ".partial")
+    request = {"controllers": list(args.controllers), "n_random": args.n_random,
+               "grids": {name: GRIDS[name] for name in args.controllers}}
+    done = [n for n in _finished(partial, request) if n in args.controllers]
+    if done:
+        print(f"resuming: {', '.join(done)} already tuned by the stopped run of this command ({partial}); "
+              f"kept in {out}")
     data = json.loads(out.read_text()) if out.exists() else {}
     for name in args.controllers:
+        if name in done:
+            continue
         res = sweep(name, args.n_random)
         data[name] = res
         print(f"{name:>13}: {res['gains']}  objective {res['objective']:.3e} rad "
               f"(paper {res['paper_rms_pitch']:.3e}, random {res['random_rms_pitch_mean']:.3e}, "
               f"failures {res['failures']}, {res['combinations']} combinations, {res['seconds']} s)")
-        out.write_text(json.dumps(data, indent=2) + "\n")
+        atomic_write(out, json.dumps(data, indent=2) + "\n")
+        done.append(name)
+        atomic_write(partial, json.dumps({"request": request, "done": done}) + "\n")
+        rest = [n for n in args.controllers if n not in done]
+        progress("controller", f"{', '.join(done)} tuned and written to {out}"
+                 + (f"; rerun the same command to tune the rest ({', '.join(rest)})" if rest else ""))
+    partial.unlink(missing_ok=True)
     print(f"wrote {out}")
     return 0
 

@@ -10,11 +10,14 @@ from __future__ import annotations
 import importlib.util
 import os
 import queue
+import shutil
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
@@ -22,7 +25,7 @@ PY = sys.executable
 HAVE_RAY = importlib.util.find_spec("ray") is not None
 HAVE_TORCHRL = importlib.util.find_spec("torchrl") is not None
 
-# agents.distill on a budget of seconds: two BC episodes, one DAgger episode of 40 steps, a short teacher.
+# balarm distill on a budget of seconds: two BC episodes, one DAgger episode of 40 steps, a short teacher.
 TINY = ["--env", "BalArmRandom-v0", "--bc-episodes", "2", "--episodes", "1", "--max-steps", "40", "--epochs", "20",
         "--eval-episodes", "0", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',
         "--env-kwargs", '{"observe_action": true}', "--noise", "0.1", "--label-iterations", "2"]
@@ -109,3 +112,86 @@ def step_vector_beside_singles(v, envs, steps: int, rng, low: float = -1.0, high
                     assert info[key][i] == inf[key], (t, i, key)
             assert np.array_equal(obs[i], o) and r[i] == ri, (t, i)
         done = te | tr
+
+
+# ---------------- one compile of the physics for the whole run ----------------
+
+def pytest_collection_modifyitems(config, items):
+    """The ``slow`` tests first (each keeps its order): xdist hands tests out in this order to whichever worker
+    is free, so the long ones start early and the short ones fill the gaps at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def _warm_up() -> str:
+    """Run agents.warmup (on the default cache: no NUMBA_CACHE_DIR); return the cache directory it printed."""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    r = subprocess.run([PY, "-m", "agents.warmup"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+    if r.returncode != 0:
+        raise pytest.UsageError(f"agents.warmup failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")
+    return r.stdout.strip().splitlines()[-1]
+
+
+def pytest_configure(config):
+    """Before any test (and before xdist starts its workers, which inherit the environment): numba's cache
+    for these sources, compiled once by agents.warmup (a no-op where it is warm already). Its directory is
+    ``BALARM_TEST_WARM_CACHE`` for the ``warm_cache`` fixture. ``BALARM_TEST_NO_WARMUP=1`` skips it (a quick
+    run of tests that compile nothing; the fixture then warms up when a test asks for it)."""
+    if hasattr(config, "workerinput") or os.environ.get("BALARM_TEST_NO_WARMUP") or \
+            os.environ.get("BALARM_TEST_WARM_CACHE") or config.option.collectonly:
+        return
+    os.environ["BALARM_TEST_WARM_CACHE"] = _warm_up()
+
+
+@pytest.fixture(scope="session")
+def warm_cache() -> Path:
+    """numba's cache of this checkout's sources, as agents.warmup compiled it before the run (the default
+    cache, where the in-process tests and their children find it too)."""
+    return Path(os.environ.get("BALARM_TEST_WARM_CACHE") or _warm_up())
+
+
+@pytest.fixture
+def cache_copy(warm_cache, tmp_path) -> Path:
+    """A private copy of the run's compiled cache (for NUMBA_CACHE_DIR): a test may damage it, or watch the
+    cache load, without a cold compile of its own (a minute or more per process)."""
+    dest = tmp_path / "numba-cache"
+    shutil.copytree(warm_cache, dest, ignore=shutil.ignore_patterns("warmed-*"))
+    return dest
+
+
+# ---------------- one Ray instance for a module ----------------
+
+_RAY_HOLDER = """
+import signal, sys
+import ray
+from balarm_env.integrations.ray import init_ray
+ctx = init_ray(num_cpus=int(sys.argv[1]), log_to_driver=False)
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+print("ray-address", ctx.address_info["gcs_address"], flush=True)
+try:
+    while not stop:       # held until the module's SIGTERM; then the instance shuts down
+        signal.pause()
+finally:
+    ray.shutdown()
+print("ray-stopped", flush=True)
+"""
+
+
+class RayInstance:
+    """A private Ray instance (the project's own ``init_ray``: loopback only) held by a child process for a
+    test module, so that the module's commands join it (``--ray-address``) instead of each starting and
+    stopping one (about 10 s apiece, and a new set of worker processes). ``close`` shuts it down."""
+
+    def __init__(self, cpus: int = 2):
+        self.child = Child([PY, "-c", _RAY_HOLDER, str(cpus)])
+        self.child.wait_line("ray-address ", timeout=180)
+        line = next(ln for ln in self.child.lines if ln.startswith("ray-address "))
+        self.address = line.split()[1]
+
+    def close(self) -> None:
+        try:
+            self.child.p.terminate()
+            assert self.child.finish(timeout=60) == 0, self.child.output()[-3000:]
+            assert "ray-stopped" in self.child.output(), self.child.output()[-3000:]
+        finally:
+            self.child.kill()

@@ -116,13 +116,32 @@ def test_demo_check_values_and_held_arm_figure(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_the_whole_demo_runs(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "agents.demo", "--out", str(tmp_path), "--random-episodes", "1"],
-                       capture_output=True, text=True, timeout=900, cwd=ROOT)
-    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+def test_the_whole_demo_runs_and_its_figure_says_what_its_numbers_say(tmp_path, capsys):
+    """The demo in-process on one episode per id (the mechanism; its defaults only add episodes), and its bar
+    chart's labels: each a finite ratio to pi-hydraulic's RMS pitch, from the numbers in benchmark.json (the
+    demo runs no MPC, so no floor: the labels once read "nan×")."""
+    import math
+
+    from agents.benchmark import bar_labels
+    from agents.demo import main
+    assert main(["--out", str(tmp_path), "--random-episodes", "1", "--rough-episodes", "1",
+                 "--mpc-episodes", "0"]) == 0
+    out = capsys.readouterr().out
     assert (tmp_path / "held_arm.png").exists() and (tmp_path / "reproduce" / "table2.json").exists()
-    assert any((tmp_path / "demo_benchmark").iterdir())
-    assert "mpc-oracle" in r.stdout
+    assert "mpc-oracle" in out and "[4/4]" in out and "done in" in out
+    bench = tmp_path / "demo_benchmark"
+    assert (bench / "benchmark.png").stat().st_size > 10_000
+    results = json.loads((bench / "benchmark.json").read_text())
+    assert {r["env"] for r in results} == {"BalArm-v0", "BalArmRandom-v0", "BalArmRough-v0"}
+    shipped = {r["policy"].split(" (")[0] for r in results if "(agents/trained/" in r["policy"]}
+    assert shipped == {"dagger_mpc", "dagger_ensemble", "dagger_rough"}       # every shipped agent, Rough's too
+    text = bar_labels(results)
+    for env, t in text.items():
+        assert t["title"].startswith(f"{env}, 1 held-out seed (") and "mpc-oracle" not in t["title"], t["title"]
+        ref = next(r for r in results if r["env"] == env and r["policy"] == "pi-hydraulic")
+        for r in (r for r in results if r["env"] == env):
+            q = r["aggregate"]["rms_pitch"]["mean"] / ref["aggregate"]["rms_pitch"]["mean"]
+            assert math.isfinite(q) and text[env]["labels"][r["policy"]] == f"{q:.2f}×", (env, r["policy"])
 
 
 def test_compare_figure_draws_its_policies(tmp_path):

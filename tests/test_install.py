@@ -94,16 +94,47 @@ def _checkout_return() -> float:
 
 
 @pytest.mark.slow
-def test_the_wheel_with_its_extras_works_outside_the_checkout_without_a_home(wheel, tmp_path):
+def test_the_wheel_installed_bare_then_with_its_extras_works_outside_the_checkout_without_a_home(wheel, tmp_path):
+    """One fresh venv, in two stages (a venv with torch costs minutes, and each stage's first command compiles
+    the physics cold into the user's private temporary cache, which the second stage then reuses).
+
+    1. The base install: ``balarm`` runs, and a command that needs an extra says which in one line.
+    2. The ``[train]`` extra added to it: the shipped agents and their returns, as in the checkout; numba's
+       cache in the private temporary directory; nothing written into the installed package."""
     t0 = time.perf_counter()
-    py = _venv(tmp_path / "venv", "torch", f"{wheel}[train]")
-    t_install = time.perf_counter() - t0
+    py = _venv(tmp_path / "venv", str(wheel))
     balarm = py.parent / "balarm"
-    before = _package_files(py)
-    assert any(f.endswith("vecnormalize.npz") for f in before) and any(f.endswith("scores.json") for f in before)
+    env = _user_env(tmp_path)
     work = tmp_path / "elsewhere"
     work.mkdir()
-    env = _user_env(tmp_path)
+
+    # ---- 1. the base install ----
+    r = _run([py, "-c", "import importlib.util as u; print([m for m in ('yaml', 'torch', 'matplotlib', 'pygame') "
+              "if u.find_spec(m)])"], 60, cwd=work, env=env)
+    assert r.stdout.strip() == "[]", _tail(r)    # a base install indeed
+    for args in (["--help"], ["agents"], ["evaluate", "--help"]):
+        r = _run([balarm, *args], 120, cwd=work, env=env)
+        assert r.returncode == 0 and r.stdout, (args, _tail(r))
+    r = _run([balarm, "evaluate", "--policy", "pi-hydraulic", "--episodes", "1"], 600, cwd=work, env=env)
+    assert r.returncode == 0 and "pi-hydraulic" in r.stdout, _tail(r)
+    for args, extra in ((["train"], "train"), (["train", "--help"], "train"), (["tune"], "train"),
+                        (["evaluate", "--policy", "BalArm-v0/dagger_mpc", "--episodes", "1"], "train"),
+                        (["reproduce"], "plot"), (["video", "--out", "x.gif"], "render")):
+        r = _run([balarm, *args], 300, cwd=work, env=env)
+        err = r.stderr.strip()
+        assert r.returncode == 2 and len(err.splitlines()) == 1, (args, _tail(r))
+        assert f"needs the [{extra}] extra" in err and "pip install 'balarm_env[" in err, (args, err)
+        if extra == "train":
+            assert "download.pytorch.org/whl/cpu" in err, err
+    assert not list(work.glob("x.gif"))
+
+    # ---- 2. the [train] extra added (torch first, from constraints.txt) ----
+    for req in ("torch", f"{wheel}[train]"):
+        r = _run([py, "-m", "pip", "install", "-q", "-c", ROOT / "constraints.txt", req], 600, env=_clean_env())
+        assert r.returncode == 0, _tail(r)
+    t_install = time.perf_counter() - t0
+    before = _package_files(py)
+    assert any(f.endswith("vecnormalize.npz") for f in before) and any(f.endswith("scores.json") for f in before)
 
     r = _run([balarm, "--help"], 60, cwd=work, env=env)
     assert r.returncode == 0 and "balarm agents" in r.stdout, _tail(r)
@@ -133,31 +164,6 @@ def test_the_wheel_with_its_extras_works_outside_the_checkout_without_a_home(whe
     lic = list((py.parent.parent / "lib").glob("python*/site-packages/balarm_env-*.dist-info/licenses/LICENSE"))
     assert lic and "MIT License" in lic[0].read_text()
     print(f"install {t_install:.0f} s, all {time.perf_counter() - t0:.0f} s; return {installed!r}")
-
-
-@pytest.mark.slow
-def test_the_base_install_runs_balarm_and_names_the_extra_a_command_needs(wheel, tmp_path):
-    py = _venv(tmp_path / "venv", str(wheel))
-    balarm = py.parent / "balarm"
-    env = _user_env(tmp_path)
-    r = _run([py, "-c", "import importlib.util as u; print([m for m in ('yaml', 'torch', 'matplotlib', 'pygame') "
-              "if u.find_spec(m)])"], 60, cwd=tmp_path, env=env)
-    assert r.stdout.strip() == "[]", _tail(r)    # a base install indeed
-    for args in (["--help"], ["agents"], ["evaluate", "--help"]):
-        r = _run([balarm, *args], 120, cwd=tmp_path, env=env)
-        assert r.returncode == 0 and r.stdout, (args, _tail(r))
-    r = _run([balarm, "evaluate", "--policy", "pi-hydraulic", "--episodes", "1"], 600, cwd=tmp_path, env=env)
-    assert r.returncode == 0 and "pi-hydraulic" in r.stdout, _tail(r)
-    for args, extra in ((["train"], "train"), (["train", "--help"], "train"), (["tune"], "train"),
-                        (["evaluate", "--policy", "BalArm-v0/dagger_mpc", "--episodes", "1"], "train"),
-                        (["reproduce"], "plot"), (["video", "--out", "x.gif"], "render")):
-        r = _run([balarm, *args], 300, cwd=tmp_path, env=env)
-        err = r.stderr.strip()
-        assert r.returncode == 2 and len(err.splitlines()) == 1, (args, _tail(r))
-        assert f"needs the [{extra}] extra" in err and "pip install 'balarm_env[" in err, (args, err)
-        if extra == "train":
-            assert "download.pytorch.org/whl/cpu" in err, err
-    assert not list(tmp_path.glob("x.gif"))
 
 
 # ---------------- what the install relies on, in-process or in a quick child ----------------
@@ -303,15 +309,23 @@ def test_shipped_statistics_load_without_pickles_and_match_the_pickles(capsys):
     assert "pickles" not in capsys.readouterr().err
 
 
-def test_a_model_from_outside_the_shipped_agents_is_loaded_after_one_line(tmp_path, capsys):
-    from agents import shipped_agent
-    from agents.policy import load_policy
+def test_a_model_from_outside_the_shipped_agents_is_refused_without_trust_and_loaded_after_one_line_with_it(
+        tmp_path, capsys, monkeypatch):
+    """The contract of docs/security.md: a command without --trust (trust=False) refuses it in one line; with
+    --trust (or from Python, trust=None) it loads after one warning line, once per process."""
+    from agents import policy, shipped_agent
+    from agents.policy import UntrustedFileError, load_policy
+    monkeypatch.setattr(policy, "_warned", set())
     a = shipped_agent("BalArm-v0/dagger_mpc")
     for f in ("model.zip", "vecnormalize.pkl"):
         shutil.copy(a.files[f], tmp_path / f)
-    pol = load_policy(tmp_path)
+    with pytest.raises(UntrustedFileError) as e:
+        load_policy(tmp_path, trust=False)
+    assert "\n" not in str(e.value) and "pass --trust" in str(e.value), e.value
+    for trust in (True, None, True):
+        pol = load_policy(tmp_path, trust=trust)
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "are pickles and can run code; load only files you trust" in err[0], err
+    assert len(err) == 1 and "pickles can run any code" in err[0] and "load only files you trust" in err[0], err
     assert type(pol.obs_rms).__name__ == "RunningMeanStd"
 
 

@@ -126,13 +126,17 @@ def test_init_ray_local_pins_loopback_and_an_address_joins(monkeypatch):
     init_ray("local")
     init_ray("10.1.2.3:6379", num_cpus=3)
     init_ray("auto")
-    (local, env, cluster), (local2, _, _), (remote, renv, rcluster), (auto, _, _) = calls
+    init_ray("127.0.0.1:40001")
+    (local, env, cluster), (local2, _, _), (remote, renv, rcluster), (auto, _, _), (lo, lenv, lcluster) = calls
     assert local["address"] == local2["address"] == "local"       # never an instance found via RAY_ADDRESS
     assert local["_node_ip_address"] == "127.0.0.1" and local["include_dashboard"] is False
     assert local["num_cpus"] == 3 and local["log_to_driver"] is False
     assert env == "0" and cluster is False                          # the node IP stays 127.0.0.1 while it starts
     assert remote == {"address": "10.1.2.3:6379"} and auto == {"address": "auto"}
     assert renv is None and rcluster == flag                        # joining: Ray's own choice of node IP
+    # joining a cluster on loopback (another init_ray's private instance): as a node of 127.0.0.1, since
+    # under the machine's external address the driver would wait forever for a raylet there
+    assert lo == {"address": "127.0.0.1:40001", "_node_ip_address": "127.0.0.1"} and lenv == "0" and lcluster is False
     assert "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ and ray_constants.ENABLE_RAY_CLUSTER == flag
     with pytest.raises(ValueError, match="include_dashboard"):
         init_ray(include_dashboard=True)

@@ -1,5 +1,7 @@
 """Teacher labels and ensemble members as Ray tasks (``--ray-address``): the same bits as the worker processes for
-the same seeds, a failed task in one line, a stop that cancels the tasks and shuts the private instance down."""
+the same seeds, a failed task in one line (on a private instance, shut down after it), a stop that cancels the
+tasks. The commands join one Ray instance for the module (conftest.RayInstance; the tests stay on one xdist
+worker with it) rather than each starting its own."""
 from __future__ import annotations
 
 import json
@@ -12,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import HAVE_RAY, PY, ROOT, Child
+from conftest import HAVE_RAY, PY, ROOT, Child, RayInstance
 
 needs_ray = pytest.mark.skipif(not HAVE_RAY, reason="ray is not installed")
+pytestmark = pytest.mark.xdist_group("ray_labels")
 
 DISTILL = [PY, "-m", "agents.cli", "distill"]      # = balarm distill
 ENSEMBLE = [PY, "-m", "agents.cli", "ensemble"]    # = balarm ensemble
@@ -52,12 +55,22 @@ def _same_params(a: Path, b: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def cluster():
+    """The module's Ray instance (2 CPUs, loopback only), which the commands join by its address."""
+    if not HAVE_RAY:
+        pytest.skip("ray is not installed")
+    instance = RayInstance(cpus=2)
+    yield instance.address
+    instance.close()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, cluster):
     base = tmp_path_factory.mktemp("raylabels")
     procs, ray = base / "processes", base / "ray"
-    _ok(_run(DISTILL + ARGS + ["--workers", "2", "--out", str(procs)]))
-    r = _ok(_run(DISTILL + ARGS + ["--workers", "2", "--ray-address", "local", "--out", str(ray)]))
-    assert "ray: tasks run on a private Ray instance on 127.0.0.1 with 2 CPUs" in r.stdout, r.stdout[-2000:]
+    _ok(_run([*DISTILL, *ARGS, "--workers", "2", "--out", str(procs)]))
+    r = _ok(_run([*DISTILL, *ARGS, "--workers", "2", "--ray-address", cluster, "--out", str(ray)]))
+    assert f"ray: tasks run on the Ray cluster at {cluster} (2 CPUs)" in r.stdout, r.stdout[-2000:]
     return procs, ray
 
 
@@ -76,11 +89,11 @@ def test_distill_on_ray_labels_exactly_as_the_worker_processes(runs):
 
 @pytest.mark.slow
 @needs_ray
-def test_ensemble_on_ray_fits_the_same_members_as_the_worker_processes(runs):
+def test_ensemble_on_ray_fits_the_same_members_as_the_worker_processes(runs, cluster):
     procs, _ = runs
     common = [str(procs), "--fits", "2", "--epochs", "3", "--eval-episodes", "0", "--workers", "2"]
-    _ok(_run(ENSEMBLE + common + ["--out", str(procs.parent / "ens_processes")]))
-    _ok(_run(ENSEMBLE + common + ["--ray-address", "local", "--out", str(procs.parent / "ens_ray")]))
+    _ok(_run([*ENSEMBLE, *common, "--out", str(procs.parent / "ens_processes")]))
+    _ok(_run([*ENSEMBLE, *common, "--ray-address", cluster, "--out", str(procs.parent / "ens_ray")]))
     outs = [procs.parent / "ens_processes", procs.parent / "ens_ray"]
 
     def fits(out):
@@ -91,63 +104,87 @@ def test_ensemble_on_ray_fits_the_same_members_as_the_worker_processes(runs):
         _same_params(outs[0] / name, outs[1] / name)
 
 
-@pytest.mark.slow
-@needs_ray
-def test_a_failed_ray_task_ends_the_command_in_one_line(tmp_path):
-    at = ARGS.index("--teacher-kwargs")
-    bad = [*ARGS[:at + 1], '{"no_such_option": 1}', *ARGS[at + 2:]]
-    t0 = time.perf_counter()
-    r = _run(DISTILL + bad + ["--eval-episodes", "0", "--workers", "2", "--ray-address", "local",
-                              "--out", str(tmp_path / "d")], timeout=300)
-    assert r.returncode == 1, (r.stdout[-2000:], r.stderr[-3000:])
-    err = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(err) == 1, r.stderr                               # no traceback, no Ray log lines
-    assert err[0].startswith("balarm distill: error: collecting seeds ") and "failed on a Ray worker: TypeError" in \
-        err[0] and "no_such_option" in err[0], err[0]
-    assert time.perf_counter() - t0 < 240                        # it did not hang on the other task
-
-
 def _alive(procs) -> list:
     out = []
     for p in procs:
         try:
             if p.is_running() and p.status() != "zombie":
                 out.append(f"{p.pid} {p.name()}")
-        except Exception:
+        except Exception:   # gone meanwhile
             pass
     return out
 
 
+def _gone(procs, what: str) -> None:
+    deadline = time.monotonic() + 30
+    while _alive(procs) and time.monotonic() < deadline:       # the raylet reaps its workers as it goes
+        time.sleep(0.2)
+    assert not _alive(procs), (what, _alive(procs))
+
+
 @pytest.mark.slow
 @needs_ray
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_stop_cancels_the_ray_tasks_and_shuts_the_private_instance_down(tmp_path, sig):
+def test_a_failed_ray_task_ends_the_command_in_one_line_and_its_private_instance_with_it(tmp_path):
+    """On its own private instance (``--ray-address local``, the one test here that starts one): the failure
+    is one line, and none of the instance's processes outlives the command."""
+    import ray  # noqa: F401
+    psutil = pytest.importorskip("psutil")                      # after ray: Ray ships its own copy
+    at = ARGS.index("--teacher-kwargs")
+    bad = [*ARGS[:at + 1], '{"no_such_option": 1}', *ARGS[at + 2:]]
+    errors = tmp_path / "stderr.txt"
+    with open(errors, "w") as err_file:
+        p = subprocess.Popen([*DISTILL, *bad, "--eval-episodes", "0", "--workers", "2", "--ray-address", "local",
+                              "--out", str(tmp_path / "d")], cwd=ROOT, stdout=subprocess.PIPE, stderr=err_file,
+                             text=True)
+    try:
+        out = []
+        for ln in p.stdout:                                      # until Ray is up (a line it prints)
+            out.append(ln)
+            if ln.startswith("ray: tasks run on a private Ray instance on 127.0.0.1 with 2 CPUs"):
+                break
+        ray_procs = psutil.Process(p.pid).children(recursive=True)    # its GCS, raylet and workers
+        out += p.stdout.readlines()
+        code = p.wait(timeout=240)                               # it did not hang on the other task
+    finally:
+        if p.poll() is None:
+            p.kill()
+    stderr = errors.read_text()
+    assert code == 1 and ray_procs, ("".join(out)[-3000:], stderr[-3000:])
+    err = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(err) == 1, stderr                                 # no traceback, no Ray log lines
+    assert err[0].startswith("balarm distill: error: collecting seeds ") and "failed on a Ray worker: TypeError" in \
+        err[0] and "no_such_option" in err[0], err[0]
+    _gone(ray_procs, "the private Ray instance outlived the failed command")
+
+
+@pytest.mark.slow
+@needs_ray
+def test_a_stop_cancels_the_ray_tasks(tmp_path, cluster):
+    """SIGTERM while round 1's tasks run on the module's instance: the command stops with its one line, its
+    tasks are cancelled (their worker processes killed), round 1 is not committed. (SIGINT takes the same
+    handler: tests/test_stops.py sends both to the commands' stop points.)"""
     import ray  # noqa: F401
     psutil = pytest.importorskip("psutil")                      # after ray: Ray ships its own copy
     run = tmp_path / "d"
     # paused right after round 1's tasks are submitted (the second batch), while they run
-    child = Child(DISTILL + ARGS + ["--eval-episodes", "0", "--workers", "2", "--ray-address", "local",
-                                    "--out", str(run)], pause_at="ray-tasks:2")
+    child = Child([*DISTILL, *ARGS, "--eval-episodes", "0", "--workers", "2", "--ray-address", cluster,
+                   "--out", str(run)], pause_at="ray-tasks:2")
     try:
         child.wait_line("balarm: paused at ray-tasks")
-        me = psutil.Process(child.p.pid)
 
         def tasks():
-            return [p for p in me.children(recursive=True) if "_collect_task" in " ".join(_cmd(p))]
+            return [p for p in psutil.process_iter() if "_collect_task" in " ".join(_cmd(p))]
         child.wait_for(lambda: len(tasks()) == 2, "two running Ray collection tasks", timeout=120)
-        ray_procs = me.children(recursive=True)
-        child.p.send_signal(sig)
+        running = tasks()
+        child.p.send_signal(signal.SIGTERM)
         code = child.finish(timeout=120)
     finally:
-        if child.p.poll() is None:
-            child.p.kill()
+        child.kill()
     out = child.output()
-    assert code == 128 + sig, out[-3000:]
-    assert f"{signal.Signals(sig).name}: stopped; rounds 0-0 are saved in {run}" in out, out[-3000:]
-    deadline = time.monotonic() + 30
-    while _alive(ray_procs) and time.monotonic() < deadline:     # the raylet reaps its workers as it goes
-        time.sleep(0.2)
-    assert not _alive(ray_procs), ("Ray processes outlived the stopped command", _alive(ray_procs))
+    assert code == 128 + signal.SIGTERM, out[-3000:]
+    assert f"SIGTERM: stopped; rounds 0-0 are saved in {run}" in out, out[-3000:]
+    assert "Traceback" not in out, out[-3000:]
+    _gone(running, "the cancelled tasks' workers outlived the stopped command")
     assert [ln["round"] for ln in _progress(run)] == [0]         # round 1 was not committed
 
 

@@ -31,15 +31,22 @@ print("reward", e.step(np.zeros(2, np.float32))[1])
 
 
 @pytest.mark.slow
-def test_a_corrupt_numba_cache_entry_is_recompiled_not_fatal(tmp_path):
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
-    run = lambda: subprocess.run([sys.executable, "-c", _STEP], env=env, capture_output=True, text=True,  # noqa: E731
-                                 timeout=300, cwd=ROOT)
+def test_a_corrupt_numba_cache_entry_is_recompiled_not_fatal(cache_copy):
+    """Three processes on a private copy of the run's compiled cache (a process each: numba reads its cache
+    once per process): a damaged entry is reported and compiled afresh, and the fresh one replaces it."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache_copy))
+
+    def run():
+        return subprocess.run([sys.executable, "-c", _STEP], env=env, capture_output=True, text=True, timeout=300,
+                              cwd=ROOT)
     first = run()
     assert first.returncode == 0, first.stderr[-2000:]
-    entries = sorted((tmp_path / "cache").rglob("core.env_step_rows-*.nbc"))   # the step the env calls
-    assert entries, sorted(p.name for p in (tmp_path / "cache").rglob("*"))
-    entries[0].write_bytes(entries[0].read_bytes()[:10])      # a truncated cache file (a killed writer)
+    assert "corrupt" not in first.stderr, first.stderr[-2000:]               # the copy loads as it is
+    # the check on every step's actions, called from Python (a small entry: its recompilation is quick)
+    entries = sorted(cache_copy.rglob("core.actions_finite-*.nbc"))
+    assert entries, sorted(p.name for p in cache_copy.rglob("*"))
+    for e in entries:
+        e.write_bytes(e.read_bytes()[:10])      # a truncated cache file (a killed writer)
     second = run()
     assert second.returncode == 0, second.stderr[-3000:]
     assert second.stdout == first.stdout                        # the same step
@@ -270,3 +277,26 @@ def test_the_numba_cache_is_keyed_by_a_hash_of_the_sources(tmp_path):
     edited, third = probe()
     assert third != first and third.parent == first.parent   # a new key for the edited sources ...
     assert edited == 0.0                                     # ... so the edited kernel is what runs
+
+
+def test_an_existing_directory_that_is_not_a_run_is_refused_saying_what_it_is(tmp_path, capsys):
+    """In-process: ``balarm train --out`` refuses before it builds anything (no training, no env)."""
+    from agents import runguard, train
+    d = tmp_path / "notes"
+    d.mkdir()
+    (d / "notes.txt").write_text("my notes\n")
+    assert train.main(["--algo", "ppo", "--timesteps", "64", "--out", str(d), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert f"{d} is an existing directory that is not a balarm run (it holds notes.txt)" in err[0], err
+    assert "training run" not in err[0] and "--move-aside" in err[0] and "--resume" not in err[0], err
+    assert [p.name for p in d.iterdir()] == ["notes.txt"]           # untouched (not even a lock)
+    for i in range(4):
+        (d / f"f{i}.csv").touch()
+    with pytest.raises(runguard.RunDirError, match=r"it holds f0\.csv, f1\.csv, f2\.csv and 2 more"):
+        runguard.open_run_dir(d, resume=False, what="distill run")
+    run = tmp_path / "run"                                          # a run (it has its lock): named as one
+    runguard.open_run_dir(run, resume=False, what="training run").release()
+    (run / "config.yml").write_text("algo: ppo\n")
+    with pytest.raises(runguard.RunDirError, match="already holds a training run; continue it with --resume"):
+        runguard.open_run_dir(run, resume=False, what="training run")

@@ -24,7 +24,7 @@ from conftest import ROOT, TINY, Child
 pytestmark = pytest.mark.slow
 
 TRAIN = [sys.executable, "-m", "agents.train"]
-DISTILL = [sys.executable, "-m", "agents.distill"]
+DISTILL = [sys.executable, "-m", "agents.cli", "distill"]   # = balarm distill
 # a PPO run on 1 env of 50-step episodes: episodes finish (monitor.csv) within the first rollout
 PPO = ["--algo", "ppo", "--env", "BalArm-v0", "--n-envs", "1", "--env-kwargs", '{"max_episode_steps": 50}',
        "--no-progress", "--eval-episodes", "1"]
@@ -87,11 +87,11 @@ def test_a_stop_before_training_exits_with_one_line(tmp_path, sig):
     assert not run.exists()
 
 
-def test_a_stop_in_the_first_steps_saves_a_checkpoint_and_resumes(tmp_path):
-    """The issue's window: the first steps of learn(), where the numba cache loads (its recovery once caught
-    the stop and trained on to exit 0)."""
+def test_a_stop_in_the_first_steps_saves_a_checkpoint_and_resumes(tmp_path, cache_copy):
+    """The first steps of learn(), where the numba cache loads (its recovery once caught the stop and trained
+    on to exit 0)."""
     run = tmp_path / "r"
-    env = {"NUMBA_CACHE_DIR": str(tmp_path / "fresh-cache")}        # compile and cache on the way
+    env = {"NUMBA_CACHE_DIR": str(cache_copy)}        # a private cache, loaded on the way
     child = Child(TRAIN + PPO + ["--timesteps", "100000", "--out", str(run), "--checkpoint-freq", "100000"],
                   pause_at="first-step", env=env)
     try:

@@ -319,8 +319,8 @@ def test_evaluate_cli_scores_a_saved_agent(tmp_path):
            "--eval-freq", "100000")
     out = tmp_path / "r.json"
     r = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", str(run), "--env",
-                        "BalArm-v0", "--episodes", "1", "--json", str(out)], capture_output=True, text=True,
-                       timeout=600, cwd=ROOT)
+                        "BalArm-v0", "--episodes", "1", "--json", str(out), "--trust"], capture_output=True,
+                       text=True, timeout=600, cwd=ROOT)   # (a model from outside the shipped agents: --trust)
     assert r.returncode == 0, r.stderr
     assert json.loads(out.read_text())["per_episode"][0]["rms_pitch"] > 0
 
@@ -343,7 +343,7 @@ def test_rl_zoo3_train_entry_point(tmp_path):
     assert pol.name.startswith("sac:") and pol.obs_rms is not None
     out = tmp_path / "zoo.json"
     r = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--policy", str(run), "--episodes", "1",
-                        "--json", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+                        "--json", str(out), "--trust"], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads(out.read_text())["per_episode"][0]["rms_pitch"] > 0
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 import pg_server
@@ -179,7 +180,14 @@ def test_rl_zoo3_optimize_with_storage(tmp_path):
            "--n-startup-trials", "1", "--sampler", "random", "--pruner", "none", "--seed", "0"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
-    assert log.exists() and log.stat().st_size > 0
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+    from optuna.trial import TrialState
+    study = optuna.load_study(study_name="zoo", storage=JournalStorage(JournalFileBackend(str(log))))
+    states = [t.state for t in study.trials]
+    assert TrialState.COMPLETE in states, (states, r.stdout[-2000:], r.stderr[-3000:])   # a trial ran to its end
+    assert study.best_trial.value is not None and np.isfinite(study.best_trial.value)
 
 
 @pytest.mark.slow
@@ -231,3 +239,201 @@ def test_journal_path_that_is_a_directory_is_refused(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "is a directory" in lines[0] and "optuna.log" in lines[0], r.stderr
+
+
+# ---------------- the storage password: hidden wherever a URL is printed, and given apart from it ----------------
+
+# the issue's passwords, and one with every character a URL gives a meaning to (its pieces long enough to find)
+PASSWORDS = ["Sec?ret12", "Zq@9:x/Y#%s?k&Secr3t", "Qx7@Hu9:Lm3/Vb8?Kd2#Rt5&Wz4%Np6"]
+HOST = "@127.0.0.1:1/optuna"          # port 1: nothing listens there, a connection is refused at once
+
+
+def _leaks(pw, text):
+    """The pieces of password ``pw`` (between the characters a URL gives a meaning to) that ``text`` shows."""
+    import re
+    from urllib.parse import quote
+    pieces = [p for p in re.split(r"[@:/?#&%]", pw) if len(p) >= 3]
+    return [p for p in [pw, quote(pw, safe=""), *pieces] if p in text]
+
+
+def _one_line(capsys):
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+@pytest.mark.parametrize("encoded", [False, True], ids=["raw", "percent-encoded"])
+@pytest.mark.parametrize("pw", PASSWORDS)
+def test_the_storage_password_is_never_printed(pw, encoded, capsys):
+    """Redacted with SQLAlchemy's own parse of the URL (what the storage connects with); where that does not
+    read the URL as written (a raw '@', or a port that is no number), everything up to the last '@' is hidden."""
+    from urllib.parse import quote
+
+    from agents import tune
+    url = f"postgresql://tuner:{quote(pw, safe='') if encoded else pw}{HOST}"
+    shown = tune._redact(url)
+    assert not _leaks(pw, shown) and shown.endswith(HOST), shown
+    if encoded or "@" not in pw:    # SQLAlchemy reads it as meant: only the password is hidden
+        assert shown == f"postgresql://tuner:***{HOST}"
+    assert tune.main(["--storage", url, "--study", "x", "--trials", "1"]) == 2
+    err = _one_line(capsys)
+    assert "cannot open the storage" in err and shown in err and not _leaks(pw, err), err
+
+
+@pytest.mark.parametrize("url", ["postgresql://tuner@127.0.0.1:1/optuna", "postgresql://127.0.0.1:1/optuna",
+                                 "sqlite:////tmp/optuna.db", "journal:/tmp/optuna.log", "runs/optuna.log"])
+def test_a_url_without_a_password_is_shown_as_it_is(url):
+    from agents import tune
+    assert tune._redact(url) == url
+
+
+def test_a_refused_sqlite_url_is_shown_without_its_password(capsys):
+    from agents import tune
+    assert tune.main(["--storage", "sqlite:///o.db", "--study", "x"]) == 2
+    assert "SQLite storage (sqlite:///o.db) is refused" in _one_line(capsys)
+
+
+@pytest.fixture
+def seen_urls(monkeypatch):
+    """The URLs `balarm tune` hands to Optuna's RDBStorage (which then fails, as an unreachable server does)."""
+    import optuna
+    seen = []
+
+    def fake(url, **kwargs):
+        seen.append(url)
+        raise RuntimeError("connection refused")
+    monkeypatch.setattr(optuna.storages, "RDBStorage", fake)
+    monkeypatch.delenv("BALARM_STORAGE_PASSWORD", raising=False)
+    return seen
+
+
+@pytest.mark.parametrize("how", ["file", "env"])
+def test_the_password_can_come_from_a_file_or_the_environment(how, seen_urls, tmp_path, monkeypatch, capsys):
+    from sqlalchemy.engine import make_url
+
+    from agents import tune
+    pw = PASSWORDS[1]
+    args = ["--storage", f"postgresql://tuner{HOST}", "--study", "x", "--trials", "1"]
+    if how == "file":
+        f = tmp_path / "db-password"
+        f.write_text(pw + "\n")             # (the first line; its newline is not part of the password)
+        f.chmod(0o600)
+        args += ["--storage-password-file", str(f)]
+    else:
+        monkeypatch.setenv("BALARM_STORAGE_PASSWORD", pw)
+    assert tune.main(args) == 2
+    (url,) = seen_urls
+    assert make_url(url).password == pw and make_url(url).host == "127.0.0.1"   # SQLAlchemy reads it back whole
+    err = _one_line(capsys)
+    assert f"postgresql://tuner:***{HOST}" in err and not _leaks(pw, err), err
+
+
+NO_PW = f"postgresql://tuner{HOST}"
+
+
+@pytest.mark.parametrize("storage, extra, env, message", [
+    (NO_PW, ["--storage-password-file", "{f}"], "env-pw", "given twice"),
+    ("postgresql://tuner:inurl@h/db", ["--storage-password-file", "{f}"], None, "already holds a password"),
+    ("postgresql://tuner:inurl@h/db", [], "env-pw", "already holds a password"),
+    ("journal:{d}/o.log", ["--storage-password-file", "{f}"], None, "is for a database URL"),
+    (NO_PW, ["--storage-password-file", "{d}/missing"], None, "cannot read the storage password file"),
+])
+def test_a_password_given_twice_or_where_it_does_not_apply_is_refused(storage, extra, env, message, seen_urls,
+                                                                    tmp_path, monkeypatch, capsys):
+    from agents import tune
+    f = tmp_path / "pw"
+    f.write_text("from-file\n")
+    if env:
+        monkeypatch.setenv("BALARM_STORAGE_PASSWORD", env)
+    args = [a.format(f=f, d=tmp_path) for a in ["--storage", storage, "--study", "x", *extra]]
+    assert tune.main(args) == 2 and not seen_urls
+    err = _one_line(capsys)
+    assert message in err and "inurl" not in err and "from-file" not in err, err
+
+
+def test_a_journal_ignores_the_password_variable(monkeypatch):
+    from agents import tune
+    assert tune.storage_password("journal:o.log", None, {"BALARM_STORAGE_PASSWORD": "x"}) is None
+
+
+def test_the_help_tells_how_to_keep_the_password_out_of_ps(capsys):
+    from agents import tune
+    with pytest.raises(SystemExit):
+        tune.main(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--storage-password-file" in out and "$BALARM_STORAGE_PASSWORD" in out and "ps" in out
+
+
+# ---------------- a storage lost during the sweep: one line ----------------
+
+class _Lost:
+    """A storage that starts failing as a lost PostgreSQL server does, from its ``after``-th call of ``method``."""
+
+    def __init__(self, storage, method, after):
+        self.calls = 0
+        real = getattr(storage, method)
+
+        def failing(*a, **k):
+            self.calls += 1
+            if self.calls > after:
+                import optuna
+                from sqlalchemy.exc import OperationalError
+                try:
+                    raise OperationalError("UPDATE trials SET ...", {}, Exception(
+                        "server closed the connection unexpectedly"))
+                except OperationalError as e:     # as Optuna's RDBStorage wraps it
+                    raise optuna.exceptions.StorageInternalError("An exception is raised during the commit.") from e
+            return real(*a, **k)
+        setattr(storage, method, failing)
+
+
+@pytest.mark.parametrize("how", ["sqlite-file-gone", "create_new_trial", "set_trial_intermediate_value"])
+def test_a_storage_lost_mid_sweep_is_one_line(how, tmp_path, monkeypatch, capsys):
+    """In-process, on a budget of milliseconds: a trivial objective instead of training. The storage fails
+    after two trials: an SQLite file (Optuna's RDBStorage, heartbeats on, as with PostgreSQL) replaced by a
+    directory, or a storage whose writes raise what a lost server raises, in Optuna's own bookkeeping or
+    inside a trial (its report of an evaluation)."""
+    import logging
+    import warnings
+
+    import optuna
+    from optuna.storages import JournalStorage, RDBStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    from agents import tune
+    db = tmp_path / "o.db"
+    if how == "sqlite-file-gone":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")     # (heartbeats are experimental in Optuna)
+            storage = RDBStorage(f"sqlite:///{db}", heartbeat_interval=1, grace_period=3)
+    else:
+        storage = JournalStorage(JournalFileBackend(str(tmp_path / "o.log")))
+        _Lost(storage, how, 2)
+
+    def objective_factory(args, base):
+        def objective(trial):
+            x = trial.suggest_float("x", 0.0, 1.0)
+            if how == "sqlite-file-gone" and trial.number == 2:
+                storage.engine.dispose()
+                db.rename(tmp_path / "o.db.gone")
+                db.mkdir()
+            trial.report(x, 1)
+            return x
+        return objective
+    monkeypatch.setattr(tune, "make_storage", lambda url, password=None: storage)
+    monkeypatch.setattr(tune, "objective_factory", objective_factory)
+    for h in logging.getLogger("optuna").handlers:      # Optuna's log (a failed trial's traceback) into capsys
+        if type(h) is logging.StreamHandler:            # (its own handler, not pytest's)
+            monkeypatch.setattr(h, "stream", sys.stderr)
+    verbosity = optuna.logging.get_verbosity()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)   # (not the line of each finished trial)
+    try:
+        rc = tune.main(["--storage", f"postgresql://tuner:Sec?ret12{HOST}", "--study", "s", "--trials", "5",
+                        "--out", str(tmp_path / "best.yml")])
+    finally:
+        optuna.logging.set_verbosity(verbosity)
+    err = _one_line(capsys)
+    assert rc == 1, err
+    assert f"lost the storage postgresql://tuner:***{HOST}" in err and "OperationalError" in err, err
+    assert ("unable to open database file" if how == "sqlite-file-gone" else "server closed the connection") in err
+    assert not _leaks("Sec?ret12", err) and "Traceback" not in err

@@ -100,7 +100,9 @@ def exit_with_parent(parent: int) -> None:
 
 
 def _collect_worker(job: dict[str, Any]) -> tuple[Episodes, list[str]]:
-    """One worker process's share of a round (spawned: it loads the student from the run directory)."""
+    """One worker process's share of a round (spawned: it loads the student from the run directory, the one
+    this command has just saved there, so without a check of its pickles: ``agents.policy.check_pickles``
+    decided on the run when the command resumed it)."""
     import torch
     torch.set_num_threads(1)
     student = normalize = None

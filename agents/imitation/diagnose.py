@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .._args import json_object, nonneg_int, pos_int
+from ..policy import TRUST_HELP
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -66,15 +67,16 @@ class Hybrid:
 
 def diagnose(student_path: str, env_id: str = "BalArmRandom-v0", episodes: int = 30, seed: int = 600_000,
              teacher_kwargs: dict[str, Any] | None = None,
-             env_kwargs: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+             env_kwargs: dict[str, Any] | None = None, trust: bool | None = None) -> list[dict[str, Any]]:
     """Harness scores (mean RMS pitch, after 1 s, return, failures) of the student, the teacher and the two
     hybrids, on seeds ``seed`` … ``seed + episodes - 1`` (``env_kwargs``: more keywords of the env, beside
-    the student's observation keywords, e.g. ``max_episode_steps``)."""
+    the student's observation keywords, e.g. ``max_episode_steps``; ``trust``: ``agents.policy.check_pickles``
+    for a student from outside the shipped agents)."""
     from balarm_env.evaluation import evaluate
     from baselines import make_controller
 
     from ..policy import load_policy
-    student = load_policy(student_path, env_id)
+    student = load_policy(student_path, env_id, trust=trust)
     rows = []
     for label, take in (("student", None), ("teacher (mpc-oracle)", (0, 1)),
                         ("student torque, teacher valve", (1,)), ("teacher torque, student valve", (0,))):
@@ -108,10 +110,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--env-kwargs", type=json_object, default="{}",
                     help='JSON object of more env keywords (e.g. {"max_episode_steps": 300} for shorter episodes)')
     ap.add_argument("--json", default=None, help="also write the rows (with per-episode RMS pitch) here")
+    ap.add_argument("--trust", action="store_true", help=TRUST_HELP)
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     import torch
     torch.set_num_threads(1)
-    rows = diagnose(args.student, args.env, args.episodes, args.seed, args.teacher_kwargs, args.env_kwargs)
+    try:
+        rows = diagnose(args.student, args.env, args.episodes, args.seed, args.teacher_kwargs, args.env_kwargs,
+                        trust=args.trust)
+    except (ValueError, FileNotFoundError) as e:   # an untrusted student (UntrustedFileError), one that does not load
+        print(f"balarm diagnose: error: {e}", file=sys.stderr)
+        return 2
     print(format_rows(rows))
     if args.json:
         with open(args.json, "w") as fh:

@@ -18,7 +18,9 @@ one step (``runguard.Commit``): a kill at any moment leaves it complete in every
 them, so ``--resume`` continues after the last complete round and never duplicates labels or drops a round.
 The run directory is locked while in use; an existing one is refused without ``--resume`` (``--move-aside``
 renames it). SIGINT and SIGTERM stop the workers at once and exit 130 or 143 with one line saying which
-rounds are saved.
+rounds are saved. The student resumed is a pickle: from a run directory that only you can write it loads
+without a word, from one someone else could have written only with ``--trust`` (docs/security.md); the
+collecting workers load the student that this command has just saved.
 
 ``--ray-address local`` collects each round's chunks of seeds (the same split as ``--workers`` processes) as Ray
 tasks on a private loopback instance of ``--workers`` CPUs, ``--ray-address auto|HOST:PORT`` on a running
@@ -100,6 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--threads", type=pos_int, default=1)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out after its last round")
+    ap.add_argument("--trust", action="store_true",
+                    help="--resume a run whose student (model.zip, vecnormalize.pkl: pickles, which can run any code "
+                         "their author put in them) someone else could have written (another user's run, or one "
+                         "others can write into): it loads after one warning line; without --trust it is refused")
     ap.add_argument("--move-aside", action="store_true",
                     help="if --out already holds a run, rename it to <out>.old-<time> first (nothing is deleted)")
     ap.add_argument("--plot-only", action="store_true",
@@ -156,6 +162,8 @@ def _rounds(args: argparse.Namespace, argv: list[str], run: Path, env_kwargs: di
         cfg = yaml.safe_load((run / "config.yml").read_text())
         d = np.load(run / "data.npz")
         obs, acts = d["obs"], d["acts"]
+        from ..policy import check_pickles
+        check_pickles([run / "model.zip", run / "vecnormalize.pkl"], args.trust, own=[run], shown=run)
         model, normalize = load_student(run, args.env, env_kwargs, env)
         first = int(cfg["distill"]["rounds_done"])
         print(f"resuming {run} after round {first - 1} ({len(obs)} labels)")
@@ -194,27 +202,28 @@ def _rounds(args: argparse.Namespace, argv: list[str], run: Path, env_kwargs: di
                                                 "train_seed0": seed0, "net_width": args.net_width,
                                                 "noise": args.noise, "label_iterations": args.label_iterations}}
         commit = runguard.Commit(run, f"round-{k}")
-        stage_round(commit, model, norm_k, obs_k, acts_k, config)
-        score = None
-        if args.eval_episodes:
-            score = held_out_score(commit.staging, args.env, args.eval_episodes, env_kwargs)
-        is_best = score is not None and is_better(score[args.best_by], best, args.best_by)
-        if is_best:
-            stage_best(commit)
-        line = {"round": k, "beta": beta, "labels": len(obs_k), "fit_mse": loss,
-                "eval_episodes": args.eval_episodes, "rollout_return_mean": float(np.mean(rets)), "eval": score,
-                "best": is_best, "round_s": round(time.perf_counter() - t0, 1),
-                "wall_s": round(time.perf_counter() - wall0, 1)}
-        before = progress.read_text() if progress.exists() else ""
-        commit.write_text("progress.json", before + json.dumps(line) + "\n")
-        commit.write_text("timing.json", json.dumps({"labels": len(obs_k), "rounds_done": k + 1,
-                                                     "wall_s": line["wall_s"]}))
-        with runguard.critical():
-            commit.apply()      # the round is saved in every file, or (a kill before this) in none
-            obs, acts, normalize = obs_k, acts_k, norm_k
+        with commit.staging_faults():   # a full disk or a stop before the commit point: .staging removed at once
+            stage_round(commit, model, norm_k, obs_k, acts_k, config)
+            score = None
+            if args.eval_episodes:
+                score = held_out_score(commit.staging, args.env, args.eval_episodes, env_kwargs, run)
+            is_best = score is not None and is_better(score[args.best_by], best, args.best_by)
             if is_best:
-                best = score[args.best_by]  # type: ignore[index]  # is_best: there is a score
-            state["saved"] = f"rounds 0-{k} are saved in {run}; continue with --resume"
+                stage_best(commit)
+            line = {"round": k, "beta": beta, "labels": len(obs_k), "fit_mse": loss,
+                    "eval_episodes": args.eval_episodes, "rollout_return_mean": float(np.mean(rets)), "eval": score,
+                    "best": is_best, "round_s": round(time.perf_counter() - t0, 1),
+                    "wall_s": round(time.perf_counter() - wall0, 1)}
+            before = progress.read_text() if progress.exists() else ""
+            commit.write_text("progress.json", before + json.dumps(line) + "\n")
+            commit.write_text("timing.json", json.dumps({"labels": len(obs_k), "rounds_done": k + 1,
+                                                         "wall_s": line["wall_s"]}))
+            with runguard.critical():
+                commit.apply()      # the round is saved in every file, or (a kill before this) in none
+                obs, acts, normalize = obs_k, acts_k, norm_k
+                if is_best:
+                    best = score[args.best_by]  # type: ignore[index]  # is_best: there is a score
+                state["saved"] = f"rounds 0-{k} are saved in {run}; continue with --resume"
         print(json.dumps(line), flush=True)
         plot_progress(run)
     env.close()

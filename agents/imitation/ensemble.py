@@ -17,9 +17,15 @@ resumes), ``fits.json``, ``invocations.json`` (every invocation's wall time, a s
 run's and this stage's, summed), committed together as one step (``runguard.Commit``), then
 ``command.txt`` and ``learning_curve.png`` (the run's rounds and the ensemble). The output directory is
 locked while in use; an existing one is refused without ``--resume`` (``--move-aside`` renames it).
+SIGINT and SIGTERM stop it at any moment with one line (exit 130 or 143) saying which members are saved: the
+worker processes ignore SIGINT (a Ctrl-C is the command's to handle) and are terminated at once; every file is
+written whole (``balarm_env._paths.atomic_write``), and a failed or stopped commit leaves no ``.staging``.
 ``--ray-address local|auto|HOST:PORT`` fits the members as Ray tasks (a private loopback instance of ``--workers``
 CPUs, or a running cluster; the labels and statistics travel by value, each member comes back as its zip): the
-same members, parameter for parameter, as the worker processes fit.
+same members, parameter for parameter, as the worker processes fit. The run's student and statistics, and the
+members a ``--resume`` reuses, are pickles: they load without a word from directories that only you can write
+(the distill run ``RUN`` this command extends, and its output directory), else only with ``--trust``
+(docs/security.md).
 
     balarm ensemble ~/runs/dagger_random --fits 2 --workers 2
 """
@@ -39,10 +45,11 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import yaml
 
+from balarm_env._paths import atomic_write
+
 from .. import runguard
 from .._args import nonneg_int, pos_int
-from ..checkpoints import atomic_save, atomic_write
-from .collect import ray_tasks, task_errors_are_one_line, worker_pool
+from .collect import ray_tasks, task_errors_are_one_line
 from .rundir import held_out_score, last_wall, plot_progress, read_progress, references
 from .student import fit, load_normalize, make_student
 
@@ -137,7 +144,7 @@ def _fit_worker(job: dict[str, Any]) -> dict[str, Any]:
     run = Path(job["run"])
     d = np.load(run / "data.npz")
     model, line = _fit_line(job, load_normalize(run, job["env_id"], job["env_kwargs"]), d["obs"], d["acts"])
-    atomic_save(Path(job["path"]), model.save)
+    atomic_write(job["path"], lambda p: model.save(p))     # (p ends in fit_<seed>.zip)
     return line
 
 
@@ -183,19 +190,18 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
               f"{sorted(set(seeds) - set(todo))}", flush=True)
 
     def record(line: dict[str, Any]) -> None:
-        with runguard.critical():
-            with (out / "fits.json").open("a") as fh:
-                fh.write(json.dumps(line) + "\n")
+        p = out / "fits.json"
+        before = p.read_text() if p.exists() else ""
+        atomic_write(p, before + json.dumps(line) + "\n")     # whole, or as it was (a full disk, a stop)
         print(json.dumps(line), flush=True)
         on_member(line["seed"])
+        runguard.point("member")
     if ray_address and jobs:
         with ray_tasks(ray_address, workers) as ray:
             files = ray.put(((run / "data.npz").read_bytes(), (run / "vecnormalize.pkl").read_bytes()))
             refs = {ray.submit(_fit_task, j, files, what=f"fitting member {j['seed']}"): j for j in jobs}
             for ref, (line, zipped) in ray.as_completed(list(refs)):
-                def write(p: Path, b: bytes = zipped) -> None:
-                    Path(p).write_bytes(b)
-                atomic_write(Path(str(refs[ref]["path"])), write)
+                atomic_write(str(refs[ref]["path"]), zipped)
                 record(line)
         return todo
     if workers <= 1 or len(jobs) < 2:
@@ -203,7 +209,7 @@ def _fit_members(run: Path, out: Path, seeds: list[int], env_id: str, env_kwargs
             record(_fit_worker(j))
         return todo
     from concurrent.futures import as_completed
-    with worker_pool(min(workers, len(jobs))) as pool:
+    with runguard.process_pool(min(workers, len(jobs))) as pool:   # terminated at once by a stop
         for f in as_completed([pool.submit(_fit_worker, j) for j in jobs]):
             record(f.result())
     return todo
@@ -233,6 +239,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue in an existing output directory, reusing the members fitted alike")
     ap.add_argument("--move-aside", action="store_true",
                     help="if the output directory exists, rename it to <out>.old-<time> first (nothing is deleted)")
+    ap.add_argument("--trust", action="store_true",
+                    help="load the run's student and statistics (and, with --resume, the members fitted before: "
+                         "pickles, which can run any code their author put in them) where someone else could have "
+                         "written them (another user's run, or one others can write into), after one warning line; "
+                         "without --trust they are refused")
     return ap
 
 
@@ -285,11 +296,15 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     if student is None and args.fits == 0:
         raise ValueError("no members: give --fits >= 1 or drop --no-student")
     out = Path(args.out).expanduser() if args.out else run / "ensemble"
+    from ..policy import check_pickles
+    check_pickles([*([student] if student is not None else []), run / "vecnormalize.pkl"], args.trust, own=[run],
+                  shown=run)
     lock = runguard.open_run_dir(out, resume=args.resume and out.exists(), move_aside=args.move_aside,
                                  what="ensemble", resume_hint="--resume (reusing its members)")
     try:
         runguard.recover(out)
         runguard.remove_stale_tmp(out)
+        check_pickles(sorted(out.glob("fit_*.zip")), args.trust, own=[out, run], shown=out)
         return _ensemble(args, argv, run, out, cfg, student, state)
     finally:
         lock.release()
@@ -324,22 +339,23 @@ def _ensemble(args: argparse.Namespace, argv: list[str], run: Path, out: Path, c
         paths = ([student] if student is not None else []) + [out / f"fit_{s}.zip" for s in seeds]
         model = merge([PPO.load(p, device="cpu") for p in paths], env)
         commit = runguard.Commit(out, "ensemble")
-        shutil.copyfile(run / "vecnormalize.pkl", commit.path("vecnormalize.pkl"))
-        with open(commit.path("model.zip"), "wb") as zf:
-            model.save(zf)
-        members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
-            [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
-        cfg_out = dict(cfg)
-        best_round = [ln["round"] for ln in read_progress(run / "progress.json") if ln.get("best")]
-        dagger = None if student is None else (f"round {best_round[-1]} (best/)" if student.parent.name == "best"
-                                               and best_round else "the last round")
-        cfg_out["ensemble"] = {"members": len(paths), "dagger_student": dagger,
-                               "fit_seeds": seeds, "epochs": args.epochs, "batch_size": args.batch_size,
-                               "net_arch_pi": model.policy_kwargs["net_arch"]["pi"]}
-        commit.write_text("config.yml", yaml.safe_dump(cfg_out, sort_keys=False))
-        score = None
-        if args.eval_episodes:
-            score = held_out_score(commit.staging, env_id, args.eval_episodes, env_kwargs)
+        with commit.staging_faults():   # a failure or a stop here: no .staging left behind
+            shutil.copyfile(run / "vecnormalize.pkl", commit.path("vecnormalize.pkl"))
+            with open(commit.path("model.zip"), "wb") as zf:
+                model.save(zf)
+            members = ([{"member": "dagger student", "path": str(student)}] if student is not None else []) + \
+                [{"member": f"fresh fit, seed {s}", **done[s]} for s in seeds]
+            cfg_out = dict(cfg)
+            best_round = [ln["round"] for ln in read_progress(run / "progress.json") if ln.get("best")]
+            dagger = None if student is None else (f"round {best_round[-1]} (best/)" if student.parent.name == "best"
+                                                   and best_round else "the last round")
+            cfg_out["ensemble"] = {"members": len(paths), "dagger_student": dagger,
+                                   "fit_seeds": seeds, "epochs": args.epochs, "batch_size": args.batch_size,
+                                   "net_arch_pi": model.policy_kwargs["net_arch"]["pi"]}
+            commit.write_text("config.yml", yaml.safe_dump(cfg_out, sort_keys=False))
+            score = None
+            if args.eval_episodes:
+                score = held_out_score(commit.staging, env_id, args.eval_episodes, env_kwargs, out)
         inv.fitted, inv.complete = todo, True
         inv.record()
     finally:
@@ -351,12 +367,13 @@ def _ensemble(args: argparse.Namespace, argv: list[str], run: Path, out: Path, c
     summary = {"members": members, "eval_episodes": args.eval_episodes, "eval": score,
                "ensemble_wall_s": stage_s, "distill_wall_s": distill_s, "wall_s": round(distill_s + stage_s, 1),
                "labels": labels}
-    commit.write_text("ensemble.json", json.dumps(summary, indent=1))
-    commit.write_text("timing.json", json.dumps(
-        {"labels": labels, "wall_s": summary["wall_s"], "distill_wall_s": distill_s, "ensemble_wall_s": stage_s}))
-    with runguard.critical():
-        commit.apply()      # model, statistics, config, score and timing: all of them, or none
-        state["saved"] = f"the ensemble is complete in {out}"
+    with commit.staging_faults():
+        commit.write_text("ensemble.json", json.dumps(summary, indent=1))
+        commit.write_text("timing.json", json.dumps(
+            {"labels": labels, "wall_s": summary["wall_s"], "distill_wall_s": distill_s, "ensemble_wall_s": stage_s}))
+        with runguard.critical():
+            commit.apply()      # model, statistics, config, score and timing: all of them, or none
+            state["saved"] = f"the ensemble is complete in {out}"
     if (run / "command.txt").exists():
         lines = (run / "command.txt").read_text() + (out / "command.txt").read_text()
         atomic_write(out / "command.txt", lambda p: Path(p).write_text(_dedupe(lines)))

@@ -21,13 +21,18 @@ __all__ = ["held_out_score", "stage_round", "stage_best", "references", "write_r
            "plot_progress", "best_score", "is_better", "last_wall"]
 
 
-def held_out_score(policy_dir: Path, env_id: str, episodes: int, env_kwargs: dict | None = None) -> dict:
+def held_out_score(policy_dir: Path, env_id: str, episodes: int, env_kwargs: dict | None = None,
+                   run: Path | None = None) -> dict:
     """The saved policy's mean return, RMS pitch, max bounce and failures on the evaluation seeds EVAL_SEED0 + k,
-    on ``env_id`` made with ``env_kwargs`` (the run's conditions; the policy adds its observation keywords)."""
+    on ``env_id`` made with ``env_kwargs`` (the run's conditions; the policy adds its observation keywords).
+    ``policy_dir`` is what this command has just written (a round's staging directory in its run directory
+    ``run``): it loads without a word where only this user can write it and ``run``, else after one warning
+    line per process (not one a round)."""
     from balarm_env.evaluation import evaluate
 
     from ..policy import load_policy
-    res = evaluate(load_policy(policy_dir), env_id, episodes, EVAL_SEED0, env_kwargs)
+    policy = load_policy(policy_dir, trust=True, own=[run or policy_dir])
+    res = evaluate(policy, env_id, episodes, EVAL_SEED0, env_kwargs)
     return {m: res["aggregate"][m]["mean"] for m in ("return", "rms_pitch", "max_abs_bounce", "failures")}
 
 

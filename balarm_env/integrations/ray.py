@@ -12,7 +12,8 @@ every env of every env runner draws its own tasks, reproducibly. (When RLlib its
 ``reset``, that seed is used.)
 
 :func:`init_ray` is the one place the project calls ``ray.init``: by default it starts a private Ray
-instance on this machine whose every listener is on 127.0.0.1 (no dashboard, no job API); with an address
+instance on this machine whose every listener is on 127.0.0.1 (no dashboard, no job API) and whose
+temporary directory only this user can enter (not Ray's shared ``/tmp/ray``, mode 0777); with an address
 it joins an existing cluster::
 
     from balarm_env.integrations.ray import init_ray
@@ -22,6 +23,7 @@ it joins an existing cluster::
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import os
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any, cast
@@ -33,7 +35,7 @@ import balarm_env
 if TYPE_CHECKING:
     from ray._private.worker import BaseContext, RayContext
 
-__all__ = ["make_env", "register_envs", "ContextSeeded", "env_seed", "init_ray", "LOOPBACK"]
+__all__ = ["make_env", "register_envs", "ContextSeeded", "env_seed", "init_ray", "private_temp_dir", "LOOPBACK"]
 
 SEED_STRIDE = 1000
 
@@ -112,22 +114,56 @@ def _node_ip_is_loopback() -> Iterator[None]:
             os.environ[_CLUSTER_SWITCH] = before_env
 
 
+# Ray's unix sockets live in <temp dir>/session_<date>_<time>_<us>_<pid>/sockets/<name>, and a socket's path has
+# at most 107 bytes: about 65 of them go to the part below the temp dir
+TEMP_DIR_MAX = 40
+
+
+def private_temp_dir() -> str:
+    """A temporary directory for a private Ray instance that only this user can enter:
+    ``<tmp>/balarm-ray-<uid>/r``, its parent made mode 0700 and checked to be this user's own directory (not a
+    link, not another user's: as ``balarm_env._jit.usable_cache_dir(private=True)`` checks numba's cache), else a
+    fresh ``mkdtemp`` one. (Ray makes its temp dir ``r`` mode 0777, as it makes ``/tmp/ray``; the parent keeps
+    every other user out of it: its sockets, logs, spilled objects.) ``<tmp>`` is ``tempfile.gettempdir()``, or
+    ``/tmp`` where that is too long for Ray's socket paths."""
+    import stat
+    import tempfile
+    uid = os.getuid()
+    base = tempfile.gettempdir()
+    if len(os.path.join(base, f"balarm-ray-{uid}", "r").encode()) > TEMP_DIR_MAX and os.path.isdir("/tmp"):
+        base = "/tmp"
+    parent = os.path.join(base, f"balarm-ray-{uid}")
+    try:
+        os.makedirs(parent, mode=0o700, exist_ok=True)
+        st = os.lstat(parent)
+        ours = stat.S_ISDIR(st.st_mode) and st.st_uid == uid
+        if ours and st.st_mode & 0o077:
+            os.chmod(parent, 0o700)
+    except OSError:
+        ours = False
+    if not ours:     # planted by someone else (or unusable): a new private directory of a random name
+        parent = tempfile.mkdtemp(prefix="balarm-ray-", dir=base)
+    return os.path.join(parent, "r")
+
+
 def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwargs: Any) -> BaseContext:
     """Start or join Ray: the one place the project calls ``ray.init``; returns its ``RayContext``.
 
     ``address`` None or ``"local"``: a new private instance on this machine (never one found through
     ``RAY_ADDRESS`` or an earlier ``ray start``), with ``num_cpus`` CPUs, whose every listener -- GCS, raylet,
     object manager, workers, runtime-env and dashboard agents, metrics export -- is on 127.0.0.1, with no
-    dashboard and so no job API. ``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"``: join that existing
-    cluster (``num_cpus`` is ignored: the cluster has its own); it should be on a private network (docs/security.md,
-    "Where Ray listens"). Other keywords (``log_to_driver``, ...) go to ``ray.init``; the ones that decide where a
-    private instance listens are refused.
+    dashboard and so no job API, and whose temporary directory (sockets, logs, spilled objects) is private to
+    this user (:func:`private_temp_dir`, unless ``_temp_dir`` is given). ``"auto"``, ``"HOST:PORT"`` or
+    ``"ray://HOST:PORT"``: join that existing cluster (``num_cpus`` is ignored: the cluster has its own); it
+    should be on a private network (docs/security.md, "Where Ray listens"). Other keywords (``log_to_driver``,
+    ...) go to ``ray.init``; the ones that decide where a private instance listens are refused.
     """
     import ray
     fixed = {"_node_ip_address", "include_dashboard", "dashboard_host", "address"} & set(kwargs)
     if fixed:
         raise ValueError(f"init_ray sets {sorted(fixed)} itself")
     if address in (None, "", LOCAL):
+        kwargs.setdefault("_temp_dir", private_temp_dir())
         with _node_ip_is_loopback():
             ctx = ray.init(address=LOCAL, num_cpus=num_cpus, _node_ip_address=LOOPBACK, include_dashboard=False,
                            dashboard_host=LOOPBACK, **kwargs)
@@ -138,4 +174,21 @@ def init_ray(address: str | None = None, *, num_cpus: int | None = None, **kwarg
             raise RuntimeError(f"the local Ray node took the address {node_ip!r}, not {LOOPBACK}; refusing to run "
                                "a Ray instance that listens beyond loopback")
         return ctx
+    if not address.startswith("ray://") and _loopback_address(address):   # a cluster on this machine's loopback
+        # joined as a node of 127.0.0.1: otherwise the driver looks for its raylet under the machine's
+        # external address, which such a cluster has not, and waits for it forever
+        with _node_ip_is_loopback():
+            return ray.init(address=address, _node_ip_address=LOOPBACK, **kwargs)
     return ray.init(address=address, **kwargs)
+
+
+def _loopback_address(address: str) -> bool:
+    """Whether ``address`` (``HOST:PORT``) names a host on the loopback interface (as another ``init_ray``'s
+    private instance does)."""
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

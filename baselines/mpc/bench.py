@@ -53,6 +53,8 @@ def demo_table(random_tasks: int = 3, policies: Sequence[str] = ("mpc-oracle", "
     from .. import make_controller
     res = []
     for env_id, n in (("BalArm-v0", 1), ("BalArmRandom-v0", random_tasks)):
+        if n < 1:
+            continue
         for name in policies:
             res.append(evaluate(make_controller(name, env_id), env_id, n, 0, policy_name=name))
     note = ("mpc-oracle knows the true task and state (an upper bound, not a fair baseline); mpc acts from "
