@@ -241,7 +241,7 @@ def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], o
         return done
     from concurrent.futures import as_completed
     # spawned (no fork of a process that may hold torch's threads); a stop terminates the workers at once
-    with runguard.process_pool(workers, initializer=_worker_init) as pool:
+    with runguard.process_pool(workers, initializer=_worker_init, writes_in=(out / "cells",)) as pool:
         for f in as_completed([pool.submit(run_cell, c, str(out)) for c in todo]):
             finished(f.result())
     return done

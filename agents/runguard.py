@@ -505,12 +505,15 @@ def _worker_start(parent: int, initializer: Callable[..., object] | None, initar
 class process_pool:
     """A spawned ``ProcessPoolExecutor`` of ``n`` workers (:func:`_worker_start`). Leaving the block normally
     waits for the jobs; leaving it by an exception (a :class:`Stop`, a failed job) terminates the workers at once
-    and joins them, so that no process outlives the command."""
+    and joins them, so that no process outlives the command. ``writes_in``: the directories where the workers
+    write with ``atomic_write``; a terminated worker's temporary file there (``.tmp-<its pid>-...``) is removed
+    after it, so that a stop leaves no torn file behind."""
 
     def __init__(self, n: int, initializer: Callable[..., object] | None = None,
-                 initargs: tuple[Any, ...] = ()) -> None:
+                 initargs: tuple[Any, ...] = (), writes_in: tuple[Path, ...] = ()) -> None:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
+        self.writes_in = writes_in
         self.pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_worker_start,
                                         initargs=(os.getpid(), initializer, initargs))
 
@@ -536,3 +539,8 @@ class process_pool:
             if proc.is_alive():
                 proc.kill()
                 proc.join(1)
+        for d in self.writes_in:
+            for proc in procs:
+                for torn in d.glob(f".tmp-{proc.pid}-*"):
+                    with contextlib.suppress(OSError):
+                        torn.unlink()

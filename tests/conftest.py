@@ -158,6 +158,25 @@ def cache_copy(warm_cache, tmp_path) -> Path:
     return dest
 
 
+# ---------------- the paper scenario's controller runs, shared ----------------
+
+@pytest.fixture(scope="session")
+def paper_run():
+    """``paper_run(name, env_id="BalArm-v0")``: the controller ``name`` (its tuned gains) on the paper's scenario,
+    one episode of seed 0 with its traces, through the harness; each computed once per test process, when a
+    test first asks for it, and shared by every test that reads it (read only). Lazy rather than all at
+    once: under xdist each worker computes only the runs its own tests read."""
+    from balarm_env.evaluation import evaluate
+    from baselines import make_controller
+    runs: dict = {}
+
+    def run(name: str, env_id: str = "BalArm-v0") -> dict:
+        if (name, env_id) not in runs:
+            runs[(name, env_id)] = evaluate(make_controller(name, env_id), env_id, 1, 0, keep_traces=True)
+        return runs[(name, env_id)]
+    return run
+
+
 # ---------------- one Ray instance for a module ----------------
 
 _RAY_HOLDER = """

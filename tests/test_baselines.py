@@ -16,33 +16,23 @@ from balarm_env.evaluation import METRICS, episode_metrics, evaluate
 from baselines import CONTROLLERS, make_controller, tuned_gains
 
 
-@pytest.fixture(scope="module")
-def paper_results():
-    out = {}
-    for name in CONTROLLERS:
-        out[(name, "BalArm-v0")] = evaluate(make_controller(name), "BalArm-v0", 1, 0, keep_traces=True)
-    out[("pi-fixed", "BalArmFixedMass-v0")] = evaluate(make_controller("pi-fixed", "BalArmFixedMass-v0"),
-                                                       "BalArmFixedMass-v0", 1, 0, keep_traces=True)
-    return out
-
-
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
-def test_each_controller_keeps_base_within_limits_on_paper_scenario(paper_results, name):
-    r = paper_results[(name, "BalArm-v0")]
+def test_each_controller_keeps_base_within_limits_on_paper_scenario(paper_run, name):
+    r = paper_run(name)
     m = r["per_episode"][0]
     assert m["failures"] == 0
     assert m["max_abs_pitch"] < 0.5 * 0.05
     assert len(r["traces"][0]["pitch"]) == 1000   # the whole episode ran
 
 
-def test_pi_fixed_same_on_fixed_mass_env(paper_results):
-    a = paper_results[("pi-fixed", "BalArm-v0")]["per_episode"][0]
-    b = paper_results[("pi-fixed", "BalArmFixedMass-v0")]["per_episode"][0]
+def test_pi_fixed_same_on_fixed_mass_env(paper_run):
+    a = paper_run("pi-fixed")["per_episode"][0]
+    b = paper_run("pi-fixed", "BalArmFixedMass-v0")["per_episode"][0]
     assert a["rms_pitch"] == pytest.approx(b["rms_pitch"], rel=1e-12)
     assert b["fluid_moved_kg"] == 0.0
 
 
-def test_pi_hydraulic_against_pi_fixed_settling(paper_results):
+def test_pi_hydraulic_against_pi_fixed_settling(paper_run):
     """The paper: varying the tip mass settles the error torque sooner (3 s against 8.5 s).
 
     Measured on the corrected model, with both controllers' gains tuned for RMS pitch, the opposite holds:
@@ -50,8 +40,8 @@ def test_pi_hydraulic_against_pi_fixed_settling(paper_results):
     end (settling time 10 s) while pi-fixed settles in about 4.7 s. The hydraulics do lower the RMS pitch.
     This test pins that measured behaviour; README and table2.md report it.
     """
-    hyd = paper_results[("pi-hydraulic", "BalArm-v0")]["per_episode"][0]
-    fix = paper_results[("pi-fixed", "BalArmFixedMass-v0")]["per_episode"][0]
+    hyd = paper_run("pi-hydraulic")["per_episode"][0]
+    fix = paper_run("pi-fixed", "BalArmFixedMass-v0")["per_episode"][0]
     assert hyd["fluid_moved_kg"] > 0.1            # the hydraulics act
     assert hyd["error_torque_settle_s"] > fix["error_torque_settle_s"]   # the paper's claim fails here
     assert hyd["rms_pitch"] < fix["rms_pitch"]                           # but pitch is lower

@@ -506,6 +506,6 @@ def test_energy_function_includes_all_terms():
     q2[0] += 1e-4
     E2 = mechanical_energy(q2, np.zeros(5), 5.0, P)
     dE = (E2 - E1) / 1e-4
-    b = bias_forces([*q, 5e-05, 0, 0, 0, 0], np.zeros(5), 5.0, P)
+    b = bias_forces(q + np.array([5e-5, 0, 0, 0, 0]), np.zeros(5), 5.0, P)   # (numpy: an elementwise sum)
     fy = P.spring_k1 * (q[0] + 5e-5 + P.spring_h1 * q[1]) + P.spring_k2 * (q[0] + 5e-5 - P.spring_h2 * q[1])
     assert dE == pytest.approx(b[0] + fy, rel=1e-6)

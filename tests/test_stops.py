@@ -402,7 +402,7 @@ def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path):
 def test_a_password_with_an_at_sign_never_reaches_a_log():
     from agents.tune import _redact, _scrub
     url = "postgresql://u:pa@ss-secret@host/db"
-    assert _redact(url) == "postgresql://u:***@host/db"
+    assert _redact(url) == "postgresql://***@host/db"   # a raw @ in the password: the whole of user:password hidden
     assert _redact("postgresql+psycopg://u:p%40ss@h:5432/db?sslmode=require") == \
         "postgresql+psycopg://u:***@h:5432/db?sslmode=require"
     assert _redact("sqlite:///x.db") == "sqlite:///x.db" and _redact("postgresql://h/db") == "postgresql://h/db"

@@ -1,12 +1,15 @@
 """Training: smoke runs of every algorithm, resume, reproducibility, loading errors, the rl-zoo3 entry point."""
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -17,9 +20,27 @@ from conftest import ROOT, Child
 TRAIN = [sys.executable, "-m", "agents.train"]
 
 
+class _Ran(NamedTuple):
+    returncode: int
+    stdout: str
+    stderr: str
+
+
 def _train(tmp: Path, *args, timeout=600):
-    r = subprocess.run(TRAIN + list(args) + ["--no-progress"], capture_output=True, text=True, timeout=timeout,
-                       cwd=ROOT)
+    """``balarm train`` in this process (``agents.train.main``, the command's own code: no fresh interpreter's
+    imports of torch and SB3 to pay for each run); its output captured. The tests that need a process of its
+    own (a signal, a kill, a fresh interpreter's determinism) start one with ``_child`` or ``_train_child``."""
+    from agents.train import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([*args, "--no-progress"])
+    r = _Ran(code, out.getvalue(), err.getvalue())
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+    return r
+
+
+def _train_child(*args, timeout=600) -> subprocess.CompletedProcess:
+    r = subprocess.run([*TRAIN, *args, "--no-progress"], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
     return r
 
@@ -231,11 +252,13 @@ def test_checkpoint_writes_are_atomic(tmp_path):
 
 @pytest.mark.slow
 def test_same_seed_gives_same_first_actions(tmp_path):
+    """Two runs of the same seed, each in a fresh interpreter (as a user reruns a command: the claim is about
+    processes, whose hash seeds and first states differ, not about two runs in one process)."""
     acts = []
     for k in range(2):
         run = tmp_path / f"r{k}"
-        _train(tmp_path, "--algo", "td3", "--env", "BalArm-v0", "--timesteps", "300", "--out", str(run),
-               "--eval-freq", "100000", "--seed", "3")
+        _train_child("--algo", "td3", "--env", "BalArm-v0", "--timesteps", "300", "--out", str(run),
+                     "--eval-freq", "100000", "--seed", "3")
         from agents.policy import load_policy
         pol = load_policy(run)
         import gymnasium as gym
