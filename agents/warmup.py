@@ -25,8 +25,10 @@ HERE = Path(__file__).resolve()
 
 
 def marker_name() -> str:
-    """The marker's name: a hash of the controllers' sources (their compiled code) and of this file."""
-    h = hashlib.sha1()
+    """The marker's name: a hash of where the sources are (numba's cache keys its entries by each source file's
+    path: a second checkout shares the directory but not the entries), of the controllers' sources (their
+    compiled code) and of this file."""
+    h = hashlib.sha1(str(HERE.parents[1]).encode())
     for f in [*sorted((HERE.parents[1] / "baselines").rglob("*.py")), HERE]:
         h.update(f.name.encode())
         h.update(f.read_bytes())
