@@ -245,6 +245,11 @@ def run_command(name: str, body: Callable[[list[str] | None, dict[str, Any]], in
 
 # ---------------- one-line faults ----------------
 
+def _fsync_dir(d: Path) -> None:
+    from balarm_env._paths import fsync_dir  # (here, not at the top: this module imports the stdlib only)
+    fsync_dir(d)
+
+
 def os_error_line(e: OSError, path: Path | str | None = None) -> str:
     """``cannot write PATH: CAUSE`` for a filesystem fault (``balarm_env._paths.os_error_line``: read-only; full,
     with the space free on PATH's filesystem; over the file-size limit; permission)."""
@@ -389,19 +394,6 @@ def remove_stale_tmp(run: Path, log: Callable[[str], object] = print) -> list[Pa
 
 STAGING = ".staging"
 JOURNAL = ".commit.json"
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def recover(run: Path, log: Callable[[str], object] = print) -> str | None:

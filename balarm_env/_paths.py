@@ -12,7 +12,8 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["output_problem", "file_arg", "dir_arg", "atomic_write", "name_the_file", "os_error_line", "free_bytes"]
+__all__ = ["output_problem", "file_arg", "dir_arg", "atomic_write", "fsync_dir", "name_the_file", "os_error_line",
+           "free_bytes"]
 
 
 def _first_existing(p: Path) -> Path:
@@ -113,17 +114,22 @@ def atomic_write(path: str | os.PathLike[str], data: str | bytes | Callable[[Pat
     finally:
         if tmp.exists():
             tmp.unlink()
-    try:   # the rename itself, on disk
-        fd = os.open(target.parent, os.O_RDONLY)
+    fsync_dir(target.parent)   # the rename itself, on disk
+    return target
+
+
+def fsync_dir(d: Path) -> None:
+    """Flush directory ``d``'s entries (a rename into it) to disk; where that cannot be done, nothing."""
+    try:
+        fd = os.open(d, os.O_RDONLY)
     except OSError:
-        return target
+        return
     try:
         os.fsync(fd)
     except OSError:
         pass
     finally:
         os.close(fd)
-    return target
 
 
 def free_bytes(path: str | os.PathLike[str]) -> int | None:

@@ -1,12 +1,10 @@
 """Teacher-labelled episodes: one process (:func:`collect`), spawned workers that exit with their parent and
-stop at once when it stops (:func:`collect_parallel`, :class:`worker_pool`), or Ray tasks on a cluster or a
-private loopback instance (:class:`ray_tasks`: the same :func:`collect` on the same chunks of seeds, so the same
-bits)."""
+stop at once when it stops (:func:`collect_parallel`, on :class:`agents.runguard.process_pool`), or Ray tasks
+on a cluster or a private loopback instance (:class:`ray_tasks`: the same :func:`collect` on the same chunks of
+seeds, so the same bits)."""
 from __future__ import annotations
 
-import os
 import tempfile
-import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -18,7 +16,6 @@ from .. import runguard
 from .student import load_student
 
 if TYPE_CHECKING:
-    from concurrent.futures import ProcessPoolExecutor
 
     from ray import ObjectRef
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -29,7 +26,7 @@ Episodes = tuple[np.ndarray, np.ndarray, list[float]]
 # a runguard.run_command body: (argv, state) -> exit status
 Body = Callable[[list[str] | None, dict[str, Any]], int]
 
-__all__ = ["collect", "collect_parallel", "worker_pool", "exit_with_parent", "ray_tasks", "RemoteTaskError",
+__all__ = ["collect", "collect_parallel", "ray_tasks", "RemoteTaskError",
            "task_errors_are_one_line", "student_bytes"]
 
 
@@ -85,20 +82,6 @@ def collect(env_id: str, seeds: Iterable[int], beta: float, rng_key: Sequence[in
     return np.array(obs_l, np.float32), np.array(act_l, np.float32), rets
 
 
-def exit_with_parent(parent: int) -> None:
-    """In a collecting worker: exit as soon as the distill process ``parent`` that spawned it is gone (a
-    SIGTERM or a kill of that process alone would otherwise leave the workers labelling a round nobody will
-    save). ``parent`` comes from that process, not from ``os.getppid()`` here: the worker may start after it
-    has died."""
-    import threading
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.2)
-        os._exit(1)
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
 def _collect_worker(job: dict[str, Any]) -> tuple[Episodes, list[str]]:
     """One worker process's share of a round (spawned: it loads the student from the run directory, the one
     this command has just saved there, so without a check of its pickles: ``agents.policy.check_pickles``
@@ -113,33 +96,6 @@ def _collect_worker(job: dict[str, Any]) -> tuple[Episodes, list[str]]:
                   job["teacher_kwargs"], job["max_steps"], lines.append, job["teacher"], job["noise"],
                   job["env_kwargs"])
     return out, lines
-
-
-class worker_pool:
-    """A spawned ``ProcessPoolExecutor`` of ``n`` workers that exit with this process; leaving the block by
-    an exception (a stop, a failed job) terminates the workers at once instead of waiting for their jobs."""
-
-    def __init__(self, n: int) -> None:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-        self.pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=exit_with_parent,
-                                        initargs=(os.getpid(),))
-
-    def __enter__(self) -> ProcessPoolExecutor:
-        return self.pool
-
-    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if kind is None:
-            self.pool.shutdown(wait=True)
-            return
-        procs = list(getattr(self.pool, "_processes", {}).values())
-        for proc in procs:
-            if proc.is_alive():
-                proc.terminate()
-        self.pool.shutdown(wait=False, cancel_futures=True)
-        for proc in procs:
-            proc.join(5)
 
 
 def _collect_task(job: dict[str, Any], student: tuple[bytes, bytes] | None) -> tuple[Episodes, list[str]]:
@@ -180,7 +136,7 @@ def collect_parallel(workers: int, env_id: str, seeds: Iterable[int], beta: floa
                 for j in jobs]
         results = ray.get(refs)
     else:
-        with worker_pool(len(jobs)) as pool:
+        with runguard.process_pool(len(jobs)) as pool:
             results = list(pool.map(_collect_worker, jobs))
     obs: list[np.ndarray] = []
     acts: list[np.ndarray] = []
