@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     ap = argparse.ArgumentParser(prog="balarm compare-figure", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="BalArmRandom-v0")
+    ap.add_argument("--env", default="BalArmRandom-v1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policies", nargs="+", default=list(DEFAULT))
     ap.add_argument("--out", default="docs/img/mpc_compare.png")

@@ -189,7 +189,7 @@ class SB3Policy:
 
     def __init__(self, model: BaseAlgorithm, obs_rms: RunningMeanStd | _Stats | None = None, clip_obs: float = 10.0,
                  epsilon: float = 1e-8, name: str = "sb3", residual: str | None = None, residual_scale: float = 1.0,
-                 env_id: str = "BalArm-v0"):
+                 env_id: str = "BalArm-v1"):
         from .residual import ResidualPolicyMixin
         self.model = model
         self.embedded = isinstance(model.policy, ResidualPolicyMixin)
@@ -341,7 +341,7 @@ def load_policy(path: str | Path, env_id: str | None = None, algo: str | None = 
         model = cls.load(model_path, device="cpu")
     except Exception as e:  # SB3 raises many types for a broken archive
         raise ValueError(f"cannot load {model_path} as a {algo.upper()} model: {type(e).__name__}: {e}") from None
-    target = env_id or trained_on or "BalArm-v0"
+    target = env_id or trained_on or "BalArm-v1"
     if target in balarm_env.ENV_IDS:
         env = gym.make(target, **observation_kwargs_of(model))
         if model.observation_space.shape != env.observation_space.shape or \

@@ -35,7 +35,7 @@ def build_config(env_id: str, env_runners: int, seed: int, batch: int) -> PPOCon
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m agents.rllib_ppo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--env", default="BalArm-v1")
     ap.add_argument("--env-runners", type=int, default=2)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--batch", type=int, default=2000, help="train batch size per iteration")

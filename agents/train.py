@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=ALGOS, default="sac")
-    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--env", default="BalArm-v1")
     ap.add_argument("--env-kwargs", default="{}", help="JSON object of env keyword arguments")
     ap.add_argument("--timesteps", type=pos_int, default=None, help="total timesteps (default: the yml's n_timesteps)")
     ap.add_argument("--seed", type=nonneg_int, default=0)

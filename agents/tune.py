@@ -422,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm tune", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", choices=ALGOS, default="sac")
-    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--env", default="BalArm-v1")
     ap.add_argument("--trials", type=pos_int, default=20, help="trials this worker runs")
     ap.add_argument("--storage", required=True,
                     help="journal:PATH or postgresql://user@host:5432/db (SQLite is refused); a password in the "

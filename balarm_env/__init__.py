@@ -4,9 +4,13 @@ Importing the package registers the environments with Gymnasium:
 
 | id | task | action |
 |---|---|---|
-| ``BalArm-v0`` | the paper's scenario, variable tip mass | ``Box(-1, 1, (2,))``: [τ3/τ_max, valve] |
-| ``BalArmFixedMass-v0`` | the same with the hydraulics removed (5 kg tip) | ``Box(-1, 1, (1,))`` |
-| ``BalArmRandom-v0`` | randomised tasks and parameters | ``Box(-1, 1, (2,))`` |
+| ``BalArm-v1`` | the paper's scenario, variable tip mass | ``Box(-1, 1, (2,))``: [τ3/τ_max, valve] |
+| ``BalArmFixedMass-v1`` | the same with the hydraulics removed (5 kg tip) | ``Box(-1, 1, (1,))`` |
+| ``BalArmRandom-v1`` | randomised tasks and parameters | ``Box(-1, 1, (2,))`` |
+| ``BalArmRough-v1`` | the random tasks under real conditions (noise, delay, lag, road, pushes) | ``Box(-1, 1, (2,))`` |
+
+Each id also has its ``-v0`` version (the failure costs only ``failure_penalty``: see the env docstrings'
+version history).
 """
 import hashlib
 import os
@@ -96,13 +100,24 @@ _use_source_keyed_numba_cache()
 
 __version__ = "0.1.0"
 
-ENV_IDS = ("BalArm-v0", "BalArmFixedMass-v0", "BalArmRandom-v0", "BalArmRough-v0")
-_ENTRY = {"BalArm-v0": ("BalArmEnv", "make_balarm_vec"),
-          "BalArmFixedMass-v0": ("BalArmFixedMassEnv", "make_fixed_mass_vec"),
-          "BalArmRandom-v0": ("BalArmRandomEnv", "make_random_vec"),
-          "BalArmRough-v0": ("BalArmRoughEnv", "make_rough_vec")}
+# v1 (the current versions): a failure also costs the episode's 1000 steps at the bound of a step's cost
+# (EnvConfig.failure_horizon), the bounce term capped so that the bound is one (EnvConfig.bounce_cap): no failing
+# episode scores above a surviving one; v0 kept bit for bit
+V1_IDS = ("BalArm-v1", "BalArmFixedMass-v1", "BalArmRandom-v1", "BalArmRough-v1")
+V0_IDS = ("BalArm-v0", "BalArmFixedMass-v0", "BalArmRandom-v0", "BalArmRough-v0")
+ENV_IDS = V1_IDS + V0_IDS   # every registered id, the current versions first
+EPISODE_STEPS = 1000        # every id's time limit (max_episode_steps)
+_ENTRY = {"BalArm": ("BalArmEnv", "make_balarm_vec"),
+          "BalArmFixedMass": ("BalArmFixedMassEnv", "make_fixed_mass_vec"),
+          "BalArmRandom": ("BalArmRandomEnv", "make_random_vec"),
+          "BalArmRough": ("BalArmRoughEnv", "make_rough_vec")}
+BOUNCE_CAP = 5e-3           # v1: the bounce term's cap [m] (above every surviving episode measured: about 4 mm)
+_VERSION_KWARGS: dict[str, dict[str, float]] = {"v0": {}, "v1": {"failure_horizon": EPISODE_STEPS,
+                                                                 "bounce_cap": BOUNCE_CAP}}
 
 for _id in ENV_IDS:
     if _id not in registry:
-        register(id=_id, entry_point=f"balarm_env.envs.balarm:{_ENTRY[_id][0]}",
-                 vector_entry_point=f"balarm_env.envs.vector:{_ENTRY[_id][1]}", max_episode_steps=1000)
+        _name, _version = _id.rsplit("-", 1)
+        register(id=_id, entry_point=f"balarm_env.envs.balarm:{_ENTRY[_name][0]}",
+                 vector_entry_point=f"balarm_env.envs.vector:{_ENTRY[_name][1]}", max_episode_steps=EPISODE_STEPS,
+                 kwargs=dict(_VERSION_KWARGS[_version]))

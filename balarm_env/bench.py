@@ -15,7 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -30,10 +30,10 @@ _STARTUP = """
 import time, sys
 t0 = time.perf_counter()
 import numpy as np, gymnasium as gym, balarm_env
-env = gym.make("BalArm-v0")
+env = gym.make("BalArm-v1")
 env.reset(seed=0)
 env.step(np.zeros(2, np.float32))
-v = gym.make_vec("BalArm-v0", num_envs=2, vectorization_mode="vector_entry_point")
+v = gym.make_vec("BalArm-v1", num_envs=2, vectorization_mode="vector_entry_point")
 v.reset(seed=0)
 v.step(np.zeros((2, 2), np.float32))
 print(time.perf_counter() - t0)
@@ -132,6 +132,62 @@ def parallel_ceiling(n: int = 5_000_000, reps: int = 3) -> float:
     return best
 
 
+def _per_step_vector(venv: gym.vector.VectorEnv[Any, Any, Any], n_steps: int) -> Callable[[], float]:
+    rng = np.random.default_rng(0)
+    space: Any = venv.single_action_space
+    n = venv.num_envs
+    shape = (n_steps, n) if hasattr(space, "n") else (n_steps, n, *space.shape)
+    actions = (rng.integers(0, space.n, shape) if hasattr(space, "n")
+               else rng.uniform(space.low, space.high, shape).astype(space.dtype))
+    venv.reset(seed=0)
+
+    def timed() -> float:
+        t0 = time.perf_counter()
+        for a in actions:
+            venv.step(a)
+        return (time.perf_counter() - t0) / (n * n_steps)
+    return timed
+
+
+def interleaved_ratio(subject: Callable[[], float], reference: Callable[[], float], rounds: int) -> dict[str, float]:
+    """The median over ``rounds`` of subject's time over reference's, each round timing one right after the
+    other (a drift of the machine hits both alike); also each one's median time [s]."""
+    subject()
+    reference()
+    pairs = [(subject(), reference()) for _ in range(rounds)]
+    ratios = sorted(a / b for a, b in pairs)
+    return {"ratio": float(np.median(ratios)), "low": ratios[0], "high": ratios[-1],
+            "subject_s": float(np.median([a for a, _ in pairs])),
+            "reference_s": float(np.median([b for _, b in pairs]))}
+
+
+def reference_ratios(make_vector: Callable[[], Any], make_single: Callable[[], Any], rounds: int = 7,
+                     quick: bool = False) -> dict[str, dict[str, float]]:
+    """The two ratios that do not move with the machine: the BalArm vector env's (N = 1024, one thread) time
+    per env-step over Gymnasium's ``CartPoleVectorEnv`` at N = 1024, and the single env's step over
+    ``Pendulum-v1``'s, each measured interleaved in this process. ``make_vector``/``make_single`` build the
+    BalArm envs (so that another checkout's envs can be measured by the same code)."""
+    import gymnasium as gym
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+    steps = 5 if quick else 20
+    vec = interleaved_ratio(_per_step_vector(make_vector(), steps),
+                            _per_step_vector(CartPoleVectorEnv(num_envs=1024), 10 * steps), rounds)
+    single, pendulum = make_single(), gym.make("Pendulum-v1")
+    n = 1_000 if quick else 5_000
+    one = interleaved_ratio(lambda: time_single(single, n), lambda: time_single(pendulum, n), rounds)
+    return {"vector_over_cartpole_vector": vec, "single_over_pendulum": one}
+
+
+def _commit() -> str | None:
+    """The git commit of this package's checkout (None for an installed copy)."""
+    try:
+        out = subprocess.run(["git", "-C", os.path.dirname(__file__), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
 # the bench's "every condition on" row: BalArmRough-v0's top levels, a class-A road at 0.5 m/s and a bump
 ALL_CONDITIONS: dict[str, Any] = {"sensor_noise": 0.02, "sensor_bias": 0.02, "action_delay": 2, "torque_lag": 0.01,
                                   "road_class": "A", "speed": 0.5, "bump_height": 0.005, "bump_length": 0.2,
@@ -144,11 +200,14 @@ def run(quick: bool = False) -> dict[str, Any]:
 
     import balarm_env  # noqa: F401
     n_single = 5_000 if quick else 30_000
-    res: dict[str, Any] = {}
+    res: dict[str, Any] = {"commit": _commit(), "date": time.strftime("%Y-%m-%d")}
+    res["ratios"] = reference_ratios(
+        lambda: gym.make_vec("BalArm-v1", num_envs=1024, vectorization_mode="vector_entry_point"),
+        lambda: gym.make("BalArm-v1"), rounds=3 if quick else 7, quick=quick)
     with tempfile.TemporaryDirectory() as d:
         res["compile_cold_s"] = _startup_time(d)
         res["import_cached_s"] = min(_startup_time(d) for _ in range(3))
-    envs = {"single_step_us": gym.make("BalArm-v0"), "pendulum_step_us": gym.make("Pendulum-v1"),
+    envs = {"single_step_us": gym.make("BalArm-v1"), "pendulum_step_us": gym.make("Pendulum-v1"),
             "cartpole_step_us": gym.make("CartPole-v1")}
     for env in envs.values():
         time_single(env, 500)  # warm up
@@ -156,21 +215,21 @@ def run(quick: bool = False) -> dict[str, Any]:
         res[key] = 1e6 * min(time_single(env, n_single, seed=s) for s in range(2))
     res["vector_env_steps_per_s"] = {}
     for n in (1, 64, 1024):
-        v = gym.make_vec("BalArm-v0", num_envs=n, vectorization_mode="vector_entry_point")
+        v = gym.make_vec("BalArm-v1", num_envs=n, vectorization_mode="vector_entry_point")
         steps = max(20, (2_000 if quick else 10_000) // n)
         res["vector_env_steps_per_s"][str(n)] = max(time_vector(v, steps, seed=s) for s in range(2))
     res["vector_env_steps_per_s_threads"] = {}
     res["parallel_ceiling_2_threads"] = parallel_ceiling()
     for k in (1, 2):
-        v = gym.make_vec("BalArm-v0", num_envs=1024, vectorization_mode="vector_entry_point", num_threads=k)
+        v = gym.make_vec("BalArm-v1", num_envs=1024, vectorization_mode="vector_entry_point", num_threads=k)
         res["vector_env_steps_per_s_threads"][str(k)] = max(time_vector(v, 4 if quick else 20, seed=s)
                                                            for s in range(2 if quick else 3))
         v.close()
-    # every real condition on (BalArm-v0 with Rough's top levels and a road) against the same env with none
+    # every real condition on (BalArm-v1 with Rough's top levels and a road) against the same env with none
     res["conditions_on_kwargs"] = ALL_CONDITIONS
     on_off = {}
     for key, kw in (("off", {}), ("on", ALL_CONDITIONS)):
-        v = gym.make_vec("BalArm-v0", num_envs=1024, vectorization_mode="vector_entry_point", **kw)
+        v = gym.make_vec("BalArm-v1", num_envs=1024, vectorization_mode="vector_entry_point", **kw)
         on_off[key] = v
     res["conditions_steps_per_s"] = {"off": 0.0, "on": 0.0}
     for _ in range(2 if quick else 3):   # (alternated, so that a drift of the machine hits both alike)
@@ -187,6 +246,23 @@ def run(quick: bool = False) -> dict[str, Any]:
     return res
 
 
+def ratio_rows(res: dict[str, Any]) -> list[str]:
+    """The table's first rows: the ratios to Gymnasium's references (what docs/speed.md keeps per release)."""
+    r = res["ratios"]
+    v, s1 = r["vector_over_cartpole_vector"], r["single_over_pendulum"]
+    th = res.get("vector_env_steps_per_s_threads", {})
+    rows = [f"| **BalArm-v1 vector env (N = 1024, one thread) per env-step / `CartPoleVectorEnv` (N = 1024)** | "
+            f"{1e6 * v['subject_s']:.2f} µs / {1e6 * v['reference_s']:.3f} µs | **{v['ratio']:.1f}×** "
+            f"({v['low']:.1f}–{v['high']:.1f}) |",
+            f"| **`gym.make(\"BalArm-v1\")` step / `gym.make(\"Pendulum-v1\")` step** | "
+            f"{1e6 * s1['subject_s']:.1f} µs / {1e6 * s1['reference_s']:.1f} µs | **{s1['ratio']:.2f}×** "
+            f"({s1['low']:.2f}–{s1['high']:.2f}) |"]
+    if "1" in th and "2" in th:
+        rows.append(f"| two threads (`num_threads=2`, N = 1024) / one | {th['2']:,.0f} / {th['1']:,.0f} env-steps/s | "
+                    f"{th['2'] / th['1']:.2f}× |")
+    return rows
+
+
 def table(res: dict[str, Any]) -> str:
     p = res["pendulum_step_us"]
     c = res["cartpole_vector_env_steps_per_s"]
@@ -194,7 +270,8 @@ def table(res: dict[str, Any]) -> str:
     rows = [
         "| measurement | value | ratio |",
         "|---|---|---|",
-        f"| `gym.make(\"BalArm-v0\")` step | {res['single_step_us']:.1f} µs | "
+        *ratio_rows(res),
+        f"| `gym.make(\"BalArm-v1\")` step | {res['single_step_us']:.1f} µs | "
         f"{res['single_step_us'] / p:.2f}× Pendulum-v1 |",
         f"| `gym.make(\"Pendulum-v1\")` step | {p:.1f} µs | 1.00× |",
         f"| `gym.make(\"CartPole-v1\")` step | {res['cartpole_step_us']:.1f} µs | "
@@ -202,10 +279,10 @@ def table(res: dict[str, Any]) -> str:
     ]
     single = 1e6 / res["single_step_us"]
     for n, sps in v.items():
-        rows.append(f"| BalArm-v0 vector env, N = {n} | {sps:,.0f} env-steps/s | {sps / single:.1f}× the single env |")
+        rows.append(f"| BalArm-v1 vector env, N = {n} | {sps:,.0f} env-steps/s | {sps / single:.1f}× the single env |")
     th = res["vector_env_steps_per_s_threads"]
     for k, sps in th.items():
-        rows.append(f"| BalArm-v0 vector env, N = 1024, `num_threads={k}` | {sps:,.0f} env-steps/s | "
+        rows.append(f"| BalArm-v1 vector env, N = 1024, `num_threads={k}` | {sps:,.0f} env-steps/s | "
                     f"{sps / th['1']:.2f}× one thread; {1e6 / sps:.2f} µs per env-step = "
                     f"{1e6 / sps / res['kernel_us_per_env_step']:.2f}× the bare kernel |")
     if "parallel_ceiling_2_threads" in res:
@@ -214,7 +291,7 @@ def table(res: dict[str, Any]) -> str:
                     f"{th['2'] / th['1'] / res['parallel_ceiling_2_threads']:.2f} of the ceiling |")
     if "conditions_steps_per_s" in res:
         cs = res["conditions_steps_per_s"]
-        rows.append(f"| BalArm-v0 vector env, N = 1024, every real condition on (noise, bias, 2-step delay, 10 ms "
+        rows.append(f"| BalArm-v1 vector env, N = 1024, every real condition on (noise, bias, 2-step delay, 10 ms "
                     f"lag, class-A road at 0.5 m/s, a bump, pushes) | {cs['on']:,.0f} env-steps/s | "
                     f"{cs['off'] / cs['on']:.2f}× the time per env-step with none ({cs['off']:,.0f} env-steps/s) |")
     rows += [
@@ -234,6 +311,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer steps (a smoke run; noisier)")
     a = ap.parse_args(argv)
     res = run(quick=a.quick)
+    print(f"commit {res['commit'] or '(not a git checkout)'}, {res['date']}")
     print(table(res))
     if a.json:
         with open(a.json, "w") as fh:

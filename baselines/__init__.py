@@ -51,7 +51,7 @@ def tuned_gains(name: str) -> dict[str, Any]:
     return dict(data.get(name, {}).get("gains", {}))
 
 
-def make_controller(name: str, env: EnvLike = "BalArm-v0", **gains: Any) -> Controller:
+def make_controller(name: str, env: EnvLike = "BalArm-v1", **gains: Any) -> Controller:
     """A controller by name, for the action space of ``env`` (an env id, an env or an action space), with
     tuned gains overridden by ``gains``."""
     if name not in CONTROLLERS:

@@ -194,8 +194,8 @@ def fuzz_cases() -> list[tuple[str, dict]]:
     # (the second also lifts the pitch limit, within the model's range, so that its episodes last until the
     # bump, which comes 1-8 s in: the paper's plan tilts even a held base past 0.05 rad within 2 s)
     shown = [{}, {"observe_action": True, "observe_commands": MAX_COMMANDS, "observe_ground": True, "pitch_limit": 1.0}]
-    return [(env_id, {**kw, **obs}) for env_id in balarm_env.ENV_IDS
-            for kw in (rough if env_id == "BalArmRough-v0" else fixed) for obs in shown]
+    return [(env_id, {**kw, **obs}) for env_id in balarm_env.V1_IDS
+            for kw in (rough if env_id.startswith("BalArmRough") else fixed) for obs in shown]
 
 
 # The fuzz's own process (a file, run by the test below): it reads its cases from the JSON file it is given,
@@ -256,7 +256,8 @@ def single(env_id, kw, rng):
     env = gym.make(env_id, **kw)
     u = env.unwrapped
     e = u._engine
-    episodes = [(0, 850), (1, 30), (2, 30)] + ([(s, 6) for s in range(3, 20)] if env_id == "BalArmRough-v0" else [])
+    rough = env_id.startswith("BalArmRough")
+    episodes = [(0, 850), (1, 30), (2, 30)] + ([(s, 6) for s in range(3, 20)] if rough else [])
     steps = delays = pushes = 0
     ground = 0.0
     for seed, n in episodes:

@@ -21,7 +21,7 @@ from balarm_env.physics import DEFAULT_DT
 from balarm_env.physics import kernel as K
 from conftest import step_vector_beside_singles
 
-IDS = tuple(i for i in balarm_env.ENV_IDS if i != "BalArmRough-v0")   # (Rough draws its own: test_ground.py)
+IDS = tuple(i for i in balarm_env.V1_IDS if i != "BalArmRough-v1")   # (Rough draws its own: test_ground.py)
 OFF = {"sensor_noise": 0.0, "sensor_bias": {}, "action_delay": 0, "torque_lag": 0.0, "road_class": None,
        "speed": 0.0, "bump_height": 0.0, "bump_length": 0.0, "push_torque": 0.0}
 ON = {"sensor_noise": 0.05, "sensor_bias": {"pitch": 0.2, "q3": 0.1}, "action_delay": 2, "torque_lag": 0.03,

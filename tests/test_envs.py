@@ -12,7 +12,7 @@ import independent as ind
 from balarm_env.envs import FAILURES
 from balarm_env.physics import MotionPlan
 
-IDS = balarm_env.ENV_IDS
+IDS = balarm_env.V1_IDS
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -74,7 +74,7 @@ def test_reward_is_sum_of_parts(env_id):
         if te:
             saw_failure = True
             assert info["failure_code"] == 1 and FAILURES[1] == "pitch_limit"
-            assert info["reward_failure"] == -env.unwrapped.config.failure_penalty
+            assert info["reward_failure"] == -env.unwrapped.config.failure_cost
             break
     assert saw_failure
 
@@ -94,7 +94,7 @@ def test_non_finite_state_never_reaches_observation_or_reward():
     obs, r, te, _tr, info = env.step(np.zeros(2, np.float32))
     assert te and FAILURES[info["failure_code"]] == "non_finite"
     assert np.isfinite(obs).all() and np.array_equal(obs, obs0)
-    assert r == -env.unwrapped.config.failure_penalty
+    assert r == -env.unwrapped.config.failure_cost
 
 
 def test_info_carries_physical_quantities():
@@ -316,5 +316,5 @@ def test_env_checkers_pass_with_observe_action():
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(gym.make("BalArm-v0", observe_action=True).unwrapped)
-        sb3_check_env(gym.make("BalArm-v0", observe_action=True), warn=True)
+        check_env(gym.make("BalArm-v1", observe_action=True).unwrapped)
+        sb3_check_env(gym.make("BalArm-v1", observe_action=True), warn=True)

@@ -82,7 +82,7 @@ def test_a_state_that_leaves_the_physical_range_is_a_failure_not_a_huge_reward()
     env.unwrapped._engine.X[0, 1] = 2.0            # the base pitched past 90°: no half car does that
     obs, r, te, _tr, info = env.step(np.zeros(2, np.float32))
     assert te and FAILURES[info["failure_code"]] == "diverged"
-    assert r == -env.unwrapped.config.failure_penalty and np.array_equal(obs, obs0)
+    assert r == -env.unwrapped.config.failure_cost and np.array_equal(obs, obs0)
 
 
 def test_user_spring_settings_are_honoured():
@@ -147,7 +147,7 @@ def test_stepping_after_termination_is_an_error_until_reset():
     assert not [x for x in w if "terminated" in str(x.message)]
 
 
-@pytest.mark.parametrize("env_id", balarm_env.ENV_IDS)
+@pytest.mark.parametrize("env_id", balarm_env.V1_IDS)
 def test_a_closed_env_refuses_reset_step_and_render(env_id):
     env = gym.make(env_id, render_mode="rgb_array")
     env.reset(seed=0)

@@ -10,7 +10,7 @@ import balarm_env
 from balarm_env.envs.observation import NOBS
 from balarm_env.envs.vector import BalArmVectorEnv
 
-IDS = balarm_env.ENV_IDS
+IDS = balarm_env.V1_IDS
 
 
 def _actions(rng, obs, n_act, t):
@@ -94,7 +94,7 @@ def _native_and_sync(env_id, n, mode, max_steps):
 
 
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
-@pytest.mark.parametrize("env_id", [i if i == "BalArmRandom-v0" else pytest.param(i, marks=pytest.mark.slow)
+@pytest.mark.parametrize("env_id", [i if i == "BalArmRandom-v1" else pytest.param(i, marks=pytest.mark.slow)
                                     for i in IDS])   # the quick loop checks the random-task env, both modes
 def test_vector_env_matches_sync_vector_env_by_gymnasiums_check(env_id, mode):
     """Gymnasium's own check (one sub-env: it compares terminated as a truth value), random actions: many

@@ -32,3 +32,19 @@ BalArmRandom-v0:
 BalArmRough-v0:
   <<: *default
   n_timesteps: !!float 4e6
+
+BalArm-v1:
+  <<: *default
+  n_timesteps: !!float 2e6
+
+BalArmFixedMass-v1:
+  <<: *default
+  n_timesteps: !!float 2e6
+
+BalArmRandom-v1:
+  <<: *default
+  n_timesteps: !!float 4e6
+
+BalArmRough-v1:
+  <<: *default
+  n_timesteps: !!float 4e6

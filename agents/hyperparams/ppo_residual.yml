@@ -31,3 +31,19 @@ BalArmRandom-v0:
 BalArmRough-v0:
   <<: *default
   n_timesteps: !!float 3e6
+
+BalArm-v1:
+  <<: *default
+  n_timesteps: !!float 3e6
+
+BalArmFixedMass-v1:
+  <<: *default
+  n_timesteps: !!float 3e6
+
+BalArmRandom-v1:
+  <<: *default
+  n_timesteps: !!float 3e6
+
+BalArmRough-v1:
+  <<: *default
+  n_timesteps: !!float 3e6

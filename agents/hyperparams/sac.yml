@@ -31,3 +31,25 @@ BalArmRandom-v0:
 BalArmRough-v0:
   <<: *default
   n_timesteps: !!float 3e5
+
+# v1: the reward normalised (VecNormalize norm_reward): a failure costs about 6.9e6 there, a surviving step
+# 1 to 1000, and SAC learnt to survive only with it (docs/training.md, "Why plain RL failed").
+BalArm-v1:
+  <<: *default
+  normalize: "{'norm_obs': True, 'norm_reward': True}"
+  n_timesteps: !!float 2e5
+
+BalArmFixedMass-v1:
+  <<: *default
+  normalize: "{'norm_obs': True, 'norm_reward': True}"
+  n_timesteps: !!float 2e5
+
+BalArmRandom-v1:
+  <<: *default
+  normalize: "{'norm_obs': True, 'norm_reward': True}"
+  n_timesteps: !!float 1.5e5
+
+BalArmRough-v1:
+  <<: *default
+  normalize: "{'norm_obs': True, 'norm_reward': True}"
+  n_timesteps: !!float 3e5

@@ -28,3 +28,19 @@ BalArmRandom-v0:
 BalArmRough-v0:
   <<: *default
   n_timesteps: !!float 3e5
+
+BalArm-v1:
+  <<: *default
+  n_timesteps: !!float 2e5
+
+BalArmFixedMass-v1:
+  <<: *default
+  n_timesteps: !!float 2e5
+
+BalArmRandom-v1:
+  <<: *default
+  n_timesteps: !!float 3e5
+
+BalArmRough-v1:
+  <<: *default
+  n_timesteps: !!float 3e5

@@ -65,7 +65,7 @@ class Hybrid:
         return a, None
 
 
-def diagnose(student_path: str, env_id: str = "BalArmRandom-v0", episodes: int = 30, seed: int = 600_000,
+def diagnose(student_path: str, env_id: str = "BalArmRandom-v1", episodes: int = 30, seed: int = 600_000,
              teacher_kwargs: dict[str, Any] | None = None,
              env_kwargs: dict[str, Any] | None = None, trust: bool | None = None) -> list[dict[str, Any]]:
     """Harness scores (mean RMS pitch, after 1 s, return, failures) of the student, the teacher and the two
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="balarm diagnose", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("student", help="a saved student (directory with model.zip and vecnormalize.pkl)")
-    ap.add_argument("--env", default="BalArmRandom-v0")
+    ap.add_argument("--env", default="BalArmRandom-v1")
     ap.add_argument("--episodes", type=pos_int, default=30)
     ap.add_argument("--seed", type=nonneg_int, default=600_000)
     ap.add_argument("--teacher-kwargs", type=json_object, default="{}", help="JSON object of the teacher's options")

@@ -224,8 +224,14 @@ class BalArmEnv(BalArmBaseEnv):
     <observation table>
 
     ## Rewards
-    `r = −(w_pitch·(θ/θ_scale)² + w_bounce·(Δy/y_scale)² + w_torque·(τ3/τ_max)² + w_valve·u²) − failure`,
-    with `failure = failure_penalty` on the step that ends the episode by failure, else 0. `info` carries
+    `r = −(w_pitch·(θ/θ_scale)² + w_bounce·min((Δy/y_scale)², (bounce_cap/y_scale)²) + w_torque·(τ3/τ_max)² +
+    w_valve·u²) − failure`, with `failure = failure_penalty + failure_horizon·b` on the step that ends the
+    episode by failure, else 0. `b = w_pitch·(pitch_limit/θ_scale)² + w_bounce·(bounce_cap/y_scale)² +
+    w_torque + w_valve` is the most a step can cost while the base stays within the pitch limit (6875.02 with
+    the defaults). In v1 `failure_horizon` is 1000, the time limit, and `bounce_cap` 5 mm (above every
+    surviving episode's bounce measured, about 4 mm at most): a failed episode returns less than −1000·b, a
+    surviving one more, so ending an episode early never pays, and a surviving episode's return is the same
+    as in v0. In v0 the failure costs `failure_penalty` (100) alone and the bounce term has no cap. `info` carries
     each part: `reward_pitch`, `reward_bounce`, `reward_torque`, `reward_valve`, `reward_failure`; they
     sum to the reward. With the defaults, the passive arm on the paper's scenario costs about 0.9 per step at the start (0.27 per step over the whole episode)
     (its static pitch is about −1.9 mrad).
@@ -282,6 +288,8 @@ class BalArmEnv(BalArmBaseEnv):
     | `bounce_scale` | float | 2e-5 | y_scale [m] |
     | `pitch_limit` | float | 0.05 | termination threshold on |θ| [rad] |
     | `failure_penalty` | float | 100.0 | reward subtracted on a failure |
+    | `bounce_cap` | float or None | None | the bounce term's cap [m] (Rewards); the v1 ids register 5e-3 (v0: None, no cap) |
+    | `failure_horizon` | int | 0 | a failure also costs this many control steps at the bound `b` of a step's cost (Rewards); the v1 ids register 1000, their time limit (v0: 0); 0–10⁷ steps. Set it to the episode's length when you change `max_episode_steps` |
     | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
     | `observe_commands` | int | 0 | with `observe_action=True`: append the last k commands sent (2 entries each, newest first; 0–10): under an `action_delay` a memoryless policy then sees what is still queued |
@@ -319,6 +327,12 @@ class BalArmEnv(BalArmBaseEnv):
     Pushes add to the pitch moment on the base; the error torque `t_arms` stays the arms' moment alone.
 
     ## Version History
+    - v1: a failure also costs `failure_horizon=1000` steps at the bound of a step's cost, the bounce term
+      capped at `bounce_cap=5e-3` m so that the bound is one (Rewards): under v0 a crash within tens of
+      steps scored above the passive arm's whole episode on about half the random tasks, so a
+      return-maximising agent had reason to crash early. Every surviving episode whose bounce stays within
+      5 mm (every one measured), and so every benchmark number of a controller that never fails, is the same
+      as in v0.
     - v0: initial version. Within v0 (no change of the dynamics, the observation or any valid
       episode's reward): diverged states end with `failure_code` 3 and the failure penalty as their
       reward (before: a reward of about −1e11); tasks that the integrator cannot run stably are refused
@@ -367,6 +381,7 @@ class BalArmFixedMassEnv(BalArmBaseEnv):
     As `BalArm-v0` (`valve_mode` has no effect: `params.max_flow` is set to 0).
 
     ## Version History
+    - v1: the failure's cost as in `BalArm-v1`.
     - v0: initial version; `info` changed as in `BalArm-v0`'s history.
     """
 
@@ -423,6 +438,7 @@ class BalArmRandomEnv(BalArmBaseEnv):
     | `task_ranges` | RandomTaskRanges or dict | `RandomTaskRanges()` | the distribution above |
 
     ## Version History
+    - v1: the failure's cost as in `BalArm-v1`.
     - v0: initial version; `info` changed as in `BalArm-v0`'s history.
     """
 
@@ -480,6 +496,7 @@ class BalArmRoughEnv(BalArmRandomEnv):
     | `condition_scale` | float | 1.0 | multiplies every top level above (0: `BalArmRandom-v0`'s ideal plant; the delay's top is rounded to whole steps); range 0–5: at 5 the delay's top is the queue's 10 steps, and every draw stays inside its keyword's range |
 
     ## Version History
+    - v1: the failure's cost as in `BalArm-v1`.
     - v0: initial version. Within v0: `condition_scale` is refused above 5 (before: above 5 a delay beyond the
       queue's 10 slots could be drawn, which corrupted the episode or crashed the process).
     """
@@ -490,8 +507,8 @@ class BalArmRoughEnv(BalArmRandomEnv):
                  task_ranges: RandomTaskRanges | dict[str, Any] | None = None, **kwargs: Any) -> None:
         fixed = sorted(k for k in kwargs if k in CONDITION_KEYWORDS)
         if fixed:
-            raise ValueError(f"BalArmRough-v0 draws {fixed} per episode (condition_scale scales the levels); "
-                             "for fixed levels use BalArmRandom-v0 with those keywords")
+            raise ValueError(f"BalArmRough draws {fixed} per episode (condition_scale scales the levels); "
+                             "for fixed levels use BalArmRandom-v1 with those keywords")
         self.rough = RoughLevels(scale=condition_scale)
         super().__init__(render_mode, task_ranges=task_ranges, **kwargs)
 

@@ -30,8 +30,8 @@ Array = K.Array
 # (MAX_ACTION_DELAY, the delay queue's slots, and every condition's range: .conditions.CONDITION_RANGES)
 
 # compiled config array layout
-_C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN = range(8)
-_C_PREV = 8  # then len(PREVIEW_TIMES) horizons
+_C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN, _C_BCAP = range(9)   # (_C_BCAP: (cap/y_scale)², inf)
+_C_PREV = 9  # then len(PREVIEW_TIMES) horizons
 _C_NCMD = _C_PREV + len(PREVIEW_TIMES)   # observe_commands
 _C_GROUND = _C_NCMD + 1   # observe_ground: where the ground's entries start (0: not observed)
 NC = _C_GROUND + 1   # (the real conditions' levels are per row: BatchEngine's R_* slots)
@@ -65,6 +65,14 @@ def _sensor_sigmas(name: str, v: object) -> np.ndarray:
     return sig
 
 
+def _failure_horizon(h: object) -> int:
+    """failure_horizon as an int; ValueError naming the keyword for a bad one."""
+    if isinstance(h, (bool, np.bool_)) or not isinstance(h, (int, np.integer)) or not 0 <= h <= 10**7:
+        raise ValueError(f"failure_horizon must be a whole number of control steps from 0 to 10**7 (the v1 ids "
+                         f"use their time limit, 1000), got {h!r}")
+    return int(h)
+
+
 def _observed_commands(k: object, observe_action: bool) -> int:
     """observe_commands as an int; ValueError naming the keyword (and the fix) for a bad one."""
     if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_COMMANDS:
@@ -89,6 +97,8 @@ class EnvConfig:
     bounce_scale: float = 2e-5
     pitch_limit: float = 0.05
     failure_penalty: float = 100.0
+    failure_horizon: int = 0
+    bounce_cap: float | None = None
     substep: float = DEFAULT_SUBSTEP
     observe_action: bool = False
     observe_commands: int = 0
@@ -130,6 +140,10 @@ class EnvConfig:
             _nonneg(name, getattr(self, name))
         for name in ("pitch_scale", "bounce_scale", "pitch_limit", "substep"):
             _positive(name, getattr(self, name))
+        object.__setattr__(self, "failure_horizon", _failure_horizon(self.failure_horizon))
+        if self.bounce_cap is not None:
+            _positive("bounce_cap", self.bounce_cap)
+            object.__setattr__(self, "bounce_cap", float(self.bounce_cap))
         if not isinstance(self.observe_action, (bool, np.bool_)):
             raise TypeError(f"observe_action must be True or False, got {self.observe_action!r}")
         object.__setattr__(self, "observe_commands", _observed_commands(self.observe_commands, self.observe_action))
@@ -156,6 +170,24 @@ class EnvConfig:
         _in_range("push_torque", self.push_torque)
 
     @property
+    def step_cost_bound(self) -> float:
+        """The most a step can cost while the pitch stays within ``pitch_limit``:
+        ``pitch_weight·(pitch_limit/pitch_scale)² + bounce_weight·(bounce_cap/bounce_scale)² + torque_weight +
+        valve_weight`` (6875.02 with the v1 ids' defaults). Without a ``bounce_cap`` (v0) the bounce term has
+        no bound and is left out."""
+        bounce = 0.0 if self.bounce_cap is None else self.bounce_weight * (self.bounce_cap / self.bounce_scale) ** 2
+        return (self.pitch_weight * (self.pitch_limit / self.pitch_scale) ** 2 + bounce + self.torque_weight
+                + self.valve_weight)
+
+    @property
+    def failure_cost(self) -> float:
+        """What a failure costs on the step that ends the episode: ``failure_penalty`` plus ``failure_horizon``
+        steps at :attr:`step_cost_bound`. With ``failure_horizon`` at least the episode's length (the v1 ids:
+        1000, their time limit, and ``bounce_cap``) a failed episode returns less than
+        ``-failure_horizon·step_cost_bound``, which every surviving episode's return stays above."""
+        return self.failure_penalty + self.failure_horizon * self.step_cost_bound
+
+    @property
     def n_substeps(self) -> int:
         return round(DEFAULT_DT / self.substep)
 
@@ -179,7 +211,8 @@ class EnvConfig:
         a[_C_PS], a[_C_YS] = self.pitch_scale, self.bounce_scale
         a[_C_WP], a[_C_WB], a[_C_WT], a[_C_WV] = (self.pitch_weight, self.bounce_weight, self.torque_weight,
                                                   self.valve_weight)
-        a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_penalty
+        a[_C_PLIM], a[_C_FPEN] = self.pitch_limit, self.failure_cost
+        a[_C_BCAP] = math.inf if self.bounce_cap is None else (self.bounce_cap / self.bounce_scale) ** 2
         a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
         a[_C_NCMD] = self.observe_commands
         a[_C_GROUND] = obs_size(self.observe_action, self.observe_commands) if self.observe_ground else 0

@@ -9,7 +9,7 @@ batch of one; the vector environment is a batch of N. Neither has physics of its
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any, SupportsInt
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -17,8 +17,10 @@ from .._jit import njit
 from ..physics import DEFAULT_DT, Equilibrium, static_equilibrium
 from ..physics import kernel as K
 from ..physics.model import check_substep
+from .condition_step import _add_sensor_noise, _delayed, _push_arrival, _sent, _start_conditions
 from .conditions import N_SENSORS, ROAD_SAMPLES, Levels, disturbance_row
 from .config import (
+    _C_BCAP,
     _C_FPEN,
     _C_GROUND,
     _C_NCMD,
@@ -30,7 +32,6 @@ from .config import (
     _C_WT,
     _C_WV,
     _C_YS,
-    MAX_ACTION_DELAY,
     EnvConfig,
     Task,
 )
@@ -38,7 +39,6 @@ from .observation import (
     ALL_HIGH,
     ALL_LOW,
     ALL_SCALES,
-    MAX_COMMANDS,
     NOBS_ACTION,
     NOBS_ALL,
     O_ARM_FORCE,
@@ -68,6 +68,60 @@ from .observation import (
     PREVIEW_TIMES,
 )
 from .road_sensor import observe_ground
+from .rows import (
+    DIVERGED_BOUNCE,
+    DIVERGED_PITCH,
+    DIVERGED_RATE,
+    FAILURE_DIVERGED,
+    FAILURE_NON_FINITE,
+    FAILURE_NONE,
+    FAILURE_PITCH_LIMIT,
+    FAILURES,
+    I_ARM_FORCE,
+    I_BOUNCE,
+    I_FLUID,
+    I_OPENING,
+    I_PITCH,
+    I_Q3,
+    I_Q3_RATE,
+    I_T_ARMS,
+    I_T_COMP,
+    I_T_MAIN,
+    I_TAU1,
+    I_TAU2,
+    I_TAU3,
+    I_TIME,
+    INFO_KEYS,
+    NR,
+    NRW,
+    R_ACT,
+    R_BSIG,
+    R_CMDS,
+    R_DELAY,
+    R_GROUND,
+    R_INFO,
+    R_LAG,
+    R_OBS,
+    R_QHEAD,
+    R_QUEUE,
+    R_RANDOM,
+    R_REWARD,
+    R_S,
+    R_SEED,
+    R_SIG,
+    R_STATUS,
+    R_T,
+    R_TAUA,
+    R_X,
+    R_Y0,
+    REWARD_PARTS,
+    RW_BOUNCE,
+    RW_FAILURE,
+    RW_PITCH,
+    RW_TORQUE,
+    RW_VALVE,
+    failure_name,
+)
 
 if TYPE_CHECKING:
     from concurrent.futures import ThreadPoolExecutor
@@ -80,90 +134,6 @@ __all__ = ["EnvConfig", "Task", "BatchEngine", "OBS_NAMES", "OBS_INDEX", "OBS_SC
 
 # compiled helpers called only from compiled code: no Python wrapper to build (a faster cold compile)
 _internal = njit(cache=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
-
-# the reward's named parts (they sum to the reward); the compiled step writes them by these indices
-REWARD_PARTS = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve", "reward_failure")
-RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE, RW_FAILURE = range(len(REWARD_PARTS))
-NRW = len(REWARD_PARTS)
-# info["failure_code"] k means FAILURES[k]: 0 none, 1 |pitch| > pitch_limit, 2 non-finite state, 3 diverged;
-FAILURES = ("", "pitch_limit", "non_finite", "diverged")   # the codes by name: what a row's R_STATUS holds
-FAILURE_NONE, FAILURE_PITCH_LIMIT, FAILURE_NON_FINITE, FAILURE_DIVERGED = range(len(FAILURES))
-
-
-def failure_name(code: SupportsInt) -> str:
-    """The name of an ``info["failure_code"]`` (``""`` for none), e.g. ``failure_name(1) == "pitch_limit"``."""
-    return FAILURES[int(code)]
-
-
-# a state beyond these has left the model's physical range (the linear half car, one arm turn): "diverged"
-DIVERGED_PITCH = 0.5 * math.pi   # [rad]
-DIVERGED_BOUNCE = 1.0            # deviation from the static bounce [m]
-DIVERGED_RATE = 1e4              # any rate [m/s, rad/s]
-
-
-# ---- the engine's row layout: one float64 row per env (one array crosses into compiled code) ----
-INFO_KEYS = (*REWARD_PARTS, "pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening",
-             "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time")
-R_X = 0                                   # physics state (kernel layout), NX
-R_T = R_X + K.NX                          # time [s]
-R_Y0 = R_T + 1                            # static bounce of the task's start [m]
-R_ACT = R_Y0 + 1                          # normalised action [tau3/tau_max, valve], 2
-R_S = R_ACT + 2                           # sensors (kernel layout), NS
-R_STATUS = R_S + K.NS                     # index into FAILURES: the FAILURE_* codes (0 ok)
-R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
-R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
-R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows its part)
-R_SEED = R_OBS + NOBS_ALL                 # the episode's noise seed, an integer < 2**53 (splitmix64 key)
-R_CTR = R_SEED + 1                        # draws made from it so far (splitmix64 counter)
-R_TAUA = R_CTR + 1                        # the applied torque [N m] (with torque_lag: the lag's state)
-R_QHEAD = R_TAUA + 1                      # action_delay queue: the slot of the oldest command
-R_QUEUE = R_QHEAD + 1                     # the queue: MAX_ACTION_DELAY (torque, valve) pairs, action_delay in use
-R_BIAS = R_QUEUE + 2 * MAX_ACTION_DELAY   # the episode's sensor bias [scaled units], N_SENSORS
-R_RANDOM = R_BIAS + N_SENSORS             # the episode's levels (conditions.Levels): 1.0 if it draws (noise, bias)
-R_DELAY = R_RANDOM + 1                    # action_delay [control steps]
-R_LAG = R_DELAY + 1                       # torque_lag [s]
-R_SIG = R_LAG + 1                         # sensor_noise per sensor entry [scaled units], N_SENSORS
-R_BSIG = R_SIG + N_SENSORS                # sensor_bias per sensor entry [scaled units], N_SENSORS
-R_GROUND = R_BSIG + N_SENSORS             # the ground's height under the base COM now [m] (0 on a still ground)
-R_CMDS = R_GROUND + 1                     # the last observe_commands (torque, valve) commands sent, newest first
-NR = R_CMDS + 2 * MAX_COMMANDS
-
-# info block entries after the reward parts, by name
-(I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
- I_ARM_FORCE, I_TIME) = range(NRW, len(INFO_KEYS))
-
-
-# splitmix64 (Steele, Lea & Flood 2014), counter-based: draw c of a row is the mix of key + c * golden
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
-
-
-@_internal
-def _uniform(row: Array) -> float:
-    """The row's next uniform draw in (0, 1]: splitmix64 of its seed (R_SEED) and counter (R_CTR)."""
-    c = row[R_CTR] + 1.0
-    row[R_CTR] = c
-    z = np.uint64(row[R_SEED]) + np.uint64(c) * _GOLDEN
-    z = (z ^ (z >> np.uint64(30))) * _MIX1
-    z = (z ^ (z >> np.uint64(27))) * _MIX2
-    z = z ^ (z >> np.uint64(31))
-    return (float(z >> np.uint64(11)) + 1.0) * 1.1102230246251565e-16   # (top 53 bits + 1) / 2**53
-
-
-@_internal
-def _normal_pair(row: Array) -> tuple[float, float]:
-    """Two independent standard normal draws from the row's generator (Box-Muller: two uniforms)."""
-    r = math.sqrt(-2.0 * math.log(_uniform(row)))
-    a = 2.0 * math.pi * _uniform(row)
-    return r * math.cos(a), r * math.sin(a)
-
-
-@_internal
-def _normal(row: Array) -> float:
-    """A standard normal draw from the row's generator (one of a Box-Muller pair)."""
-    return _normal_pair(row)[0]
-
 
 @_internal
 def _bounce(row: Array) -> float:
@@ -209,22 +179,15 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array, 
     n_cmd = int(C[_C_NCMD])
     for j in range(2 * n_cmd):
         o[O_CMDS + j] = row[R_CMDS + j]
-    noisy = row[R_RANDOM] != 0.0
-    spare = 0.0
-    have = False   # (each Box-Muller pair serves two noisy entries)
+    if row[R_RANDOM] != 0.0:   # (the sensor entries with their noise and bias; the rest below, as without)
+        _add_sensor_noise(row, o)
+        first = N_SENSORS
+    else:
+        first = 0
+    for j in range(first, NOBS_ACTION + 2 * n_cmd):
+        o[j] = o[j] / ALL_SCALES[j]
     for j in range(NOBS_ACTION + 2 * n_cmd):
-        v = o[j] / ALL_SCALES[j]
-        if noisy and j < N_SENSORS:
-            v += row[R_BIAS + j]
-            if row[R_SIG + j] > 0.0:
-                if have:
-                    z = spare
-                    have = False
-                else:
-                    z, spare = _normal_pair(row)
-                    have = True
-                v += row[R_SIG + j] * z
-        o[j] = min(max(v, lo[j]), hi[j])
+        o[j] = min(max(o[j], lo[j]), hi[j])
     start = int(C[_C_GROUND])   # (0: no ground entries; else the entries before them)
     if start > 0:
         observe_ground(o[start:], t, p, C, lo, hi, d)
@@ -258,7 +221,7 @@ def _reward(row: Array, u: float, C: Array) -> None:
     th = row[R_X + K.X_TH] / C[_C_PS]
     dy = _bounce(row) / C[_C_YS]
     terms[RW_PITCH] = -C[_C_WP] * th * th
-    terms[RW_BOUNCE] = -C[_C_WB] * dy * dy
+    terms[RW_BOUNCE] = -C[_C_WB] * min(dy * dy, C[_C_BCAP])   # (bounce_cap; inf without: dy², bit for bit)
     terms[RW_TORQUE] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
     terms[RW_VALVE] = -C[_C_WV] * u * u
     terms[RW_FAILURE] = 0.0
@@ -278,64 +241,20 @@ def _sum_reward(row: Array) -> None:
 
 
 @_internal
-def _start_conditions(row: Array, tau: float, delay: int, n_cmd: int) -> None:
-    """At a reset: the delay queue and the observed commands full of the holding action (valve 0), the lag's
-    torque at the holding torque tau, the episode's sensor bias drawn (its seed's first draws). Each block is
-    written through its own view: under NUMBA_BOUNDSCHECK a write past its slots is an IndexError."""
-    queue = row[R_QUEUE:R_QUEUE + 2 * MAX_ACTION_DELAY]
-    for j in range(delay):
-        queue[2 * j] = row[R_ACT]
-        queue[2 * j + 1] = 0.0
-    cmds = row[R_CMDS:R_CMDS + 2 * MAX_COMMANDS]
-    for j in range(n_cmd):
-        cmds[2 * j] = row[R_ACT]
-        cmds[2 * j + 1] = 0.0
-    row[R_QHEAD] = 0.0
-    row[R_TAUA] = tau
-    row[R_CTR] = 0.0
-    if row[R_RANDOM] != 0.0:
-        bias = row[R_BIAS:R_BIAS + N_SENSORS]
-        for j in range(N_SENSORS):
-            bias[j] = row[R_BSIG + j] * _normal(row) if row[R_BSIG + j] > 0.0 else 0.0
-
-
-@_internal
-def _push_arrival(row: Array, d: Array, dt: float) -> None:
-    """Pushes: while no pulse acts, a new one starts at this step with probability rate * dt, its peak
-    normal with the push level's standard deviation (draws from the row's generator)."""
-    t = row[R_T]
-    if t < d[K.D_PUSH_T0] + d[K.D_PUSH_W]:
-        return
-    d[K.D_PUSH_A] = 0.0
-    if _uniform(row) <= d[K.D_PUSH_RATE] * dt:
-        d[K.D_PUSH_T0] = t
-        d[K.D_PUSH_A] = d[K.D_PUSH_SIG] * _normal(row)
-
-
-@_internal
-def _sent(row: Array, a0: float, a1: float, n_cmd: int) -> None:
-    """The command (a0, a1) becomes the newest of the row's n_cmd observed commands (none: nothing)."""
-    if n_cmd == 0:
-        return
-    cmds = row[R_CMDS:R_CMDS + 2 * MAX_COMMANDS]   # (its own view: see _start_conditions)
-    for j in range(n_cmd - 1, 0, -1):
-        cmds[2 * j] = cmds[2 * j - 2]
-        cmds[2 * j + 1] = cmds[2 * j - 1]
-    cmds[0] = a0
-    cmds[1] = a1
-
-
-@_internal
-def _delayed(row: Array, a0: float, a1: float, delay: int) -> tuple[float, float]:
-    """The command (a0, a1) joins the row's queue of delay commands; returns the oldest, which it replaces."""
-    h = int(row[R_QHEAD])
-    queue = row[R_QUEUE:R_QUEUE + 2 * MAX_ACTION_DELAY]   # (its own view: see _start_conditions)
-    c0 = queue[2 * h]
-    c1 = queue[2 * h + 1]
-    queue[2 * h] = a0
-    queue[2 * h + 1] = a1
-    row[R_QHEAD] = float((h + 1) % delay)
-    return c0, c1
+def _physical_status(row: Array) -> int:
+    """FAILURE_NON_FINITE if the row's state or sensors are not finite, FAILURE_DIVERGED if the state left
+    the model's physical range (DIVERGED_*), else FAILURE_NONE."""
+    for j in range(K.NX):
+        if not math.isfinite(row[R_X + j]):
+            return FAILURE_NON_FINITE
+    for j in range(K.NS):
+        if not math.isfinite(row[R_S + j]):
+            return FAILURE_NON_FINITE
+    if (abs(row[R_X + K.X_TH]) > DIVERGED_PITCH or abs(row[R_X + K.X_Y] - row[R_Y0]) > DIVERGED_BOUNCE
+            or abs(row[R_X + K.X_YD]) > DIVERGED_RATE or abs(row[R_X + K.X_THD]) > DIVERGED_RATE
+            or abs(row[R_X + K.X_Q3D]) > DIVERGED_RATE):
+        return FAILURE_DIVERGED
+    return FAILURE_NONE
 
 
 @njit(cache=True)
@@ -385,7 +304,8 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
         else:
             a0 = min(max(row[R_ACT], -1.0), 1.0)
             a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
-            _sent(row, a0, a1, n_cmd)
+            if n_cmd > 0:
+                _sent(row, a0, a1, n_cmd)
             if delay > 0:
                 a0, a1 = _delayed(row, a0, a1, delay)
             row[R_ACT] = a0
@@ -401,7 +321,8 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             row[R_TAUA] = row[R_S + K.S_TAU3]
         # bounce is measured from the ground under the base COM (a displacement sensor's and the springs' view;
         # pitch stays absolute): kernel.ground_under, 0.0 on a still ground
-        row[R_GROUND] = K.ground_under(d, row[R_T], p)
+        still = d[K.D_SPEED] == 0.0 and d[K.D_OFF1] == 0.0 and d[K.D_OFF2] == 0.0   # (no call for the ideal plant)
+        row[R_GROUND] = 0.0 if still else K.ground_under(d, row[R_T], p)
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0
@@ -410,19 +331,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             _observe(row, plans[i], p, C, lo, hi, d)
             _info(row)
             continue
-        status = FAILURE_NONE
-        for j in range(K.NX):
-            if not math.isfinite(row[R_X + j]):
-                status = FAILURE_NON_FINITE
-        for j in range(K.NS):
-            if not math.isfinite(row[R_S + j]):
-                status = FAILURE_NON_FINITE
-        if status == FAILURE_NONE and (abs(row[R_X + K.X_TH]) > DIVERGED_PITCH
-                                       or abs(row[R_X + K.X_Y] - row[R_Y0]) > DIVERGED_BOUNCE
-                                       or abs(row[R_X + K.X_YD]) > DIVERGED_RATE
-                                       or abs(row[R_X + K.X_THD]) > DIVERGED_RATE
-                                       or abs(row[R_X + K.X_Q3D]) > DIVERGED_RATE):
-            status = FAILURE_DIVERGED
+        status = _physical_status(row)
         if status != FAILURE_NONE:
             row[R_STATUS] = status
             for j in range(NRW):
@@ -433,6 +342,9 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
         _reward(row, u, C)
         _observe(row, plans[i], p, C, lo, hi, d)
         _info(row)
+
+
+_LEVELS_END = R_BSIG + N_SENSORS   # the level slots (and the step's own, between them) end here
 
 
 class BatchEngine:
@@ -469,6 +381,8 @@ class BatchEngine:
         self.dt = DEFAULT_DT
         self.n_sub = config.n_substeps
         self._cache: dict[Task, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._fixed_levels: Levels | None = None   # (_level_rows' cache)
+        self._fixed_rows = (np.zeros(0), np.zeros(0))
         self._views()
 
     def _views(self) -> None:
@@ -536,16 +450,30 @@ class BatchEngine:
         self.levels[i] = lv
         b = self.B[i]
         b[:] = row
+        slots, d = self._level_rows(lv, seed)
+        b[R_RANDOM:_LEVELS_END] = slots   # (R_GROUND .. R_QHEAD among them, 0: the step and the reset set them)
         b[R_SEED] = float(seed)
-        b[R_RANDOM] = 1.0 if lv.random else 0.0
-        b[R_DELAY] = lv.action_delay
-        b[R_LAG] = lv.torque_lag
-        b[R_SIG:R_SIG + N_SENSORS] = lv.sensor_noise
-        b[R_BSIG:R_BSIG + N_SENSORS] = lv.sensor_bias
-        self.D[i] = disturbance_row(lv, seed, self.D.shape[1])
+        self.D[i] = d
         self.plans[i] = plan
         self.P[i] = p
         env_step_rows(self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, 0, i, i + 1)
+
+    def _level_rows(self, lv: Levels, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """(the row's level slots, R_RANDOM .. R_LAG and R_SIG .. R_BSIG + N_SENSORS, the disturbance row) of
+        levels lv under seed; those of the config's own levels, when they draw nothing seed-dependent (no
+        road), from a cache (a reset of the ideal plant then costs no more than before the conditions)."""
+        if lv is self._fixed_levels:
+            return self._fixed_rows
+        slots = np.zeros(_LEVELS_END - R_RANDOM)
+        slots[0] = 1.0 if lv.random else 0.0
+        slots[R_DELAY - R_RANDOM] = lv.action_delay
+        slots[R_LAG - R_RANDOM] = lv.torque_lag
+        slots[R_SIG - R_RANDOM:R_SIG - R_RANDOM + N_SENSORS] = lv.sensor_noise
+        slots[R_BSIG - R_RANDOM:] = lv.sensor_bias
+        rows = (slots, disturbance_row(lv, seed, self.D.shape[1]))
+        if lv is self.config.levels and not lv.moving:
+            self._fixed_levels, self._fixed_rows = lv, rows
+        return rows
 
     def _step_threaded(self, k: int) -> bool:
         """Split the rows into k contiguous ranges: k - 1 run on a persistent thread pool, one here.

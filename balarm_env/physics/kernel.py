@@ -800,17 +800,41 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
     target = valve_target(u, p)
     if p[P_TAUV] == 0.0 and n_sub > 0:   # instantaneous valves: the opening is the command
         x[X_OPEN] = target
-    xs = _state(x)
-    # (n_sub = 0 runs no substep and reaches the one sensor call below: each call site here is a copy of
-    # the arm terms in the compiled code)
+    # The ideal plant (no lag; a flat, still ground; no push acting) runs its own compiled copy of the
+    # substeps, with no ground, push or lag work in it: the same bits (x - 0.0 is x), about a fifth faster.
+    ideal = (lag == 0.0 and d[D_SPEED] == 0.0 and d[D_PUSH_A] == 0.0 and d[D_OFF1] == 0.0
+             and d[D_OFF2] == 0.0)
+    t_end = t + dt if n_sub > 0 else t
+    if ideal:
+        xs, finite, tau_end, pp, gr = _substeps(_state(x), t, t_end, tau3, target, plan, p, fr, dt, n_sub, tau3_start,
+                                                lag, d, False)
+    else:
+        xs, finite, tau_end, pp, gr = _substeps(_state(x), t, t_end, tau3, target, plan, p, fr, dt, n_sub, tau3_start,
+                                                lag, d, True)
+    for i in range(NX):
+        x[i] = xs[i]
+    if not finite:
+        pp = _plan_point(plan, t_end, p)
+        gr = _ground(d, t_end, p)
+    _write_sensors(xs, pp, fr, tau_end, p, s, gr)   # (one call site: each is a copy of the arm terms)
+    return t_end
+
+
+@_inlined
+def _substeps(xs: State, t: float, t_end: float, tau3: float, target: float, plan: Array, p: Array, fr: Frame,
+              dt: float, n_sub: int, tau3_start: float, lag: float, d: Array,
+              disturbed: bool) -> tuple[State, bool, float, PlanPoint, Ground]:
+    """The n_sub RK4 substeps of :func:`step_system` from state tuple xs at time t to t_end: (the state at
+    the end, whether it stayed finite, the applied torque, the plan point and the ground at the end).
+    ``disturbed`` is a constant at each call site: False compiles the ideal plant's copy (flat ground, no
+    push, no lag), True the general one."""
     h = dt / n_sub if n_sub > 0 else 0.0
     hh = 0.5 * h
     h6 = h / 6.0
-    t_end = t + dt if n_sub > 0 else t
     pp0 = _plan_point(plan, t, p)
-    gr0 = _ground(d, t, p)
+    gr0 = _ground(d, t, p) if disturbed else _flat()
     finite = True
-    lagged = lag > 0.0
+    lagged = disturbed and lag > 0.0
     dtau = tau3_start - tau3
     # the lag's decay over half a substep; its powers give the applied torque at every stage time
     decay = math.exp(-hh / lag) if lagged else 0.0
@@ -821,40 +845,40 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
         t1 = t_end if k == n_sub - 1 else t0 + h
         pp_mid = _next_plan_point(plan, t_mid, pp0, p)
         pp_end = _next_plan_point(plan, t1, pp_mid, p)
-        gr_mid = _ground(d, t_mid, p)
-        gr_end = _ground(d, t1, p)
-        if lagged:
-            tau_a = tau3 + dtau
-            dtau *= decay
-            tau_m = tau3 + dtau
-            dtau *= decay
-            tau_e = tau3 + dtau
-        # the four RK4 stages: one call site of the right-hand side, so it is compiled into this loop once
         stage_pp = (pp0, pp_mid, pp_mid, pp_end)
-        stage_gr = (gr0, gr_mid, gr_mid, gr_end)
-        stage_tau = (tau_a, tau_m, tau_m, tau_e)
         ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         xi = xs
-        for stage in range(4):
-            slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p, stage_gr[stage])   # (not k)
-            ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
-            xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
+        if disturbed:
+            gr_mid = _ground(d, t_mid, p)
+            gr_end = _ground(d, t1, p)
+            if lagged:
+                tau_a = tau3 + dtau
+                dtau *= decay
+                tau_m = tau3 + dtau
+                dtau *= decay
+                tau_e = tau3 + dtau
+            # the four RK4 stages: one call site of the right-hand side, so it is compiled into this loop once
+            stage_gr = (gr0, gr_mid, gr_mid, gr_end)
+            stage_tau = (tau_a, tau_m, tau_m, tau_e)
+            for stage in range(4):
+                slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p, stage_gr[stage])   # (not k)
+                ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
+                xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
+            gr0 = gr_end
+        else:
+            for stage in range(4):
+                slope = _rhs(xi, stage_pp[stage], fr, tau3, target, p, _flat())
+                ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
+                xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
         xs = _axpy(xs, h6, ksum)
         xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
         pp0 = pp_end
-        gr0 = gr_end
         if not (math.isfinite(xs[0]) and math.isfinite(xs[1]) and math.isfinite(xs[2])
                 and math.isfinite(xs[3]) and math.isfinite(xs[4]) and math.isfinite(xs[5])):
             finite = False
             break
-    for i in range(NX):
-        x[i] = xs[i]
     tau_end = tau_e if lagged and n_sub > 0 else tau3_start   # (the caller's carry reads it from the sensors)
-    if not finite:
-        pp0 = _plan_point(plan, t_end, p)
-        gr0 = _ground(d, t_end, p)
-    _write_sensors(xs, pp0, fr, tau_end, p, s, gr0)
-    return t_end
+    return xs, finite, tau_end, pp0, gr0
 
 
 @njit(cache=True)

@@ -11,7 +11,7 @@ from .solver import DT
 __all__ = ["benchmark", "demo_table", "main"]
 
 
-def benchmark(steps: int = 300, env_id: str = "BalArm-v0", seed: int = 0,
+def benchmark(steps: int = 300, env_id: str = "BalArm-v1", seed: int = 0,
               names: Sequence[str] = ("mpc", "mpc-oracle")) -> dict[str, dict[str, float]]:
     """Milliseconds per control step (the whole ``predict``: estimation, plan fit and one iLQR iteration;
     the reset's iterations and the first steps excluded) over ``steps`` steps of an episode, on one core."""
@@ -68,7 +68,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "balarm mpc-bench") -> i
     ap = argparse.ArgumentParser(prog=prog, description="MPC baselines of BalArm.")
     ap.add_argument("--bench", action="store_true", help="print the time per control step")
     ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--env", default="BalArm-v1")
     ap.add_argument("--demo", action="store_true", help="the MPCs on the paper's scenario and 3 random tasks")
     a = ap.parse_args(argv)
     if a.bench:
