@@ -37,6 +37,7 @@ from balarm_env.evaluation import evaluate, format_table
 
 from . import runguard
 from .policy import resolve_policy
+from .progress import add_flag, bar
 
 TRAINED = Path(__file__).with_name("trained")
 BASELINES = ("passive", "pi-fixed", "pi-hydraulic", "model-based", "mpc", "mpc-oracle", "limit")
@@ -124,16 +125,18 @@ def _row(name: str, env_id: str, episodes: int, seed: int, kwargs: dict | None =
     return r
 
 
-def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True, include_mpc: bool = True,
-        baselines: Sequence[str] = BASELINES, rows: Rows | None = None) -> list[dict]:
-    """Every baseline (of ``baselines``), then (``include_agents``) every shipped agent, and the teacher of a
-    distilled agent where it ran with other options than the ``mpc-oracle`` row's (named ``mpc-oracle
-    key=value``). ``rows``: the rows kept by an earlier, stopped run (:class:`Rows`), reused where alike."""
-    def mpc_episodes(env_id: str, n: int) -> int:   # the slow MPCs on the deterministic task
-        return min(n, MPC_DETERMINISTIC_EPISODES) if env_id == "BalArm-v0" else n
+Job = tuple[list[Any], Callable[[], dict], str | None]   # (a row's key, how to compute it, its teacher's row name)
 
-    rows = Rows() if rows is None else rows
-    results = []
+
+def plan(episodes: dict[str, int], seed: int = 0, include_agents: bool = True, include_mpc: bool = True,
+         baselines: Sequence[str] = BASELINES) -> list[Job]:
+    """The rows to compute, in the table's order: per env every baseline (of ``baselines``), then (``include_agents``)
+    every shipped agent, then the teacher of a distilled agent where it ran with other options than the
+    ``mpc-oracle`` row's (named ``mpc-oracle key=value``)."""
+    def mpc_episodes(env_id: str, n: int) -> int:   # the slow MPCs on the deterministic task
+        return min(n, MPC_DETERMINISTIC_EPISODES) if env_id in ("BalArm-v0", "BalArm-v1") else n
+
+    jobs: list[Job] = []
     for env_id, n in episodes.items():
         for name in baselines:
             if name in (*MPCS, "limit") and not include_mpc:
@@ -142,23 +145,41 @@ def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True, in
             if name == "limit" and env_id not in LIMIT_EPISODES:
                 continue
             k = min(n, LIMIT_EPISODES[env_id]) if name == "limit" else k
-            results.append(rows.get([env_id, name, k, seed], partial(_row, name, env_id, k, seed)))
+            jobs.append(([env_id, name, k, seed], partial(_row, name, env_id, k, seed), None))
         if include_agents:
             teachers = []
             for path in shipped_agents(env_id):
-                r = rows.get([env_id, str(path), n, seed, _model_id(path)],
-                             partial(_row, str(path), env_id, n, seed, None,
-                                     f"{path.name} (agents/trained/{env_id}/{path.name})"))
-                results.append(r)
                 t = teacher_of(path)
-                if t is not None and include_mpc:
-                    r["teacher"] = teacher_name(*t)   # its row's name (ratios compares the agent with it)
-                    if t not in teachers:
-                        teachers.append(t)
+                jobs.append(([env_id, str(path), n, seed, _model_id(path)],
+                             partial(_row, str(path), env_id, n, seed, None,
+                                     f"{path.name} (agents/trained/{env_id}/{path.name})"),
+                             teacher_name(*t) if t is not None and include_mpc else None))
+                if t is not None and include_mpc and t not in teachers:
+                    teachers.append(t)
             for name, kw in teachers:
                 k = mpc_episodes(env_id, n)
-                results.append(rows.get([env_id, name, k, seed, kw],
-                                        partial(_row, name, env_id, k, seed, kw, teacher_name(name, kw))))
+                jobs.append(([env_id, name, k, seed, kw],
+                             partial(_row, name, env_id, k, seed, kw, teacher_name(name, kw)), None))
+    return jobs
+
+
+def run(episodes: dict[str, int], seed: int = 0, include_agents: bool = True, include_mpc: bool = True,
+        baselines: Sequence[str] = BASELINES, rows: Rows | None = None, progress: bool = False) -> list[dict]:
+    """Every row of :func:`plan`. ``rows``: the rows kept by an earlier, stopped run (:class:`Rows`), reused where
+    alike. ``progress``: a bar over the rows on stderr (where it is a terminal: :mod:`agents.progress`)."""
+    rows = Rows() if rows is None else rows
+    jobs = plan(episodes, seed, include_agents, include_mpc, baselines)
+    done = bar(len(jobs), "benchmark", "row", progress)
+    results = []
+    try:
+        for key, compute, teacher in jobs:
+            r = rows.get(key, compute)
+            if teacher is not None:
+                r["teacher"] = teacher   # its row's name (ratios compares the agent with it)
+            results.append(r)
+            done.update()
+    finally:
+        done.close()
     return results
 
 
@@ -282,15 +303,16 @@ def bar_labels(results: list[dict]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def bar_chart(results: list[dict], path: Path) -> None:
+def bar_chart(results: list[dict], path: Path | str) -> None:
+    """One panel per env, stacked (10 inches wide: legible at a page's width), RMS and max pitch per policy."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
     envs = list(dict.fromkeys(r["env"] for r in results))
     text = bar_labels(results)
-    fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4.2), squeeze=False)
-    for ax, env in zip(axes[0], envs):
+    fig, axes = plt.subplots(len(envs), 1, figsize=(10, 3.9 * len(envs)), squeeze=False)
+    for ax, env in zip(axes[:, 0], envs):
         rs = [r for r in results if r["env"] == env]
         names = [r["policy"].split(" (")[0] for r in rs]
         x = np.arange(len(rs))
@@ -304,12 +326,14 @@ def bar_chart(results: list[dict], path: Path) -> None:
                    label=f"target: {TARGETS[env]}× pi-hydraulic RMS")
         for r, xi, v, e in zip(rs, x, rms, rms_e):
             ax.annotate(text[env]["labels"][r["policy"]], (xi - 0.2, v + e), textcoords="offset points",
-                        xytext=(0, 2), ha="center", fontsize=6)
-        ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
-        ax.set_ylabel("pitch [mrad]")
-        ax.set_title(text[env]["title"], fontsize=9)
+                        xytext=(0, 2), ha="center", fontsize=8)
+        ax.set_xticks(x, names, rotation=15, ha="right", fontsize=9)
+        ax.set_ylabel("pitch [mrad], lower is better", fontsize=9)
+        ax.set_title(text[env]["title"], fontsize=10)
         ax.grid(alpha=0.3, axis="y")
-        ax.legend(fontsize=7)
+        ax.margins(y=0.18)
+        ax.tick_params(axis="y", labelsize=9)
+        ax.legend(fontsize=8.5)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -403,6 +427,7 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
                     help="run these envs only (parts of one benchmark can run in parallel, then --merge)")
     ap.add_argument("--merge", nargs="+", default=None, metavar="DIR",
                     help="run nothing: merge the benchmark.json of these --out directories into --out")
+    add_flag(ap)
     a = ap.parse_args(argv)
     out = Path(a.out)
     if a.merge:
@@ -417,7 +442,8 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
         def saved(what: str) -> None:
             state["saved"] = what
         res = run({e: getattr(a, k) for e, k in ENV_EPISODES if e in a.envs}, a.seed, not a.no_agents,
-                  baselines=[b for b in BASELINES if b in a.baselines], rows=Rows(out / PARTIAL, saved=saved))
+                  baselines=[b for b in BASELINES if b in a.baselines], rows=Rows(out / PARTIAL, saved=saved),
+                  progress=not a.no_progress)
     print(write(res, out))
     (out / PARTIAL).unlink(missing_ok=True)     # the outputs are whole: the next run starts afresh
     state["saved"] = f"the benchmark is complete in {out}"

@@ -1,32 +1,37 @@
-"""The ``balarm`` command: one entry point for the project's jobs.
-
-It lives in ``agents`` because it is the top layer: it resolves controller names (``baselines``) and
-saved agents (``agents``) into policies for the harness of ``balarm_env``, which knows neither.
+"""balarm: evaluate, train and study policies for the BalArm environments.
 
     balarm evaluate --policy NAME_OR_PATH --env ID --episodes N --seed S [--env-kwargs JSON]
                     [--policy-kwargs JSON] [--json FILE]
+                                         score a controller or an agent on held-out seeds
     balarm agents                        the shipped agents by name, with their benchmark scores
-    balarm reproduce [--out DIR] [--sensitivity]                     [plot]
-    balarm tune-baselines [--controllers ...]
     balarm video --policy NAME_OR_PATH --env ID [--seed S] [--out FILE.gif|.mp4]   [render]
-    balarm bench [--json FILE]
+    balarm reproduce [--out DIR] [--sensitivity]   the paper's study on the corrected model  [plot]
+    balarm tune-baselines [--controllers ...]      the classical controllers' gain sweep
+    balarm bench [--json FILE]           the environments' speed, against Gymnasium's own
     balarm mpc-bench [--bench] [--demo]  the MPCs' time per control step, and a short table
-    balarm train ... / balarm tune ...   (see agents/)                [train] / [train,tune]
+    balarm train ...                     train a stable-baselines3 agent (PPO, SAC, TD3, TQC) [train]
+    balarm tune ...                      Optuna sweeps over balarm train                      [train,tune]
     balarm distill --out DIR ...         DAgger from an MPC teacher into a plain SB3 policy   [train]
     balarm ensemble RUN ...              students of a distill run merged into one model      [train]
     balarm diagnose STUDENT ...          a student against its teacher and the two hybrids    [train]
-    balarm ship RUN ...                  copy a finished run into agents/trained              [train]
+    balarm ship RUN ...                  make a finished run a shipped agent (by name)        [train]
     balarm benchmark [--out DIR]         every controller and shipped agent on held-out seeds [train]
     balarm compare-figure [--out PNG]    pitch traces of the MPCs and pi-hydraulic            [plot]
     balarm robustness [--policies ...] [--episodes N] [--out DIR] [--figure PNG]
                                          each policy under one real condition at a time       [plot]
 
 NAME_OR_PATH: a controller (passive, pi-fixed, pi-hydraulic, pi-hydraulic-lp, model-based, mpc,
-mpc-oracle), a shipped agent (BalArm-v0/dagger_mpc; `balarm agents`; needs the [train] extra) or the
-path of a saved agent. [extra]: the command needs pip install 'balarm_env[extra]'; the others need
-only the base install. `balarm COMMAND --help` for a command's options.
+mpc-oracle), a shipped agent (BalArm-v0/dagger_mpc; `balarm agents` lists them; needs the [train]
+extra) or the path of a saved agent. [extra]: the command needs pip install 'balarm_env[extra]'; the
+others need only the base install. The first command after an install compiles the physics (about a
+minute, once; it says so). `balarm COMMAND --help` for a command's options; the documentation:
+docs/index.md, or the site `make docs` builds.
 """
 from __future__ import annotations
+
+# (For the code's readers: this module is the top layer, in ``agents``: it resolves controller names
+# (``baselines``) and saved agents (``agents``) into policies for the harness of ``balarm_env``, which knows
+# neither. Its docstring is ``balarm --help``, written for the command's users.)
 
 if __name__ == "__main__":   # python -m agents.cli: SIGINT and SIGTERM first, then this module as agents.cli (its
     # imports included) inside the entry point's frame, so that a stop at any moment is one line (runguard.entry)
@@ -44,12 +49,13 @@ from typing import Any
 
 from . import runguard
 from ._args import json_object, nonneg_int, pos_int, writable_path
+from .progress import NO_PROGRESS_HELP, add_flag, bar
 
 ALGOS = ("ppo", "sac", "td3", "tqc")   # agents.experiment.ALGOS (not imported here: it needs pyyaml, [train])
 
 # The optional modules, by the extra that installs them (pyproject's [project.optional-dependencies]).
 EXTRA_OF = {"yaml": "train", "torch": "train", "stable_baselines3": "train", "sb3_contrib": "train",
-            "tensorboard": "train", "tqdm": "train", "rich": "train", "cloudpickle": "train",
+            "tensorboard": "train", "rich": "train", "cloudpickle": "train",
             "matplotlib": "plot", "pygame": "render", "imageio": "render", "imageio_ffmpeg": "render",
             "optuna": "tune", "psycopg": "tune", "rl_zoo3": "zoo", "pandas": "zoo", "ray": "ray"}
 # What each command needs before it starts (checked up front: no half-done run ends in a traceback).
@@ -116,7 +122,7 @@ def cmd_evaluate(argv: list[str]) -> int:
                     "from beside it), or an RLlib checkpoint")
     ap.add_argument("--algo", default=None, choices=ALGOS,
                     help="algorithm of a saved model (default: from its run's config or from the zip itself)")
-    ap.add_argument("--env", default="BalArm-v0", help="environment id")
+    ap.add_argument("--env", default="BalArm-v1", help="environment id")
     ap.add_argument("--episodes", type=pos_int, default=20)
     ap.add_argument("--seed", type=nonneg_int, default=0, help="episode k uses seed S + k")
     ap.add_argument("--env-kwargs", type=json_object, default={}, help="JSON object of env keyword arguments")
@@ -125,14 +131,21 @@ def cmd_evaluate(argv: list[str]) -> int:
     ap.add_argument("--json", type=writable_path, default=None,
                     help="write the results as JSON to this file (checked before the evaluation runs)")
     ap.add_argument("--trust", action="store_true", help=TRUST_HELP)
+    add_flag(ap)
     a = ap.parse_args(argv)
+    episodes = None
     try:
         gains = policy_kwargs(a.policy_kwargs)
         policy = resolve_policy(a.policy, check_env_id(a.env), gains=gains, algo=a.algo, trust=a.trust)
-        res = evaluate(policy, a.env, a.episodes, a.seed, a.env_kwargs, policy_name=a.policy)
+        episodes = bar(a.episodes, f"{a.policy} on {a.env}", "episode", not a.no_progress)
+        res = evaluate(policy, a.env, a.episodes, a.seed, a.env_kwargs, policy_name=a.policy,
+                       on_episode=lambda m: episodes.update() if episodes is not None else None)
     except (ValueError, TypeError, FileNotFoundError) as e:
         print(f"balarm evaluate: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        if episodes is not None:
+            episodes.close()
     if gains:
         res["policy_kwargs"] = gains
     print(format_table([res]))
@@ -151,7 +164,7 @@ def cmd_video(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="balarm video", description="Write a GIF or MP4 of one episode of a policy.")
     ap.add_argument("--policy", default="pi-hydraulic",
                     help="controller name, shipped agent (BalArm-v0/dagger_mpc) or saved-model path")
-    ap.add_argument("--env", default="BalArm-v0")
+    ap.add_argument("--env", default="BalArm-v1")
     ap.add_argument("--seed", type=nonneg_int, default=0)
     ap.add_argument("--every", type=pos_int, default=4, help="keep every k-th step (100 Hz / k frames per s)")
     ap.add_argument("--out", default="results/episode.gif", help=".gif or .mp4 (mp4 needs imageio-ffmpeg)")
@@ -203,21 +216,42 @@ def cmd_agents(argv: list[str]) -> int:
     return 0
 
 
-def with_stops(name: str, main: Callable[..., int], argv: list[str]) -> int:
+def with_stops(name: str, main: Callable[..., int], argv: list[str],
+               steps: Callable[[list[str]], int | None] | None = None) -> int:
     """``main(argv, progress=...)`` of a ``baselines`` command (a layer that cannot import ``agents``) under the stop
     contract (:func:`runguard.run_command`): the command calls ``progress(point, saved)`` after each unit of work,
-    which records what is saved (the stop's line says it) and is a test point (``runguard.point``)."""
+    which records what is saved (the stop's line says it) and is a test point (``runguard.point``).
+
+    ``steps(argv)``: how many units of work the command will report, for a progress bar over them (drawn on a
+    terminal unless ``--no-progress``, which is taken out of ``argv`` here: the command itself does not know it)."""
+    quiet = "--no-progress" in argv
+    argv = [x for x in argv if x != "--no-progress"]
+    helping = "-h" in argv or "--help" in argv
+    units = bar(steps(argv) if steps else None, name.removeprefix("balarm "), "step",
+                steps is not None and not quiet and not helping)
+
     def body(args: list[str] | None, state: dict[str, Any]) -> int:
         def progress(where: str, saved: str) -> None:
             state["saved"] = saved
+            units.update()
             runguard.point(where)
         return main(args, progress=progress)
-    return runguard.run_command(name, body, argv)
+    try:
+        return runguard.run_command(name, body, argv)
+    finally:
+        units.close()
+        if helping and steps is not None:   # the option this wrapper adds, below the command's own help
+            print(f"\nalso:\n  --no-progress         {NO_PROGRESS_HELP}")
+
+
+def reproduce_steps(argv: list[str]) -> int:
+    """``balarm reproduce``'s units of work: the study, its tables, its figures (and first the sensitivity sweep)."""
+    return 3 + ("--sensitivity" in argv)
 
 
 def cmd_reproduce(argv: list[str]) -> int:
     from baselines.reproduce import main
-    return with_stops("balarm reproduce", main, argv)
+    return with_stops("balarm reproduce", main, argv, steps=reproduce_steps)
 
 
 def cmd_tune_baselines(argv: list[str]) -> int:
@@ -271,6 +305,32 @@ COMMANDS: dict[str, Command] = {"evaluate": cmd_evaluate, "agents": cmd_agents, 
             "mpc-bench": _module_main("baselines.mpc", contract=False)}
 
 
+NO_ENV = ("agents", "ship")   # the commands that build no environment (nothing to compile)
+MPC_COMMANDS = ("benchmark", "robustness", "distill", "compare-figure", "mpc-bench")   # they run an MPC
+MPC_POLICIES = ("mpc", "mpc-oracle", "limit")
+
+
+def runs_mpc(cmd: str, rest: list[str]) -> bool:
+    """Whether the command will run an MPC: one that always does, or ``--policy`` naming one."""
+    if cmd in MPC_COMMANDS:
+        return True
+    for i, x in enumerate(rest):
+        name = x.split("=", 1)[1] if x.startswith("--policy=") else rest[i + 1] if x == "--policy" and \
+            i + 1 < len(rest) else None
+        if name in MPC_POLICIES:
+            return True
+    return False
+
+
+def say_if_compiling(cmd: str, rest: list[str]) -> None:
+    """One line on stderr before the first env is built, where numba's cache is cold (the first command after an
+    install compiles the physics for about a minute): :func:`agents.warmup.compile_notice`."""
+    from .warmup import compile_notice
+    line = compile_notice(mpc=runs_mpc(cmd, rest))
+    if line:
+        print(line, file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -286,6 +346,8 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         print(needs_extra(cmd, missing), file=sys.stderr)
         return 2
+    if not helping and cmd not in NO_ENV:
+        say_if_compiling(cmd, rest)
     try:
         return COMMANDS[cmd](rest)
     except ModuleNotFoundError as e:   # an optional module the command reached for (a shipped agent needs torch)

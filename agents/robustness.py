@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import shutil
@@ -49,13 +48,32 @@ from balarm_env._paths import atomic_write
 
 from . import runguard
 from ._args import pos_int, writable_dir, writable_path
+from .progress import Bar, add_flag, bar
+from .robustness_report import (  # noqa: F401  (the sweep's names: its report lives there)
+    CONTROL_STEP_MS,
+    ENV,
+    FAMILIES,
+    LINE_STYLES,
+    MARKERS,
+    MPCS,
+    ROAD_SPEED,
+    SHORT,
+    TITLES,
+    UNITS,
+    X_LABELS,
+    Level,
+    figure,
+    from_markdown,
+    is_mpc,
+    label,
+    level_text,
+    level_value,
+    markdown,
+    rough_top,
+    styles,
+)
 
-Level = float | str | None   # a condition's level: a number (int or float), a road class, or None (no road)
-
-ENV = "BalArmRandom-v0"
 FIT_ENVS = ("BalArmRandom-v0", "BalArmRough-v0")   # a shipped agent trained on one of these fits the tasks
-MPCS = ("mpc", "mpc-oracle")
-ROAD_SPEED = 0.5   # [m/s]: the road levels' speed (Rough's top)
 LEVELS: dict[str, tuple] = {
     "sensor_noise": (0.0, 0.5, 1.0, 2.0),      # factor of Rough's noise_top
     "sensor_bias": (0.0, 0.5, 1.0, 2.0),       # factor of Rough's bias_top
@@ -67,33 +85,8 @@ LEVELS: dict[str, tuple] = {
 QUICK_LEVELS: dict[str, tuple] = {c: (v[0], v[-1]) for c, v in LEVELS.items()}
 CONDITIONS = tuple(LEVELS)
 IDEAL = ("ideal", "0")   # the cell every condition's zero level reads
-TITLES = {"sensor_noise": "sensor noise", "sensor_bias": "sensor bias", "action_delay": "action delay",
-          "torque_lag": "torque lag", "road_class": f"road class at {ROAD_SPEED:g} m/s", "push_torque": "pushes"}
-X_LABELS = {"sensor_noise": "factor of BalArmRough-v0's top noise",
-            "sensor_bias": "factor of BalArmRough-v0's top bias",
-            "action_delay": "delay [control steps of 10 ms]", "torque_lag": "drive time constant [ms]",
-            "road_class": "ISO 8608 class", "push_torque": "push standard deviation [N·m]"}
-SHORT = {"sensor_noise": "noise ×", "sensor_bias": "bias ×", "action_delay": "delay ", "torque_lag": "lag ",
-         "road_class": "road ", "push_torque": "push "}
-
-
-def rough_top() -> dict[str, Level]:
-    """``BalArmRough-v0``'s top level of each condition, in the sweep's units (marked in the figure)."""
-    from balarm_env.envs import RoughLevels
-    r = RoughLevels()
-    return {"sensor_noise": 1.0, "sensor_bias": 1.0, "action_delay": r.delay_top, "torque_lag": r.lag_range[1],
-            "road_class": r.road_class, "push_torque": r.push_top}
-
-
 def is_zero(level: Level) -> bool:
     return level is None or (not isinstance(level, str) and level == 0)
-
-
-def label(level: Level) -> str:
-    """A level as it appears in file names and tables: ``none``, ``A``, ``2``, ``0.5``, ``0.005``."""
-    if level is None:
-        return "none"
-    return level if isinstance(level, str) else f"{level:g}"
 
 
 def level_kwargs(condition: str, level: Level) -> dict[str, Any]:
@@ -127,10 +120,6 @@ def default_policies() -> list[str]:
 
     from .ship import shipped_agents
     return [c for c in CONTROLLERS if c != "limit"] + [a.name for a in shipped_agents() if a.env_id in FIT_ENVS]
-
-
-def is_mpc(policy: str) -> bool:
-    return policy in MPCS
 
 
 def episodes_of(policy: str, episodes: int, mpc_episodes: int) -> int:
@@ -209,10 +198,20 @@ def _line(done: dict, k: int, total: int, what: str) -> str:
 
 
 def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], object] = print,
-          saved: Callable[[str], object] = lambda what: None) -> dict[tuple, dict]:
+          saved: Callable[[str], object] = lambda what: None, progress: bool = False) -> dict[tuple, dict]:
     """Every cell, from its file where one with the same settings is there, else computed (in a process pool
     of ``workers``, :class:`runguard.process_pool`; 1: in this process); by (policy, condition, level).
-    ``saved(what)`` after each cell: what a stop now leaves (the stop's line)."""
+    ``saved(what)`` after each cell: what a stop now leaves (the stop's line). ``progress``: a bar over the
+    cells on stderr (where it is a terminal: :mod:`agents.progress`)."""
+    cells_bar = bar(len(cells), "robustness", "cell", progress)
+    try:
+        return _sweep(cells, out, workers, log, saved, cells_bar)
+    finally:
+        cells_bar.close()
+
+
+def _sweep(cells: list[dict], out: Path, workers: int, log: Callable[[str], object],
+           saved: Callable[[str], object], cells_bar: Bar) -> dict[tuple, dict]:
     done, todo = {}, []
     for c in cells:
         d = load_cell(cell_path(out, c), c)
@@ -221,6 +220,7 @@ def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], o
         else:
             done[(c["policy"], c["condition"], c["level"])] = d
     total = len(cells)
+    cells_bar.update(len(done))
     log(f"{len(done)} of {total} cells already in {out / 'cells'} (kept); {len(todo)} to run on {workers} worker(s)")
     todo.sort(key=lambda c: -c["episodes"] * (25 if is_mpc(c["policy"]) else 1))   # the slowest first
     k = len(done)
@@ -230,6 +230,7 @@ def sweep(cells: list[dict], out: Path, workers: int = 2, log: Callable[[str], o
         k += 1
         done[(d["policy"], d["condition"], d["level"])] = d
         log(_line(d, k, total, f"{d['wall_s']:.1f} s"))
+        cells_bar.update()
         saved(f"the finished cells are saved in {out / 'cells'} ({k} of {total} reported); rerun the same "
               "command to resume")
         runguard.point("cell")
@@ -298,122 +299,6 @@ def degradation(results: dict) -> dict:
     return out
 
 
-def _cell_text(row: dict, key: str = "rms_pitch") -> str:
-    s = f"{1e3 * row[key]:.3f}"
-    return s + (f" (✗{row['failed_episodes']})" if row["failed_episodes"] else "")
-
-
-def markdown(data: dict) -> str:
-    res, levels = data["results"], data["levels"]
-    pols = list(res)
-    cols = []   # (header, condition, index of the level)
-    if any(lab in ("0", "none") for labs in levels.values() for lab in labs):
-        c0 = next(c for c, labs in levels.items() if labs[0] in ("0", "none"))
-        cols.append(("ideal", c0, 0))
-    for c, labs in levels.items():
-        for i, lab in enumerate(labs):
-            if lab not in ("0", "none"):
-                unit = " ms" if c == "torque_lag" else " N·m" if c == "push_torque" else ""
-                shown = f"{1e3 * float(lab):g}" if c == "torque_lag" else lab
-                cols.append((f"{SHORT[c]}{shown}{unit}", c, i))
-    eps = ", ".join(f"{p}: {n}" for p, n in data["episodes"].items())
-    steps = f"; episodes cut at {data['max_steps']} steps" if data["max_steps"] else ""
-    lines = [f"# Robustness on {data['env']}: one condition at a time", "",
-             f"Held-out seeds from {data['seed']}, the same at every level (episodes per policy: {eps}){steps}. "
-             f"{data['note']}. Road classes at {data['road_speed']:g} m/s. BalArmRough-v0's top levels: "
-             + ", ".join(f"{c} {v}" for c, v in data["rough_top"].items()) + ". (✗k): k episodes failed (their "
-             "RMS is over the steps before the failure).", ""]
-    for key, what in (("rms_pitch", "RMS pitch"), ("rms_pitch_after_1s", "RMS pitch after 1 s")):
-        lines += [f"## {what} [mrad]", "", "| policy | " + " | ".join(h for h, _, _ in cols) + " |",
-                  "|---|" + "---|" * len(cols)]
-        for p in pols:
-            lines.append(f"| {p} | " + " | ".join(_cell_text(res[p][c][i], key) for _, c, i in cols) + " |")
-        lines.append("")
-    deg = data["degradation"]
-    if deg:
-        conds = list(deg)
-        lines += ["## Which degrades most", "",
-                  "RMS pitch at each condition's top level over the same policy's at its lowest (the same seeds):", "",
-                  "| policy | " + " | ".join(f"{TITLES[c]} {levels[c][-1]}" for c in conds) + " | worst |",
-                  "|---|" + "---|" * (len(conds) + 1)]
-        for p in pols:
-            r = {c: deg[c][p] for c in conds if p in deg[c]}
-            worst = max(r, key=lambda c: r[c]) if r else "–"
-            lines.append(f"| {p} | " + " | ".join(f"{r[c]:.2f}×" if c in r else "–" for c in conds) + f" | {worst} |")
-        lines.append("")
-        for c in conds:
-            hi = max(deg[c], key=lambda p: deg[c][p])
-            lo = min(deg[c], key=lambda p: deg[c][p])
-            fails = [p for p in pols if res[p][c][-1]["failed_episodes"]]
-            tail = f"; failures at the top level: {', '.join(fails)}" if fails else ""
-            lines.append(f"- {TITLES[c]} at {levels[c][-1]}: {hi} degrades most ({deg[c][hi]:.2f}×), "
-                         f"{lo} least ({deg[c][lo]:.2f}×){tail}")
-    return "\n".join(lines) + "\n"
-
-
-def figure(data: dict, path: Path) -> None:
-    """One panel per condition: RMS pitch [mrad] against the level, one line per policy, failures marked."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import FuncFormatter
-    res, levels = data["results"], data["levels"]
-    conds = list(levels)
-    ncol = min(3, len(conds))
-    nrow = math.ceil(len(conds) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(5.2 * ncol, 3.9 * nrow + 0.9), squeeze=False)
-    top = data["rough_top"]
-    styles = ["-o", "-s", "-^", "-v", "-D", "-P", "-X", "-*", "-h", "-<", "->"]
-    for ax, c in zip(axes.flat, conds):
-        labs = levels[c]
-        categorical = c == "road_class"
-        xs = list(range(len(labs))) if categorical else [
-            (1e3 if c == "torque_lag" else 1.0) * (0.0 if lab == "none" else float(lab)) for lab in labs]
-        for j, p in enumerate(res):
-            rows = res[p][c]
-            y = [1e3 * r["rms_pitch"] for r in rows]
-            ax.plot(xs, y, styles[j % len(styles)], ms=4, lw=1.3, label=f"{p} ({data['episodes'][p]} ep.)",
-                    color=f"C{j % 10}")
-            for x, yy, r in zip(xs, y, rows):
-                if r["failed_episodes"]:
-                    ax.plot([x], [yy], "x", color="red", ms=11, mew=2.2, zorder=5)
-                    ax.annotate(f"{r['failed_episodes']}/{r['episodes']}", (x, yy), textcoords="offset points",
-                                xytext=(5, 4), fontsize=7, color="red")
-        t = top.get(c)
-        if t is not None and (t in labs if categorical else min(xs) <= float(t) * (1e3 if c == "torque_lag" else 1)
-                                                                  <= max(xs)):
-            tx = labs.index(t) if categorical else (1e3 if c == "torque_lag" else 1.0) * float(t)
-            ax.axvline(tx, color="0.4", ls="--", lw=0.9)
-            ax.annotate("Rough's top", (tx, 0), xycoords=("data", "axes fraction"), xytext=(3, 3),
-                        textcoords="offset points", fontsize=7, color="0.3",
-                        bbox={"fc": "white", "ec": "none", "alpha": 0.7, "pad": 1})
-        ax.set_xticks(xs, labs if categorical else [f"{x:g}" for x in xs])
-        ax.set_yscale("log")
-        lo, hi = ax.get_ylim()
-        keep = (1, 2, 3, 4, 5, 6, 7, 8, 9) if hi / lo < 4 else (2, 5) if hi / lo < 30 else ()
-        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.yaxis.set_minor_formatter(FuncFormatter(
-            lambda v, _, keep=keep: f"{v:g}" if round(v / 10 ** math.floor(math.log10(v) + 1e-9)) in keep else ""))
-        ax.set_title(TITLES[c], fontsize=10)
-        ax.set_xlabel(X_LABELS[c], fontsize=8)
-        ax.set_ylabel("RMS pitch [mrad]", fontsize=8)
-        ax.grid(alpha=0.3, which="both")
-        ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(conds):]:
-        ax.set_visible(False)
-    handles, names = axes.flat[0].get_legend_handles_labels()
-    handles.append(plt.Line2D([], [], ls="", marker="x", color="red", ms=9, mew=2))
-    names.append("failures (k of n episodes)")
-    fig.legend(handles, names, loc="lower center", ncol=min(5, len(names)), fontsize=8, frameon=False)
-    steps = f", episodes cut at {data['max_steps']} steps" if data["max_steps"] else ""
-    fig.suptitle(f"Robustness on {data['env']}: one condition at a time, held-out seeds from {data['seed']}, the "
-                 f"same at every level{steps}", fontsize=11)
-    nleg = math.ceil(len(names) / min(5, len(names)))
-    fig.tight_layout(rect=(0, 0.03 + 0.035 * nleg, 1, 0.96))
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
     """The JSON, the Markdown and the figure (and its copy), each written whole (``atomic_write``)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -431,7 +316,7 @@ def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
 def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None = None, episodes: int = 20,
         mpc_episodes: int = 10, seed: int = 0, out: str | Path = "robustness", workers: int = 2,
         max_steps: int | None = None, fig_copy: str | None = None, log: Callable[[str], object] = print,
-        saved: Callable[[str], object] = lambda what: None) -> dict:
+        saved: Callable[[str], object] = lambda what: None, progress: bool = False) -> dict:
     """The sweep (resuming from ``out``'s cells), assembled and written; returns the JSON's content. ``saved``:
     what a stop would leave, kept up to date (:func:`sweep`)."""
     from .policy import resolve_policy
@@ -447,7 +332,7 @@ def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None =
     cells = plan(policies, levels, episodes, mpc_episodes, seed, max_steps)
     log(note(policies, episodes, mpc_episodes))
     t0 = time.perf_counter()
-    done = sweep(cells, out, workers, log, saved)
+    done = sweep(cells, out, workers, log, saved, progress)
     data = assemble(done, policies, levels, episodes, mpc_episodes, seed, max_steps)
     paths = write(data, out, fig_copy)
     saved(f"the sweep is complete in {out}")
@@ -481,6 +366,9 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     ap.add_argument("--quick", action="store_true", help="two levels per condition: none and the top")
     ap.add_argument("--max-steps", type=pos_int, default=None,
                     help="end every episode after this many steps (a smoke test; default: the env's 1000, 10 s)")
+    ap.add_argument("--plot-only", action="store_true",
+                    help="run nothing: draw the figure (and --figure) again from --out's robustness.json")
+    add_flag(ap)
     a = ap.parse_args(argv)
     if a.seed < 0:
         ap.error(f"--seed must be >= 0, got {a.seed}")
@@ -488,10 +376,26 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     if a.conditions:
         levels = {c: levels[c] for c in CONDITIONS if c in a.conditions}
 
+    if a.plot_only:
+        return replot(Path(a.out), a.figure)
+
     def saved(what: str) -> None:
         state["saved"] = what
     run(a.policies, levels, a.episodes, a.mpc_episodes, a.seed, a.out, a.workers, a.max_steps, a.figure,
-        saved=saved)
+        saved=saved, progress=not a.no_progress)
+    return 0
+
+
+def replot(out: Path, fig_copy: str | None = None) -> int:
+    """``--plot-only``: the figure of ``out``'s robustness.json drawn again (and its copy at ``fig_copy``)."""
+    src = out / "robustness.json"
+    if not src.exists():
+        raise FileNotFoundError(f"{src} does not exist: run the sweep first (--plot-only draws an earlier one)")
+    data = json.loads(src.read_text())
+    paths = [out / "robustness.png"] + ([Path(fig_copy)] if fig_copy else [])
+    for p in paths:
+        atomic_write(p, lambda tmp: figure(data, tmp))
+        print(f"wrote {p}")
     return 0
 
 

@@ -58,6 +58,52 @@ def warm(say: bool = True) -> tuple[Path, bool]:
     return cache, True
 
 
+PHYSICS_NOTICE = ("balarm: compiling the physics kernel into numba's cache (once after an install or an update: "
+                  "about a minute on 2 cores; later runs start in seconds)")
+MPC_NOTICE = "; the MPC solver compiles on its first use too (about 2 minutes more)"
+
+
+def _cached(dispatcher: Any) -> bool:
+    """Whether numba's on-disk cache holds a fresh entry of ``dispatcher`` (its index exists, is numba's
+    version and names the source file's current stamp: what numba itself checks before it loads)."""
+    cache = getattr(dispatcher, "_cache", None)
+    cache = getattr(cache, "_inner", cache)             # balarm_env._jit wraps numba's cache
+    cache_file = getattr(cache, "_cache_file", None)
+    if cache_file is None:                              # no disk cache: it compiles in every process
+        return False
+    try:
+        return bool(cache_file._load_index())           # {} when missing, stale or of another numba
+    except Exception:   # an unreadable or corrupt index: numba compiles afresh (balarm_env._jit recovers)
+        return False
+
+
+def compile_notice(mpc: bool = False) -> str | None:
+    """The one line to print before the first env is built when it will compile (None when numba's cache is
+    warm: the warm-up's marker is there, or the env step's cache entry is fresh; or when there is no disk cache,
+    which ``balarm_env`` already said in its own warning). ``mpc``: the command will run an MPC (its solver is
+    checked too)."""
+    import numba
+
+    import balarm_env
+    from balarm_env import _jit
+    del balarm_env
+    if not _jit.CACHE_ENABLED:
+        return None
+    if (Path(numba.config.CACHE_DIR) / marker_name()).exists():  # type: ignore[attr-defined]  # set at run time
+        return None
+    from balarm_env.envs import core
+    physics = not _cached(core.env_step_rows)
+    solver = False
+    if mpc:
+        from baselines.mpc import solver as mpc_solver
+        solver = not _cached(mpc_solver.mpc_solve)
+    if physics:
+        return PHYSICS_NOTICE + (MPC_NOTICE if solver else "")
+    if solver:
+        return "balarm: compiling the MPC solver into numba's cache (once after an install: about 2 minutes on 2 cores)"
+    return None
+
+
 def _compile() -> None:
     """Every compiled entry point: each id's single and vector step, with and without the optional entries,
     and each MPC's first steps."""

@@ -132,8 +132,10 @@ def _make_env(env_id: str, env_kwargs: dict[str, Any] | None) -> gym.Env[Any, An
 
 
 def evaluate(policy: Any, env_id: str, episodes: int, seed: int, env_kwargs: dict[str, Any] | None = None,
-             policy_name: str | None = None, keep_traces: bool = False) -> dict[str, Any]:
-    """Score ``policy`` on ``episodes`` episodes with seeds seed, seed+1, ...; the harness's JSON layout."""
+             policy_name: str | None = None, keep_traces: bool = False,
+             on_episode: Callable[[dict[str, Any]], object] | None = None) -> dict[str, Any]:
+    """Score ``policy`` on ``episodes`` episodes with seeds seed, seed+1, ...; the harness's JSON layout.
+    ``on_episode(metrics)`` after each episode (a progress bar), with that episode's metrics and seed."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not callable(getattr(policy, "predict", None)):
@@ -149,6 +151,8 @@ def evaluate(policy: Any, env_id: str, episodes: int, seed: int, env_kwargs: dic
         per.append(m)
         if keep_traces:
             traces.append(tr)
+        if on_episode is not None:
+            on_episode(m)
     env.close()
     agg = {key: {"mean": float(np.mean([m[key] for m in per])), "std": float(np.std([m[key] for m in per]))}
            for key in METRICS}

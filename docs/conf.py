@@ -31,7 +31,8 @@ extensions = [
 ]
 source_suffix = {".md": "markdown", ".rst": "restructuredtext"}
 root_doc = "index"
-exclude_patterns = ["_build", "README.md", "Thumbs.db", ".DS_Store"]
+# docs/_generated/*.md are read by {include} only (the env pages, in _generated/envs/, are pages of their own)
+exclude_patterns = ["_build", "README.md", "Thumbs.db", ".DS_Store", "_generated/*.md"]
 
 myst_enable_extensions = ["dollarmath", "colon_fence", "deflist"]
 myst_heading_anchors = 4          # [text](page.md#a-heading) links, checked at build time

@@ -21,7 +21,7 @@ from gymnasium.utils.env_match import check_environments_match
 import balarm_env
 from conftest import HAVE_RAY, HAVE_TORCHRL, ROOT
 
-IDS = balarm_env.ENV_IDS
+IDS = balarm_env.V1_IDS
 # Regression pin: the shipped BalArm-v0/dagger_mpc agent's return on the paper's scenario (seed 0), as the
 # code computed it when the agent was shipped and docs/benchmark.md's benchmark row quotes it. The claims behind it
 # have independent checks: plain SB3 scores what the harness scores (the docs' snippets, below), and the
@@ -158,7 +158,7 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
     if env_id == "BalArm-v0":
         assert abs(harness - PIN_DAGGER_MPC_RETURN) < 5e-3   # regression pin (docs/benchmark.md's benchmark row)
-        assert f"| BalArm-v0 | {PIN_DAGGER_MPC_RETURN:.3f} ± 0.000 |" in (ROOT / "docs" / "benchmark.md").read_text()
+        assert f"| dagger_mpc (shipped) | {PIN_DAGGER_MPC_RETURN:.3f} |" in (ROOT / "docs" / "benchmark.md").read_text()
 
 
 @pytest.mark.slow

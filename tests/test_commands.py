@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import independent as ind
-from conftest import README, ROOT
+from conftest import ROOT
 
 
 @pytest.mark.slow
@@ -27,6 +27,13 @@ def test_bench_quick_writes_its_numbers(tmp_path):
     assert all(v > 0 for v in res["vector_env_steps_per_s"].values())
     assert res["import_cached_s"] < res["compile_cold_s"]          # the warm cache is what makes start-up fast
     assert "env-steps/s" in r.stdout and f"wrote {out}" in r.stdout
+    # the ratios to Gymnasium's references, measured in the same process, and the commit they belong to
+    for key in ("vector_over_cartpole_vector", "single_over_pendulum"):
+        ratio = res["ratios"][key]
+        assert ratio["low"] <= ratio["ratio"] <= ratio["high"] and ratio["subject_s"] > 0 < ratio["reference_s"]
+        assert abs(ratio["subject_s"] / ratio["reference_s"] / ratio["ratio"] - 1) < 1.0   # a ratio of these times
+    assert res["commit"] and f"commit {res['commit']}" in r.stdout
+    assert "/ `CartPoleVectorEnv` (N = 1024)" in r.stdout and "Pendulum-v1" in r.stdout
 
 
 def test_tune_baselines_writes_the_best_of_its_grid(tmp_path, monkeypatch):
@@ -98,7 +105,8 @@ def test_record_gains_writes_the_criterions_choice(tmp_path, monkeypatch):
 
 def test_demo_check_values_and_held_arm_figure(tmp_path, capsys):
     """``make demo``'s first part: its check values are the arms' gravity moments on a level base computed
-    here from the bodies' positions (tests/independent.py), and the README's table quotes them."""
+    here from the bodies' positions (tests/independent.py), and the model page's table (docs/model.md, which the
+    install page includes) quotes them."""
     from agents.demo import check_values, main
     from balarm_env.physics import Params, paper_scenario
     assert main(["--out", str(tmp_path), "--held-arm-only"]) == 0
@@ -107,12 +115,14 @@ def test_demo_check_values_and_held_arm_figure(tmp_path, capsys):
     sc = paper_scenario()
     main_m, comp_m, _ = ind.level_base_moments(Params(), *sc.plan.starts, sc.q3_start, sc.fluid_start)
     cv = check_values()
-    # the demo's convention is the opposite sign of m g x (its main arm moment is negative, README: -23.50)
+    # the demo's convention is the opposite sign of m g x (its main arm moment is negative, docs/model.md: -23.50)
     assert cv["main_arm_moment_Nm"] == pytest.approx(-float(main_m), rel=1e-9)
     assert cv["comp_arm_moment_Nm"] == pytest.approx(-float(comp_m), rel=1e-9)
     assert cv["net_moment_Nm"] == pytest.approx(-float(main_m + comp_m), rel=1e-9)
-    assert f"| {cv['main_arm_moment_Nm']:.2f} N·m |".replace("-", "−") in README
-    assert f"| +{cv['comp_arm_moment_Nm']:.2f} N·m |" in README
+    page = (ROOT / "docs" / "model.md").read_text()
+    table = page.split("<!-- check-values-start -->", 1)[1].split("<!-- check-values-end -->", 1)[0]
+    assert f"| {cv['main_arm_moment_Nm']:.2f} N·m |".replace("-", "−") in table
+    assert f"| +{cv['comp_arm_moment_Nm']:.2f} N·m |" in table
 
 
 @pytest.mark.slow

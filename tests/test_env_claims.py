@@ -1,6 +1,6 @@
-"""The README's claims about one step, checked from the outside: the reward's formula part by part (default
-and changed weights and scales, all three ids), the observation's scaling and clipping at [Min, Max] (the
-README's table, parsed here), and the "diverged" failure from the bounce and from the rates.
+"""The docs' claims about one step (docs/envs.md), checked from the outside: the reward's formula part by part
+(default and changed weights and scales, every id), the observation's scaling and clipping at [Min, Max] (the
+observation table the docs show, parsed here), and the "diverged" failure from the bounce and from the rates.
 
 Expected values come from the documented formulas applied to the true state (``info`` and the engine's
 state array) and to the action the test sent, never from the code that computes them.
@@ -15,12 +15,12 @@ import pytest
 
 import balarm_env
 from balarm_env.envs import FAILURES
-from conftest import README
+from balarm_env.envs.observation import markdown_table
 
-IDS = balarm_env.ENV_IDS
-TAU_MAX = 80.0                    # README "Actions": tau3 = a0 * 80 N m
-BANG_THRESHOLD = 1.0 / 3.0        # README "Actions": bang-bang thresholds u at +-1/3
-# the README's "Reward" paragraph: defaults w = (1, 0.1, 0.01, 0.01), theta_scale 2 mrad, y_scale 20 um, penalty 100
+IDS = balarm_env.V1_IDS
+TAU_MAX = 80.0                    # docs/envs.md "Actions": tau3 = a0 * 80 N m
+BANG_THRESHOLD = 1.0 / 3.0        # docs/envs.md "Actions": bang-bang thresholds u at +-1/3
+# docs/envs.md's "Reward" paragraph: defaults w = (1, 0.1, 0.01, 0.01), theta_scale 2 mrad, y_scale 20 um, penalty 100
 DEFAULT = dict(pitch_weight=1.0, bounce_weight=0.1, torque_weight=0.01, valve_weight=0.01, pitch_scale=2e-3,
                bounce_scale=2e-5, failure_penalty=100.0)
 CHANGED = dict(pitch_weight=2.5, bounce_weight=0.7, torque_weight=0.3, valve_weight=0.2, pitch_scale=5e-3,
@@ -34,19 +34,25 @@ def _valve_seen(a1, bang):
     return u
 
 
-def _expected_parts(info, action, w, hydraulic, bang, failing):
+def _expected_parts(info, action, w, hydraulic, bang, failing, version):
+    """The parts by the docs' formula; in v1 a failure costs failure_penalty plus 1000 steps (its
+    failure_horizon) at the bound w_p (limit/theta_s)^2 + w_b (cap/y_s)^2 + w_t + w_v (limit 0.05 rad, cap
+    5 mm), and the bounce term is capped there; in v0 failure_penalty alone, no cap."""
     a0 = min(max(float(action[0]), -1.0), 1.0)
+    horizon, cap2 = (1000, (5e-3 / w["bounce_scale"]) ** 2) if version == "v1" else (0, np.inf)
+    bound = (w["pitch_weight"] * (0.05 / w["pitch_scale"]) ** 2 + w["torque_weight"] + w["valve_weight"]
+             + (w["bounce_weight"] * cap2 if horizon else 0.0))
     u = _valve_seen(float(action[1]), bang) if hydraulic else 0.0
     return {"reward_pitch": -w["pitch_weight"] * (info["pitch"] / w["pitch_scale"]) ** 2,
-            "reward_bounce": -w["bounce_weight"] * (info["bounce"] / w["bounce_scale"]) ** 2,
+            "reward_bounce": -w["bounce_weight"] * min((info["bounce"] / w["bounce_scale"]) ** 2, cap2),
             "reward_torque": -w["torque_weight"] * a0 ** 2,
             "reward_valve": -w["valve_weight"] * u ** 2,
-            "reward_failure": -w["failure_penalty"] if failing else 0.0}
+            "reward_failure": -(w["failure_penalty"] + horizon * bound) if failing else 0.0}
 
 
 @pytest.mark.parametrize("weights", ["default", "changed", "bang_bang"])
 @pytest.mark.parametrize("env_id", IDS)
-def test_reward_parts_follow_the_readme_formula(env_id, weights):
+def test_reward_parts_follow_the_documented_formula(env_id, weights):
     """Every part of r = -(w_p (theta/theta_s)^2 + w_b (dy/y_s)^2 + w_t (tau3/tau_max)^2 + w_v u^2) - penalty,
     from info's pitch and bounce and the action sent, over an episode that ends at the pitch limit."""
     w = DEFAULT if weights == "default" else CHANGED
@@ -54,7 +60,7 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
     bang = weights == "bang_bang"
     if bang:
         kwargs["valve_mode"] = "bang_bang"
-    if env_id == "BalArmRough-v0":   # (its delay applies an older command: the ideal plant of the same tasks)
+    if env_id.startswith("BalArmRough"):   # (its delay applies an older command: the ideal plant of the same tasks)
         kwargs["condition_scale"] = 0.0
     env = gym.make(env_id, **kwargs)
     hydraulic = env.action_space.shape == (2,)
@@ -64,6 +70,7 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
     env.reset(seed=11)
     assert env.unwrapped.config.params.tau_max == TAU_MAX
     task = env.unwrapped.task
+    version = env_id.rsplit("-", 1)[1]   # (the version history: v1's failure_horizon and bounce_cap)
     y_static = static_equilibrium(*task.plan.starts, task.q3_start, task.fluid_start, task.params).y
     X = env.unwrapped._engine.X
     nonzero = {k: 0 for k in balarm_env.envs.REWARD_PARTS}
@@ -77,7 +84,7 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
         # info's pitch and bounce are the true state's: theta, and y less the start's static bounce
         assert info["pitch"] == X[0, K.X_TH]
         assert info["bounce"] == pytest.approx(X[0, K.X_Y] - y_static, rel=0, abs=1e-12)
-        want = _expected_parts(info, a, w, hydraulic, bang, failing)
+        want = _expected_parts(info, a, w, hydraulic, bang, failing, version)
         assert abs(info["pitch"]) > 0.05 if failing else abs(info["pitch"]) <= 0.05
         assert info["tau3"] == pytest.approx(min(max(float(a[0]), -1.0), 1.0) * TAU_MAX, rel=1e-12, abs=1e-12)
         for part, value in want.items():
@@ -93,11 +100,12 @@ def test_reward_parts_follow_the_readme_formula(env_id, weights):
     assert (nonzero["reward_valve"] > 0) == hydraulic
 
 
-# ---- the observation: reading / scale, kept inside [Min, Max] (the README's table) ----
+# ---- the observation: reading / scale, kept inside [Min, Max] (the docs' table) ----
 
-def _readme_obs_table():
-    """{row: (scale in SI units or None, Min, Max)} for rows 0-13 of the README's observation table."""
-    section = README.split("| Num | Observation | Scale | Min | Max |", 1)[1].split("\n\n", 1)[0]
+def _docs_obs_table():
+    """{row: (scale in SI units or None, Min, Max)} for rows 0-13 of the observation table the docs show
+    (docs/envs.md includes the generated ``markdown_table()``; tests/test_layout.py checks the include)."""
+    section = markdown_table().split("| Num | Observation | Scale | Min | Max |", 1)[1].split("\n\n", 1)[0]
     rows = {}
     for m in re.finditer(r"^\| (\d+) \| [^|]+ \| ([^|]+) \| ([^|]+) \| ([^|]+) \|$", section, re.M):
         num = int(m.group(1))
@@ -110,10 +118,10 @@ def _readme_obs_table():
     return rows
 
 
-def test_observation_is_scaled_and_clipped_at_the_readme_bounds():
+def test_observation_is_scaled_and_clipped_at_the_documented_bounds():
     """A state far outside the observation's range (pitch limit raised so the episode goes on): every entry
-    is the true reading over its scale, clipped to the README's [Min, Max], and several sit on a bound."""
-    table = _readme_obs_table()
+    is the true reading over its scale, clipped to the docs' [Min, Max], and several sit on a bound."""
+    table = _docs_obs_table()
     assert set(range(14)) <= set(table)
     env = gym.make("BalArm-v0", pitch_limit=1.2)
     env.reset(seed=0)
@@ -149,7 +157,7 @@ def test_observation_is_scaled_and_clipped_at_the_readme_bounds():
 
 @pytest.mark.parametrize("what", ["bounce", "bounce_rate", "pitch_rate", "q3_rate"])
 def test_diverged_from_bounce_or_a_rate(what):
-    """The README: a state that leaves the model's physical range ends the episode as "diverged" with the
+    """docs/envs.md: a state that leaves the model's physical range ends the episode as "diverged" with the
     penalty alone.  The engine's documented range: |dy| <= 1 m, every rate <= 1e4.  The test checks after the
     step that only the criterion under test was crossed.  A real 10 ms step cannot raise a rate past 1e4
     without the bounce or a NaN following, so for the rates the engine's step is shortened to 1 ns (one

@@ -2,7 +2,7 @@
 
 - The observation encoder (compiled) and its decoder (``observation.decode``, which every controller uses)
   agree with the env's own ``info`` and state, on every id.
-- The env's keyword defaults, its docs and the README's observation table come from one place each.
+- The env's keyword defaults, its docs and the docs' observation table come from one place each.
 - ``balarm_env`` imports nothing from ``baselines`` or ``agents``; ``baselines`` nothing from ``agents``.
 """
 from __future__ import annotations
@@ -35,10 +35,10 @@ def _close(decoded, true, scale):
     return abs(decoded - true) <= 1e-6 * max(abs(true), scale)
 
 
-@pytest.mark.parametrize("env_id", balarm_env.ENV_IDS)
+@pytest.mark.parametrize("env_id", balarm_env.V1_IDS)
 def test_observation_decodes_back_to_the_physical_values(env_id):
     # (Rough's sensors are noisy: its ideal plant, whose observation the same decoder reads)
-    env = gym.make(env_id, **({"condition_scale": 0.0} if env_id == "BalArmRough-v0" else {}))
+    env = gym.make(env_id, **({"condition_scale": 0.0} if env_id.startswith("BalArmRough") else {}))
     u = env.unwrapped
     rng = np.random.default_rng(0)
     checked = 0
@@ -106,10 +106,13 @@ def test_env_keyword_defaults_live_in_env_config_and_the_docs_show_them():
     assert gym.make("BalArm-v0", pitch_weight=2.0).unwrapped.config.pitch_weight == 2.0
 
 
-def test_observation_table_is_generated_and_the_readme_carries_it():
+def test_observation_table_is_generated_and_the_docs_show_it():
     table = markdown_table()
     assert table in BalArmEnv.__doc__.replace("\n    ", "\n")
-    assert table in (ROOT / "README.md").read_text()
+    # docs/envs.md includes the generated copy (docs/_ext/balarm_docs.py writes markdown_table() there)
+    assert "```{include} _generated/observation_table.md" in (ROOT / "docs" / "envs.md").read_text()
+    import balarm_docs  # docs/_ext (tests/conftest.py puts it on the path)
+    assert balarm_docs.files()["observation_table.md"] == table + "\n"
     assert len(OBS_FIELDS) == NOBS == gym.make("BalArm-v0").observation_space.shape[0]
 
 

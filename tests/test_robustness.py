@@ -113,3 +113,63 @@ def test_help_says_it_resumes(capsys):
     out = capsys.readouterr().out
     assert e.value.code == 0 and out.startswith("usage: balarm robustness")
     assert "resume" in out and "robustness" in balarm.__globals__["__doc__"]
+
+
+# ---------------- the figure and the tables: one unit per condition, a colour per family ----------------
+
+def _synthetic(policies=("passive", "pi-fixed", "pi-hydraulic-lp", "mpc", "mpc-oracle", "BalArmRandom-v0/x")):
+    """A sweep's data, made up: RMS pitch growing with the level, one failure at the top delay."""
+    levels = {c: [rb.label(v) for v in vs] for c, vs in rb.LEVELS.items()}
+    results = {}
+    for j, p in enumerate(policies):
+        results[p] = {c: [{"level": lab, "rms_pitch": (2 + j + 0.5 * i) * 1e-3, "rms_pitch_after_1s": 1e-3,
+                           "failed_episodes": int(c == "action_delay" and i == len(labs) - 1), "episodes": 10}
+                          for i, lab in enumerate(labs)] for c, labs in levels.items()}
+    return {"env": rb.ENV, "seed": 0, "episodes": dict.fromkeys(policies, 10), "max_steps": None, "levels": levels,
+            "rough_top": {c: rb.label(v) for c, v in rb.rough_top().items()}, "results": results,
+            "note": "made up", "road_speed": rb.ROAD_SPEED, "degradation": rb.degradation(results)}
+
+
+def test_levels_are_shown_in_one_unit_per_condition():
+    assert rb.level_text("torque_lag", "0.02") == "20 ms" and rb.level_text("action_delay", "2") == "20 ms"
+    assert rb.level_text("sensor_noise", "0.5") == "×0.5" and rb.level_text("road_class", "A") == "class A"
+    assert rb.level_text("push_torque", "10") == "10 N·m"
+    md = rb.markdown(_synthetic())
+    assert "lag 20 ms" in md and "torque lag 20 ms" in md and "action delay 40 ms" in md
+    assert "torque lag 0.02" not in md and "delay 4 |" not in md
+
+
+def test_each_family_has_its_colour_and_each_member_its_line_style():
+    st = rb.styles(["passive", "pi-fixed", "pi-hydraulic", "pi-hydraulic-lp", "model-based", "mpc", "mpc-oracle",
+                    "BalArmRandom-v0/dagger_ensemble", "BalArmRough-v0/dagger_rough"])
+    fam = {p: s["family"] for p, s in st.items()}
+    assert fam["pi-fixed"] == fam["pi-hydraulic-lp"] == "classical" and fam["mpc"] == fam["mpc-oracle"] == "MPC"
+    assert fam["BalArmRough-v0/dagger_rough"] == "learned"
+    for a, b in (("pi-fixed", "pi-hydraulic-lp"), ("mpc", "mpc-oracle"),
+                 ("BalArmRandom-v0/dagger_ensemble", "BalArmRough-v0/dagger_rough")):
+        assert st[a]["ls"] != st[b]["ls"] and st[a]["marker"] != st[b]["marker"], (a, b)   # told apart on top
+    families = {}
+    for s in st.values():
+        families.setdefault(s["family"], set()).update({s["color"]})
+    shades = [c for cs in families.values() for c in cs]
+    assert len(shades) == len(set(shades))                      # no colour shared across families
+
+
+def test_the_figure_is_drawn_from_its_table(tmp_path):
+    """The published table rebuilds the figure's data (the docs figure was redrawn so, by ``from_markdown``),
+    and the figure draws from it."""
+    pytest.importorskip("matplotlib")
+    data = _synthetic()
+    back = rb.from_markdown(rb.markdown(data))
+    assert back["levels"] == data["levels"]
+    for p in data["results"]:
+        for c, rows in data["results"][p].items():
+            assert [(round(r["rms_pitch"], 6), r["failed_episodes"]) for r in back["results"][p][c]] == \
+                [(round(r["rms_pitch"], 6), r["failed_episodes"]) for r in rows], (p, c)
+    from conftest import ROOT
+    page = rb.from_markdown((ROOT / "docs" / "benchmark.md").read_text())
+    assert len(page["results"]) >= 9 and set(page["levels"]) == set(rb.LEVELS)
+    assert page["episodes"]["mpc"] == 5 and page["episodes"]["passive"] == 10
+    out = tmp_path / "r.png"
+    rb.figure(data, out)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -48,6 +48,7 @@ import yaml
 from .. import runguard
 from .._args import json_object, nonneg_int, pos_int
 from ..experiment import TRAIN_SEED0
+from ..progress import add_flag, bar
 from .collect import collect_parallel, ray_tasks, task_errors_are_one_line
 from .rundir import (
     best_score,
@@ -67,7 +68,7 @@ __all__ = ["build_parser", "main"]
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="balarm distill", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="BalArmRandom-v0")
+    ap.add_argument("--env", default="BalArmRandom-v1")
     ap.add_argument("--out", required=True, help="run directory (keep it outside the work tree)")
     ap.add_argument("--rounds", type=pos_int, default=8, help="DAgger rounds after the behaviour-cloning round 0")
     ap.add_argument("--episodes", type=pos_int, default=10, help="teacher-labelled episodes per round")
@@ -110,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="if --out already holds a run, rename it to <out>.old-<time> first (nothing is deleted)")
     ap.add_argument("--plot-only", action="store_true",
                     help="only (re)draw --out's learning_curve.png (computing reference.json if missing)")
+    add_flag(ap)
     return ap
 
 
@@ -176,6 +178,7 @@ def _rounds(args: argparse.Namespace, argv: list[str], run: Path, env_kwargs: di
         write_references(run, args.env, args.eval_episodes, env_kwargs)
     wall0 = time.perf_counter() - (last_wall(progress) if first else 0.0)
     best = best_score(progress, args.best_by, args.eval_episodes) if first else None
+    rounds = bar(args.rounds + 1, "distill", "round", not args.no_progress, initial=first)
     for k in range(first, args.rounds + 1):
         t0 = time.perf_counter()
         n_ep = args.bc_episodes if k == 0 else args.episodes
@@ -226,6 +229,8 @@ def _rounds(args: argparse.Namespace, argv: list[str], run: Path, env_kwargs: di
                 state["saved"] = f"rounds 0-{k} are saved in {run}; continue with --resume"
         print(json.dumps(line), flush=True)
         plot_progress(run)
+        rounds.update()
+    rounds.close()
     env.close()
     return 0
 

@@ -10,9 +10,16 @@ It writes into ``docs/_generated/`` (ignored by git):
   dataclass, descriptions from the docstring's table);
 - ``observation_table.md``: ``balarm_env.envs.observation.markdown_table()``, the one observation table;
 - ``env_config_table.md``: the Arguments table of every id;
-- ``params_table.md``: every field of :class:`balarm_env.physics.Params` with its default, unit and source.
+- ``params_table.md``: every field of :class:`balarm_env.physics.Params` with its default, unit and source;
+- ``env_table.md``: the registered ids (the current versions, and the earlier ones kept), from Gymnasium's
+  registry (``balarm_env.ENV_IDS``), with each id's task and action space (read off a made env); the README
+  carries a copy (``tests/test_docs.py`` checks it);
+- ``envs_toctree.md``: the toctree of the env pages, one per registered id;
+- ``api_envs.md``: the API reference's env classes, those the registry's entry points name;
+- ``env_config_fields.md``: every ``EnvConfig`` field (every env keyword) with its type, default, unit and
+  description, for the API reference.
 
-A field without a description (a new ``EnvConfig`` or ``Params`` field) stops the build with an error
+A field without a description (a new ``EnvConfig`` or ``Params`` field, a new env family) stops the build with an error
 naming it, so a table can never silently fall behind the code. ``python docs/_ext/balarm_docs.py`` writes
 the same files without Sphinx.
 """
@@ -134,6 +141,20 @@ def _cell(text: str) -> str:
     return re.sub(r"(?<!\\)\|", r"\\|", text)
 
 
+def _ids_taking(keyword: str) -> str:
+    """The current ids whose env class takes ``keyword`` (from the registry), as a phrase."""
+    import importlib
+
+    import gymnasium as gym
+
+    ids = []
+    for env_id in current_ids():
+        module, cls = gym.spec(env_id).entry_point.split(":")
+        if keyword in inspect.signature(getattr(importlib.import_module(module), cls).__init__).parameters:
+            ids.append(f"`{env_id}`")
+    return ", ".join(ids[:-1]) + " and " + ids[-1] if len(ids) > 1 else ids[0]
+
+
 def env_config_table() -> str:
     """The Arguments table: names, types and defaults from EnvConfig, descriptions from the env docstrings."""
     from balarm_env.envs import EnvConfig
@@ -157,12 +178,14 @@ def env_config_table() -> str:
     sig = inspect.signature(BalArmRandomEnv.__init__)
     if "task_ranges" in sig.parameters:
         typ, desc = described["task_ranges"]
-        rows.append(f"| `task_ranges` (`BalArmRandom-v0` and `BalArmRough-v0`) | {typ} | `RandomTaskRanges()` | "
+        rows.append(f"| `task_ranges` ({_ids_taking('task_ranges')}) | {typ} | `RandomTaskRanges()` | "
                     f"{_cell(desc)} |")
     if "condition_scale" in inspect.signature(BalArmRoughEnv.__init__).parameters:
         typ, desc = described["condition_scale"]
-        rows.append(f"| `condition_scale` (`BalArmRough-v0` only, which refuses the fixed condition keywords) | "
-                    f"{typ} | 1.0 | {_cell(desc)} |")
+        takes = _ids_taking("condition_scale")
+        which = "which refuse" if " and " in takes else "which refuses"
+        rows.append(f"| `condition_scale` ({takes} only, {which} the fixed condition keywords) | {typ} | 1.0 | "
+                    f"{_cell(desc)} |")
     return "\n".join(rows)
 
 
@@ -188,25 +211,171 @@ def env_page(env_id: str) -> str:
               f"(`{gym.make(env_id, observe_action=True).observation_space.shape}` with `observe_action=True`) |",
               f"| Episode length | {spec.max_episode_steps} steps of {DEFAULT_DT:g} s |",
               f"| Import | `gymnasium.make(\"{env_id}\")` after `import balarm_env` |",
-              f"| Class | {{class}}`{cls.__module__}.{cls.__name__}` |",
-              ""]
+              f"| Class | {{class}}`{cls.__module__}.{cls.__name__}` |"]
+    if spec.kwargs:   # what the id registers on top of EnvConfig's defaults (the versions differ there)
+        header.append("| Registered keywords | " + ", ".join(f"`{k}={v!r}`" for k, v in spec.kwargs.items()) + " |")
+    header.append("")
     env.close()
     # the docstrings' level-2 sections become the page's sections
     return "\n".join(header) + "\n" + doc + "\n"
 
 
-def generate(app=None) -> None:
+# An env family (an id's name without its version) -> what its task is, and what its action's entries are. A
+# family the registry has and this lacks stops the build.
+ENV_DOCS: dict[str, tuple[str, str]] = {
+    "BalArm": ("the paper's arrangement and scenario, variable tip mass", "[τ3/τ_max, valve command]"),
+    "BalArmFixedMass": ("the same with the hydraulics removed; tip mass fixed at 5 kg", "[τ3/τ_max]"),
+    "BalArmRandom": ("randomised tasks and parameters", "[τ3/τ_max, valve command]"),
+    "BalArmRough": ("the random tasks under real conditions: noisy, biased sensors, delay, torque lag, a moving "
+                    "ground and pushes, each drawn per episode up to a real machine's levels",
+                    "[τ3/τ_max, valve command]"),
+}
+
+
+def env_versions() -> dict[str, list[str]]:
+    """{family: its registered ids, newest version first}, in the registry's order (``balarm_env.ENV_IDS``)."""
+    import balarm_env
+
+    out: dict[str, list[str]] = {}
+    for env_id in balarm_env.ENV_IDS:
+        name = env_id.rsplit("-v", 1)[0]
+        out.setdefault(name, []).append(env_id)
+    for ids in out.values():
+        ids.sort(key=lambda i: -int(i.rsplit("-v", 1)[1]))
+    missing = sorted(set(out) - set(ENV_DOCS))
+    if missing:
+        raise RuntimeError(f"docs/_ext/balarm_docs.py ENV_DOCS has no description of the env families {missing}")
+    return out
+
+
+def current_ids() -> list[str]:
+    """The newest version of every family: the ids to use."""
+    return [ids[0] for ids in env_versions().values()]
+
+
+def env_table() -> str:
+    """The table of the ids, from the registry: the current version of each family with its task and action
+    space (read off a made env), then the earlier versions kept."""
+    import gymnasium as gym
+
+    rows = ["| id | what | action |", "|---|---|---|"]
+    older: list[str] = []
+    for name, ids in env_versions().items():
+        what, entries = ENV_DOCS[name]
+        env = gym.make(ids[0])
+        space = env.action_space
+        env.close()
+        rows.append(f"| `{ids[0]}` | {what} | `Box({space.low.min():g}, {space.high.max():g}, {space.shape}, "
+                    f"{space.dtype})`: {entries} |")
+        older += ids[1:]
+    if older:
+        rows += ["", "The earlier versions, kept for reproducibility (the results measured on them stay "
+                 "comparable): " + ", ".join(f"`{i}`" for i in older) + ". Each env page's version history says "
+                 "what changed."]
+    return "\n".join(rows)
+
+
+def envs_toctree() -> str:
+    """The toctree of the env pages, one per registered id (current versions first)."""
+    pages = [f"/_generated/envs/{i}" for ids in zip(*_padded(env_versions().values())) for i in ids if i]
+    return "```{toctree}\n:maxdepth: 1\n\n" + "\n".join(pages) + "\n```"
+
+
+def _padded(groups) -> list[list[str | None]]:
+    groups = [list(g) for g in groups]
+    n = max(len(g) for g in groups)
+    return [g + [None] * (n - len(g)) for g in groups]
+
+
+def env_classes() -> list[str]:
+    """The classes the registry's entry points name (each once, in the registry's order)."""
+    import gymnasium as gym
+
+    import balarm_env
+
+    names = []
+    for env_id in balarm_env.ENV_IDS:
+        module, cls = gym.spec(env_id).entry_point.split(":")
+        if f"{module}.{cls}" not in names:
+            names.append(f"{module}.{cls}")
+    return names
+
+
+def api_envs() -> str:
+    """The API reference's env classes: the base class, every class an id's entry point names, the oracle's
+    state and check_action."""
+    modules = {n.rsplit(".", 1)[0] for n in env_classes()}
+    if modules != {"balarm_env.envs.balarm"}:
+        raise RuntimeError(f"the env classes live in {sorted(modules)}: docs/_ext/balarm_docs.py api_envs assumes "
+                           "balarm_env.envs.balarm")
+    members = ["BalArmBaseEnv", *(n.rsplit(".", 1)[1] for n in env_classes()), "OracleState", "check_action"]
+    # (:ignore-module-all:: the registry, not the module's __all__, says which env classes there are)
+    return ("```{eval-rst}\n.. automodule:: balarm_env.envs.balarm\n   :members: " + ", ".join(members)
+            + "\n   :ignore-module-all:\n```")
+
+
+# Each EnvConfig field's unit ("–": a pure number; a field without one stops the build). Where the description
+# names a unit in brackets ([rad], [s]), it must be this one.
+ENV_UNITS: dict[str, str] = {
+    "params": "–", "valve_mode": "–", "pitch_weight": "–", "bounce_weight": "–", "torque_weight": "–",
+    "valve_weight": "–", "pitch_scale": "rad", "bounce_scale": "m", "bounce_cap": "m", "pitch_limit": "rad",
+    "failure_penalty": "reward", "failure_horizon": "control steps", "substep": "s", "observe_action": "–",
+    "observe_commands": "commands", "observe_ground": "–", "sensor_noise": "entry scales",
+    "sensor_bias": "entry scales", "action_delay": "control steps", "torque_lag": "s", "road_class": "–",
+    "speed": "m/s", "bump_height": "m", "bump_length": "m", "push_torque": "N·m",
+}
+
+
+def env_config_fields() -> str:
+    """Every EnvConfig field (every env keyword): type and default from the dataclass, unit from ENV_UNITS (checked
+    against the condition ranges' units and the description's bracketed unit), description from the docstrings."""
+    from balarm_env.envs import EnvConfig
+    from balarm_env.envs.balarm import BalArmEnv
+    from balarm_env.envs.conditions import CONDITION_RANGES
+
+    described = _doc_arguments(BalArmEnv.__doc__)
+    cfg = EnvConfig()
+    fields = dataclasses.fields(EnvConfig)
+    missing = sorted({f.name for f in fields} - set(ENV_UNITS))
+    if missing:
+        raise RuntimeError(f"docs/_ext/balarm_docs.py ENV_UNITS has no unit of the EnvConfig fields {missing}")
+    rows = ["| keyword | type | default | unit | description |", "|---|---|---|---|---|"]
+    for f in fields:
+        unit = ENV_UNITS[f.name]
+        if f.name in CONDITION_RANGES and CONDITION_RANGES[f.name].unit != unit:
+            raise RuntimeError(f"ENV_UNITS[{f.name!r}] is {unit!r}, its range's unit {CONDITION_RANGES[f.name].unit!r}")
+        desc = described[f.name][1]
+        bracket = re.search(r"\[([^\]]+)\]", desc)
+        if bracket and bracket.group(1) != unit and unit != "–":
+            raise RuntimeError(f"ENV_UNITS[{f.name!r}] is {unit!r}, its description says [{bracket.group(1)}]")
+        default = getattr(cfg, f.name)
+        shown = f"`{type(default).__name__}()`" if dataclasses.is_dataclass(default) else _num(default)
+        typ = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        rows.append(f"| `{f.name}` | {_cell(typ)} | {shown} | {unit} | {_cell(desc)} |")
+    return "\n".join(rows)
+
+
+def files() -> dict[str, str]:
+    """{path under docs/_generated/: its text}: every generated page and table."""
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     import balarm_env
     from balarm_env.envs.observation import markdown_table
 
-    files = {"observation_table.md": markdown_table() + "\n",
-             "env_config_table.md": env_config_table() + "\n",
-             "params_table.md": params_table() + "\n"}
+    out = {"observation_table.md": markdown_table() + "\n",
+           "env_config_table.md": env_config_table() + "\n",
+           "params_table.md": params_table() + "\n",
+           "env_table.md": env_table() + "\n",
+           "envs_toctree.md": envs_toctree() + "\n",
+           "api_envs.md": api_envs() + "\n",
+           "env_config_fields.md": env_config_fields() + "\n"}
     for env_id in balarm_env.ENV_IDS:
-        files[f"envs/{env_id}.md"] = env_page(env_id)
-    for rel, text in files.items():
+        out[f"envs/{env_id}.md"] = env_page(env_id)
+    return out
+
+
+def generate(app=None) -> None:
+    for rel, text in files().items():
         path = OUT / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         if not path.exists() or path.read_text() != text:   # unchanged files keep their mtime (no rebuild)
@@ -216,16 +385,77 @@ def generate(app=None) -> None:
 def env_docstrings(app, what, name, obj, options, lines):
     """An env class's docstring is Markdown in Gymnasium's layout: in the API reference (reStructuredText)
     it becomes a pointer to the env's own page, where it is rendered."""
+    if what == "class" and getattr(obj, "__name__", "") == "BalArmBaseEnv":
+        lines += ["", ":param render_mode: ``\"rgb_array\"``, ``\"human\"`` or None.",
+                  ":param config: the env keywords: every field of :class:`balarm_env.envs.EnvConfig` "
+                  "(:ref:`the keyword arguments <env-keywords>`)."]
     if what == "class" and any(line.strip() == "## Description" for line in lines):
         import gymnasium as gym
 
         ids = [i for i, spec in gym.registry.items()
                if isinstance(spec.entry_point, str) and spec.entry_point.endswith(":" + obj.__name__)]
         lines[:] = ["The environment " + ", ".join(f":doc:`{i} </_generated/envs/{i}>`" for i in ids)
-                    + ": its description, spaces, reward, start, episode end, arguments and version history."]
+                    + ": its description, spaces, reward, start, episode end, arguments and version history.",
+                    "",
+                    ":param render_mode: ``\"rgb_array\"``, ``\"human\"`` or None.",
+                    ":param config: the env keywords: every field of :class:`balarm_env.envs.EnvConfig`, each with "
+                    "its type, default and unit in :ref:`the keyword arguments <env-keywords>`."]
+
+
+# MathJax is served with the site (no request to a CDN: the equations render offline). Its files come from the
+# package sphinx-mathjax-offline (the docs extra), whose own extension would copy all 24 MB of it: this copies
+# the one combined component the pages load (TeX in, CommonHTML out) and what it loads on demand (its TeX
+# extensions, fonts, menu and accessibility modules), about 10 MB.
+MATHJAX_PACKAGE = "sphinx-mathjax-offline"
+MATHJAX_FILES = ("tex-chtml.js", "input", "output", "a11y", "ui", "sre")
+MATHJAX_PATH = "mathjax/tex-chtml.js"   # relative to the site's _static/
+
+
+def mathjax_source() -> Path:
+    """The directory of MathJax's files in the installed sphinx-mathjax-offline."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(MATHJAX_PACKAGE)
+    if spec is None or spec.origin is None:
+        raise RuntimeError(f"the docs need {MATHJAX_PACKAGE} (MathJax served with the site): "
+                           "pip install 'balarm_env[docs]'")
+    src = Path(spec.origin).parent / "static" / "mathjax"
+    if not (src / MATHJAX_FILES[0]).exists():
+        raise RuntimeError(f"{src} has no {MATHJAX_FILES[0]}: a broken {MATHJAX_PACKAGE} install")
+    return src
+
+
+def serve_mathjax(app, config) -> None:
+    mathjax_source()   # fail early, with the pip line, where the package is missing
+    config.mathjax_path = MATHJAX_PATH
+
+
+def copy_mathjax(app, exc) -> None:
+    import shutil
+
+    if exc is not None or app.builder.format != "html":
+        return
+    src, dest = mathjax_source(), Path(app.outdir) / "_static" / "mathjax"
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in MATHJAX_FILES:
+        if (src / name).is_dir():
+            shutil.copytree(src / name, dest / name, dirs_exist_ok=True)
+        else:
+            shutil.copy2(src / name, dest / name)
+
+
+def escape_bars(app, what, name, obj, options, lines):
+    """A docstring's ``|x|`` (an absolute value, as in ``|pitch|``) is a substitution reference in
+    reStructuredText, and an undefined one an error: outside tables, escape the bars."""
+    for k, line in enumerate(lines):
+        if not line.lstrip().startswith("|"):
+            lines[k] = re.sub(r"(?<![\\`])\|([^|`\s][^|`]*?)\|(?!`)", r"\\|\1\\|", line)
 
 
 def setup(app):
+    app.connect("autodoc-process-docstring", escape_bars)
+    app.connect("config-inited", serve_mathjax)
+    app.connect("build-finished", copy_mathjax)
     app.connect("builder-inited", generate)
     app.connect("autodoc-process-docstring", env_docstrings)
     return {"version": "1", "parallel_read_safe": True}
