@@ -303,6 +303,7 @@ class BalArmEnv(BalArmBaseEnv):
     | `bump_height` | float | 0.0 | one half-sine bump [m] (negative: a dip) reached at a random time in 1–8 s; needs `speed` and `bump_length`; range −0.3–0.3 m (a kerb or a log) |
     | `bump_length` | float | 0.0 | the bump's length [m]: at least 0.01 m (a cable's width) with a bump; range 0–10 m |
     | `push_torque` | float | 0.0 | external torque pulses on the base: each a half-sine of 0.1 s whose peak is N(0, push_torque²) [N·m], arriving at 0.5 per second; range 0–500 N·m (about three times the main arm's largest moment on the base) |
+    | `random_streams` | str | `"shared"` | `"per_condition"`: the sensor noise, the bias and the pushes each draw from a random stream of their own, keyed by the episode's seed (the road and the bump from another), so that changing one condition leaves the others' draws as they were; the v1 ids register it. `"shared"` (v0): one stream, drawn in turn |
 
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field. The
     real conditions' ranges are a real machine's (`balarm_env.envs.conditions.CONDITION_RANGES`); a value
@@ -311,7 +312,9 @@ class BalArmEnv(BalArmBaseEnv):
     The real conditions (`sensor_noise` to `push_torque`) are off by default, and then the transitions are
     exactly those without them. They are computed in the compiled step, seeded from the env's generator (a
     seed gives the same episode; each reset draws one seed after the task, only when noise, bias, ground or
-    pushes are set), the same in the single and the vector env. Noise and bias touch only
+    pushes are set), the same in the single and the vector env; in v1 each condition draws from its own
+    stream of that seed (`random_streams`), so the sensors' levels leave the plant, `info` and the reward bit
+    for bit as they are, with the pushes on too (in v0 only without pushes). Noise and bias touch only
     the observation's sensor entries 0–13, before the clipping: the planned-motion entries (a plan) and
     the action entries (the agent's own command) stay exact, and `info` keeps the true values. With a
     delay, the applied action (what the physics, the reward's torque and valve parts, entries 24–25 and
@@ -332,7 +335,10 @@ class BalArmEnv(BalArmBaseEnv):
       steps scored above the passive arm's whole episode on about half the random tasks, so a
       return-maximising agent had reason to crash early. Every surviving episode whose bounce stays within
       5 mm (every one measured), and so every benchmark number of a controller that never fails, is the same
-      as in v0.
+      as in v0. Each real condition draws from its own random stream (`random_streams="per_condition"`): in
+      v0 the pushes and the sensor noise and bias shared one, so that a change of the sensors changed the
+      pushes, and the plant (a seed's draws with the conditions on differ from v0's; the ideal plant's are
+      the same).
     - v0: initial version. Within v0 (no change of the dynamics, the observation or any valid
       episode's reward): diverged states end with `failure_code` 3 and the failure penalty as their
       reward (before: a reward of about −1e11); tasks that the integrator cannot run stably are refused

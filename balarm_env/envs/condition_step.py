@@ -13,7 +13,25 @@ from ..physics import kernel as K
 from .conditions import N_SENSORS
 from .config import MAX_ACTION_DELAY
 from .observation import ALL_SCALES, MAX_COMMANDS
-from .rows import R_ACT, R_BIAS, R_BSIG, R_CMDS, R_CTR, R_QHEAD, R_QUEUE, R_RANDOM, R_SEED, R_SIG, R_T, R_TAUA
+from .rows import (
+    NSTREAMS,
+    R_ACT,
+    R_BIAS,
+    R_BSIG,
+    R_CMDS,
+    R_CTR,
+    R_QHEAD,
+    R_QUEUE,
+    R_RANDOM,
+    R_SEED,
+    R_SIG,
+    R_STREAMS,
+    R_T,
+    R_TAUA,
+    S_BIAS,
+    S_NOISE,
+    S_PUSH,
+)
 
 Array = K.Array
 
@@ -28,11 +46,14 @@ _MIX2 = np.uint64(0x94D049BB133111EB)
 
 
 @_internal
-def _uniform(row: Array) -> float:
-    """The row's next uniform draw in (0, 1]: splitmix64 of its seed (R_SEED) and counter (R_CTR)."""
-    c = row[R_CTR] + 1.0
-    row[R_CTR] = c
-    z = np.uint64(row[R_SEED]) + np.uint64(c) * _GOLDEN
+def _uniform(row: Array, stream: int) -> float:
+    """The next uniform draw in (0, 1] of one of the row's random streams (S_*): splitmix64 of its key
+    (R_SEED + k) and counter (R_CTR + k), k the stream's index, or 0 for every stream when the row's streams
+    are shared (R_STREAMS 0: the v0 ids' draws)."""
+    k = stream if row[R_STREAMS] != 0.0 else 0
+    c = row[R_CTR + k] + 1.0
+    row[R_CTR + k] = c
+    z = np.uint64(row[R_SEED + k]) + np.uint64(c) * _GOLDEN
     z = (z ^ (z >> np.uint64(30))) * _MIX1
     z = (z ^ (z >> np.uint64(27))) * _MIX2
     z = z ^ (z >> np.uint64(31))
@@ -40,17 +61,31 @@ def _uniform(row: Array) -> float:
 
 
 @_internal
-def _normal_pair(row: Array) -> tuple[float, float]:
-    """Two independent standard normal draws from the row's generator (Box-Muller: two uniforms)."""
-    r = math.sqrt(-2.0 * math.log(_uniform(row)))
-    a = 2.0 * math.pi * _uniform(row)
+def _normal_pair(row: Array, stream: int) -> tuple[float, float]:
+    """Two independent standard normal draws from one of the row's streams (Box-Muller: two uniforms)."""
+    r = math.sqrt(-2.0 * math.log(_uniform(row, stream)))
+    a = 2.0 * math.pi * _uniform(row, stream)
     return r * math.cos(a), r * math.sin(a)
 
 
 @_internal
-def _normal(row: Array) -> float:
-    """A standard normal draw from the row's generator (one of a Box-Muller pair)."""
-    return _normal_pair(row)[0]
+def _normal(row: Array, stream: int) -> float:
+    """A standard normal draw from one of the row's streams (one of a Box-Muller pair)."""
+    return _normal_pair(row, stream)[0]
+
+
+def stream_keys(seed: int) -> np.ndarray:
+    """The keys (< 2**53) of an episode's NSTREAMS random streams from its seed: splitmix64 of seed + (k + 1)
+    times the golden gamma, top 53 bits; distinct streams, each a splitmix64 sequence of its own."""
+    keys = np.empty(NSTREAMS)
+    with np.errstate(over="ignore"):
+        for k in range(NSTREAMS):
+            z = np.uint64(seed) + np.uint64(k + 1) * _GOLDEN
+            z = (z ^ (z >> np.uint64(30))) * _MIX1
+            z = (z ^ (z >> np.uint64(27))) * _MIX2
+            z = z ^ (z >> np.uint64(31))
+            keys[k] = float(z >> np.uint64(11))
+    return keys
 
 
 @_internal
@@ -68,11 +103,12 @@ def _start_conditions(row: Array, tau: float, delay: int, n_cmd: int) -> None:
         cmds[2 * j + 1] = 0.0
     row[R_QHEAD] = 0.0
     row[R_TAUA] = tau
-    row[R_CTR] = 0.0
+    for k in range(NSTREAMS):
+        row[R_CTR + k] = 0.0
     if row[R_RANDOM] != 0.0:
         bias = row[R_BIAS:R_BIAS + N_SENSORS]
         for j in range(N_SENSORS):
-            bias[j] = row[R_BSIG + j] * _normal(row) if row[R_BSIG + j] > 0.0 else 0.0
+            bias[j] = row[R_BSIG + j] * _normal(row, S_BIAS) if row[R_BSIG + j] > 0.0 else 0.0
 
 
 @_internal
@@ -83,9 +119,9 @@ def _push_arrival(row: Array, d: Array, dt: float) -> None:
     if t < d[K.D_PUSH_T0] + d[K.D_PUSH_W]:
         return
     d[K.D_PUSH_A] = 0.0
-    if _uniform(row) <= d[K.D_PUSH_RATE] * dt:
+    if _uniform(row, S_PUSH) <= d[K.D_PUSH_RATE] * dt:
         d[K.D_PUSH_T0] = t
-        d[K.D_PUSH_A] = d[K.D_PUSH_SIG] * _normal(row)
+        d[K.D_PUSH_A] = d[K.D_PUSH_SIG] * _normal(row, S_PUSH)
 
 
 @_internal
@@ -128,7 +164,7 @@ def _add_sensor_noise(row: Array, o: Array) -> None:
                 z = spare
                 have = False
             else:
-                z, spare = _normal_pair(row)
+                z, spare = _normal_pair(row, S_NOISE)
                 have = True
             v += row[R_SIG + j] * z
         o[j] = v

@@ -113,6 +113,7 @@ class EnvConfig:
     bump_height: float = 0.0
     bump_length: float = 0.0
     push_torque: float = 0.0
+    random_streams: str = "shared"
 
     @classmethod
     def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> EnvConfig:
@@ -140,10 +141,7 @@ class EnvConfig:
             _nonneg(name, getattr(self, name))
         for name in ("pitch_scale", "bounce_scale", "pitch_limit", "substep"):
             _positive(name, getattr(self, name))
-        object.__setattr__(self, "failure_horizon", _failure_horizon(self.failure_horizon))
-        if self.bounce_cap is not None:
-            _positive("bounce_cap", self.bounce_cap)
-            object.__setattr__(self, "bounce_cap", float(self.bounce_cap))
+        self._check_version_keywords()
         if not isinstance(self.observe_action, (bool, np.bool_)):
             raise TypeError(f"observe_action must be True or False, got {self.observe_action!r}")
         object.__setattr__(self, "observe_commands", _observed_commands(self.observe_commands, self.observe_action))
@@ -168,6 +166,16 @@ class EnvConfig:
         for name in ("speed", "bump_height", "bump_length"):
             object.__setattr__(self, name, float(getattr(self, name)))
         _in_range("push_torque", self.push_torque)
+
+    def _check_version_keywords(self) -> None:
+        """The keywords by which the v1 ids differ from v0: failure_horizon, bounce_cap, random_streams."""
+        object.__setattr__(self, "failure_horizon", _failure_horizon(self.failure_horizon))
+        if self.bounce_cap is not None:
+            _positive("bounce_cap", self.bounce_cap)
+            object.__setattr__(self, "bounce_cap", float(self.bounce_cap))
+        if self.random_streams not in ("shared", "per_condition"):
+            raise ValueError(f"random_streams must be 'per_condition' (each condition its own random stream: the "
+                             f"v1 ids) or 'shared' (one stream: the v0 ids' draws), got {self.random_streams!r}")
 
     @property
     def step_cost_bound(self) -> float:

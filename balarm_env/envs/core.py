@@ -17,7 +17,7 @@ from .._jit import njit
 from ..physics import DEFAULT_DT, Equilibrium, static_equilibrium
 from ..physics import kernel as K
 from ..physics.model import check_substep
-from .condition_step import _add_sensor_noise, _delayed, _push_arrival, _sent, _start_conditions
+from .condition_step import _add_sensor_noise, _delayed, _push_arrival, _sent, _start_conditions, stream_keys
 from .conditions import N_SENSORS, ROAD_SAMPLES, Levels, disturbance_row
 from .config import (
     _C_BCAP,
@@ -94,6 +94,7 @@ from .rows import (
     INFO_KEYS,
     NR,
     NRW,
+    NSTREAMS,
     R_ACT,
     R_BSIG,
     R_CMDS,
@@ -110,6 +111,7 @@ from .rows import (
     R_SEED,
     R_SIG,
     R_STATUS,
+    R_STREAMS,
     R_T,
     R_TAUA,
     R_X,
@@ -452,7 +454,11 @@ class BatchEngine:
         b[:] = row
         slots, d = self._level_rows(lv, seed)
         b[R_RANDOM:_LEVELS_END] = slots   # (R_GROUND .. R_QHEAD among them, 0: the step and the reset set them)
-        b[R_SEED] = float(seed)
+        if self.config.random_streams == "per_condition":
+            b[R_STREAMS] = 1.0
+            b[R_SEED:R_SEED + NSTREAMS] = stream_keys(seed)
+        else:   # (the v0 ids: one stream keyed by the seed, every condition drawing from it in turn)
+            b[R_SEED] = float(seed)
         self.D[i] = d
         self.plans[i] = plan
         self.P[i] = p

@@ -42,6 +42,9 @@ R_STATUS = R_S + K.NS                     # index into FAILURES: the FAILURE_* c
 R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
 R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
 R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows its part)
+# the real conditions' random streams (EnvConfig.random_streams): the sensor noise, the bias drawn at a reset, the
+# pushes; the road and the bump draw from a generator of their own (conditions.disturbance_row)
+S_NOISE, S_BIAS, S_PUSH = range(NSTREAMS := 3)
 # (the real conditions' slots: those every step reads first, the episode's levels next, each contiguous, the
 # queue, the bias and the commands, read only with their condition on, last)
 R_RANDOM = R_OBS + NOBS_ALL               # the episode's levels (conditions.Levels): 1.0 if it draws (noise, bias)
@@ -49,9 +52,10 @@ R_DELAY = R_RANDOM + 1                    # action_delay [control steps]
 R_LAG = R_DELAY + 1                       # torque_lag [s]
 R_GROUND = R_LAG + 1                      # the ground's height under the base COM now [m] (0 on a still ground)
 R_TAUA = R_GROUND + 1                     # the applied torque [N m] (with torque_lag: the lag's state)
-R_SEED = R_TAUA + 1                       # the episode's noise seed, an integer < 2**53 (splitmix64 key)
-R_CTR = R_SEED + 1                        # draws made from it so far (splitmix64 counter)
-R_QHEAD = R_CTR + 1                       # action_delay queue: the slot of the oldest command
+R_SEED = R_TAUA + 1                       # the random streams' keys, integers < 2**53 (splitmix64), NSTREAMS
+R_CTR = R_SEED + NSTREAMS                 # draws made from each so far (splitmix64 counters), NSTREAMS
+R_STREAMS = R_CTR + NSTREAMS              # 1.0: each condition draws from its own stream (S_*); 0.0: all from S_NOISE's
+R_QHEAD = R_STREAMS + 1                   # action_delay queue: the slot of the oldest command
 R_SIG = R_QHEAD + 1                       # sensor_noise per sensor entry [scaled units], N_SENSORS
 R_BSIG = R_SIG + N_SENSORS                # sensor_bias per sensor entry [scaled units], N_SENSORS
 R_QUEUE = R_BSIG + N_SENSORS              # the queue: MAX_ACTION_DELAY (torque, valve) pairs, action_delay in use

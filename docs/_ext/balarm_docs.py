@@ -319,7 +319,8 @@ def api_envs() -> str:
 ENV_UNITS: dict[str, str] = {
     "params": "–", "valve_mode": "–", "pitch_weight": "–", "bounce_weight": "–", "torque_weight": "–",
     "valve_weight": "–", "pitch_scale": "rad", "bounce_scale": "m", "bounce_cap": "m", "pitch_limit": "rad",
-    "failure_penalty": "reward", "failure_horizon": "control steps", "substep": "s", "observe_action": "–",
+    "failure_penalty": "reward", "failure_horizon": "control steps", "random_streams": "–", "substep": "s",
+    "observe_action": "–",
     "observe_commands": "commands", "observe_ground": "–", "sensor_noise": "entry scales",
     "sensor_bias": "entry scales", "action_delay": "control steps", "torque_lag": "s", "road_class": "–",
     "speed": "m/s", "bump_height": "m", "bump_length": "m", "push_torque": "N·m",
