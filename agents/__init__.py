@@ -9,9 +9,17 @@ its directory and files (``.files["model.zip"]``, ``.files["vecnormalize.pkl"]``
 keywords, its benchmark scores, and ``.load()`` (the SB3 model and its env keywords) and
 ``.vecnormalize(venv)`` (SB3's VecNormalize with its statistics, read without unpickling);
 ``shipped_agents()`` lists them (``balarm agents`` prints them)."""
+import warnings
+
 from ._clash import check_siblings
 
 check_siblings()
+
+# The commands run the v0 ids where their published results were measured on them (the benchmark's rows, the
+# robustness sweep, the shipped agents): Gymnasium's "out of date, upgrade to v1" notice would then be noise on
+# every command's stderr (whose last line is its verdict), so the commands leave it out; a user's own
+# gym.make("BalArm-v0") outside them still shows it.
+warnings.filterwarnings("ignore", message=r".*The environment BalArm\w*-v0 is out of date", category=DeprecationWarning)
 
 from .ship import ShippedAgent, shipped_agent, shipped_agents
 

@@ -209,7 +209,7 @@ import numba
 if not numba.config.BOUNDSCHECK:
     sys.exit("NUMBA_BOUNDSCHECK is not on")
 import balarm_env
-from balarm_env.envs import core as C
+from balarm_env.envs import rows as C   # (the engine row layout)
 from balarm_env.physics import kernel as K
 
 try:   # the package's own compiled code is bounds checked (a fresh cache: compiled in this process)

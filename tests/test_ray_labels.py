@@ -22,7 +22,7 @@ pytestmark = pytest.mark.xdist_group("ray_labels")
 DISTILL = [PY, "-m", "agents.cli", "distill"]      # = balarm distill
 ENSEMBLE = [PY, "-m", "agents.cli", "ensemble"]    # = balarm ensemble
 # a tiny distill run: two BC episodes, one DAgger round of two episodes (so each of two workers gets a seed)
-ARGS = ["--env", "BalArmRandom-v0", "--rounds", "1", "--bc-episodes", "2", "--episodes", "2", "--max-steps", "30",
+ARGS = ["--env", "BalArmRandom-v1", "--rounds", "1", "--bc-episodes", "2", "--episodes", "2", "--max-steps", "30",
         "--epochs", "1", "--eval-episodes", "1", "--teacher-kwargs", '{"horizon": 20, "reset_iterations": 5}',
         "--env-kwargs", '{"observe_action": true}', "--noise", "0.1", "--label-iterations", "2"]
 CLOCKS = ("round_s", "wall_s")
