@@ -46,6 +46,14 @@ _MIX2 = np.uint64(0x94D049BB133111EB)
 
 
 @_internal
+def _mix(z: np.uint64) -> np.uint64:
+    """splitmix64's output mix of z (its state plus a multiple of the golden gamma)."""
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+@_internal
 def _uniform(row: Array, stream: int) -> float:
     """The next uniform draw in (0, 1] of one of the row's random streams (S_*): splitmix64 of its key
     (R_SEED + k) and counter (R_CTR + k), k the stream's index, or 0 for every stream when the row's streams
@@ -53,10 +61,7 @@ def _uniform(row: Array, stream: int) -> float:
     k = stream if row[R_STREAMS] != 0.0 else 0
     c = row[R_CTR + k] + 1.0
     row[R_CTR + k] = c
-    z = np.uint64(row[R_SEED + k]) + np.uint64(c) * _GOLDEN
-    z = (z ^ (z >> np.uint64(30))) * _MIX1
-    z = (z ^ (z >> np.uint64(27))) * _MIX2
-    z = z ^ (z >> np.uint64(31))
+    z = _mix(np.uint64(row[R_SEED + k]) + np.uint64(c) * _GOLDEN)
     return (float(z >> np.uint64(11)) + 1.0) * 1.1102230246251565e-16   # (top 53 bits + 1) / 2**53
 
 
@@ -74,17 +79,13 @@ def _normal(row: Array, stream: int) -> float:
     return _normal_pair(row, stream)[0]
 
 
+@njit(cache=True)
 def stream_keys(seed: int) -> np.ndarray:
     """The keys (< 2**53) of an episode's NSTREAMS random streams from its seed: splitmix64 of seed + (k + 1)
     times the golden gamma, top 53 bits; distinct streams, each a splitmix64 sequence of its own."""
     keys = np.empty(NSTREAMS)
-    with np.errstate(over="ignore"):
-        for k in range(NSTREAMS):
-            z = np.uint64(seed) + np.uint64(k + 1) * _GOLDEN
-            z = (z ^ (z >> np.uint64(30))) * _MIX1
-            z = (z ^ (z >> np.uint64(27))) * _MIX2
-            z = z ^ (z >> np.uint64(31))
-            keys[k] = float(z >> np.uint64(11))
+    for k in range(NSTREAMS):
+        keys[k] = float(_mix(np.uint64(seed) + np.uint64(k + 1) * _GOLDEN) >> np.uint64(11))
     return keys
 
 

@@ -306,8 +306,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
         else:
             a0 = min(max(row[R_ACT], -1.0), 1.0)
             a1 = min(max(row[R_ACT + 1], -1.0), 1.0)
-            if n_cmd > 0:
-                _sent(row, a0, a1, n_cmd)
+            _sent(row, a0, a1, n_cmd)   # (nothing with n_cmd 0)
             if delay > 0:
                 a0, a1 = _delayed(row, a0, a1, delay)
             row[R_ACT] = a0
