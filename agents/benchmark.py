@@ -48,14 +48,19 @@ MPC_DETERMINISTIC_EPISODES = 2
 LIMIT_EPISODES = {"BalArm-v0": 1, "BalArmRandom-v0": 10}
 # the learned policies' targets against pi-hydraulic (rms_pitch, max_abs_bounce: None for none), and their
 # decision time
-TARGETS = {"BalArm-v0": 0.6, "BalArmRandom-v0": 0.5, "BalArmRough-v0": 0.6}
-BOUNCE_TARGETS = {"BalArm-v0": 3.0, "BalArmRandom-v0": 2.0, "BalArmRough-v0": None}
+TARGETS = {"BalArm-v0": 0.6, "BalArmRandom-v0": 0.5, "BalArmRough-v0": 0.6, "BalArmRough-v1": 0.6}
+BOUNCE_TARGETS = {"BalArm-v0": 3.0, "BalArmRandom-v0": 2.0, "BalArmRough-v0": None, "BalArmRough-v1": None}
 US_PER_ACTION_MAX = 100.0
 MPC_TARGETS = {"BalArm-v0": 0.7, "BalArmRandom-v0": 0.6}   # the sensor-only mpc's rms_pitch vs pi-hydraulic
 
 
+# ids benchmarked with the agents shipped for another: BalArmRough-v1 draws its conditions from their own
+# streams (the same levels, other draws), and its failure costs more; the v0 agent is checked there too
+AGENTS_OF = {"BalArmRough-v1": "BalArmRough-v0"}
+
+
 def shipped_agents(env_id: str) -> list[Path]:
-    root = TRAINED / env_id
+    root = TRAINED / AGENTS_OF.get(env_id, env_id)
     return sorted(p for p in root.glob("*") if (p / "config.yml").exists()) if root.exists() else []
 
 
@@ -152,7 +157,7 @@ def plan(episodes: dict[str, int], seed: int = 0, include_agents: bool = True, i
                 t = teacher_of(path)
                 jobs.append(([env_id, str(path), n, seed, _model_id(path)],
                              partial(_row, str(path), env_id, n, seed, None,
-                                     f"{path.name} (agents/trained/{env_id}/{path.name})"),
+                                     f"{path.name} (agents/trained/{path.parent.name}/{path.name})"),
                              teacher_name(*t) if t is not None and include_mpc else None))
                 if t is not None and include_mpc and t not in teachers:
                     teachers.append(t)
@@ -369,6 +374,8 @@ def agent_scores(results: list[dict], seed: int = 0) -> dict[str, dict]:
             continue
         name = pol.split("(agents/trained/")[1].rstrip(")")
         a, env = r["aggregate"], r["env"]
+        if name.split("/")[0] != env:   # an agent checked on another id (AGENTS_OF): its scores are its own id's
+            continue
         ref = by.get((env, "pi-hydraulic"), {}).get("aggregate")
         floor = by.get((env, "mpc-oracle"), {}).get("aggregate")
         d = {"agent": name, "env": env, "episodes": r["episodes"], "seed": seed, "return": a["return"]["mean"],
@@ -402,7 +409,7 @@ def write_scores(results: list[dict], seed: int = 0, root: Path | None = None) -
 
 
 ENV_EPISODES = (("BalArm-v0", "balarm_episodes"), ("BalArmRandom-v0", "random_episodes"),
-                ("BalArmRough-v0", "rough_episodes"))
+                ("BalArmRough-v0", "rough_episodes"), ("BalArmRough-v1", "rough_episodes"))
 
 
 def main(argv: list[str] | None = None) -> int:
