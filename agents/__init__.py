@@ -18,7 +18,10 @@ check_siblings()
 # The commands run the v0 ids where their published results were measured on them (the benchmark's rows, the
 # robustness sweep, the shipped agents): Gymnasium's "out of date, upgrade to v1" notice would then be noise on
 # every command's stderr (whose last line is its verdict), so the commands leave it out; a user's own
-# gym.make("BalArm-v0") outside them still shows it.
+# gym.make("BalArm-v0") outside them still shows it. (gymnasium.logger first: importing it puts its own
+# "once" filter for gymnasium's deprecations in front of the filters, which would win over this one.)
+import gymnasium.logger  # noqa: E402, F401
+
 warnings.filterwarnings("ignore", message=r".*The environment BalArm\w*-v0 is out of date", category=DeprecationWarning)
 
 from .ship import ShippedAgent, shipped_agent, shipped_agents

@@ -163,3 +163,13 @@ def test_compare_figure_draws_its_policies(tmp_path):
     img = mpimg.imread(out)
     assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200
     assert img[..., :3].std() > 0.05            # not a blank canvas
+
+
+def test_the_commands_leave_out_the_v0_notice_whatever_the_import_order():
+    """``import agents`` before gymnasium: gymnasium.logger's own "once" filter, put in front at its import, must not
+    bring back the "out of date" notice the commands leave out (it did: the filter was installed first)."""
+    code = ("import warnings; warnings.simplefilter('default'); import agents; import gymnasium as gym; "
+            "import balarm_env; gym.make('BalArm-v0').close(); print('made')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0 and "made" in r.stdout, r.stderr[-3000:]
+    assert "out of date" not in r.stderr, r.stderr[-3000:]
