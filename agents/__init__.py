@@ -20,7 +20,7 @@ check_siblings()
 # every command's stderr (whose last line is its verdict), so the commands leave it out; a user's own
 # gym.make("BalArm-v0") outside them still shows it. (gymnasium.logger first: importing it puts its own
 # "once" filter for gymnasium's deprecations in front of the filters, which would win over this one.)
-import gymnasium.logger  # noqa: E402, F401
+import gymnasium.logger  # noqa: F401
 
 warnings.filterwarnings("ignore", message=r".*The environment BalArm\w*-v0 is out of date", category=DeprecationWarning)
 

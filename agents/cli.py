@@ -19,6 +19,8 @@
     balarm compare-figure [--out PNG]    pitch traces of the MPCs and pi-hydraulic            [plot]
     balarm robustness [--policies ...] [--episodes N] [--out DIR] [--figure PNG]
                                          each policy under one real condition at a time       [plot]
+    balarm curves run|report ...         learning curves of plain RL from scratch, on held-out seeds,
+                                         with the controllers as reference lines               [train]
 
 NAME_OR_PATH: a controller (passive, pi-fixed, pi-hydraulic, pi-hydraulic-lp, model-based, mpc,
 mpc-oracle), a shipped agent (BalArm-v0/dagger_mpc; `balarm agents` lists them; needs the [train]
@@ -63,13 +65,13 @@ _SB3 = ("yaml", "torch", "stable_baselines3")
 NEEDS = {"reproduce": ("matplotlib",), "video": ("pygame", "imageio"), "train": _SB3,
          "tune": (*_SB3, "optuna"), "distill": (*_SB3, "matplotlib"), "ensemble": (*_SB3, "matplotlib"),
          "diagnose": _SB3, "ship": _SB3, "benchmark": (*_SB3, "matplotlib"), "compare-figure": ("matplotlib",),
-         "robustness": ("matplotlib",)}
+         "robustness": ("matplotlib",), "curves": (*_SB3, "matplotlib")}
 TORCH_CPU = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
 # The commands under the stop contract (agents/runguard.py, docs/reliability.md): a stop at any moment exits
 # 130/143 with one line, leaves no process and no torn file, and a rerun resumes. The others get SIGINT and
 # SIGTERM back as they were once their imports are done (runguard.hand_over).
 CONTRACT = ("train", "distill", "ensemble", "robustness", "benchmark", "reproduce", "tune-baselines",
-            "compare-figure")
+            "compare-figure", "curves")
 
 
 def needs_extra(cmd: str, module: str) -> str:
@@ -302,6 +304,7 @@ COMMANDS: dict[str, Command] = {"evaluate": cmd_evaluate, "agents": cmd_agents, 
             "benchmark": _module_main("agents.benchmark"),
             "compare-figure": _module_main("agents.compare_figure"),
             "robustness": _module_main("agents.robustness"),
+            "curves": _module_main("agents.curves"),
             "mpc-bench": _module_main("baselines.mpc", contract=False)}
 
 
@@ -312,7 +315,7 @@ MPC_POLICIES = ("mpc", "mpc-oracle", "limit")
 
 def runs_mpc(cmd: str, rest: list[str]) -> bool:
     """Whether the command will run an MPC: one that always does, or ``--policy`` naming one."""
-    if cmd in MPC_COMMANDS:
+    if cmd in MPC_COMMANDS or (cmd == "curves" and rest[:1] == ["report"] and "--no-slow-baselines" not in rest):
         return True
     for i, x in enumerate(rest):
         name = x.split("=", 1)[1] if x.startswith("--policy=") else rest[i + 1] if x == "--policy" and \

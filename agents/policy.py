@@ -408,14 +408,14 @@ class RLlibPolicy:
 
 
 def load_any(path: str | Path, env_id: str | None = None, algo: str | None = None, *,
-             trust: bool | None = None) -> SB3Policy | RLlibPolicy:
+             trust: bool | None = None, own: Sequence[Path] = ()) -> SB3Policy | RLlibPolicy:
     """A saved stable-baselines3 agent or an RLlib checkpoint (``rllib_checkpoint.json``; its module state is
-    pickled too) as a policy; ``trust``: :func:`check_pickles`."""
+    pickled too) as a policy; ``trust`` and ``own``: :func:`check_pickles`."""
     path = Path(path)
     if path.is_dir() and (path / "rllib_checkpoint.json").exists():
-        check_pickles(sorted(path.rglob("*.pkl")) or [path / "rllib_checkpoint.json"], trust, shown=path)
+        check_pickles(sorted(path.rglob("*.pkl")) or [path / "rllib_checkpoint.json"], trust, own, shown=path)
         return RLlibPolicy(path)
-    return load_policy(path, env_id, algo, trust=trust)
+    return load_policy(path, env_id, algo, trust=trust, own=own)
 
 
 def shipped_summary() -> str:
@@ -430,11 +430,13 @@ def shipped_summary() -> str:
 
 
 def resolve_policy(name_or_path: str, env_id: str, gains: dict[str, Any] | None = None,
-                   algo: str | None = None, *, trust: bool | None = None) -> Controller | SB3Policy | RLlibPolicy:
+                   algo: str | None = None, *, trust: bool | None = None,
+                   own: Sequence[Path] = ()) -> Controller | SB3Policy | RLlibPolicy:
     """A controller of ``baselines`` by name (its tuned gains overridden by ``gains``), a saved
     stable-baselines3 agent or RLlib checkpoint by path, or a shipped agent by name (``BalArm-v0/dagger_mpc``,
     or ``dagger_mpc`` where only one env has it; ``gains`` must then be empty). An existing path wins
-    over a shipped agent's name. ``trust``: for a path, :func:`check_pickles` (a command passes its ``--trust``)."""
+    over a shipped agent's name. ``trust`` and ``own``: for a path, :func:`check_pickles` (a command passes its
+    ``--trust``, and its own run directories: ``balarm curves`` its runs' snapshots)."""
     from baselines import CONTROLLERS, make_controller
 
     from .ship import shipped_agent
@@ -446,7 +448,7 @@ def resolve_policy(name_or_path: str, env_id: str, gains: dict[str, Any] | None 
                          f"not to {name_or_path!r}")
     path = Path(name_or_path)
     if path.exists():
-        return load_any(path, env_id, algo, trust=trust)
+        return load_any(path, env_id, algo, trust=trust, own=own)
     try:
         agent = shipped_agent(name_or_path)
     except KeyError as e:

@@ -1,7 +1,7 @@
 """What keeps a run directory whole: stops that always stop, one writer per directory, commits, one-line faults.
 
 Every long command (``balarm train``, ``distill``, ``ensemble``, ``robustness``, ``benchmark``, ``reproduce``,
-``tune-baselines``, ``compare-figure``) uses the same pieces:
+``tune-baselines``, ``compare-figure``, ``curves``) uses the same pieces:
 
 * :class:`StopSignals` turns SIGINT and SIGTERM into :class:`Stop`, a ``BaseException`` (as
   ``KeyboardInterrupt`` is), so that no ``except Exception`` on the way (a cache's recovery, a library's
@@ -33,7 +33,8 @@ stops a child at a moment the child reports. The points: ``entry`` (the ``balarm
 any import), ``parsed``, ``learn``, ``first-step``, ``checkpoint``, ``final-save`` (``balarm train``),
 ``collect-<round>`` and ``commit <what>`` (a commit after its commit point; distill's rounds are
 ``round-<k>``), ``member`` (ensemble), ``cell`` (robustness), ``row`` (benchmark), ``study`` and ``tables``
-(reproduce), ``controller`` (tune-baselines), ``trace`` (compare-figure): each after one unit of work.
+(reproduce), ``controller`` (tune-baselines), ``trace`` (compare-figure), ``snapshot`` (curves: a snapshot's
+evaluation): each after one unit of work.
 """
 from __future__ import annotations
 

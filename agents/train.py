@@ -39,6 +39,7 @@ import shlex
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
@@ -324,12 +325,21 @@ def save_run(model: BaseAlgorithm, rc: RunConfig, setup: Setup, interrupted: boo
     plot_learning_curve(rc.run, f"{rc.algo.upper()} on {rc.env_id}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``balarm train``: 0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault."""
-    return runguard.run_command("balarm train", _main, argv, refused=(ImportError,))
+# What a caller of :func:`main` adds to a run (``agents.curves``): called with the run's configuration and its
+# model (made or resumed) just before training; it may put a wrapper on the model's env (``model.set_env``) and
+# returns callbacks to run after the run's own (checkpoints, evaluation).
+Extra = Callable[[RunConfig, "BaseAlgorithm"], list["BaseCallback"]]
 
 
-def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
+def main(argv: list[str] | None = None, extra: Extra | None = None) -> int:
+    """``balarm train``: 0 done, 130/143 stopped by SIGINT/SIGTERM, 2 a refused request, 1 a filesystem fault.
+    ``extra``: see :data:`Extra` (for Python callers; the command line has no such option)."""
+    def body(args: list[str] | None, state: dict[str, Any]) -> int:
+        return _main(args, state, extra)
+    return runguard.run_command("balarm train", body, argv, refused=(ImportError,))
+
+
+def _main(argv: list[str] | None, state: dict[str, Any], extra: Extra | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     runguard.point("parsed")
@@ -359,7 +369,11 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
             state["saved"] = "no checkpoint yet (config.yml only)"
         with (rc.run / "command.txt").open("a") as fh:
             fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  balarm train {shlex.join(argv)}\n")
-        stopped, wall = learn(model, rc, make_callbacks(rc, setup, eval_env), not args.no_progress)
+        callbacks: BaseCallback = make_callbacks(rc, setup, eval_env)
+        if extra is not None:
+            from stable_baselines3.common.callbacks import CallbackList
+            callbacks = CallbackList([callbacks, *extra(rc, model)])
+        stopped, wall = learn(model, rc, callbacks, not args.no_progress)
         state["saved"] = ("a checkpoint at the stop" if stopped else
                           "the final save was complete (model.zip); the run had finished")
         save_run(model, rc, setup, stopped is not None, wall)

@@ -33,7 +33,8 @@ from conftest import ROOT
 R = CONDITION_RANGES
 TOP_SCALE = RoughLevels().max_scale
 # what each keyword needs beside it to be valid at all (a bump needs a speed and a length)
-CONTEXT = {"bump_height": {"speed": 1.0, "bump_length": 0.2}, "bump_length": {}, "speed": {}}
+CONTEXT = {"bump_height": {"speed": 1.0, "bump_length": 0.2}, "bump_length": {}, "speed": {},
+           "road_sensor_noise": {"observe_ground": True}}
 
 
 def _above(x: float) -> float:

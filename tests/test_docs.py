@@ -286,7 +286,7 @@ def test_no_page_lists_some_of_the_ids_by_hand():
         for k, line in enumerate(page.read_text().splitlines(), 1):
             for version in (balarm_env.V1_IDS, balarm_env.V0_IDS):
                 named = _ids_in(line) & set(version)
-                if len(named) >= 3 and named != set(version) and named != benchmark:
+                if len(named) >= 3 and named != set(version) and named != benchmark & set(version):
                     offenders.append(f"{page.name}:{k}: {sorted(set(version) - named)} missing")
     assert not offenders, offenders
 

@@ -29,6 +29,7 @@ from balarm_env.envs.conditions import (
     road_psd,
 )
 from balarm_env.envs.core import BatchEngine, Task
+from balarm_env.envs.rows import R_Y0
 from balarm_env.physics import DEFAULT_DT, MotionPlan, Params
 from balarm_env.physics import kernel as K
 from conftest import step_vector_beside_singles
@@ -444,3 +445,131 @@ def test_observe_ground_vector_env_equals_single_envs_on_rough():
         assert np.array_equal(obs[i], e.reset(seed=2 + i)[0])
     step_vector_beside_singles(v, envs, 150, np.random.default_rng(3), -0.3, 0.3)
     v.close()
+
+
+# ---------------- the ground and the pushes in info; the static offsets' keywords ----------------
+
+GROUND_INFO = ("ground_front", "ground_front_rate", "ground_rear", "ground_rear_rate", "push_torque")
+
+
+def _held(env, steps, seed=0):
+    """Step env holding its start's torque (valve shut); yield each step's info with the engine's rows then."""
+    env.reset(seed=seed)
+    e = env.unwrapped._engine
+    hold = np.array([e.act[0, 0], 0.0], np.float32)
+    for _ in range(steps):
+        _, _, te, tr, info = env.step(hold)
+        yield info, e
+        if te or tr:
+            return
+
+
+def test_info_reports_the_ground_and_the_push_the_kernel_applies():
+    """Road, bump, pushes and offsets on: each step's info holds kernel.ground_at at the step's end time, bit for
+    bit, and the bounce is measured from the ground under the base COM that those heights give."""
+    from baselines import make_controller
+    env = gym.make("BalArm-v1", road_class="B", speed=0.5, bump_height=0.004, bump_length=0.2, push_torque=10.0,
+                   ground_offset_front=0.001, ground_offset_rear=-0.001)
+    pi, state = make_controller("pi-hydraulic", env), None
+    obs, _ = env.reset(seed=2)
+    e = env.unwrapped._engine
+    pushed, moved = 0, 0
+    for k in range(1000):
+        a, state = pi.predict(obs, state=state, episode_start=np.array([k == 0]), deterministic=True)
+        obs, _, te, _tr, info = env.step(a)
+        d, p, x = e.D[0].copy(), e.P[0], e.X[0]
+        want = K.ground_at(d, info["time"], p)
+        assert tuple(info[k] for k in GROUND_INFO) == want
+        g = (p[K.P_H2] * want[0] + p[K.P_H1] * want[2]) / (p[K.P_H1] + p[K.P_H2])
+        assert info["bounce"] == x[K.X_Y] - e.B[0, R_Y0] - g
+        pushed += info["push_torque"] != 0.0
+        moved += abs(info["ground_front"] - 0.001) > 1e-4
+        assert not te, k
+    assert pushed > 10 and moved > 100   # (the pushes and the road did act)
+
+
+def test_info_reports_a_flat_still_ground_and_no_push_as_zeros():
+    env = gym.make("BalArm-v1")
+    _, info = env.reset(seed=0)
+    assert all(info[k] == 0.0 for k in GROUND_INFO)
+    for info, _ in _held(env, 50):
+        assert all(info[k] == 0.0 for k in GROUND_INFO)
+
+
+def test_the_ground_info_of_the_vector_env_equals_the_single_envs():
+    n = 3
+    kw = {"max_episode_steps": 60, "observe_ground": True}
+    v = gym.make_vec("BalArmRough-v1", num_envs=n, vectorization_mode="vector_entry_point", **kw)
+    envs = [gym.make("BalArmRough-v1", **kw) for _ in range(n)]
+    obs, _ = v.reset(seed=5)
+    for i, e in enumerate(envs):
+        assert np.array_equal(obs[i], e.reset(seed=5 + i)[0])
+    step_vector_beside_singles(v, envs, 150, np.random.default_rng(4), -0.3, 0.3, infos=GROUND_INFO)
+    v.close()
+
+
+def test_the_offset_keywords_rest_the_base_on_a_uniform_offset_exactly():
+    """ground_offset_front = ground_offset_rear = g0: the flat ground's episode, shifted up by g0 (the private
+    engine row's way, test above), from the keywords; info reads the offsets, the bounce is unchanged."""
+    g0 = 0.004
+    flat = [(i, e.X[0].copy()) for i, e in _held(gym.make("BalArm-v1"), 300)]
+    up = [(i, e.X[0].copy()) for i, e in _held(gym.make("BalArm-v1", ground_offset_front=g0,
+                                                          ground_offset_rear=g0), 300)]
+    assert len(flat) == len(up) == 300
+    others = [j for j in range(K.NX) if j != K.X_Y]
+    for (fi, fx), (ui, ux) in zip(flat, up):
+        assert abs(ux[K.X_Y] - g0 - fx[K.X_Y]) < 1e-12 and np.abs(ux[others] - fx[others]).max() < 1e-10
+        assert abs(ui["bounce"] - fi["bounce"]) < 1e-12
+        assert ui["ground_front"] == ui["ground_rear"] == g0 and ui["ground_front_rate"] == 0.0
+
+
+def test_unequal_offsets_start_the_base_at_rest_on_them():
+    """front 2 mm, rear -1 mm: the start is the static equilibrium on the offsets (a machine parked there). The
+    still task, the compensating joint held at its start by a stiff loop around the start's own holding
+    torque: nothing moves (to 1e-9 rad), the tilt against the flat ground's start is the stiffness matrix's
+    (g1 - g2) / (h1 + h2) up to the arms' gravity moments turned with it, and info reads the offsets."""
+    g1, g2 = 0.002, -0.001
+    p = Params()
+    tilt = (g1 - g2) / (p.spring_h1 + p.spring_h2)
+
+    def run(**kw):
+        env = gym.make("BalArm-v1", **kw).unwrapped
+        env.reset(seed=0)
+        q1, q2 = env.task.plan.starts
+        task = Task(env.task.params, MotionPlan(q1, q2), env.task.q3_start, env.task.fluid_start)
+        e = BatchEngine(1, env.config, with_road=True)
+        e.reset_row(0, task)
+        tmax = task.params.tau_max
+        hold = float(e.act[0, 0]) * tmax
+        x0, infos = e.X[0].copy(), []
+        for _ in range(500):
+            x = e.X[0]
+            e.act[0] = ((hold - 2000.0 * (x[K.X_Q3] - task.q3_start) - 60.0 * x[K.X_Q3D]) / tmax, 0.0)
+            assert e.step()
+            infos.append(e.info_row(0))
+        return x0, np.array([i["pitch"] for i in infos]), infos[-1]
+    (f0, _, _), (x0, pitch, last) = run(), run(ground_offset_front=g1, ground_offset_rear=g2)
+    assert np.abs(pitch - x0[K.X_TH]).max() < 1e-9
+    assert abs(x0[K.X_TH] - f0[K.X_TH] - tilt) < 0.1 * tilt and x0[K.X_TH] - f0[K.X_TH] != tilt
+    assert last["ground_front"] == g1 and last["ground_rear"] == g2 and abs(last["bounce"]) < 1e-4
+
+
+def test_offsets_that_tilt_the_start_past_the_pitch_limit_are_refused_by_name():
+    env = gym.make("BalArm-v1", ground_offset_front=0.02, ground_offset_rear=-0.02)   # 0.1 rad: past 0.05
+    with pytest.raises(ValueError, match=r"ground_offset_front=0.02 and ground_offset_rear=-0.02 tilt .* pitch_limit"):
+        env.reset(seed=0)
+
+
+def test_the_road_sensor_noise_needs_the_road_sensor():
+    with pytest.raises(ValueError, match=r"road_sensor_noise=0.1 .*observe_ground=True"):
+        gym.make("BalArm-v1", road_sensor_noise=0.1)
+
+
+def test_rough_v1_draws_the_road_sensors_noise_and_v0_draws_none():
+    for seed in range(5):
+        v1 = gym.make("BalArmRough-v1", observe_ground=True)
+        v1.reset(seed=seed)
+        assert 0.0 < v1.unwrapped.levels.road_sensor_noise <= 0.1
+        v0 = gym.make("BalArmRough-v0", observe_ground=True)
+        v0.reset(seed=seed)
+        assert v0.unwrapped.levels.road_sensor_noise == 0.0

@@ -95,3 +95,17 @@ def test_the_streams_keys_differ_and_are_exact_in_a_float():
 def test_a_bad_random_streams_is_refused_by_name():
     with pytest.raises(ValueError, match="random_streams"):
         gym.make("BalArm-v1", random_streams="separate")
+
+
+def test_the_road_sensors_noise_is_its_own_stream_and_leaves_everything_else():
+    """observe_ground with every other condition on: road_sensor_noise changes the ground entries alone (the
+    plant, info, the reward and the other sensors' draws bit for bit), by white noise of its level."""
+    from balarm_env.envs.observation import NGROUND
+    kw = {"observe_ground": True}
+    infos, rewards, obs, _ = _run("BalArmRandom-v1", **kw)
+    infos2, rewards2, obs2, _ = _run("BalArmRandom-v1", road_sensor_noise=0.3, **kw)
+    assert len(rewards) == 400 and _plant(infos) == _plant(infos2) and np.array_equal(rewards, rewards2)
+    assert np.array_equal(obs[:, :-NGROUND], obs2[:, :-NGROUND])
+    noise = (obs2[1:, -NGROUND:] - obs[1:, -NGROUND:]).astype(np.float64)
+    assert noise.std() == pytest.approx(0.3, rel=0.05) and abs(noise.mean()) < 0.02
+    assert abs(np.corrcoef(noise[:-1].ravel(), noise[1:].ravel())[0, 1]) < 0.05   # (white: step to step)

@@ -14,7 +14,7 @@ import numpy.typing as npt
 from gymnasium import spaces
 
 from ..physics import Params
-from .conditions import CONDITION_KEYWORDS, Levels, RoughLevels
+from .conditions import CONDITION_KEYWORDS, ROUGH_ROAD_SENSOR_NOISE, Levels, RoughLevels
 from .config import episode_seed
 from .core import FAILURE_NONE, BatchEngine, EnvConfig, Task
 from .observation import markdown_table, shown_fields
@@ -258,6 +258,9 @@ class BalArmEnv(BalArmBaseEnv):
     after `reset` and `step`: the reward parts above; `pitch` [rad], `bounce` [m, from the static
     equilibrium], `t_arms`, `t_main`, `t_comp` (error torque and its split [N·m]), `fluid_mass` [kg],
     `valve_opening`, `tau3`, `tau1`, `tau2` [N·m], `q3` [rad], `q3_rate` [rad/s], `arm_force` [N], `time` [s];
+    the real conditions as the plant met them at the step's end, all 0 on the ideal plant: `ground_front`,
+    `ground_rear` [m] (the ground's height under the front support, x = +h1, and the rear one, x = −h2),
+    `ground_front_rate`, `ground_rear_rate` [m/s] and `push_torque` [N·m] (the push acting on the base);
     and `failure_code` (int):
 
     | failure_code | `balarm_env.envs.FAILURES[code]` | meaning |
@@ -303,13 +306,16 @@ class BalArmEnv(BalArmBaseEnv):
     | `bump_height` | float | 0.0 | one half-sine bump [m] (negative: a dip) reached at a random time in 1–8 s; needs `speed` and `bump_length`; range −0.3–0.3 m (a kerb or a log) |
     | `bump_length` | float | 0.0 | the bump's length [m]: at least 0.01 m (a cable's width) with a bump; range 0–10 m |
     | `push_torque` | float | 0.0 | external torque pulses on the base: each a half-sine of 0.1 s whose peak is N(0, push_torque²) [N·m], arriving at 0.5 per second; range 0–500 N·m (about three times the main arm's largest moment on the base) |
+    | `ground_offset_front` | float | 0.0 | a static ground height [m] under the front support (a machine parked on uneven ground); the episode starts at rest on it (the static equilibrium on the offsets); range −0.02–0.02 m |
+    | `ground_offset_rear` | float | 0.0 | the same under the rear support; `(front − rear)/(h1 + h2)` tilts the base (2 cm across the default 0.4 m is 0.05 rad, the pitch limit: refused at reset); range −0.02–0.02 m |
+    | `road_sensor_noise` | float | 0.0 | with `observe_ground=True`: white Gaussian noise on each of the road sensor's entries, its standard deviation in units of the entry's scale (its own random stream); range 0–5 entry scales |
     | `random_streams` | str | `"shared"` | `"per_condition"`: the sensor noise, the bias and the pushes each draw from a random stream of their own, keyed by the episode's seed (the road and the bump from another), so that changing one condition leaves the others' draws as they were; the v1 ids register it. `"shared"` (v0): one stream, drawn in turn |
 
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field. The
     real conditions' ranges are a real machine's (`balarm_env.envs.conditions.CONDITION_RANGES`); a value
     outside its range raises `ValueError` naming the keyword, the value, the range and its unit.
 
-    The real conditions (`sensor_noise` to `push_torque`) are off by default, and then the transitions are
+    The real conditions (`sensor_noise` to `road_sensor_noise`) are off by default, and then the transitions are
     exactly those without them. They are computed in the compiled step, seeded from the env's generator (a
     seed gives the same episode; each reset draws one seed after the task, only when noise, bias, ground or
     pushes are set), the same in the single and the vector env; in v1 each condition draws from its own
@@ -352,7 +358,9 @@ class BalArmEnv(BalArmBaseEnv):
       `push_torque` (off by default; transitions unchanged); `oracle_state` gained `levels`, `disturbance`,
       `pending` and `applied_torque`; the `observe_commands` and `observe_ground` keywords (off by default);
       the condition keywords are refused outside their physical ranges (the Arguments table; before:
-      `speed=1e300` or a push of 1e300 N·m were accepted).
+      `speed=1e300` or a push of 1e300 N·m were accepted); `info` gained the ground under the supports, its
+      rates and the push torque; the `ground_offset_front`, `ground_offset_rear` and `road_sensor_noise`
+      keywords (off by default; transitions unchanged).
     """
 
     def _make_task(self, options: dict[str, Any] | None, rng: np.random.Generator) -> Task:
@@ -502,7 +510,8 @@ class BalArmRoughEnv(BalArmRandomEnv):
     | `condition_scale` | float | 1.0 | multiplies every top level above (0: `BalArmRandom-v0`'s ideal plant; the delay's top is rounded to whole steps); range 0–5: at 5 the delay's top is the queue's 10 steps, and every draw stays inside its keyword's range |
 
     ## Version History
-    - v1: the failure's cost as in `BalArm-v1`.
+    - v1: the failure's cost and the random streams as in `BalArm-v1`; the road sensor (`observe_ground`) is
+      drawn a noise level of its own too (the table's last row; v0's road sensor stays exact, its draws v0's).
     - v0: initial version. Within v0: `condition_scale` is refused above 5 (before: above 5 a delay beyond the
       queue's 10 slots could be drawn, which corrupted the episode or crashed the process).
     """
@@ -515,7 +524,9 @@ class BalArmRoughEnv(BalArmRandomEnv):
         if fixed:
             raise ValueError(f"BalArmRough draws {fixed} per episode (condition_scale scales the levels); "
                              "for fixed levels use BalArmRandom-v1 with those keywords")
-        self.rough = RoughLevels(scale=condition_scale)
+        # the v1 ids (each condition its own stream) also draw the road sensor's noise; v0 keeps its own draws
+        road = ROUGH_ROAD_SENSOR_NOISE if kwargs.get("random_streams") == "per_condition" else 0.0
+        self.rough = RoughLevels(scale=condition_scale, road_sensor_top=road)
         super().__init__(render_mode, task_ranges=task_ranges, **kwargs)
 
     def _make_levels(self, rng: np.random.Generator) -> Levels:
@@ -547,6 +558,8 @@ def rough_table() -> str:
         f"| bump | in {r.bump_probability:.0%} of the moving episodes: U(0, {r.bump_height_top * 1e3:g} mm) "
         f"high, U({r.bump_length_range[0]:g}, {r.bump_length_range[1]:g}) m long | a cable or a floor joint |",
         f"| `push_torque` | U(0, {r.push_top:g}) N·m | 10 N of contact at half a metre, or a gust |",
+        f"| `road_sensor_noise` (v1 only) | U(0, {ROUGH_ROAD_SENSOR_NOISE:g}) entry scales: up to 0.1 mm of height, "
+        "0.1 mrad of slope, 1 mm/s of rate | a laser road profiler, tenths of a millimetre |",
     ]
     return "\n".join(rows)
 

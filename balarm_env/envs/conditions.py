@@ -18,7 +18,8 @@ from ..physics import kernel as K
 from .observation import MAX_COMMANDS, O_PREVIEW_Q1, OBS_NAMES
 
 __all__ = ["Levels", "RoughLevels", "ROAD_CLASSES", "road_profile", "road_psd", "disturbance_row",
-           "PUSH_RATE", "PUSH_WIDTH", "ROUGH_SENSOR_NOISE", "CONDITION_RANGES", "Range", "BUMP_LENGTH_MIN",
+           "PUSH_RATE", "PUSH_WIDTH", "ROUGH_SENSOR_NOISE", "ROUGH_ROAD_SENSOR_NOISE", "CONDITION_RANGES", "Range",
+           "BUMP_LENGTH_MIN",
            "MAX_ACTION_DELAY"]
 
 N_SENSORS = O_PREVIEW_Q1
@@ -59,6 +60,13 @@ CONDITION_RANGES: dict[str, Range] = {
     # about three times the main arm's largest gravity moment on the base (160 N m at full reach with the
     # 10 kg payload) and the error torque's observed range (Rough: 5 N m)
     "push_torque": Range(0.0, 500.0, "N·m", "about three times the main arm's largest moment on the base"),
+    # a machine parked on uneven ground, a plate or a kerb's edge under one support; the base then starts
+    # resting on it (tilted by (front - rear) / (h1 + h2): 2 cm across the default 0.4 m is 0.1 rad)
+    "ground_offset_front": Range(-0.02, 0.02, "m", "a machine parked on uneven ground"),
+    "ground_offset_rear": Range(-0.02, 0.02, "m", "a machine parked on uneven ground"),
+    # the road sensor's white noise on every ground entry (observe_ground), in units of each entry's scale
+    # (1e-3 m or rad, 0.01 m/s): 5 scales is a sensor that reads mostly noise (Rough-v1's top: 0.1)
+    "road_sensor_noise": Range(0.0, 5.0, "entry scales", "a standard deviation in units of each entry's scale"),
 }
 BUMP_LENGTH_MIN = 0.01   # [m]: the shortest bump (a cable's width); 0 only without a bump
 
@@ -150,6 +158,9 @@ class Levels:
     bump_height: float = 0.0
     bump_length: float = 0.0
     push_torque: float = 0.0
+    ground_offset_front: float = 0.0
+    ground_offset_rear: float = 0.0
+    road_sensor_noise: float = 0.0
 
     def __post_init__(self) -> None:
         """Every level inside its range (CONDITION_RANGES): what the compiled step's slots are sized for."""
@@ -164,7 +175,8 @@ class Levels:
         if self.road_class is not None and self.road_class not in ROAD_CLASSES:
             raise ValueError(f"road_class must be None or an ISO 8608 class {sorted(ROAD_CLASSES)}, "
                              f"got {self.road_class!r}")
-        for name in ("speed", "bump_height", "bump_length", "push_torque"):
+        for name in ("speed", "bump_height", "bump_length", "push_torque", "ground_offset_front",
+                     "ground_offset_rear", "road_sensor_noise"):
             _in_range(name, getattr(self, name))
 
     @property
@@ -175,7 +187,8 @@ class Levels:
     @property
     def random(self) -> bool:
         """True if the episode draws from its seed (noise, bias, road, bump or pushes)."""
-        return bool(any(self.sensor_noise) or any(self.sensor_bias) or self.moving or self.push_torque > 0)
+        return bool(any(self.sensor_noise) or any(self.sensor_bias) or self.moving or self.push_torque > 0
+                    or self.road_sensor_noise > 0)
 
 
 
@@ -207,6 +220,7 @@ def disturbance_row(levels: Levels, seed: int, width: int) -> np.ndarray:
     d[K.D_PUSH_W] = PUSH_WIDTH
     d[K.D_PUSH_SIG] = levels.push_torque
     d[K.D_PUSH_RATE] = PUSH_RATE if levels.push_torque > 0 else 0.0
+    d[K.D_OFF1], d[K.D_OFF2] = levels.ground_offset_front, levels.ground_offset_rear
     if not levels.moving:
         return d
     rng = np.random.default_rng(seed)
@@ -263,6 +277,9 @@ def _scaled_rough_noise() -> tuple[float, ...]:
 
 
 ROUGH_SENSOR_NOISE = _scaled_rough_noise()   # the top noise per sensor entry, in units of its scale
+# the road sensor's top noise, in units of its entries' scales: 0.1 mm of height, 0.1 mrad of slope, 1 mm/s of
+# rate (a laser road profiler: tenths of a millimetre); BalArmRough-v1 draws it
+ROUGH_ROAD_SENSOR_NOISE = 0.1
 
 
 @dataclass(frozen=True)
@@ -284,6 +301,9 @@ class RoughLevels:
     bump_height_top: float = 0.005  # ... U(0, 5 mm) high (a cable, a floor joint), ...
     bump_length_range: tuple[float, float] = (0.1, 0.3)   # ... U [m] long
     push_top: float = 5.0           # push standard deviation U(0, 5 N·m): 10 N of contact at half a metre
+    # the road sensor's noise U(0, 1) x this, per episode (entry scales: 0.1 mm, 0.1 mrad, 1 mm/s, a laser road
+    # profiler's); 0 draws nothing (BalArmRough-v0, whose draws stay its own; BalArmRough-v1 draws it, last)
+    road_sensor_top: float = 0.0
 
     def __post_init__(self) -> None:
         for field, name in (("speed_range", "speed"), ("bump_length_range", "bump_length")):
@@ -309,7 +329,8 @@ class RoughLevels:
         """The largest level each scaled condition draws at scale ``s`` (the others do not scale)."""
         return {"sensor_noise": s * max(self.noise_top), "sensor_bias": s * max(self.bias_top),
                 "action_delay": float(round(self.delay_top * s)), "torque_lag": s * self.lag_range[1],
-                "bump_height": s * abs(self.bump_height_top), "push_torque": s * self.push_top}
+                "bump_height": s * abs(self.bump_height_top), "push_torque": s * self.push_top,
+                "road_sensor_noise": s * self.road_sensor_top}
 
     def _limits(self) -> dict[str, float]:
         """Per scaled condition: the largest scale that keeps its draws inside its range (the delay's: its
@@ -344,7 +365,9 @@ class RoughLevels:
                       bump_length=float(self.bump_length_range[0] + u[7] * (self.bump_length_range[1]
                                                                            - self.bump_length_range[0]))
                       if bump else 0.0,
-                      push_torque=float(s * rng.uniform(0.0, self.push_top)))
+                      push_torque=float(s * rng.uniform(0.0, self.push_top)),
+                      road_sensor_noise=float(s * rng.uniform(0.0, self.road_sensor_top)) if self.road_sensor_top
+                      else 0.0)
 
     @staticmethod
     def sources() -> dict[str, str]:

@@ -113,6 +113,9 @@ class EnvConfig:
     bump_height: float = 0.0
     bump_length: float = 0.0
     push_torque: float = 0.0
+    ground_offset_front: float = 0.0
+    ground_offset_rear: float = 0.0
+    road_sensor_noise: float = 0.0
     random_streams: str = "shared"
 
     @classmethod
@@ -151,6 +154,10 @@ class EnvConfig:
         n = round(DEFAULT_DT / self.substep)
         if n < 1 or abs(n * self.substep - DEFAULT_DT) > 1e-9 * DEFAULT_DT:
             raise ValueError(f"substep={self.substep} must divide the {DEFAULT_DT} s control period exactly")
+        self._check_conditions()
+
+    def _check_conditions(self) -> None:
+        """The real conditions' keywords, each inside its range (conditions.CONDITION_RANGES)."""
         for name in ("sensor_noise", "sensor_bias"):
             v = getattr(self, name)
             _sensor_sigmas(name, v)
@@ -165,7 +172,11 @@ class EnvConfig:
         check_ground(self.road_class, self.speed, self.bump_height, self.bump_length)
         for name in ("speed", "bump_height", "bump_length"):
             object.__setattr__(self, name, float(getattr(self, name)))
-        _in_range("push_torque", self.push_torque)
+        for name in ("push_torque", "ground_offset_front", "ground_offset_rear", "road_sensor_noise"):
+            object.__setattr__(self, name, _in_range(name, getattr(self, name)))
+        if self.road_sensor_noise > 0 and not self.observe_ground:
+            raise ValueError(f"road_sensor_noise={self.road_sensor_noise!r} acts on the road sensor's entries, which "
+                             "the observation has only with observe_ground=True; set observe_ground=True")
 
     def _check_version_keywords(self) -> None:
         """The keywords by which the v1 ids differ from v0: failure_horizon, bounce_cap, random_streams."""
@@ -205,7 +216,7 @@ class EnvConfig:
         kw = {name: getattr(self, name) for name in CONDITION_KEYWORDS}
         for name in ("sensor_noise", "sensor_bias"):
             kw[name] = tuple(_sensor_sigmas(name, kw[name]).tolist())
-        for name in ("torque_lag", "push_torque"):
+        for name in ("torque_lag",):
             kw[name] = float(kw[name])
         return Levels(**kw)
 

@@ -80,8 +80,13 @@ from .rows import (
     I_ARM_FORCE,
     I_BOUNCE,
     I_FLUID,
+    I_GROUND_FRONT,
+    I_GROUND_FRONT_RATE,
+    I_GROUND_REAR,
+    I_GROUND_REAR_RATE,
     I_OPENING,
     I_PITCH,
+    I_PUSH,
     I_Q3,
     I_Q3_RATE,
     I_T_ARMS,
@@ -107,6 +112,7 @@ from .rows import (
     R_QUEUE,
     R_RANDOM,
     R_REWARD,
+    R_RSIG,
     R_S,
     R_SEED,
     R_SIG,
@@ -192,11 +198,13 @@ def _observe(row: Array, plan: Array, p: Array, C: Array, lo: Array, hi: Array, 
         o[j] = min(max(o[j], lo[j]), hi[j])
     start = int(C[_C_GROUND])   # (0: no ground entries; else the entries before them)
     if start > 0:
-        observe_ground(o[start:], t, p, C, lo, hi, d)
+        observe_ground(o[start:], t, p, C, lo, hi, d, row)
 
 
 @_internal
-def _info(row: Array) -> None:
+def _info(row: Array, g1: float, g1d: float, g2: float, g2d: float, push: float) -> None:
+    """The info block after a step: the state's readings, and the ground (height g, rate gd) under the front (1)
+    and rear (2) supports and the push torque, as kernel.ground_at gives them at the step's end."""
     x = row[R_X:R_X + K.NX]
     s = row[R_S:R_S + K.NS]
     f = row[R_INFO:R_INFO + len(INFO_KEYS)]
@@ -214,6 +222,11 @@ def _info(row: Array) -> None:
     f[I_TAU2] = s[K.S_TAU2]
     f[I_ARM_FORCE] = s[K.S_FARM]
     f[I_TIME] = row[R_T]
+    f[I_GROUND_FRONT] = g1
+    f[I_GROUND_FRONT_RATE] = g1d
+    f[I_GROUND_REAR] = g2
+    f[I_GROUND_REAR_RATE] = g2d
+    f[I_PUSH] = push
 
 
 @_internal
@@ -322,15 +335,21 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             row[R_TAUA] = row[R_S + K.S_TAU3]
         # bounce is measured from the ground under the base COM (a displacement sensor's and the springs' view;
         # pitch stays absolute): kernel.ground_under, 0.0 on a still ground
-        still = d[K.D_SPEED] == 0.0 and d[K.D_OFF1] == 0.0 and d[K.D_OFF2] == 0.0   # (no call for the ideal plant)
-        row[R_GROUND] = 0.0 if still else K.ground_under(d, row[R_T], p)
+        # (no call for the ideal plant: a still ground, no push)
+        still = d[K.D_SPEED] == 0.0 and d[K.D_OFF1] == 0.0 and d[K.D_OFF2] == 0.0
+        if still and d[K.D_PUSH_A] == 0.0:
+            g1, g1d, g2, g2d, push = 0.0, 0.0, 0.0, 0.0, 0.0
+        else:
+            g1, g1d, g2, g2d, push = K.ground_at(d, row[R_T], p)
+        # (kernel.ground_under's interpolation, the same bits)
+        row[R_GROUND] = 0.0 if still else (p[K.P_H2] * g1 + p[K.P_H1] * g2) / (p[K.P_H1] + p[K.P_H2])
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0
             row[R_REWARD] = 0.0
             row[R_STATUS] = FAILURE_NONE
             _observe(row, plans[i], p, C, lo, hi, d)
-            _info(row)
+            _info(row, g1, g1d, g2, g2d, push)
             continue
         status = _physical_status(row)
         if status != FAILURE_NONE:
@@ -342,10 +361,10 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             continue
         _reward(row, u, C)
         _observe(row, plans[i], p, C, lo, hi, d)
-        _info(row)
+        _info(row, g1, g1d, g2, g2d, push)
 
 
-_LEVELS_END = R_BSIG + N_SENSORS   # the level slots (and the step's own, between them) end here
+_LEVELS_END = R_RSIG + 1   # the level slots (and the step's own, between them) end here
 
 
 class BatchEngine:
@@ -459,9 +478,26 @@ class BatchEngine:
         else:   # (the v0 ids: one stream keyed by the seed, every condition drawing from it in turn)
             b[R_SEED] = float(seed)
         self.D[i] = d
+        if lv.ground_offset_front != 0.0 or lv.ground_offset_rear != 0.0:
+            self._rest_on_offsets(b, task, lv)
         self.plans[i] = plan
         self.P[i] = p
         env_step_rows(self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, 0, i, i + 1)
+
+    def _rest_on_offsets(self, b: np.ndarray, task: Task, lv: Levels) -> None:
+        """A start on static ground offsets (a machine parked on uneven ground): the static equilibrium on
+        them (:func:`~balarm_env.physics.model.static_equilibrium` with ``ground``), held by its own holding
+        torque; the bounce stays measured from the flat ground's static bounce, over the ground under the COM."""
+        g1, g2 = lv.ground_offset_front, lv.ground_offset_rear
+        eq = static_equilibrium(*task.plan.starts, task.q3_start, task.fluid_start, task.params, ground=(g1, g2))
+        if abs(eq.theta) > self.config.pitch_limit:
+            raise ValueError(f"ground_offset_front={g1!r} and ground_offset_rear={g2!r} tilt the base to a static "
+                             f"pitch of {eq.theta:.4g} rad, beyond pitch_limit={self.config.pitch_limit}: every "
+                             "episode would end on its first step; make the offsets closer to each other or raise "
+                             "pitch_limit")
+        b[R_X + K.X_Y] = eq.y
+        b[R_X + K.X_TH] = eq.theta
+        b[R_ACT] = eq.tau3 / task.params.tau_max
 
     def _level_rows(self, lv: Levels, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """(the row's level slots, R_RANDOM .. R_LAG and R_SIG .. R_BSIG + N_SENSORS, the disturbance row) of
@@ -474,7 +510,8 @@ class BatchEngine:
         slots[R_DELAY - R_RANDOM] = lv.action_delay
         slots[R_LAG - R_RANDOM] = lv.torque_lag
         slots[R_SIG - R_RANDOM:R_SIG - R_RANDOM + N_SENSORS] = lv.sensor_noise
-        slots[R_BSIG - R_RANDOM:] = lv.sensor_bias
+        slots[R_BSIG - R_RANDOM:R_BSIG - R_RANDOM + N_SENSORS] = lv.sensor_bias
+        slots[R_RSIG - R_RANDOM] = lv.road_sensor_noise
         rows = (slots, disturbance_row(lv, seed, self.D.shape[1]))
         if lv is self.config.levels and not lv.moving:
             self._fixed_levels, self._fixed_rows = lv, rows

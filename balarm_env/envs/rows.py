@@ -32,7 +32,10 @@ DIVERGED_RATE = 1e4              # any rate [m/s, rad/s]
 
 # ---- the engine's row layout: one float64 row per env (one array crosses into compiled code) ----
 INFO_KEYS = (*REWARD_PARTS, "pitch", "bounce", "t_arms", "t_main", "t_comp", "fluid_mass", "valve_opening",
-             "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time")
+             "tau3", "q3", "q3_rate", "tau1", "tau2", "arm_force", "time",
+             # the real conditions as the plant met them at the step's end (0 on the ideal plant): the ground's
+             # height [m] and rate [m/s] under the front (x = +h1) and the rear (x = -h2) support, the push [N m]
+             "ground_front", "ground_front_rate", "ground_rear", "ground_rear_rate", "push_torque")
 R_X = 0                                   # physics state (kernel layout), NX
 R_T = R_X + K.NX                          # time [s]
 R_Y0 = R_T + 1                            # static bounce of the task's start [m]
@@ -43,8 +46,9 @@ R_REWARD = R_STATUS + 1                   # the reward: the sum of its parts
 R_INFO = R_REWARD + 1                     # info block (INFO_KEYS), the reward parts (RW_*) first
 R_OBS = R_INFO + len(INFO_KEYS)           # observation (observation.ALL_FIELDS), NOBS_ALL (the env shows its part)
 # the real conditions' random streams (EnvConfig.random_streams): the sensor noise, the bias drawn at a reset, the
-# pushes; the road and the bump draw from a generator of their own (conditions.disturbance_row)
-S_NOISE, S_BIAS, S_PUSH = range(NSTREAMS := 3)
+# pushes, the road sensor's noise; the road and the bump draw from a generator of their own
+# (conditions.disturbance_row)
+S_NOISE, S_BIAS, S_PUSH, S_ROAD = range(NSTREAMS := 4)
 # (the real conditions' slots: those every step reads first, the episode's levels next, each contiguous, the
 # queue, the bias and the commands, read only with their condition on, last)
 R_RANDOM = R_OBS + NOBS_ALL               # the episode's levels (conditions.Levels): 1.0 if it draws (noise, bias)
@@ -58,11 +62,13 @@ R_STREAMS = R_CTR + NSTREAMS              # 1.0: each condition draws from its o
 R_QHEAD = R_STREAMS + 1                   # action_delay queue: the slot of the oldest command
 R_SIG = R_QHEAD + 1                       # sensor_noise per sensor entry [scaled units], N_SENSORS
 R_BSIG = R_SIG + N_SENSORS                # sensor_bias per sensor entry [scaled units], N_SENSORS
-R_QUEUE = R_BSIG + N_SENSORS              # the queue: MAX_ACTION_DELAY (torque, valve) pairs, action_delay in use
+R_RSIG = R_BSIG + N_SENSORS               # road_sensor_noise [scaled units]: on every ground entry
+R_QUEUE = R_RSIG + 1                      # the queue: MAX_ACTION_DELAY (torque, valve) pairs, action_delay in use
 R_BIAS = R_QUEUE + 2 * MAX_ACTION_DELAY   # the episode's sensor bias [scaled units], N_SENSORS
 R_CMDS = R_BIAS + N_SENSORS               # the last observe_commands (torque, valve) commands sent, newest first
 NR = R_CMDS + 2 * MAX_COMMANDS
 
 # info block entries after the reward parts, by name
 (I_PITCH, I_BOUNCE, I_T_ARMS, I_T_MAIN, I_T_COMP, I_FLUID, I_OPENING, I_TAU3, I_Q3, I_Q3_RATE, I_TAU1, I_TAU2,
- I_ARM_FORCE, I_TIME) = range(NRW, len(INFO_KEYS))
+ I_ARM_FORCE, I_TIME, I_GROUND_FRONT, I_GROUND_FRONT_RATE, I_GROUND_REAR, I_GROUND_REAR_RATE,
+ I_PUSH) = range(NRW, len(INFO_KEYS))

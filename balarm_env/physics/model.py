@@ -161,10 +161,13 @@ class Equilibrium(NamedTuple):
 
 
 def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
-                       params: Params | None = None) -> Equilibrium:
+                       params: Params | None = None, ground: tuple[float, float] = (0.0, 0.0)) -> Equilibrium:
     """Rest position of the base on its springs for fixed joint angles, and the torques that hold it.
 
     Solves the y and theta rows of ``b_gravity(q) = Q_springs(q)`` by Newton's method to machine precision.
+    ``ground``: static ground heights (g1, g2) [m] under the front and the rear support (a machine parked on
+    uneven ground): the springs then push k1 g1 + k2 g2 more on the y row and h1 k1 g1 - h2 k2 g2 on the
+    theta row (kernel._suspension_forces with the ground still).
     """
     p = _check_params(params)
     q1, q2, q3 = (as_scalar(n, v) for n, v in (("q1", q1), ("q2", q2), ("q3", q3)))
@@ -177,11 +180,14 @@ def static_equilibrium(q1: float, q2: float, q3: float, fluid_mass: float,
     out = np.empty((5, K.NST))
     step = 1e-6 * np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     res = [K.ST_RY, K.ST_RTH]
+    g1, g2 = (as_scalar(n, v) for n, v in (("ground[0]", ground[0]), ("ground[1]", ground[1])))
+    k1, k2, h1, h2 = p[K.P_K1], p[K.P_K2], p[K.P_H1], p[K.P_H2]
+    lift = np.array([k1 * g1 + k2 * g2, h1 * k1 * g1 - h2 * k2 * g2])
     x = np.zeros(2)
     for _ in range(50):
         Q[:, :2] = x + step
         K.statics(Q, MF, p, out)
-        r = out[0, res]
+        r = out[0, res] + lift
         J = np.column_stack([(out[1, res] - out[2, res]) / 2e-6, (out[3, res] - out[4, res]) / 2e-6])
         dx = np.linalg.solve(J, -r)
         x = x + dx

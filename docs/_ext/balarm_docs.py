@@ -324,6 +324,7 @@ ENV_UNITS: dict[str, str] = {
     "observe_commands": "commands", "observe_ground": "–", "sensor_noise": "entry scales",
     "sensor_bias": "entry scales", "action_delay": "control steps", "torque_lag": "s", "road_class": "–",
     "speed": "m/s", "bump_height": "m", "bump_length": "m", "push_torque": "N·m",
+    "ground_offset_front": "m", "ground_offset_rear": "m", "road_sensor_noise": "entry scales",
 }
 
 
