@@ -4,7 +4,8 @@
 
 Held-out seeds start at 0 (episode k uses seed k). They are disjoint from the baselines' tuning seeds
 (10 000 …), the agents' training seeds (200 000 + 1000·seed + i) and their evaluation-callback seeds
-(500 000 …). Writes ``benchmark.md``, ``benchmark.json`` and ``benchmark.png`` (bars of RMS and max
+(500 000 …). Writes ``benchmark.md``, ``benchmark.json``, ``benchmark_page.md`` (the result page's section of
+every id, in its units) and ``benchmark.png`` (bars of RMS and max
 pitch, with the targets against pi-hydraulic marked, and each policy's RMS pitch as a multiple of
 ``mpc-oracle``'s, the floor).
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
@@ -344,6 +346,80 @@ def bar_chart(results: list[dict], path: Path | str) -> None:
     plt.close(fig)
 
 
+# the result page's sections per id (benchmark_page.md, for docs/benchmark.md): the titles, and each table's columns
+# as (header, metric, factor to the page's unit)
+PAGE_TITLES = {"BalArm-v0": "the paper's scenario", "BalArmRandom-v0": "random tasks",
+               "BalArmRough-v0": "random tasks under real conditions",
+               "BalArmRough-v1": "real conditions, each its own random stream"}
+_MAIN = (("return", "return", 1.0), ("RMS pitch [mrad]", "rms_pitch", 1e3),
+         ("RMS pitch after 1 s [mrad]", "rms_pitch_after_1s", 1e3), ("max \\|pitch\\| [mrad]", "max_abs_pitch", 1e3),
+         ("failures", "failures", 1.0))
+_MORE = (("RMS bounce [µm]", "rms_bounce", 1e6), ("max \\|bounce\\| [µm]", "max_abs_bounce", 1e6),
+         ("initial error torque [N·m]", "initial_error_torque", 1.0),
+         ("error torque settles [s]", "error_torque_settle_s", 1.0),
+         ("compensating energy [J]", "comp_energy_j", 1.0), ("fluid moved [kg]", "fluid_moved_kg", 1.0))
+_SPREAD = (("return", "return", 1.0), ("RMS pitch", "rms_pitch", 1e3), ("after 1 s", "rms_pitch_after_1s", 1e3),
+           ("max \\|pitch\\|", "max_abs_pitch", 1e3), ("RMS bounce", "rms_bounce", 1e6),
+           ("max \\|bounce\\|", "max_abs_bounce", 1e6), ("settles", "error_torque_settle_s", 1.0),
+           ("energy", "comp_energy_j", 1.0), ("fluid", "fluid_moved_kg", 1.0), ("failures", "failures", 1.0))
+
+
+def _num(x: float) -> str:
+    """A page's number: four significant digits, no exponent (the units are chosen for it)."""
+    if x == 0.0 or not math.isfinite(x):
+        return "0" if x == 0.0 else f"{x}"
+    digits = max(0, 3 - math.floor(math.log10(abs(x))))
+    return f"{x:.{min(digits, 4)}f}"
+
+
+def _short(policy: str) -> str:
+    return policy.split(" (agents/trained/")[0] + (" (shipped)" if "(agents/trained/" in policy else "")
+
+
+def _page_table(rs: list[dict], cols: tuple, which: str, timed: bool = False) -> list[str]:
+    head = "| policy | " + " | ".join(c[0] for c in cols) + (" | µs per action |" if timed else " |")
+    rows = [head, "|" + "---|" * (len(cols) + 1 + timed)]
+    for r in rs:
+        cells = [f"{_stat(r, m, which):.2f}" if m == "failures" else _num(_stat(r, m, which) * f) for _, m, f in cols]
+        if timed:
+            cells.append(f"{r.get('us_per_action', float('nan')):.0f}")
+        rows.append(f"| {_short(r['policy'])} | " + " | ".join(cells) + " |")
+    return rows
+
+
+def _stat(r: dict, metric: str, which: str) -> float:
+    """A metric's mean or std over a row's episodes (a std below 1e-9 of the mean is the rounding of identical
+    episodes: 0)."""
+    a = r["aggregate"][metric]
+    if which == "std" and a["std"] <= 1e-9 * max(abs(a["mean"]), 1e-300):
+        return 0.0
+    return float(a[which])
+
+
+def page_sections(results: list[dict]) -> str:
+    """The result page's section of every id: the seeds, the means (two tables that fit a page) and the
+    spread over the episodes, in the page's units (mrad, µm)."""
+    out = []
+    for env in dict.fromkeys(r["env"] for r in results):
+        rs = [r for r in results if r["env"] == env]
+        n = max(r["episodes"] for r in rs)
+        fewer = sorted({(r["policy"].split(" ")[0], r["episodes"]) for r in rs if r["episodes"] != n})
+        note = "; ".join(f"`{p}` {_seed_range(k)}" for p, k in fewer)
+        title = PAGE_TITLES.get(env, env)
+        out += [f"## `{env}`: {title}", "", f"Seeds {_seed_range(n)}" + (f" ({note})" if note else "") + ".", ""]
+        out += [*_page_table(rs, _MAIN, "mean", timed=True), "", *_page_table(rs, _MORE, "mean"), ""]
+        if all(_stat(r, m, "std") == 0.0 for r in rs for _, m, _f in _SPREAD):
+            out += ["The task is deterministic: every spread is 0.", ""]
+        else:
+            out += ["The spread (the standard deviation over each policy's episodes, in the units above):", ""]
+            out += [*_page_table(rs, _SPREAD, "std"), ""]
+    return "\n".join(out)
+
+
+def _seed_range(n: int) -> str:
+    return "0" if n == 1 else f"0–{n - 1}"
+
+
 def write(results: list[dict], out: Path) -> str:
     """``benchmark.json`` (first: the numbers are kept whatever follows), ``.md`` and ``.png``, each written whole."""
     out.mkdir(parents=True, exist_ok=True)
@@ -358,6 +434,7 @@ def write(results: list[dict], out: Path) -> str:
     if lt:
         md += "\n\n" + lt
     atomic_write(out / "benchmark.md", md + "\n")
+    atomic_write(out / "benchmark_page.md", page_sections(results) + "\n")
     atomic_write(out / "benchmark.png", lambda p: bar_chart(results, p))   # (p ends in benchmark.png)
     return md
 

@@ -4,7 +4,8 @@ at least twice ``BalArmRough-v0``'s top level, on held-out random tasks (``balar
     balarm robustness [--policies ...] [--conditions ...] [--episodes 20] [--mpc-episodes 10] [--workers 2]
                       [--out robustness] [--figure docs/img/robustness.png] [--quick] [--max-steps N]
 
-The tasks: ``BalArmRandom-v0`` with the condition set through its env keywords, the benchmark's held-out
+The tasks: ``BalArmRandom-v0`` (``--env BalArmRandom-v1``: each condition drawn from its own stream) with the
+condition set through its env keywords, the benchmark's held-out
 seeds 0, 1, ..., N-1 (``agents.benchmark``), the same seeds at every level, so that a policy's line
 compares like with like. The levels (:data:`LEVELS`; ``--quick``: :data:`QUICK_LEVELS`, none and the top):
 
@@ -58,6 +59,7 @@ from .robustness_report import (  # noqa: F401  (the sweep's names: its report l
     MPCS,
     ROAD_SPEED,
     SHORT,
+    SWEEPS,
     TITLES,
     UNITS,
     X_LABELS,
@@ -74,14 +76,10 @@ from .robustness_report import (  # noqa: F401  (the sweep's names: its report l
 )
 
 FIT_ENVS = ("BalArmRandom-v0", "BalArmRough-v0")   # a shipped agent trained on one of these fits the tasks
-LEVELS: dict[str, tuple] = {
-    "sensor_noise": (0.0, 0.5, 1.0, 2.0),      # factor of Rough's noise_top
-    "sensor_bias": (0.0, 0.5, 1.0, 2.0),       # factor of Rough's bias_top
-    "action_delay": (0, 1, 2, 3, 4),           # control steps
-    "torque_lag": (0.0, 0.005, 0.01, 0.02),    # [s]
-    "road_class": (None, "A", "B"),            # ISO 8608 class at ROAD_SPEED
-    "push_torque": (0.0, 2.5, 5.0, 10.0),      # [N m]
-}
+ENVS = ("BalArmRandom-v0", "BalArmRandom-v1")   # the tasks a sweep runs on (--env)
+# each swept condition's levels, none first, in the keyword's units (the sensors': factors of Rough's top vectors):
+# its entry of the conditions' table (balarm_env.envs.condition_specs: each one's Sweep)
+LEVELS: dict[str, tuple] = {c: sw.levels for c, sw in SWEEPS.items()}
 QUICK_LEVELS: dict[str, tuple] = {c: (v[0], v[-1]) for c, v in LEVELS.items()}
 CONDITIONS = tuple(LEVELS)
 IDEAL = ("ideal", "0")   # the cell every condition's zero level reads
@@ -95,16 +93,8 @@ def level_kwargs(condition: str, level: Level) -> dict[str, Any]:
         raise ValueError(f"unknown condition {condition!r}; conditions: {', '.join(CONDITIONS)}")
     if level is None or is_zero(level):
         return {}
-    if condition in ("sensor_noise", "sensor_bias"):
-        from balarm_env.envs import RoughLevels
-        from balarm_env.envs.conditions import SENSOR_NAMES
-        top = getattr(RoughLevels(), "noise_top" if condition == "sensor_noise" else "bias_top")
-        return {condition: {k: float(level) * float(v) for k, v in zip(SENSOR_NAMES, top)}}
-    if condition == "road_class":
-        return {"road_class": str(level), "speed": ROAD_SPEED}
-    if condition == "action_delay":
-        return {"action_delay": int(level)}
-    return {condition: float(level)}
+    kwargs = SWEEPS[condition].kwargs
+    return {condition: float(level)} if kwargs is None else kwargs(level)
 
 
 def slug(name: str) -> str:
@@ -127,13 +117,13 @@ def episodes_of(policy: str, episodes: int, mpc_episodes: int) -> int:
 
 
 def plan(policies: Iterable[str], levels: dict[str, tuple], episodes: int, mpc_episodes: int, seed: int = 0,
-         max_steps: int | None = None) -> list[dict]:
+         max_steps: int | None = None, env: str = ENV) -> list[dict]:
     """The cells to run: per policy the ideal plant once (if any condition has a zero level), then each
     condition's other levels. Each cell is a dict of its settings (what a cell file must match to be reused)."""
     cells: list[dict] = []
     for pol in policies:
         n = episodes_of(pol, episodes, mpc_episodes)
-        base = {"policy": pol, "env": ENV, "episodes": n, "seed": seed, "max_steps": max_steps}
+        base = {"policy": pol, "env": env, "episodes": n, "seed": seed, "max_steps": max_steps}
         if any(is_zero(v) for vs in levels.values() for v in vs):
             cells.append(dict(base, condition=IDEAL[0], level=IDEAL[1], env_kwargs={}))
         for cond, vs in levels.items():
@@ -161,7 +151,7 @@ def load_cell(path: Path, cell: dict) -> dict | None:
     return done if all(done.get(k) == cell[k] for k in SETTINGS) else None
 
 
-_POLICIES: dict = {}   # a worker's resolved policies, by name
+_POLICIES: dict = {}   # a worker's resolved policies, by (name, env id)
 
 
 def _worker_init() -> None:
@@ -174,15 +164,16 @@ def run_cell(cell: dict, out: str) -> dict:
 
     from .policy import resolve_policy
     pol = cell["policy"]
-    if pol not in _POLICIES:
-        _POLICIES[pol] = resolve_policy(pol, ENV)
+    key = (pol, cell["env"])
+    if key not in _POLICIES:
+        _POLICIES[key] = resolve_policy(pol, cell["env"])
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(1)
     kw = dict(cell["env_kwargs"])
     if cell["max_steps"] is not None:
         kw["max_episode_steps"] = cell["max_steps"]
     t0 = time.perf_counter()
-    res = evaluate(_POLICIES[pol], ENV, cell["episodes"], cell["seed"], kw, policy_name=pol)
+    res = evaluate(_POLICIES[key], cell["env"], cell["episodes"], cell["seed"], kw, policy_name=pol)
     done = dict(cell, result={k: v for k, v in res.items() if k != "traces"}, wall_s=time.perf_counter() - t0)
     path = cell_path(Path(out), cell)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -249,7 +240,7 @@ def _sweep(cells: list[dict], out: Path, workers: int, log: Callable[[str], obje
 
 
 def assemble(done: dict[tuple, dict], policies: Sequence[str], levels: dict[str, tuple], episodes: int,
-             mpc_episodes: int, seed: int = 0, max_steps: int | None = None) -> dict:
+             mpc_episodes: int, seed: int = 0, max_steps: int | None = None, env: str = ENV) -> dict:
     """The sweep's JSON: per policy and condition, one row per level (means and spreads over the episodes)."""
     results: dict = {}
     for pol in policies:
@@ -269,7 +260,7 @@ def assemble(done: dict[tuple, dict], policies: Sequence[str], levels: dict[str,
                              "failed_episodes": sum(m["failures"] for m in d["result"]["per_episode"]),
                              "us_per_action": d["result"].get("us_per_action"), "wall_s": d.get("wall_s")})
             results[pol][cond] = rows
-    return {"env": ENV, "seed": seed, "episodes": {p: episodes_of(p, episodes, mpc_episodes) for p in policies},
+    return {"env": env, "seed": seed, "episodes": {p: episodes_of(p, episodes, mpc_episodes) for p in policies},
             "seeds": {p: f"{seed}..{seed + episodes_of(p, episodes, mpc_episodes) - 1}" for p in policies},
             "max_steps": max_steps, "units": {"rms_pitch": "rad", "rms_pitch_after_1s": "rad",
                                               "failures": "fraction of the episodes"},
@@ -316,7 +307,7 @@ def write(data: dict, out: Path, fig_copy: str | None = None) -> list[Path]:
 def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None = None, episodes: int = 20,
         mpc_episodes: int = 10, seed: int = 0, out: str | Path = "robustness", workers: int = 2,
         max_steps: int | None = None, fig_copy: str | None = None, log: Callable[[str], object] = print,
-        saved: Callable[[str], object] = lambda what: None, progress: bool = False) -> dict:
+        saved: Callable[[str], object] = lambda what: None, progress: bool = False, env: str = ENV) -> dict:
     """The sweep (resuming from ``out``'s cells), assembled and written; returns the JSON's content. ``saved``:
     what a stop would leave, kept up to date (:func:`sweep`)."""
     from .policy import resolve_policy
@@ -327,13 +318,13 @@ def run(policies: Iterable[str] | None = None, levels: dict[str, tuple] | None =
     if episodes < 1 or mpc_episodes < 1 or workers < 1:
         raise ValueError(f"episodes, mpc_episodes and workers must be >= 1, got {episodes}, {mpc_episodes}, {workers}")
     for p in policies:   # an unknown policy, or one that does not fit the tasks: an error before anything runs
-        resolve_policy(p, ENV)
+        resolve_policy(p, env)
     out = Path(out)
-    cells = plan(policies, levels, episodes, mpc_episodes, seed, max_steps)
+    cells = plan(policies, levels, episodes, mpc_episodes, seed, max_steps, env)
     log(note(policies, episodes, mpc_episodes))
     t0 = time.perf_counter()
     done = sweep(cells, out, workers, log, saved, progress)
-    data = assemble(done, policies, levels, episodes, mpc_episodes, seed, max_steps)
+    data = assemble(done, policies, levels, episodes, mpc_episodes, seed, max_steps, env)
     paths = write(data, out, fig_copy)
     saved(f"the sweep is complete in {out}")
     log(f"{len(cells)} cells in {time.perf_counter() - t0:.0f} s; wrote " + ", ".join(str(p) for p in paths))
@@ -354,6 +345,8 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
                     "baselines.CONTROLLERS and every shipped agent trained on BalArmRandom-v0 or BalArmRough-v0)")
     ap.add_argument("--conditions", nargs="+", default=None, choices=CONDITIONS, metavar="CONDITION",
                     help=f"the conditions to sweep (default: all: {', '.join(CONDITIONS)})")
+    ap.add_argument("--env", default=ENV, choices=ENVS,
+                    help=f"the tasks (default {ENV}; BalArmRandom-v1 draws each condition from its own stream)")
     ap.add_argument("--episodes", type=pos_int, default=20, help="held-out seeds per cell: seed, seed + 1, ...")
     ap.add_argument("--mpc-episodes", type=pos_int, default=10, help="the MPCs' episodes per cell (they are slow)")
     ap.add_argument("--seed", type=int, default=0, help="the first seed (the benchmark's held-out seeds start at 0)")
@@ -382,7 +375,7 @@ def _main(argv: list[str] | None, state: dict[str, Any]) -> int:
     def saved(what: str) -> None:
         state["saved"] = what
     run(a.policies, levels, a.episodes, a.mpc_episodes, a.seed, a.out, a.workers, a.max_steps, a.figure,
-        saved=saved, progress=not a.no_progress)
+        saved=saved, progress=not a.no_progress, env=a.env)
     return 0
 
 

@@ -9,27 +9,27 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from balarm_env.envs.condition_specs import CONDITION_SPECS
+from balarm_env.envs.condition_specs import ROAD_SPEED as _ROAD_SPEED
+from balarm_env.physics import DEFAULT_DT
+
 Level = float | str | None   # a condition's level: a number (int or float), a road class, or None (no road)
 
 ENV = "BalArmRandom-v0"
 MPCS = ("mpc", "mpc-oracle")
-ROAD_SPEED = 0.5   # [m/s]: the road levels' speed (Rough's top)
-TITLES = {"sensor_noise": "sensor noise", "sensor_bias": "sensor bias", "action_delay": "action delay",
-          "torque_lag": "torque lag", "road_class": f"road class at {ROAD_SPEED:g} m/s", "push_torque": "pushes"}
-X_LABELS = {"sensor_noise": "factor of BalArmRough-v0's top noise",
-            "sensor_bias": "factor of BalArmRough-v0's top bias",
-            "action_delay": "delay [ms] (whole control steps of 10 ms)", "torque_lag": "drive time constant [ms]",
-            "road_class": "ISO 8608 class", "push_torque": "push standard deviation [N·m]"}
-SHORT = {"sensor_noise": "noise ", "sensor_bias": "bias ", "action_delay": "delay ", "torque_lag": "lag ",
-         "road_class": "road ", "push_torque": "push "}
+# the swept conditions' labels, units and Rough tops: their entries of the conditions' table (each one's Sweep)
+SWEEPS = {s.name: s.sweep for s in CONDITION_SPECS if s.sweep is not None}
+ROAD_SPEED = _ROAD_SPEED   # [m/s]: the road levels' speed (Rough's top)
+TITLES = {c: sw.title for c, sw in SWEEPS.items()}
+X_LABELS = {c: sw.x_label for c, sw in SWEEPS.items()}
+SHORT = {c: sw.short for c, sw in SWEEPS.items()}
 
 
 def rough_top() -> dict[str, Level]:
     """``BalArmRough-v0``'s top level of each condition, in the sweep's units (marked in the figure)."""
     from balarm_env.envs import RoughLevels
     r = RoughLevels()
-    return {"sensor_noise": 1.0, "sensor_bias": 1.0, "action_delay": r.delay_top, "torque_lag": r.lag_range[1],
-            "road_class": r.road_class, "push_torque": r.push_top}
+    return {c: sw.rough_top(r) for c, sw in SWEEPS.items()}
 
 
 def label(level: Level) -> str:
@@ -49,23 +49,23 @@ def _cell_text(row: dict, key: str = "rms_pitch") -> str:
 
 
 # Each condition's levels in one unit, the same in the tables and the figure: delays and lags in ms.
-UNITS = {"sensor_noise": "×", "sensor_bias": "×", "action_delay": "ms", "torque_lag": "ms", "road_class": "",
-         "push_torque": "N·m"}
-CONTROL_STEP_MS = 10.0   # the env's control period
+UNITS = {c: sw.unit for c, sw in SWEEPS.items()}
+CONTROL_STEP_MS = 1e3 * DEFAULT_DT   # the env's control period
 
 
 def level_value(condition: str, lab: str) -> float:
     """A level's label (``label``) as a number in the condition's unit (:data:`UNITS`): ms for the delay (control
     steps of 10 ms) and the lag (seconds); the road classes have none (their index)."""
-    if condition == "road_class":
+    sw = SWEEPS.get(condition)
+    if sw is not None and not sw.unit:
         raise ValueError("the road classes are categories, not numbers")
     v = 0.0 if lab == "none" else float(lab)
-    return v * CONTROL_STEP_MS if condition == "action_delay" else 1e3 * v if condition == "torque_lag" else v
+    return v if sw is None else v * sw.factor
 
 
 def level_text(condition: str, lab: str) -> str:
     """A level as the tables and the figure show it: ``×0.5``, ``20 ms``, ``5 N·m``, ``A``."""
-    if condition == "road_class":
+    if not UNITS[condition]:
         return "none" if lab == "none" else f"class {lab}"
     v = level_value(condition, lab)
     unit = UNITS[condition]
@@ -177,7 +177,7 @@ def figure(data: dict, path: Path | str) -> None:
     look = styles(list(res))
     for ax, c in zip(axes.flat, conds):
         labs = levels[c]
-        categorical = c == "road_class"
+        categorical = not UNITS[c]
         xs = list(range(len(labs))) if categorical else [level_value(c, lab) for lab in labs]
         for p in res:
             rows = res[p][c]
@@ -258,14 +258,14 @@ def from_markdown(text: str, episodes: dict[str, int] | None = None, mpc_episode
             if cond is None:
                 raise ValueError(f"unknown column {h!r}")
             v = rest.replace("×", "").replace("class", "").replace("ms", "").replace("N·m", "").strip()
-            if cond == "torque_lag":
-                lab = f"{float(v) / 1e3:g}"
-            elif cond == "action_delay":
-                lab = f"{float(v) / CONTROL_STEP_MS:g}" if "ms" in rest else f"{float(v):g}"
+            if not UNITS[cond]:   # (categories: a road class)
+                lab = v
+            elif cond == "action_delay" and "ms" not in rest:   # (the older headers: control steps)
+                lab = f"{float(v):g}"
             else:
-                lab = v if cond == "road_class" else f"{float(v):g}"
+                lab = f"{float(v) / SWEEPS[cond].factor:g}"
             keys.append((cond, lab))
-            levels.setdefault(cond, ["none" if cond == "road_class" else "0"]).append(lab)
+            levels.setdefault(cond, ["0" if UNITS[cond] else "none"]).append(lab)
         for line in lines[start + 2:]:
             if not line.startswith("|"):
                 break

@@ -103,7 +103,8 @@ __version__ = "0.1.0"
 # v1 (the current versions): a failure also costs the episode's 1000 steps at the bound of a step's cost
 # (EnvConfig.failure_horizon), the bounce term capped so that the bound is one (EnvConfig.bounce_cap): no failing
 # episode scores above a surviving one; each real condition draws from its own random stream
-# (EnvConfig.random_streams); v0 kept bit for bit
+# (EnvConfig.random_streams); a substep is split where a support meets or leaves a bump (EnvConfig.split_bump_edges);
+# v0 kept bit for bit
 V1_IDS = ("BalArm-v1", "BalArmFixedMass-v1", "BalArmRandom-v1", "BalArmRough-v1")
 V0_IDS = ("BalArm-v0", "BalArmFixedMass-v0", "BalArmRandom-v0", "BalArmRough-v0")
 ENV_IDS = V1_IDS + V0_IDS   # every registered id, the current versions first
@@ -113,8 +114,9 @@ _ENTRY = {"BalArm": ("BalArmEnv", "make_balarm_vec"),
           "BalArmRandom": ("BalArmRandomEnv", "make_random_vec"),
           "BalArmRough": ("BalArmRoughEnv", "make_rough_vec")}
 BOUNCE_CAP = 5e-3           # v1: the bounce term's cap [m] (above every surviving episode measured: about 4 mm)
-_VERSION_KWARGS: dict[str, dict[str, float | str]] = {
-    "v0": {}, "v1": {"failure_horizon": EPISODE_STEPS, "bounce_cap": BOUNCE_CAP, "random_streams": "per_condition"}}
+_VERSION_KWARGS: dict[str, dict[str, float | str | bool]] = {
+    "v0": {}, "v1": {"failure_horizon": EPISODE_STEPS, "bounce_cap": BOUNCE_CAP, "random_streams": "per_condition",
+           "split_bump_edges": True}}
 
 for _id in ENV_IDS:
     if _id not in registry:

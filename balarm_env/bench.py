@@ -22,6 +22,7 @@ import numpy as np
 
 from ._jit import njit
 from ._paths import file_arg
+from .envs.condition_specs import bench_conditions
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -188,10 +189,9 @@ def _commit() -> str | None:
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
-# the bench's "every condition on" row: BalArmRough-v0's top levels, a class-A road at 0.5 m/s and a bump
-ALL_CONDITIONS: dict[str, Any] = {"sensor_noise": 0.02, "sensor_bias": 0.02, "action_delay": 2, "torque_lag": 0.01,
-                                  "road_class": "A", "speed": 0.5, "bump_height": 0.005, "bump_length": 0.2,
-                                  "push_torque": 5.0}
+# the bench's "every condition on" row: BalArmRough-v0's top levels, a class-A road at 0.5 m/s and a bump (each
+# condition's bench level in the conditions' table, balarm_env.envs.condition_specs)
+ALL_CONDITIONS: dict[str, Any] = bench_conditions()
 
 
 def run(quick: bool = False) -> dict[str, Any]:

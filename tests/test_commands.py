@@ -152,6 +152,14 @@ def test_the_whole_demo_runs_and_its_figure_says_what_its_numbers_say(tmp_path, 
         for r in (r for r in results if r["env"] == env):
             q = r["aggregate"]["rms_pitch"]["mean"] / ref["aggregate"]["rms_pitch"]["mean"]
             assert math.isfinite(q) and text[env]["labels"][r["policy"]] == f"{q:.2f}×", (env, r["policy"])
+    # the result page's sections (benchmark_page.md): one per id, each row's RMS pitch the json's, in mrad
+    from agents.benchmark import _num, _short
+    page = (bench / "benchmark_page.md").read_text()
+    assert [ln.split("`")[1] for ln in page.splitlines() if ln.startswith("## ")] == list(text)
+    for r in results:
+        section = page.split(f"## `{r['env']}`")[1].splitlines()
+        row = next(ln for ln in section if ln.startswith(f"| {_short(r['policy'])} |"))
+        assert row.split(" | ")[2] == _num(1e3 * r["aggregate"]["rms_pitch"]["mean"]), (row, r["policy"])
 
 
 def test_compare_figure_draws_its_policies(tmp_path):

@@ -24,7 +24,7 @@ CLI = [sys.executable, "-m", "agents.cli"]
 _STEP = """
 import warnings, numpy as np, gymnasium as gym, balarm_env
 warnings.simplefilter("always")
-e = gym.make("BalArm-v0")
+e = gym.make("BalArm-v1")
 e.reset(seed=0)
 print("reward", e.step(np.zeros(2, np.float32))[1])
 """
@@ -42,8 +42,8 @@ def test_a_corrupt_numba_cache_entry_is_recompiled_not_fatal(cache_copy):
     first = run()
     assert first.returncode == 0, first.stderr[-2000:]
     assert "corrupt" not in first.stderr, first.stderr[-2000:]               # the copy loads as it is
-    # the check on every step's actions, called from Python (a small entry: its recompilation is quick)
-    entries = sorted(cache_copy.rglob("core.actions_finite-*.nbc"))
+    # the random streams' keys, called from Python at every v1 reset (a small entry: its recompilation is quick)
+    entries = sorted(cache_copy.rglob("condition_step.stream_keys-*.nbc"))
     assert entries, sorted(p.name for p in cache_copy.rglob("*"))
     for e in entries:
         e.write_bytes(e.read_bytes()[:10])      # a truncated cache file (a killed writer)

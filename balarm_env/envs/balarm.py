@@ -14,7 +14,9 @@ import numpy.typing as npt
 from gymnasium import spaces
 
 from ..physics import Params
-from .conditions import CONDITION_KEYWORDS, ROUGH_ROAD_SENSOR_NOISE, Levels, RoughLevels
+from .condition_specs import ROUGH_V1, arguments_rows
+from .conditions import CONDITION_KEYWORDS, Levels, RoughLevels
+from .conditions import rough_table as rough_table  # (the Rough table: generated from the conditions' table)
 from .config import episode_seed
 from .core import FAILURE_NONE, BatchEngine, EnvConfig, Task
 from .observation import markdown_table, shown_fields
@@ -297,19 +299,9 @@ class BalArmEnv(BalArmBaseEnv):
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
     | `observe_commands` | int | 0 | with `observe_action=True`: append the last k commands sent (2 entries each, newest first; 0–10): under an `action_delay` a memoryless policy then sees what is still queued |
     | `observe_ground` | bool | False | append a road sensor's reading (13 entries, exact): the ground's slope and rates under the supports, and its height ahead under each, 0.1–0.5 s (the front's from a look-ahead sensor, the rear's the front's recorded past) |
-    | `sensor_noise` | float or dict | 0.0 | white Gaussian noise on each sensor entry (0–13), its standard deviation in units of the entry's scale (a dict keyed by field names sets some entries; the others 0); range 0–5 entry scales per entry |
-    | `sensor_bias` | float or dict | 0.0 | a constant offset per episode on each sensor entry, drawn N(0, σ²) at reset, σ as for `sensor_noise`; range 0–5 entry scales per entry |
-    | `action_delay` | int | 0 | control steps between a command and its application (a queue filled at reset with the holding action: the holding torque, valve 0); range 0–10 control steps (the queue's slots) |
-    | `torque_lag` | float | 0.0 | time constant [s] of a first-order lag from the applied torque command to the compensating joint's torque: 0 (none) or at least `substep`; range 0–1 s |
-    | `road_class` | str or None | None | moving ground: an ISO 8608 road class `"A"` (very good) to `"E"` (very poor) under the springs, a new profile each episode; needs `speed` |
-    | `speed` | float | 0.0 | travel speed [m/s] over the road (the rear support sees the front's ground (h1 + h2) / speed later); range 0–30 m/s (a vehicle at motorway speed) |
-    | `bump_height` | float | 0.0 | one half-sine bump [m] (negative: a dip) reached at a random time in 1–8 s; needs `speed` and `bump_length`; range −0.3–0.3 m (a kerb or a log) |
-    | `bump_length` | float | 0.0 | the bump's length [m]: at least 0.01 m (a cable's width) with a bump; range 0–10 m |
-    | `push_torque` | float | 0.0 | external torque pulses on the base: each a half-sine of 0.1 s whose peak is N(0, push_torque²) [N·m], arriving at 0.5 per second; range 0–500 N·m (about three times the main arm's largest moment on the base) |
-    | `ground_offset_front` | float | 0.0 | a static ground height [m] under the front support (a machine parked on uneven ground); the episode starts at rest on it (the static equilibrium on the offsets); range −0.02–0.02 m |
-    | `ground_offset_rear` | float | 0.0 | the same under the rear support; `(front − rear)/(h1 + h2)` tilts the base (2 cm across the default 0.4 m is 0.05 rad, the pitch limit: refused at reset); range −0.02–0.02 m |
-    | `road_sensor_noise` | float | 0.0 | with `observe_ground=True`: white Gaussian noise on each of the road sensor's entries, its standard deviation in units of the entry's scale (its own random stream); range 0–5 entry scales |
+    <condition arguments>
     | `random_streams` | str | `"shared"` | `"per_condition"`: the sensor noise, the bias and the pushes each draw from a random stream of their own, keyed by the episode's seed (the road and the bump from another), so that changing one condition leaves the others' draws as they were; the v1 ids register it. `"shared"` (v0): one stream, drawn in turn |
+    | `split_bump_edges` | bool | False | split an RK4 substep where a support meets or leaves a bump (the ground's rate jumps there): fourth-order accurate through the bump instead of first order at its edges; the v1 ids register True (v0: False, its bits) |
 
     Unknown keyword arguments raise `TypeError`; invalid values raise `ValueError` naming the field. The
     real conditions' ranges are a real machine's (`balarm_env.envs.conditions.CONDITION_RANGES`); a value
@@ -344,7 +336,9 @@ class BalArmEnv(BalArmBaseEnv):
       as in v0. Each real condition draws from its own random stream (`random_streams="per_condition"`): in
       v0 the pushes and the sensor noise and bias shared one, so that a change of the sensors changed the
       pushes, and the plant (a seed's draws with the conditions on differ from v0's; the ideal plant's are
-      the same).
+      the same). A substep is split where a support meets or leaves a bump (`split_bump_edges=True`): the
+      ground's rate jumps there, and a substep straddling the instant integrated it to first order (pitch
+      errors of about 5e-4 of the largest pitch through a bump, 4e-8 split).
     - v0: initial version. Within v0 (no change of the dynamics, the observation or any valid
       episode's reward): diverged states end with `failure_code` 3 and the failure penalty as their
       reward (before: a reward of about −1e11); tasks that the integrator cannot run stably are refused
@@ -525,47 +519,18 @@ class BalArmRoughEnv(BalArmRandomEnv):
             raise ValueError(f"BalArmRough draws {fixed} per episode (condition_scale scales the levels); "
                              "for fixed levels use BalArmRandom-v1 with those keywords")
         # the v1 ids (each condition its own stream) also draw the road sensor's noise; v0 keeps its own draws
-        road = ROUGH_ROAD_SENSOR_NOISE if kwargs.get("random_streams") == "per_condition" else 0.0
-        self.rough = RoughLevels(scale=condition_scale, road_sensor_top=road)
+        v1 = ROUGH_V1 if kwargs.get("random_streams") == "per_condition" else {}
+        self.rough = RoughLevels(scale=condition_scale, **v1)
         super().__init__(render_mode, task_ranges=task_ranges, **kwargs)
 
     def _make_levels(self, rng: np.random.Generator) -> Levels:
         return self.rough.draw(rng)
 
 
-def rough_table() -> str:
-    """The Markdown table of ``BalArmRough-v0``'s levels and their sources (generated, never written by hand)."""
-    r = RoughLevels()
-    noise = RoughLevels.physical_noise()
-    src = RoughLevels.sources()
-    rows = ["| condition | per episode | where the top level comes from |", "|---|---|---|"]
-    units = {"bounce_dev": "m", "pitch": "rad", "bounce_rate": "m/s", "pitch_rate": "rad/s", "q1": "rad",
-             "q2": "rad", "q1_rate": "rad/s", "q2_rate": "rad/s", "q3": "rad", "q3_rate": "rad/s",
-             "fluid_mass": "kg", "valve_opening": "", "error_torque": "N·m", "arm_force": "N"}
-    for name, sigma in noise.items():
-        rows.append(f"| sensor noise, `{name}` | U(0, 1) × {sigma:g} {units[name]} (one factor for all entries) | "
-                    f"{src[name]} |")
-    rows += [
-        "| sensor bias | U(0, 1) × the noise's top, per entry (drawn N(0, σ²) at reset) | a residual zero offset "
-        "after calibration, about one noise standard deviation |",
-        f"| `action_delay` | U{{0, …, {r.delay_top}}} steps | a fieldbus cycle plus one cycle of computation "
-        "(0–20 ms at 100 Hz) |",
-        f"| `torque_lag` | U({r.lag_range[0] * 1e3:g}, {r.lag_range[1] * 1e3:g}) ms | a geared servo drive's "
-        "torque bandwidth of 16–64 Hz |",
-        f"| road | ISO 8608 class {r.road_class} in {r.road_probability:.0%} of the episodes, at "
-        f"U({r.speed_range[0]:g}, {r.speed_range[1]:g}) m/s | a very good floor, a platform moving at "
-        "walking pace |",
-        f"| bump | in {r.bump_probability:.0%} of the moving episodes: U(0, {r.bump_height_top * 1e3:g} mm) "
-        f"high, U({r.bump_length_range[0]:g}, {r.bump_length_range[1]:g}) m long | a cable or a floor joint |",
-        f"| `push_torque` | U(0, {r.push_top:g}) N·m | 10 N of contact at half a metre, or a gust |",
-        f"| `road_sensor_noise` (v1 only) | U(0, {ROUGH_ROAD_SENSOR_NOISE:g}) entry scales: up to 0.1 mm of height, "
-        "0.1 mrad of slope, 1 mm/s of rate | a laser road profiler, tenths of a millimetre |",
-    ]
-    return "\n".join(rows)
-
-
-# The observation table is generated from the one layout (observation.OBS_FIELDS), never written by hand.
+# The observation table is generated from the one layout (observation.OBS_FIELDS), the conditions' Arguments
+# rows and the Rough table from the conditions' table (condition_specs.CONDITION_SPECS), never written by hand.
 if BalArmEnv.__doc__:   # (None under python -OO)
     BalArmEnv.__doc__ = BalArmEnv.__doc__.replace("    <observation table>", textwrap.indent(markdown_table(), "    "))
+    BalArmEnv.__doc__ = BalArmEnv.__doc__.replace("    <condition arguments>", textwrap.indent(arguments_rows(), "    "))
 if BalArmRoughEnv.__doc__:
     BalArmRoughEnv.__doc__ = BalArmRoughEnv.__doc__.replace("    <rough table>", textwrap.indent(rough_table(), "    "))

@@ -1,78 +1,43 @@
 """Real conditions: one episode's levels (:class:`Levels`), the moving ground (ISO 8608 road profiles, the
 bump), the pushes, and the per-episode random levels of ``BalArmRough-v0`` (:class:`RoughLevels`).
 
-The env keywords (``sensor_noise`` ... ``push_torque``, validated by :class:`~.config.EnvConfig`) give fixed
-levels; ``BalArmRough-v0`` draws them per episode. Either way a reset turns the episode's :class:`Levels`
+The env keywords (``sensor_noise`` ... ``road_sensor_noise``, validated by :class:`~.config.EnvConfig`) give
+fixed levels; ``BalArmRough-v0`` draws them per episode. Either way a reset turns the episode's :class:`Levels`
 and its seed into the row's condition slots and its disturbance row (layout ``kernel.D_*``), which the
-compiled step reads.
+compiled step reads. Each condition's keyword, range, checks, docs and draw numbers are one entry of the
+table :data:`~.condition_specs.CONDITION_SPECS`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
-from typing import NamedTuple
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..physics import kernel as K
-from .observation import MAX_COMMANDS, O_PREVIEW_Q1, OBS_NAMES
+from .condition_specs import _ROUGH_SENSORS as _ROUGH_SENSORS
+from .condition_specs import BUMP_LENGTH_MIN as BUMP_LENGTH_MIN
+from .condition_specs import CONDITION_KEYWORDS as CONDITION_KEYWORDS
+from .condition_specs import CONDITION_RANGES as CONDITION_RANGES
+from .condition_specs import CONDITION_SPECS, ROUGH_NUMBERS, ROUGH_V1, _in_range, _number
+from .condition_specs import MAX_ACTION_DELAY as MAX_ACTION_DELAY
+from .condition_specs import N_SENSORS as N_SENSORS
+from .condition_specs import ROAD_CLASSES as ROAD_CLASSES
+from .condition_specs import ROUGH_ROAD_SENSOR_NOISE as ROUGH_ROAD_SENSOR_NOISE
+from .condition_specs import ROUGH_SENSOR_NOISE as ROUGH_SENSOR_NOISE
+from .condition_specs import SENSOR_NAMES as SENSOR_NAMES
+from .condition_specs import Range as Range
+from .condition_specs import _nonneg as _nonneg
+from .condition_specs import check_delay as check_delay
 
 __all__ = ["Levels", "RoughLevels", "ROAD_CLASSES", "road_profile", "road_psd", "disturbance_row",
            "PUSH_RATE", "PUSH_WIDTH", "ROUGH_SENSOR_NOISE", "ROUGH_ROAD_SENSOR_NOISE", "CONDITION_RANGES", "Range",
-           "BUMP_LENGTH_MIN",
+           "BUMP_LENGTH_MIN", "CONDITION_KEYWORDS", "rough_table",
            "MAX_ACTION_DELAY"]
 
-N_SENSORS = O_PREVIEW_Q1
-SENSOR_NAMES = OBS_NAMES[:N_SENSORS]
-MAX_ACTION_DELAY = MAX_COMMANDS   # [control steps]: the delay queue's slots (the observed commands' too)
-
-
-class Range(NamedTuple):
-    """A condition keyword's accepted range [low, high] (inclusive), its unit and why it ends there."""
-
-    low: float
-    high: float
-    unit: str
-    why: str
-
-    def text(self) -> str:
-        """The range as the docs write it, e.g. ``0–30 m/s`` (the Arguments table carries this text)."""
-        return f"{self.low:g}".replace("-", "−") + f"–{self.high:g} {self.unit}"
-
-
-# ---- each condition's physical range: what a real machine has, a margin above BalArmRough-v0's top ----
-# (the env keywords refuse a value outside it, naming the keyword, the value, the range and its unit; every
-# per-episode level, BalArmRough-v0's draws included, is a Levels, which holds only values inside them)
-CONDITION_RANGES: dict[str, Range] = {
-    # per sensor entry: 5 of its scales is already a sensor that reads mostly noise (the pitch's: 0.05 rad,
-    # the pitch limit itself); Rough's top is 0.1 at most
-    "sensor_noise": Range(0.0, 5.0, "entry scales", "a standard deviation in units of each entry's scale"),
-    "sensor_bias": Range(0.0, 5.0, "entry scales", "a standard deviation in units of each entry's scale"),
-    "action_delay": Range(0, MAX_ACTION_DELAY, "control steps", "the delay queue's slots"),
-    # a servo drive's torque loop, even a slow hydraulic one, settles within a second (Rough: 2.5-10 ms)
-    "torque_lag": Range(0.0, 1.0, "s", "0 or from the substep to a slow drive's second"),
-    # a vehicle at motorway speed, 108 km/h (Rough: walking pace, 0.1-0.5 m/s)
-    "speed": Range(0.0, 30.0, "m/s", "a vehicle at motorway speed"),
-    # a kerb or a log, well inside the model's 1 m of bounce (Rough: 5 mm)
-    "bump_height": Range(-0.3, 0.3, "m", "a kerb or a log, either way"),
-    # from a cable's width (BUMP_LENGTH_MIN, with a bump) to a long ramp (Rough: 0.1-0.3 m)
-    "bump_length": Range(0.0, 10.0, "m", "a cable's width to a long ramp"),
-    # about three times the main arm's largest gravity moment on the base (160 N m at full reach with the
-    # 10 kg payload) and the error torque's observed range (Rough: 5 N m)
-    "push_torque": Range(0.0, 500.0, "N·m", "about three times the main arm's largest moment on the base"),
-    # a machine parked on uneven ground, a plate or a kerb's edge under one support; the base then starts
-    # resting on it (tilted by (front - rear) / (h1 + h2): 2 cm across the default 0.4 m is 0.1 rad)
-    "ground_offset_front": Range(-0.02, 0.02, "m", "a machine parked on uneven ground"),
-    "ground_offset_rear": Range(-0.02, 0.02, "m", "a machine parked on uneven ground"),
-    # the road sensor's white noise on every ground entry (observe_ground), in units of each entry's scale
-    # (1e-3 m or rad, 0.01 m/s): 5 scales is a sensor that reads mostly noise (Rough-v1's top: 0.1)
-    "road_sensor_noise": Range(0.0, 5.0, "entry scales", "a standard deviation in units of each entry's scale"),
-}
-BUMP_LENGTH_MIN = 0.01   # [m]: the shortest bump (a cable's width); 0 only without a bump
-
 # ---- ISO 8608 road profiles ----
-# displacement PSD G_d(n) = G_d(n0) (n / n0)^-2, n0 = 0.1 cycles/m; the classes' geometric means G_d(n0) [m^3]
-ROAD_CLASSES = {"A": 16e-6, "B": 64e-6, "C": 256e-6, "D": 1024e-6, "E": 4096e-6}
+# displacement PSD G_d(n) = G_d(n0) (n / n0)^-2, n0 = 0.1 cycles/m; the classes' geometric means G_d(n0) [m^3]:
+# ROAD_CLASSES (condition_specs: road_class's values)
 ROAD_N0 = 0.1                  # [cycles/m]
 ROAD_BAND = (0.011, 2.83)      # the standard's spatial band [cycles/m]
 ROAD_SAMPLES = 4096            # road table samples ...
@@ -110,37 +75,7 @@ def road_profile(road_class: str, rng: np.random.Generator, samples: int = ROAD_
     return heights, slopes
 
 
-def _number(name: str, v: object) -> float:
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(v):
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    return float(v)
-
-
-def _nonneg(name: str, v: object, unit: str = "") -> float:
-    """``v`` as a float, or a one-line ValueError naming the keyword ``name`` (and its ``unit``)."""
-    x = _number(name, v)
-    if x < 0:
-        raise ValueError(f"{name} must be >= 0{' ' + unit if unit else ''}, got {v!r}")
-    return x
-
-
-def _in_range(name: str, v: object, condition: str | None = None) -> float:
-    """``v`` as a float inside the range of ``condition`` (default: ``name``; :data:`CONDITION_RANGES`), or
-    a one-line ValueError naming the keyword ``name``, the value, the range and its unit."""
-    r = CONDITION_RANGES[condition or name]
-    x = _number(name, v)
-    if not r.low <= x <= r.high:
-        raise ValueError(f"{name} must lie in [{r.low:g}, {r.high:g}] [{r.unit}] ({r.why}), got {v!r}")
-    return x
-
-
-def check_delay(d: object) -> int:
-    """action_delay as an int; ValueError naming the keyword and its range otherwise."""
-    if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or not 0 <= d <= MAX_ACTION_DELAY:
-        raise ValueError(f"action_delay must be a whole number in [0, {MAX_ACTION_DELAY}] [control steps] "
-                         f"({CONDITION_RANGES['action_delay'].why}), got {d!r}")
-    return int(d)
+_DRAWS = tuple((s.name, s.draws) for s in CONDITION_SPECS if s.draws is not None)   # (Levels.random's)
 
 
 @dataclass(frozen=True)
@@ -149,6 +84,8 @@ class Levels:
     or what ``BalArmRough-v0`` drew. ``sensor_noise`` and ``sensor_bias`` are per sensor entry (0..13),
     standard deviations in units of each entry's scale."""
 
+    # (one field per entry of condition_specs.CONDITION_SPECS, in its order, with its levels_annotation and
+    # levels_off: tests/test_condition_specs.py checks them)
     sensor_noise: tuple[float, ...] = (0.0,) * N_SENSORS
     sensor_bias: tuple[float, ...] = (0.0,) * N_SENSORS
     action_delay: int = 0
@@ -164,20 +101,8 @@ class Levels:
 
     def __post_init__(self) -> None:
         """Every level inside its range (CONDITION_RANGES): what the compiled step's slots are sized for."""
-        for name in ("sensor_noise", "sensor_bias"):
-            v = getattr(self, name)
-            if len(v) != N_SENSORS:
-                raise ValueError(f"Levels.{name} must hold {N_SENSORS} levels (one per sensor entry), got {len(v)}")
-            for key, x in zip(SENSOR_NAMES, v):
-                _in_range(f"{name}[{key!r}]", x, name)
-        check_delay(self.action_delay)
-        _in_range("torque_lag", self.torque_lag)
-        if self.road_class is not None and self.road_class not in ROAD_CLASSES:
-            raise ValueError(f"road_class must be None or an ISO 8608 class {sorted(ROAD_CLASSES)}, "
-                             f"got {self.road_class!r}")
-        for name in ("speed", "bump_height", "bump_length", "push_torque", "ground_offset_front",
-                     "ground_offset_rear", "road_sensor_noise"):
-            _in_range(name, getattr(self, name))
+        for spec in CONDITION_SPECS:
+            spec.check_level(getattr(self, spec.name))
 
     @property
     def moving(self) -> bool:
@@ -186,30 +111,9 @@ class Levels:
 
     @property
     def random(self) -> bool:
-        """True if the episode draws from its seed (noise, bias, road, bump or pushes)."""
-        return bool(any(self.sensor_noise) or any(self.sensor_bias) or self.moving or self.push_torque > 0
-                    or self.road_sensor_noise > 0)
-
-
-
-# the env keywords of the real conditions: Levels' fields (EnvConfig has one of each)
-CONDITION_KEYWORDS = tuple(f.name for f in fields(Levels))
-
-
-def check_ground(road_class: object, speed: object, bump_height: object, bump_length: object) -> None:
-    """ValueError naming the keyword for a bad moving-ground setting."""
-    if road_class is not None and (not isinstance(road_class, str) or road_class not in ROAD_CLASSES):
-        raise ValueError(f"road_class must be None or an ISO 8608 class {sorted(ROAD_CLASSES)}, got {road_class!r}")
-    v = _in_range("speed", speed)
-    h = _in_range("bump_height", bump_height)
-    ln = _in_range("bump_length", bump_length)
-    if h != 0.0 and ln < BUMP_LENGTH_MIN:
-        raise ValueError(f"bump_length must be at least {BUMP_LENGTH_MIN:g} [m] (a cable's width) with a bump "
-                         f"(bump_height={bump_height!r}), got {bump_length!r}")
-    if (road_class is not None or h != 0.0) and v == 0.0:
-        what = f"road_class={road_class!r}" if road_class is not None else f"bump_height={bump_height!r}"
-        raise ValueError(f"speed must be > 0 [m/s] with {what}: the ground moves under the base only as it "
-                         "travels; set speed (e.g. speed=0.5)")
+        """True if the episode draws from its seed (noise, bias, road, bump, pushes or the road sensor's noise:
+        each condition whose spec ``draws`` at its level)."""
+        return any(draws(getattr(self, name)) for name, draws in _DRAWS)
 
 
 def disturbance_row(levels: Levels, seed: int, width: int) -> np.ndarray:
@@ -243,67 +147,30 @@ def disturbance_row(levels: Levels, seed: int, width: int) -> np.ndarray:
     return d
 
 
-# ---- BalArmRough-v0: the top levels a real machine has, and the per-episode draw ----
-# per sensor entry: (standard deviation in physical units, where the figure comes from); the observation
-# divides by each entry's scale, so the scaled levels are these over OBS_FIELDS' scales
-_ROUGH_SENSORS: dict[str, tuple[float, str]] = {
-    "bounce_dev": (5e-6, "a laser triangulation displacement sensor: a few µm"),
-    "pitch": (1.75e-4, "an industrial MEMS inclinometer: 0.01° RMS"),
-    "bounce_rate": (1e-3, "an integrated accelerometer: 1 mm/s"),
-    "pitch_rate": (1.75e-3, "a MEMS gyroscope at 100 Hz: 0.1°/s"),
-    "q1": (1e-4, "a 16-bit absolute joint encoder: 2π / 65536 rad"),
-    "q2": (1e-4, "a 16-bit absolute joint encoder"),
-    "q1_rate": (1e-2, "an encoder difference over one 10 ms period"),
-    "q2_rate": (1e-2, "an encoder difference over one 10 ms period"),
-    "q3": (1e-4, "a 16-bit absolute joint encoder"),
-    "q3_rate": (1e-2, "an encoder difference over one 10 ms period"),
-    "fluid_mass": (0.03, "a bellows level (pressure) sensor: 0.5 % of 6 kg"),
-    "valve_opening": (0.01, "a valve spool position sensor: 1 % of the stroke"),
-    "error_torque": (0.2, "a load cell under the arm mounts: 0.1 % of a 200 N·m range"),
-    "arm_force": (1.0, "a load cell: 0.1 % of a 1 kN range"),
-}
-assert tuple(_ROUGH_SENSORS) == SENSOR_NAMES
-
-
-def _scaled_rough_noise() -> tuple[float, ...]:
-    from .observation import OBS_FIELDS
-    out = []
-    for f in OBS_FIELDS[:N_SENSORS]:
-        sigma = _ROUGH_SENSORS[f.name][0]
-        if f.name == "fluid_mass":   # the entry is a fraction of fluid_max (6 kg by default)
-            sigma /= 6.0
-        out.append(sigma / f.scale)
-    return tuple(out)
-
-
-ROUGH_SENSOR_NOISE = _scaled_rough_noise()   # the top noise per sensor entry, in units of its scale
-# the road sensor's top noise, in units of its entries' scales: 0.1 mm of height, 0.1 mrad of slope, 1 mm/s of
-# rate (a laser road profiler: tenths of a millimetre); BalArmRough-v1 draws it
-ROUGH_ROAD_SENSOR_NOISE = 0.1
-
-
+# ---- BalArmRough-v0: the top levels a real machine has (the table's RoughDraw), and the per-episode draw ----
 @dataclass(frozen=True)
 class RoughLevels:
     """The distribution of ``BalArmRough-v0``'s per-episode levels: each drawn independently at a reset.
 
     ``scale`` multiplies every top level (the delay's top is rounded to whole steps); 0 is
-    ``BalArmRandom-v0``'s ideal plant."""
+    ``BalArmRandom-v0``'s ideal plant. The other fields are the numbers of the conditions' table
+    (:data:`~.condition_specs.ROUGH_NUMBERS`, in its order, with their sources there)."""
 
     scale: float = 1.0
-    noise_top: tuple[float, ...] = ROUGH_SENSOR_NOISE   # sensor noise: U(0, 1) x this, per episode
-    bias_top: tuple[float, ...] = ROUGH_SENSOR_NOISE    # sensor bias: a residual zero offset of the same size
-    delay_top: int = 2              # U{0..2} control steps: a fieldbus cycle plus a cycle of computation
-    lag_range: tuple[float, float] = (0.0025, 0.01)     # U [s]: a geared servo drive's torque bandwidth 16-64 Hz
-    road_class: str = "A"           # ISO 8608 class A ("very good") ...
-    road_probability: float = 0.5   # ... in this fraction of the episodes, ...
-    speed_range: tuple[float, float] = (0.1, 0.5)       # ... travelling at U [m/s] (a platform at walking pace)
-    bump_probability: float = 0.5   # a bump in this fraction of the moving episodes: ...
-    bump_height_top: float = 0.005  # ... U(0, 5 mm) high (a cable, a floor joint), ...
-    bump_length_range: tuple[float, float] = (0.1, 0.3)   # ... U [m] long
-    push_top: float = 5.0           # push standard deviation U(0, 5 N·m): 10 N of contact at half a metre
-    # the road sensor's noise U(0, 1) x this, per episode (entry scales: 0.1 mm, 0.1 mrad, 1 mm/s, a laser road
-    # profiler's); 0 draws nothing (BalArmRough-v0, whose draws stay its own; BalArmRough-v1 draws it, last)
-    road_sensor_top: float = 0.0
+    noise_top: tuple[float, ...] = ROUGH_NUMBERS["noise_top"]   # sensor noise: U(0, 1) x this, per episode
+    bias_top: tuple[float, ...] = ROUGH_NUMBERS["bias_top"]     # sensor bias: U(0, 1) x this, per episode
+    delay_top: int = ROUGH_NUMBERS["delay_top"]                 # U{0..delay_top} control steps
+    lag_range: tuple[float, float] = ROUGH_NUMBERS["lag_range"]   # U [s]
+    road_class: str = ROUGH_NUMBERS["road_class"]               # an ISO 8608 class ...
+    road_probability: float = ROUGH_NUMBERS["road_probability"]   # ... in this fraction of the episodes, ...
+    speed_range: tuple[float, float] = ROUGH_NUMBERS["speed_range"]   # ... travelling at U [m/s]
+    bump_probability: float = ROUGH_NUMBERS["bump_probability"]   # a bump in this fraction of the moving ones: ...
+    bump_height_top: float = ROUGH_NUMBERS["bump_height_top"]   # ... U(0, this) high [m], ...
+    bump_length_range: tuple[float, float] = ROUGH_NUMBERS["bump_length_range"]   # ... U [m] long
+    push_top: float = ROUGH_NUMBERS["push_top"]                 # push standard deviation U(0, this) [N m]
+    # the road sensor's noise U(0, 1) x this, per episode; 0 draws nothing (BalArmRough-v0, whose draws stay its
+    # own; BalArmRough-v1 draws it, last: ROUGH_V1)
+    road_sensor_top: float = ROUGH_NUMBERS["road_sensor_top"]
 
     def __post_init__(self) -> None:
         for field, name in (("speed_range", "speed"), ("bump_length_range", "bump_length")):
@@ -327,10 +194,7 @@ class RoughLevels:
 
     def _tops(self, s: float) -> dict[str, float]:
         """The largest level each scaled condition draws at scale ``s`` (the others do not scale)."""
-        return {"sensor_noise": s * max(self.noise_top), "sensor_bias": s * max(self.bias_top),
-                "action_delay": float(round(self.delay_top * s)), "torque_lag": s * self.lag_range[1],
-                "bump_height": s * abs(self.bump_height_top), "push_torque": s * self.push_top,
-                "road_sensor_noise": s * self.road_sensor_top}
+        return {c.name: c.rough.top(self, s) for c in CONDITION_SPECS if c.rough is not None and c.rough.top}
 
     def _limits(self) -> dict[str, float]:
         """Per scaled condition: the largest scale that keeps its draws inside its range (the delay's: its
@@ -379,3 +243,11 @@ class RoughLevels:
         """The top noise per sensor in physical units."""
         return {k: v[0] for k, v in _ROUGH_SENSORS.items()}
 
+
+def rough_table() -> str:
+    """The Markdown table of ``BalArmRough``'s levels and their sources (generated from the conditions' table,
+    never written by hand): v1's draws, v0's but for the rows marked v1 only."""
+    r = RoughLevels(**ROUGH_V1)
+    rows = ["| condition | per episode | where the top level comes from |", "|---|---|---|"]
+    rows += [c.rough.row(r) for c in CONDITION_SPECS if c.rough is not None and c.rough.row is not None]
+    return "\n".join(rows)

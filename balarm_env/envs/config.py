@@ -12,13 +12,13 @@ import numpy as np
 
 from ..physics import DEFAULT_DT, DEFAULT_SUBSTEP, MotionPlan, Params, paper_motion
 from ..physics import kernel as K
-from .conditions import CONDITION_KEYWORDS, CONDITION_RANGES, Levels, _in_range, _nonneg, check_delay, check_ground
+from .condition_specs import CONDITION_SPECS
 from .conditions import MAX_ACTION_DELAY as MAX_ACTION_DELAY  # (re-exported: the conditions' one home is .conditions)
 from .conditions import N_SENSORS as N_SENSORS
 from .conditions import SENSOR_NAMES as SENSOR_NAMES
+from .conditions import Levels, _nonneg
 from .observation import (
     MAX_COMMANDS,
-    OBS_NAMES,
     PREVIEW_TIMES,
     obs_size,
 )
@@ -27,7 +27,8 @@ Array = K.Array
 
 # the sensor entries of the observation (0..N_SENSORS-1): what sensor_noise and sensor_bias act on. The
 # planned-motion previews after them are a plan, not a measurement, and the action entries the agent's own command.
-# (MAX_ACTION_DELAY, the delay queue's slots, and every condition's range: .conditions.CONDITION_RANGES)
+# (MAX_ACTION_DELAY, the delay queue's slots, and every condition's range and checks: the conditions' table,
+# .condition_specs.CONDITION_SPECS)
 
 # compiled config array layout
 _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN, _C_BCAP = range(9)   # (_C_BCAP: (cap/y_scale)², inf)
@@ -40,29 +41,6 @@ NC = _C_GROUND + 1   # (the real conditions' levels are per row: BatchEngine's R
 def _positive(name: str, v: object) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-
-
-def _sensor_sigmas(name: str, v: object) -> np.ndarray:
-    """The per-sensor standard deviations [scaled units] of sensor_noise or sensor_bias: a number for every
-    sensor entry, or a dict keyed by sensor field names (the others 0); ValueError naming the keyword."""
-    sig = np.zeros(N_SENSORS)
-    if isinstance(v, dict):
-        plan = sorted(k for k in v if k in OBS_NAMES[N_SENSORS:])
-        if plan:
-            raise ValueError(f"{name}: {plan} are planned-motion entries (a plan, not a measurement: they stay "
-                             f"exact); sensor fields: {list(SENSOR_NAMES)}")
-        unknown = sorted(str(k) for k in v if k not in SENSOR_NAMES)
-        if unknown:
-            raise ValueError(f"{name}: unknown field(s) {unknown}; sensor fields: {list(SENSOR_NAMES)}")
-        for key, value in v.items():
-            sig[SENSOR_NAMES.index(key)] = _in_range(f"{name}[{key!r}]", value, name)
-        return sig
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(v):
-        raise ValueError(f"{name} must be a finite number >= 0 (a standard deviation in units of each entry's "
-                         f"scale) or a dict of them keyed by sensor field names, got {v!r}")
-    sig[:] = _in_range(name, v)
-    return sig
 
 
 def _failure_horizon(h: object) -> int:
@@ -103,7 +81,9 @@ class EnvConfig:
     observe_action: bool = False
     observe_commands: int = 0
     observe_ground: bool = False
-    # real conditions (all off by default: then the transitions are today's, bit for bit)
+    # real conditions (all off by default: then the transitions are today's, bit for bit): one field per entry
+    # of condition_specs.CONDITION_SPECS, in its order, with its annotation and off value (checked by
+    # tests/test_condition_specs.py); their checks, docs and draws come from the table
     sensor_noise: float | dict[str, float] = 0.0
     sensor_bias: float | dict[str, float] = 0.0
     action_delay: int = 0
@@ -117,6 +97,7 @@ class EnvConfig:
     ground_offset_rear: float = 0.0
     road_sensor_noise: float = 0.0
     random_streams: str = "shared"
+    split_bump_edges: bool = False
 
     @classmethod
     def from_kwargs(cls, env_name: str, kwargs: dict[str, Any]) -> EnvConfig:
@@ -157,29 +138,21 @@ class EnvConfig:
         self._check_conditions()
 
     def _check_conditions(self) -> None:
-        """The real conditions' keywords, each inside its range (conditions.CONDITION_RANGES)."""
-        for name in ("sensor_noise", "sensor_bias"):
-            v = getattr(self, name)
-            _sensor_sigmas(name, v)
-            if isinstance(v, dict):   # (a copy: the caller's dict may change later)
-                object.__setattr__(self, name, {k: float(x) for k, x in v.items()})
-        object.__setattr__(self, "action_delay", check_delay(self.action_delay))
-        _in_range("torque_lag", self.torque_lag)
-        if 0 < self.torque_lag < self.substep:
-            raise ValueError(f"torque_lag must be 0 (no lag) or from the substep ({self.substep} s), the "
-                             f"shortest lag the integrator resolves, to {CONDITION_RANGES['torque_lag'].high:g} s, "
-                             f"got {self.torque_lag!r}")
-        check_ground(self.road_class, self.speed, self.bump_height, self.bump_length)
-        for name in ("speed", "bump_height", "bump_length"):
-            object.__setattr__(self, name, float(getattr(self, name)))
-        for name in ("push_torque", "ground_offset_front", "ground_offset_rear", "road_sensor_noise"):
-            object.__setattr__(self, name, _in_range(name, getattr(self, name)))
-        if self.road_sensor_noise > 0 and not self.observe_ground:
-            raise ValueError(f"road_sensor_noise={self.road_sensor_noise!r} acts on the road sensor's entries, which "
-                             "the observation has only with observe_ground=True; set observe_ground=True")
+        """The real conditions' keywords, each by its entry of the table (condition_specs.CONDITION_SPECS): its
+        check (inside its range: the value kept), then its rule with the keywords before it."""
+        given = {spec.name: getattr(self, spec.name) for spec in CONDITION_SPECS}
+        for spec in CONDITION_SPECS:
+            object.__setattr__(self, spec.name, spec.check(spec.name, given[spec.name]))
+            if spec.rule is not None:
+                spec.rule(given, self)
 
     def _check_version_keywords(self) -> None:
-        """The keywords by which the v1 ids differ from v0: failure_horizon, bounce_cap, random_streams."""
+        """The keywords by which the v1 ids differ from v0: failure_horizon, bounce_cap, random_streams,
+        split_bump_edges."""
+        if not isinstance(self.split_bump_edges, (bool, np.bool_)):
+            raise TypeError(f"split_bump_edges must be True (the v1 ids: a substep split where a support meets or "
+                            f"leaves a bump) or False, got {self.split_bump_edges!r}")
+        object.__setattr__(self, "split_bump_edges", bool(self.split_bump_edges))
         object.__setattr__(self, "failure_horizon", _failure_horizon(self.failure_horizon))
         if self.bounce_cap is not None:
             _positive("bounce_cap", self.bounce_cap)
@@ -213,11 +186,7 @@ class EnvConfig:
     @functools.cached_property   # (it writes the instance's __dict__, which a frozen dataclass allows)
     def levels(self) -> Levels:
         """The real conditions these keywords set, as one episode's :class:`~.conditions.Levels`."""
-        kw = {name: getattr(self, name) for name in CONDITION_KEYWORDS}
-        for name in ("sensor_noise", "sensor_bias"):
-            kw[name] = tuple(_sensor_sigmas(name, kw[name]).tolist())
-        for name in ("torque_lag",):
-            kw[name] = float(kw[name])
+        kw = {spec.name: spec.level_of(getattr(self, spec.name)) for spec in CONDITION_SPECS}
         return Levels(**kw)
 
     @property

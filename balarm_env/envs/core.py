@@ -284,9 +284,11 @@ def actions_finite(B: Array) -> bool:
 
 @njit(cache=True, nogil=True)
 def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Array, hi: Array, dt: float,
-                  n_sub: int, first: int, last: int) -> None:
-    """One control step of rows first..last-1 of B (actions already checked finite): physics, then status,
-    reward parts, observation and info. Rows are independent, so disjoint ranges may run in parallel
+                  n_sub: int, first: int, last: int) -> bool:
+    """One control step of rows first..last-1 of B: physics, then status, reward parts, observation and info.
+    Returns False, having stepped nothing, if an action of those rows is not finite (checked here first: one
+    compiled call per step, not two, which is most of a single env's step outside the physics). Rows are
+    independent, so disjoint ranges may run in parallel
     threads (the GIL is released) and give the same bits as one call over all rows.
 
     Finite actions are clipped to [-1, 1]. A row whose state turns non-finite, or leaves the model's
@@ -304,6 +306,9 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
     (:func:`~balarm_env.physics.kernel.step_system`), its state carried in row[R_TAUA]. Sensor noise and
     bias: :func:`_observe`; a reset draws the bias. The ground and the pushes: D[i] (:func:`_push_arrival`).
     """
+    for i in range(first, last):
+        if not (math.isfinite(B[i, R_ACT]) and math.isfinite(B[i, R_ACT + 1])):
+            return False
     for i in range(first, last):
         row = B[i]
         p = P[0] if P.shape[0] == 1 else P[i]
@@ -362,6 +367,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
         _reward(row, u, C)
         _observe(row, plans[i], p, C, lo, hi, d)
         _info(row, g1, g1d, g2, g2d, push)
+    return True
 
 
 _LEVELS_END = R_RSIG + 1   # the level slots (and the step's own, between them) end here
@@ -478,6 +484,8 @@ class BatchEngine:
         else:   # (the v0 ids: one stream keyed by the seed, every condition drawing from it in turn)
             b[R_SEED] = float(seed)
         self.D[i] = d
+        if self.config.split_bump_edges:
+            self.D[i, K.D_EDGES] = 1.0
         if lv.ground_offset_front != 0.0 or lv.ground_offset_rear != 0.0:
             self._rest_on_offsets(b, task, lv)
         self.plans[i] = plan
@@ -547,10 +555,8 @@ class BatchEngine:
         k = min(self.num_threads, self.n)
         if k > 1:
             return self._step_threaded(k)
-        if not actions_finite(self.B):
-            return False
-        env_step_rows(self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, self.n_sub, 0, self.n)
-        return True
+        return bool(env_step_rows(self.B, self.plans, self.P, self.D, self.C, self._LO, self._HI, self.dt, self.n_sub,
+                                  0, self.n))
 
     def pending(self, i: int) -> np.ndarray:
         """Row i's commands still in the action_delay queue, oldest (the next applied) first, (delay, 2)."""

@@ -172,6 +172,7 @@ D_PUSH_SIG = 11   # the env's push level: standard deviation of a pulse's peak [
 D_PUSH_RATE = 12  # the env's pulse rate [1/s] (read by the env)
 D_OFF1 = 13       # static ground offset under the front support [m]
 D_OFF2 = 14       # under the rear support [m]
+D_EDGES = 15      # 1.0: a substep that a bump's edge falls in is split there (the ground's rate jumps: _split_substep)
 D_TABLE = 16      # then the road: D_NT pairs (height R(s_j) [m], slope R'(s_j)), interleaved (one cache line
                   # serves both of a sample)
 
@@ -820,6 +821,64 @@ def step_system(x: Array, t: float, tau3: float, u: float, plan: Array, p: Array
     return t_end
 
 
+@_internal
+def _bump_edge_after(d: Array, p: Array, ta: float, tb: float) -> float:
+    """The first instant in (ta, tb) at which a support reaches or leaves the bump (the ground's rate jumps
+    there: the half-sine's slope at its ends), else tb. The front support meets it at v t = s_b and leaves
+    at v t = s_b + L; the rear one (h1 + h2) / v later."""
+    v = d[D_SPEED]
+    sb = d[D_BUMP_S]
+    ln = d[D_BUMP_L]
+    w = p[P_H1] + p[P_H2]
+    out = tb
+    for s_edge in (sb, sb + ln, sb + w, sb + ln + w):
+        te = s_edge / v
+        if ta < te < out:
+            out = te
+    return out
+
+
+@_inlined
+def _split_substep(xs: State, t0: float, t1: float, tau3: float, dtau0: float, lag: float, target: float,
+                   plan: Array, p: Array, fr: Frame, d: Array, pp0: PlanPoint) -> State:
+    """One RK4 substep from t0 to t1 that a bump's edge falls in, as RK4 steps between its edges (each piece
+    smooth). The ground's rate is one-sided at a piece's ends (evaluated 1e-9 of the piece inside), so that
+    no stage reads the other side of a jump; the lag's torque is exact at each stage time,
+    tau3 + dtau0 exp(-(t - t0) / lag)."""
+    ta = t0
+    ppa = pp0
+    while ta < t1:
+        tb = _bump_edge_after(d, p, ta, t1)
+        hp = tb - ta
+        tm = ta + 0.5 * hp
+        ppm = _next_plan_point(plan, tm, ppa, p)
+        ppb = _next_plan_point(plan, tb, ppm, p)
+        eps = 1e-9 * hp
+        gra = _ground(d, ta + eps, p)
+        grm = _ground(d, tm, p)
+        grb = _ground(d, tb - eps, p)
+        if lag > 0.0:
+            taua = tau3 + dtau0 * math.exp(-(ta - t0) / lag)
+            taum = tau3 + dtau0 * math.exp(-(tm - t0) / lag)
+            taub = tau3 + dtau0 * math.exp(-(tb - t0) / lag)
+        else:
+            taua = taum = taub = tau3
+        stage_pp = (ppa, ppm, ppm, ppb)
+        stage_gr = (gra, grm, grm, grb)
+        stage_tau = (taua, taum, taum, taub)
+        ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        xi = xs
+        for stage in range(4):
+            slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p, stage_gr[stage])
+            ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
+            xi = _axpy(xs, _RK4_NEXT[stage] * hp, slope)
+        xs = _axpy(xs, hp / 6.0, ksum)
+        xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
+        ta = tb
+        ppa = ppb
+    return xs
+
+
 @_inlined
 def _substeps(xs: State, t: float, t_end: float, tau3: float, target: float, plan: Array, p: Array, fr: Frame,
               dt: float, n_sub: int, tau3_start: float, lag: float, d: Array,
@@ -848,9 +907,12 @@ def _substeps(xs: State, t: float, t_end: float, tau3: float, target: float, pla
         stage_pp = (pp0, pp_mid, pp_mid, pp_end)
         ksum = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         xi = xs
+        split = False
         if disturbed:
             gr_mid = _ground(d, t_mid, p)
             gr_end = _ground(d, t1, p)
+            dtau0 = dtau
+            split = d[D_EDGES] != 0.0 and d[D_BUMP_H] != 0.0 and _bump_edge_after(d, p, t0, t1) < t1
             if lagged:
                 tau_a = tau3 + dtau
                 dtau *= decay
@@ -860,18 +922,22 @@ def _substeps(xs: State, t: float, t_end: float, tau3: float, target: float, pla
             # the four RK4 stages: one call site of the right-hand side, so it is compiled into this loop once
             stage_gr = (gr0, gr_mid, gr_mid, gr_end)
             stage_tau = (tau_a, tau_m, tau_m, tau_e)
-            for stage in range(4):
-                slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p, stage_gr[stage])   # (not k)
-                ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
-                xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
+            if split:   # (a bump's edge inside: RK4 between the edges; the lag's chain above goes on as before)
+                xs = _split_substep(xs, t0, t1, tau3, dtau0, lag if lagged else 0.0, target, plan, p, fr, d, pp0)
+            else:
+                for stage in range(4):
+                    slope = _rhs(xi, stage_pp[stage], fr, stage_tau[stage], target, p, stage_gr[stage])   # (not k)
+                    ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
+                    xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
             gr0 = gr_end
         else:
             for stage in range(4):
                 slope = _rhs(xi, stage_pp[stage], fr, tau3, target, p, _flat())
                 ksum = _axpy(ksum, _RK4_WEIGHT[stage], slope)
                 xi = _axpy(xs, _RK4_NEXT[stage] * h, slope)
-        xs = _axpy(xs, h6, ksum)
-        xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
+        if not split:
+            xs = _axpy(xs, h6, ksum)
+            xs = (xs[0], xs[1], xs[2], xs[3], xs[4], xs[5], _clamped_fluid(xs[6], p), xs[7])
         pp0 = pp_end
         if not (math.isfinite(xs[0]) and math.isfinite(xs[1]) and math.isfinite(xs[2])
                 and math.isfinite(xs[3]) and math.isfinite(xs[4]) and math.isfinite(xs[5])):

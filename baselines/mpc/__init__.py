@@ -23,13 +23,15 @@ act bit for bit as on the ideal plant):
   pitch). Its cost measures the bounce from the ground under the base, as the env's reward does (the
   ground's own heave is not charged): on road A at 0.3 m/s it holds 2.75 mrad RMS pitch over 3 s of
   ``BalArm-v0`` against 7.72 for the same oracle on an ideal plant model (``pi-hydraulic``: 8.93).
-* ``mpc`` knows a data sheet: the episode's ``action_delay``, ``torque_lag`` and ``sensor_noise`` levels
-  (its bound env's ``levels`` at each episode start; none unbound), not the bias, the noise's
-  realisation, the road or the pushes. It filters the measured state with a fixed-gain
-  predictor-corrector (x = x_pred + L (x_meas - x_pred), x_pred its one-step model prediction; on the
-  main joints' angles and rates the previous plan fit's; L the steady-state Kalman gain of the model's
-  measured one-step error against the data sheet's noise), remembers the last k commands it issued and
-  steps its filtered estimate through them with its own model before it solves.
+* ``mpc`` knows a data sheet: the episode's
+  <data sheet> levels
+  (the conditions' table marks them: ``balarm_env.envs.condition_specs.MPC_DATA_SHEET``; its bound env's
+  ``levels`` at each episode start; none unbound), not the bias, the noise's realisation, the road or the
+  pushes. It filters the measured state with a fixed-gain predictor-corrector (x = x_pred + L (x_meas -
+  x_pred), x_pred its one-step model prediction; on the main joints' angles and rates the previous plan
+  fit's; L the steady-state Kalman gain of the model's measured one-step error against the data sheet's
+  noise), remembers the last k commands it issued and steps its filtered estimate through them with its own
+  model before it solves.
 
 One module per job:
 
@@ -59,11 +61,16 @@ One module per job:
 """
 from __future__ import annotations
 
+from balarm_env.envs.condition_specs import MPC_DATA_SHEET, keyword_list
+
 from .bench import benchmark, demo_table, main
 from .config import MPCConfig, OracleMPCConfig, SensorMPCConfig, base_frequencies
 from .controllers import MPC, MPCOracle
 from .plan_fit import fit_plan
 from .solver import mpc_solve
+
+if __doc__:   # (the data sheet's conditions, from the conditions' table; None under python -OO)
+    __doc__ = __doc__.replace("<data sheet>", keyword_list(MPC_DATA_SHEET, "``"))
 
 __all__ = ["MPC", "MPCOracle", "MPCConfig", "OracleMPCConfig", "SensorMPCConfig", "base_frequencies", "fit_plan",
            "mpc_solve", "benchmark", "demo_table", "main"]

@@ -17,6 +17,7 @@ import numpy.typing as npt
 
 from balarm_env.envs import BalArmBaseEnv, EnvConfig
 from balarm_env.envs.balarm import OracleState
+from balarm_env.envs.condition_specs import MPC_DATA_SHEET, keyword_list
 from balarm_env.envs.conditions import Levels
 from balarm_env.envs.observation import Readings
 from balarm_env.physics import DEFAULT_DT, Params
@@ -209,10 +210,12 @@ class MPC(_MPCBase):
     The estimator is its own object (:class:`~.estimator.SensorEstimator`, module :mod:`.estimator`); this
     class runs it on each state row and solves from its estimate.
 
-    Real conditions. It may know what a machine's data sheet says: the episode's ``action_delay``,
-    ``torque_lag`` and ``sensor_noise`` levels, read from the bound env's ``levels`` at each episode start
-    (unbound, or bound to something without ``levels``: none of them). It does not know the sensor bias,
-    the noise's realisation, the road or the pushes (its model is an ideal plant: ``kernel.NO_DISTURBANCE``).
+    Real conditions. It may know what a machine's data sheet says: the episode's
+    <data sheet> levels
+    (the conditions' table marks them: ``condition_specs.MPC_DATA_SHEET``), read from the bound env's
+    ``levels`` at each episode start (unbound, or bound to something without ``levels``: none of them). It
+    does not know the sensor bias, the noise's realisation, the road or the pushes (its model is an ideal
+    plant: ``kernel.NO_DISTURBANCE``).
 
     * noise (``noise_filter``): a fixed-gain predictor-corrector on the measured state, x = x_pred +
       L (x_meas - x_pred), x_pred being the one-step model prediction from the previous filtered state under
@@ -256,10 +259,13 @@ class MPC(_MPCBase):
         return self.estimator.layout
 
     def data_sheet(self) -> Levels:
-        """The levels the MPC may know (its bound env's ``levels`` now: read at each episode's start, after
-        the env's reset); ``Levels()`` (no delay, lag or noise) when unbound."""
+        """The levels the MPC may know (those of ``condition_specs.MPC_DATA_SHEET`` in its bound env's ``levels``
+        now: read at each episode's start, after the env's reset; every other condition off); ``Levels()`` (no
+        delay, lag or noise) when unbound."""
         lv = getattr(getattr(self._env, "unwrapped", None), "levels", None)
-        return lv if isinstance(lv, Levels) else Levels()
+        if not isinstance(lv, Levels):
+            return Levels()
+        return Levels(**{name: getattr(lv, name) for name in MPC_DATA_SHEET})
 
     def _act(self, r: Readings, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = r.n
@@ -287,3 +293,8 @@ class MPC(_MPCBase):
             tau[i] = a[0] * self.params.tau_max
             valve[i] = a[1]
         return tau, valve, state
+
+
+# the data sheet's conditions in the docstring, from the conditions' table
+if MPC.__doc__:   # (None under python -OO)
+    MPC.__doc__ = MPC.__doc__.replace("<data sheet>", keyword_list(MPC_DATA_SHEET, "``"))

@@ -315,21 +315,30 @@ def api_envs() -> str:
 
 
 # Each EnvConfig field's unit ("–": a pure number; a field without one stops the build). Where the description
-# names a unit in brackets ([rad], [s]), it must be this one.
+# names a unit in brackets ([rad], [s]), it must be this one. The real conditions' units are their entries'
+# in the conditions' table (balarm_env.envs.condition_specs: each one's range's unit), added by env_units().
 ENV_UNITS: dict[str, str] = {
     "params": "–", "valve_mode": "–", "pitch_weight": "–", "bounce_weight": "–", "torque_weight": "–",
     "valve_weight": "–", "pitch_scale": "rad", "bounce_scale": "m", "bounce_cap": "m", "pitch_limit": "rad",
-    "failure_penalty": "reward", "failure_horizon": "control steps", "random_streams": "–", "substep": "s",
+    "failure_penalty": "reward", "failure_horizon": "control steps", "random_streams": "–", "split_bump_edges": "–",
+    "substep": "s",
     "observe_action": "–",
-    "observe_commands": "commands", "observe_ground": "–", "sensor_noise": "entry scales",
-    "sensor_bias": "entry scales", "action_delay": "control steps", "torque_lag": "s", "road_class": "–",
-    "speed": "m/s", "bump_height": "m", "bump_length": "m", "push_torque": "N·m",
-    "ground_offset_front": "m", "ground_offset_rear": "m", "road_sensor_noise": "entry scales",
+    "observe_commands": "commands", "observe_ground": "–",
 }
 
 
+def env_units() -> dict[str, str]:
+    """Every env keyword's unit: ENV_UNITS and the real conditions' (from their table)."""
+    from balarm_env.envs.condition_specs import CONDITION_SPECS
+
+    clash = sorted(set(ENV_UNITS) & {s.name for s in CONDITION_SPECS})
+    if clash:
+        raise RuntimeError(f"ENV_UNITS names the real conditions {clash}: their units live in their table")
+    return {**ENV_UNITS, **{s.name: s.unit for s in CONDITION_SPECS}}
+
+
 def env_config_fields() -> str:
-    """Every EnvConfig field (every env keyword): type and default from the dataclass, unit from ENV_UNITS (checked
+    """Every EnvConfig field (every env keyword): type and default from the dataclass, unit from env_units() (checked
     against the condition ranges' units and the description's bracketed unit), description from the docstrings."""
     from balarm_env.envs import EnvConfig
     from balarm_env.envs.balarm import BalArmEnv
@@ -338,12 +347,13 @@ def env_config_fields() -> str:
     described = _doc_arguments(BalArmEnv.__doc__)
     cfg = EnvConfig()
     fields = dataclasses.fields(EnvConfig)
-    missing = sorted({f.name for f in fields} - set(ENV_UNITS))
+    units = env_units()
+    missing = sorted({f.name for f in fields} - set(units))
     if missing:
         raise RuntimeError(f"docs/_ext/balarm_docs.py ENV_UNITS has no unit of the EnvConfig fields {missing}")
     rows = ["| keyword | type | default | unit | description |", "|---|---|---|---|---|"]
     for f in fields:
-        unit = ENV_UNITS[f.name]
+        unit = units[f.name]
         if f.name in CONDITION_RANGES and CONDITION_RANGES[f.name].unit != unit:
             raise RuntimeError(f"ENV_UNITS[{f.name!r}] is {unit!r}, its range's unit {CONDITION_RANGES[f.name].unit!r}")
         desc = described[f.name][1]
