@@ -158,7 +158,9 @@ def test_shipped_agent_in_plain_sb3_scores_what_the_harness_scores(name, env_id,
     assert abs(plain - harness) <= 1e-3 * abs(harness), (plain, harness)
     if env_id == "BalArm-v0":
         assert abs(harness - PIN_DAGGER_MPC_RETURN) < 5e-3   # regression pin (docs/benchmark.md's benchmark row)
-        assert f"| dagger_mpc (shipped) | {PIN_DAGGER_MPC_RETURN:.3f} |" in (ROOT / "docs" / "benchmark.md").read_text()
+        from agents.benchmark import _num  # (the page's own number format: benchmark_page.md)
+        page = (ROOT / "docs" / "benchmark.md").read_text()
+        assert f"| dagger_mpc (shipped) | {_num(PIN_DAGGER_MPC_RETURN)} |" in page
 
 
 @pytest.mark.slow

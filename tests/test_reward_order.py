@@ -131,5 +131,6 @@ def test_every_id_has_both_versions():
     names = {i.rsplit("-", 1)[0] for i in balarm_env.ENV_IDS}
     assert set(balarm_env.ENV_IDS) == {f"{n}-{v}" for n in names for v in ("v0", "v1")}
     for i in balarm_env.V1_IDS:
-        assert gym.spec(i).kwargs == {"failure_horizon": 1000, "bounce_cap": 5e-3, "random_streams": "per_condition"}
+        assert gym.spec(i).kwargs == {"failure_horizon": 1000, "bounce_cap": 5e-3, "random_streams": "per_condition",
+                                      "split_bump_edges": True}
         assert gym.spec(i).max_episode_steps == 1000
