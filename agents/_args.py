@@ -3,20 +3,32 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
+from typing import TypeVar
 
 from balarm_env._paths import dir_arg, file_arg
 
-__all__ = ["nonneg_int", "pos_int", "json_object", "writable_path", "writable_dir"]
+__all__ = ["checked", "nonneg_int", "pos_int", "json_object", "writable_path", "writable_dir"]
+
+T = TypeVar("T", int, float)
 
 
-def nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
+def checked(convert: Callable[[str], T], ok: Callable[[T], bool], expected: str) -> Callable[[str], T]:
+    """An argument type: ``convert(text)``, refused in one line (``expected <expected>, got ...``: the text
+    if it does not convert, else the value) unless ``ok`` of it."""
+    def parse(text: str) -> T:
+        try:
+            v = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not ok(v):
+            shown = format(v, "g") if isinstance(v, float) else v
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {shown}")
+        return v
+    return parse
+
+
+nonneg_int = checked(int, lambda v: v >= 0, "a non-negative integer")
 
 
 def pos_int(text: str) -> int:

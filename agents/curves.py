@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from balarm_env._paths import atomic_write
 
 from . import runguard
-from ._args import nonneg_int, pos_int, writable_path
+from ._args import checked, json_object, nonneg_int, pos_int, writable_path
 from .curves_report import BASELINES, HELD_OUT_SEED0, SLOW, summarise
 from .experiment import ALGOS
 from .progress import add_flag, bar
@@ -64,34 +64,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a fraction of the budget in (0, 1], got {text!r}") from None
-    if not 0 < v <= 1:
-        raise argparse.ArgumentTypeError(f"expected a fraction of the budget in (0, 1], got {v:g}")
-    return v
-
-
-def steps(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number of env steps, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive number of env steps, got {v}")
-    return v
-
-
-def positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {v:g}")
-    return v
+fraction = checked(float, lambda v: 0 < v <= 1, "a fraction of the budget in (0, 1]")
+steps = checked(int, lambda v: v >= 1, "a positive number of env steps")
+positive = checked(float, lambda v: v > 0, "a positive number")
 
 
 def targets(budget: int, fractions: Sequence[float]) -> list[int]:
@@ -108,7 +83,7 @@ class Curve:
     and once evaluated their scores), the clock at its newest checkpoints (``marks``), the training so far and
     one entry per session (an invocation that trained). Every change is written whole at once."""
 
-    SPEC = ("algo", "env_id", "seed", "budget_steps", "targets", "n_envs", "hyperparams")
+    SPEC = ("algo", "env_id", "seed", "budget_steps", "targets", "n_envs", "hyperparams", "env_kwargs")
 
     def __init__(self, path: Path, data: dict[str, Any]) -> None:
         self.path, self.data = Path(path), data
@@ -239,6 +214,7 @@ def _train_argv(a: argparse.Namespace, seed: int, run: Path, resume: bool, move_
     new = ["--algo", a.algo, "--env", a.env, "--seed", str(seed), "--out", str(run), "--eval-episodes", "1"]
     new += ["--n-envs", str(a.n_envs)] if a.n_envs else []
     new += ["--hyperparams", str(a.hyperparams)] if a.hyperparams else []
+    new += ["--env-kwargs", json.dumps(a.env_kwargs)] if a.env_kwargs else []
     return [*new, *(["--move-aside"] if move_aside else []), *common]
 
 
@@ -284,7 +260,17 @@ def train_one(a: argparse.Namespace, seed: int, state: dict[str, Any]) -> int:
 def spec_of(a: argparse.Namespace, seed: int) -> dict[str, Any]:
     return {"algo": a.algo, "env_id": a.env, "seed": seed, "budget_steps": a.budget_steps,
             "targets": targets(a.budget_steps, a.fractions), "n_envs": a.n_envs,
-            "hyperparams": str(Path(a.hyperparams).resolve()) if a.hyperparams else None}
+            "hyperparams": str(Path(a.hyperparams).resolve()) if a.hyperparams else None,
+            "env_kwargs": a.env_kwargs or None}   # (None: a run made before the option reads as one without it)
+
+
+def scored_kwargs(env_kwargs: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The env keywords a run's snapshots are scored under: the run's own, less those that only shape the
+    reward it learnt from (``balarm_env.envs.config.REWARD_KEYWORDS``), so that every score is the id's own
+    return, RMS pitch and failures."""
+    from balarm_env.envs.config import REWARD_KEYWORDS
+    kept = {k: v for k, v in (env_kwargs or {}).items() if k not in REWARD_KEYWORDS}
+    return kept or None
 
 
 def evaluate_run(a: argparse.Namespace, seed: int, state: dict[str, Any]) -> None:
@@ -303,7 +289,9 @@ def evaluate_run(a: argparse.Namespace, seed: int, state: dict[str, Any]) -> Non
         try:
             for s in todo:
                 policy = resolve_policy(str(run / s["path"]), a.env, algo=a.algo, trust=a.trust, own=[run])
-                res = evaluate(policy, a.env, a.eval_episodes, HELD_OUT_SEED0, policy_name=f"{a.algo}:{s['path']}",
+                res = evaluate(policy, a.env, a.eval_episodes, HELD_OUT_SEED0,
+                               env_kwargs=scored_kwargs(curve.data.get("env_kwargs")),
+                               policy_name=f"{a.algo}:{s['path']}",
                                keep_traces=True, on_episode=lambda m: episodes.update())
                 curve.set_eval(s["target"], summarise(res))
                 done = len(curve.data["snapshots"]) - len(curve.pending(a.eval_episodes))
@@ -337,21 +325,23 @@ def cmd_run(a: argparse.Namespace, state: dict[str, Any]) -> int:
 
 def cmd_report(a: argparse.Namespace, state: dict[str, Any]) -> int:
     from .curves_report import baselines, caption, figure, load_curves, missing, table
-    curves = load_curves(Path(a.root))
+    roots = [Path(r) for r in dict.fromkeys(a.root)]
+    curves = [c for r in roots for c in load_curves(r)]
     if not curves:
-        raise ValueError(f"no curve under {a.root} (<root>/<algo>/<env>_s<seed>/{CURVE}); make some with "
-                         f"balarm curves run --root {a.root} ...")
+        raise ValueError(f"no curve under {' '.join(map(str, roots))} (<root>/<algo>/<env>_s<seed>/{CURVE}); make "
+                         f"some with balarm curves run --root {roots[0]} ...")
     names = [n for n in BASELINES if not (a.no_slow_baselines and n in SLOW)]
     refs: dict[str, dict[str, dict[str, Any]]] = {}
     envs = sorted({(c["env_id"], c["eval"]["episodes"]) for c in curves})
     if len({e for e, _ in envs}) < len(envs):
-        raise ValueError(f"the runs under {a.root} were evaluated on different numbers of held-out seeds for one env "
+        raise ValueError(f"the runs under {' '.join(map(str, roots))} were evaluated on different numbers of held-out "
+                         "seeds for one env "
                          f"({envs}); rerun them with one --eval-episodes")
-    todo = sum(missing(Path(a.root), env, k, names) for env, k in envs)
+    todo = sum(missing(roots[0], env, k, names) for env, k in envs)
     episodes = bar(todo, "baselines", "episode", not a.no_progress and todo > 0)
     try:
         for env, k in envs:
-            refs[env] = baselines(Path(a.root), env, k, names, on_episode=episodes.update,
+            refs[env] = baselines(roots[0], env, k, names, on_episode=episodes.update,
                                   saved=lambda what: state.update(saved=f"the baselines so far ({what})"))
     finally:
         episodes.close()
@@ -360,7 +350,7 @@ def cmd_report(a: argparse.Namespace, state: dict[str, Any]) -> int:
     if a.table and a.table != "-":
         atomic_write(a.table, text)
         print(f"wrote {a.table}")
-    out = figure(curves, refs, Path(a.out or Path(a.root) / "learning_curves.png"))
+    out = figure(curves, refs, Path(a.out or roots[0] / "learning_curves.png"))
     print(f"wrote {out}")
     return 0
 
@@ -383,13 +373,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--eval-episodes", type=pos_int, default=10, help="held-out seeds 0 … K-1 per snapshot")
     r.add_argument("--n-envs", type=pos_int, default=None, help="envs of the training (default: the yml's)")
     r.add_argument("--hyperparams", default=None, help="yml file (default agents/hyperparams/<algo>.yml)")
+    r.add_argument("--env-kwargs", type=json_object, default={},
+                   help="JSON object of env keywords to train under (balarm train's); the snapshots are scored on the "
+                        "id itself, less the keywords that only shape the reward (e.g. reward_log_scale)")
     r.add_argument("--checkpoint-freq", type=pos_int, default=None, help="balarm train's (default 20 000)")
     r.add_argument("--threads", type=pos_int, default=1, help="torch.set_num_threads")
     r.add_argument("--trust", action="store_true", help="balarm train's --trust, for resuming runs others can write")
     add_flag(r)
     p = sub.add_parser("report", help="the curves' figure and table, with the reference controllers",
                        description="Draw and tabulate every run under --root.")
-    p.add_argument("--root", default="runs/curves")
+    p.add_argument("--root", nargs="+", default=["runs/curves"],
+                   help="one or more roots of runs (each variant of a run in its own); the baselines are cached in the "
+                        "first")
     p.add_argument("--out", type=writable_path, default=None, help="PNG (default ROOT/learning_curves.png)")
     p.add_argument("--table", type=lambda t: t if t == "-" else writable_path(t), default=None,
                    help="also write the table (Markdown) to this file (- : stdout only, as always)")

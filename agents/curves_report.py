@@ -140,10 +140,27 @@ def final_row(curves: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
+def variant(curve: dict[str, Any], named_files: bool = False) -> str:
+    """A run's name in the table and the figure: its algorithm, then (``named_files``: where runs of one
+    algorithm and id read different files) the hyperparameter file's name, and the env keywords it trained
+    under, e.g. ``ppo (ppo_g995) reward_log_scale=1.0``."""
+    name = curve["algo"]
+    hp = curve.get("hyperparams")
+    if named_files:
+        name += f" ({Path(hp).stem if hp else curve['algo']})"
+    for k, v in sorted((curve.get("env_kwargs") or {}).items()):
+        name += f" {k}={v}"
+    return name
+
+
 def _groups(curves: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    files: dict[tuple[str, str], set[str | None]] = {}
+    for c in curves:
+        files.setdefault((c["env_id"], c["algo"]), set()).add(c.get("hyperparams"))
+    named = {c["run"]: variant(c, len(files[(c["env_id"], c["algo"])]) > 1) for c in curves}
     out: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for c in sorted(curves, key=lambda c: (c["env_id"], c["algo"], c["seed"])):
-        out.setdefault((c["env_id"], c["algo"]), []).append(c)
+    for c in sorted(curves, key=lambda c: (c["env_id"], named[c["run"]], c["seed"])):
+        out.setdefault((c["env_id"], named[c["run"]]), []).append(c)
     return out
 
 
@@ -236,7 +253,8 @@ def figure(curves: Sequence[dict[str, Any]], refs: dict[str, dict[str, dict[str,
                 continue
             tint = colours(algos.index(algo) % 10)
             p = np.array(pts)
-            label = f"{algo.upper()} ({len(group or [])} seed{'s' if len(group or []) != 1 else ''})"
+            n = len(group or [])
+            label = f"{algo.upper() if ' ' not in algo else algo} ({n} seed{'s' if n != 1 else ''})"
             for ax, x in zip(row, (p[:, 0], p[:, 1] / (60 if minutes else 1))):
                 ax.plot(x, 1e3 * p[:, 2], "o-", ms=3, color=tint, label=label)
                 if len(group or []) > 1:

@@ -161,6 +161,34 @@ def test_report_writes_a_figure_and_a_table_that_match_the_curves(runs, tmp_path
     assert [e["seed"] for e in cache["per_episode"]["pi-hydraulic"]] == [0, 1]
 
 
+def test_env_kwargs_shape_the_training_and_the_scores_stay_the_ids(runs, tmp_path):
+    """A run under --env-kwargs '{"reward_log_scale": 1.0}': balarm train gets the keyword (its config says so),
+    the snapshots are scored on the id itself, a rerun that asks for other keywords is refused, and the report
+    names the run with its keywords, beside the plain runs of another root."""
+    from agents.policy import resolve_policy
+    from balarm_env.evaluation import evaluate
+    plain_root, hp, _ = runs
+    root = tmp_path / "runs"
+    kw = ["--env-kwargs", '{"reward_log_scale": 1.0}']
+    code, out, err = _curves(*_argv(root, hp, 0), *kw)
+    assert code == 0, (out[-3000:], err[-3000:])
+    run = root / "ppo" / f"{ENV}_s0"
+    c = _curve(root, 0)
+    assert c["env_kwargs"] == {"reward_log_scale": 1.0}
+    assert "reward_log_scale: 1.0" in (run / "config.yml").read_text()
+    s = c["snapshots"][-1]
+    policy = resolve_policy(str(run / s["path"]), ENV, algo="ppo", trust=False, own=[run])
+    again = evaluate(policy, ENV, 2, 0)   # the id itself, its own reward
+    assert [x["return"] for x in s["eval"]["per_episode"]] == [x["return"] for x in again["per_episode"]]
+    code, out, err = _curves(*_argv(root, hp, 0), "--env-kwargs", '{"reward_log_scale": 2.0}')
+    assert code == 2 and "env_kwargs" in err and "another --root" in err, (out, err)
+    code, out, err = _curves("report", "--root", str(plain_root), str(root), "--out", str(tmp_path / "c.png"),
+                             "--no-slow-baselines", "--no-progress")
+    assert code == 0, (out, err)
+    algos = [r.split("|")[1].strip() for r in out.splitlines() if r.startswith("| ppo")]
+    assert algos == ["ppo", "ppo reward_log_scale=1.0"]
+
+
 @pytest.mark.parametrize("argv, says", [
     (["--algo", "dqn"], "argument --algo: invalid choice: 'dqn'"),
     (["--budget-steps", "-5"], "expected a positive number of env steps, got -5"),

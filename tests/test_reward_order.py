@@ -134,3 +134,50 @@ def test_every_id_has_both_versions():
         assert gym.spec(i).kwargs == {"failure_horizon": 1000, "bounce_cap": 5e-3, "random_streams": "per_condition",
                                       "split_bump_edges": True}
         assert gym.spec(i).max_episode_steps == 1000
+
+
+def test_reward_log_scale_pays_each_step_c_log1p_its_cost():
+    """The same actions: identical observations and terminations; each step pays c·ln(1 + k/c) of the plain
+    v1 step's cost k, shared by the parts in proportion; the failure charges failure_horizon steps at the
+    transformed bound (so the order of episodes holds, at a far smaller scale)."""
+    plain, soft = gym.make("BalArmRandom-v1"), gym.make("BalArmRandom-v1", reward_log_scale=2.0)
+    cfg = soft.unwrapped.config
+    bound = cfg.step_cost_bound
+    assert cfg.failure_cost == pytest.approx(100 + 1000 * 2.0 * np.log1p(bound / 2.0), rel=1e-14)
+    assert cfg.failure_cost < plain.unwrapped.config.failure_cost / 400
+    rng = np.random.default_rng(1)
+    parts = ("reward_pitch", "reward_bounce", "reward_torque", "reward_valve")
+    o0, _ = plain.reset(seed=2)
+    o1, _ = soft.reset(seed=2)
+    for k in range(1000):
+        a = rng.uniform(-0.3, 0.1, 2).astype(np.float32) if k < 200 else np.array([1.0, 0.0], np.float32)
+        o0, r0, te0, _, i0 = plain.step(a)
+        o1, r1, te1, _, i1 = soft.step(a)
+        assert np.array_equal(o0, o1) and te0 == te1
+        cost = -sum(i0[p] for p in parts)
+        paid = 2.0 * np.log1p(cost / 2.0)
+        assert -sum(i1[p] for p in parts) == pytest.approx(paid, rel=1e-12)
+        for p in parts:   # each part keeps its share
+            assert i1[p] == pytest.approx(i0[p] * paid / cost if cost > 0 else 0.0, rel=1e-12, abs=1e-300)
+        if te0:
+            assert i1["reward_failure"] == -cfg.failure_cost
+            assert r1 == pytest.approx(-paid - cfg.failure_cost, rel=1e-12)
+            break
+        assert i1["reward_failure"] == 0.0 and r1 == pytest.approx(-paid, rel=1e-12)
+    assert te0, "the episode was meant to end by a failure"
+
+
+def test_reward_log_scale_keeps_the_fastest_crash_below_surviving_episodes():
+    env = gym.make("BalArmRandom-v1", reward_log_scale=1.0)
+    bound = env.unwrapped.config.paid(env.unwrapped.config.step_cost_bound)
+    for seed in range(5):
+        crash = _fastest_crash(env, seed)
+        trace = run_episode(env, make_controller("pi-hydraulic", env), seed=seed)
+        assert not trace["failed"]
+        assert crash < -1000 * bound < float(np.sum(trace["reward"])), seed
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), "1", True])
+def test_a_bad_reward_log_scale_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match="reward_log_scale"):
+        gym.make("BalArm-v1", reward_log_scale=bad)

@@ -235,7 +235,10 @@ class BalArmEnv(BalArmBaseEnv):
     surviving one more, so ending an episode early never pays, and a surviving episode's return is the same
     as in v0. In v0 the failure costs `failure_penalty` (100) alone and the bounce term has no cap. `info` carries
     each part: `reward_pitch`, `reward_bounce`, `reward_torque`, `reward_valve`, `reward_failure`; they
-    sum to the reward. With the defaults, the passive arm on the paper's scenario costs about 0.9 per step at the start (0.27 per step over the whole episode)
+    sum to the reward. With `reward_log_scale=c > 0` (a keyword for learners; every id's default is 0) a step
+    of cost k (the four terms) pays `c·ln(1 + k/c)` instead, each part its share of it, and a failure costs
+    `failure_penalty + failure_horizon·c·ln(1 + b/c)`: the same for costs far below c, and the order of
+    episodes kept (the transform increases), with a v1 failure about 8 900 rather than 6.9 × 10⁶ at c = 1. With the defaults, the passive arm on the paper's scenario costs about 0.9 per step at the start (0.27 per step over the whole episode)
     (its static pitch is about −1.9 mrad).
 
     ## Starting State
@@ -295,6 +298,7 @@ class BalArmEnv(BalArmBaseEnv):
     | `failure_penalty` | float | 100.0 | reward subtracted on a failure |
     | `bounce_cap` | float or None | None | the bounce term's cap [m] (Rewards); the v1 ids register 5e-3 (v0: None, no cap) |
     | `failure_horizon` | int | 0 | a failure also costs this many control steps at the bound `b` of a step's cost (Rewards); the v1 ids register 1000, their time limit (v0: 0); 0–10⁷ steps. Set it to the episode's length when you change `max_episode_steps` |
+    | `reward_log_scale` | float | 0.0 | c ≥ 0: each step pays `c·ln(1 + k/c)` of its cost k, and a failure's horizon steps the same of `b` (Rewards): for learners (the returns' spread shrinks from 10⁶ to 10⁴; the order of episodes holds). 0: the cost itself |
     | `substep` | float | 0.0025 | RK4 substep [s]; must divide the 10 ms control period |
     | `observe_action` | bool | False | append the last applied action (2 entries) to the observation |
     | `observe_commands` | int | 0 | with `observe_action=True`: append the last k commands sent (2 entries each, newest first; 0–10): under an `action_delay` a memoryless policy then sees what is still queued |

@@ -327,6 +327,10 @@ _SENSOR: dict[str, Any] = dict(annotation="float | dict[str, float]", type_text=
                level_check=_sensor_levels, to_level=_sensor_level, draws=_draws_any)
 _SCALES = "a standard deviation in units of each entry's scale"
 
+# a machine parked on uneven ground, a plate or a kerb's edge under one support; the base then starts resting on
+# it (tilted by (front - rear) / (h1 + h2): 2 cm across the default 0.4 m is 0.05 rad): both offsets' range
+_OFFSET_RANGE = Range(-0.02, 0.02, "m", "a machine parked on uneven ground")
+
 CONDITION_SPECS: tuple[ConditionSpec, ...] = (
     ConditionSpec(
         "sensor_noise", **_SENSOR,
@@ -450,15 +454,13 @@ CONDITION_SPECS: tuple[ConditionSpec, ...] = (
         bench=5.0),
     ConditionSpec(
         "ground_offset_front", "float", "float", 0.0,
-        # a machine parked on uneven ground, a plate or a kerb's edge under one support; the base then starts
-        # resting on it (tilted by (front - rear) / (h1 + h2): 2 cm across the default 0.4 m is 0.05 rad)
-        Range(-0.02, 0.02, "m", "a machine parked on uneven ground"),
+        _OFFSET_RANGE,
         "a static ground height [m] under the front support (a machine parked on uneven ground); the episode "
         "starts at rest on it (the static equilibrium on the offsets); range {range}",
         _in_range, "D_OFF1", {"ground_offset_front": 0.01}),
     ConditionSpec(
         "ground_offset_rear", "float", "float", 0.0,
-        Range(-0.02, 0.02, "m", "a machine parked on uneven ground"),
+        _OFFSET_RANGE,
         "the same under the rear support; `(front − rear)/(h1 + h2)` tilts the base (2 cm across the default "
         "0.4 m is 0.05 rad, the pitch limit: refused at reset); range {range}",
         _in_range, "D_OFF2", {"ground_offset_rear": 0.01}),

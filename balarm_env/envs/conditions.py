@@ -9,6 +9,7 @@ table :data:`~.condition_specs.CONDITION_SPECS`.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -62,17 +63,30 @@ def road_profile(road_class: str, rng: np.random.Generator, samples: int = ROAD_
     The profile is the sum of the harmonics n_k = k / L (L = samples * spacing) inside the standard's band,
     each of amplitude sqrt(2 G_d(n_k) / L) (so its one-sided PSD is G_d at every harmonic) and a phase
     uniform in [0, 2 pi), evaluated by an inverse FFT; the slopes are the harmonics' exact derivatives."""
+    inside, scale, rate = _road_harmonics(road_class, samples, spacing)
+    phase = rng.uniform(0.0, 2.0 * math.pi, len(scale))   # (one phase per harmonic, in band or not: the stream)
+    spec = np.zeros(len(scale), dtype=complex)   # irfft's scaling: x_j = sum_k amp_k cos(2 pi k j / N + phi_k)
+    spec[inside] = scale[inside] * np.exp(1j * phase[inside])   # (zero outside the band: no exp to take there)
+    heights = np.fft.irfft(spec, samples)
+    slopes = np.fft.irfft(spec * rate, samples)
+    return heights, slopes
+
+
+@functools.lru_cache(maxsize=16)
+def _road_harmonics(road_class: str, samples: int, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What :func:`road_profile` needs of a class but its phases, computed once: the harmonics n_k = k / L inside
+    the band (a mask), 0.5 N amp_k (irfft's scaling of each amplitude) and 2 pi i n_k (the derivative's factor).
+    Read-only arrays: a profile is a function of its phases alone, and a reset (a new road) costs no more."""
     length = samples * spacing
     k = np.arange(samples // 2 + 1)
     n = k / length
     inside = (n >= ROAD_BAND[0]) & (n <= ROAD_BAND[1])
     amp = np.zeros(len(k))
     amp[inside] = np.sqrt(2.0 * road_psd(road_class, n[inside]) / length)
-    phase = rng.uniform(0.0, 2.0 * math.pi, len(k))
-    spec = 0.5 * samples * amp * np.exp(1j * phase)   # irfft's scaling: x_j = sum_k amp_k cos(2 pi k j / N + phi_k)
-    heights = np.fft.irfft(spec, samples)
-    slopes = np.fft.irfft(spec * (2j * math.pi * n), samples)
-    return heights, slopes
+    out = (inside, 0.5 * samples * amp, 2j * math.pi * n)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 _DRAWS = tuple((s.name, s.draws) for s in CONDITION_SPECS if s.draws is not None)   # (Levels.random's)

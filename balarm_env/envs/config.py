@@ -35,7 +35,8 @@ _C_PS, _C_YS, _C_WP, _C_WB, _C_WT, _C_WV, _C_PLIM, _C_FPEN, _C_BCAP = range(9)  
 _C_PREV = 9  # then len(PREVIEW_TIMES) horizons
 _C_NCMD = _C_PREV + len(PREVIEW_TIMES)   # observe_commands
 _C_GROUND = _C_NCMD + 1   # observe_ground: where the ground's entries start (0: not observed)
-NC = _C_GROUND + 1   # (the real conditions' levels are per row: BatchEngine's R_* slots)
+_C_RLOG = _C_GROUND + 1   # reward_log_scale (0: the step's cost is paid as it is)
+NC = _C_RLOG + 1   # (the real conditions' levels are per row: BatchEngine's R_* slots)
 
 
 def _positive(name: str, v: object) -> None:
@@ -61,6 +62,12 @@ def _observed_commands(k: object, observe_action: bool) -> int:
     return int(k)
 
 
+# the keywords that change only the reward (not the plant, the observation or when an episode ends): what a
+# learner may shape its reward with while its scores stay the id's own (agents' balarm curves strips them)
+REWARD_KEYWORDS = frozenset({"pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "pitch_scale",
+                             "bounce_scale", "failure_penalty", "failure_horizon", "bounce_cap", "reward_log_scale"})
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Validated keyword arguments shared by all BalArm environments (see the env docstrings)."""
@@ -77,6 +84,7 @@ class EnvConfig:
     failure_penalty: float = 100.0
     failure_horizon: int = 0
     bounce_cap: float | None = None
+    reward_log_scale: float = 0.0
     substep: float = DEFAULT_SUBSTEP
     observe_action: bool = False
     observe_commands: int = 0
@@ -123,6 +131,8 @@ class EnvConfig:
             object.__setattr__(self, "params", self.params.replace(valve_mode=self.valve_mode))
         for name in ("pitch_weight", "bounce_weight", "torque_weight", "valve_weight", "failure_penalty"):
             _nonneg(name, getattr(self, name))
+        _nonneg("reward_log_scale", self.reward_log_scale)
+        object.__setattr__(self, "reward_log_scale", float(self.reward_log_scale))
         for name in ("pitch_scale", "bounce_scale", "pitch_limit", "substep"):
             _positive(name, getattr(self, name))
         self._check_version_keywords()
@@ -171,13 +181,20 @@ class EnvConfig:
         return (self.pitch_weight * (self.pitch_limit / self.pitch_scale) ** 2 + bounce + self.torque_weight
                 + self.valve_weight)
 
+    def paid(self, cost: float) -> float:
+        """What a step of cost ``cost`` (its pitch, bounce, torque and valve terms) pays: ``cost`` itself, or
+        with ``reward_log_scale`` c > 0, ``c·ln(1 + cost/c)`` (the same for a cost much below c, growing only
+        logarithmically above it; increasing, so it orders steps as ``cost`` does)."""
+        c = self.reward_log_scale
+        return cost if c == 0.0 else c * math.log1p(cost / c)
+
     @property
     def failure_cost(self) -> float:
         """What a failure costs on the step that ends the episode: ``failure_penalty`` plus ``failure_horizon``
-        steps at :attr:`step_cost_bound`. With ``failure_horizon`` at least the episode's length (the v1 ids:
-        1000, their time limit, and ``bounce_cap``) a failed episode returns less than
-        ``-failure_horizon·step_cost_bound``, which every surviving episode's return stays above."""
-        return self.failure_penalty + self.failure_horizon * self.step_cost_bound
+        steps at :attr:`step_cost_bound` (as paid: :meth:`paid`). With ``failure_horizon`` at least the
+        episode's length (the v1 ids: 1000, their time limit, and ``bounce_cap``) a failed episode returns less
+        than ``-failure_horizon·paid(step_cost_bound)``, which every surviving episode's return stays above."""
+        return self.failure_penalty + self.failure_horizon * self.paid(self.step_cost_bound)
 
     @property
     def n_substeps(self) -> int:
@@ -204,6 +221,7 @@ class EnvConfig:
         a[_C_PREV:_C_PREV + len(PREVIEW_TIMES)] = PREVIEW_TIMES
         a[_C_NCMD] = self.observe_commands
         a[_C_GROUND] = obs_size(self.observe_action, self.observe_commands) if self.observe_ground else 0
+        a[_C_RLOG] = self.reward_log_scale
         return a
 
     @property

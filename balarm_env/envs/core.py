@@ -27,6 +27,7 @@ from .config import (
     _C_PLIM,
     _C_PREV,
     _C_PS,
+    _C_RLOG,
     _C_WB,
     _C_WP,
     _C_WT,
@@ -239,6 +240,13 @@ def _reward(row: Array, u: float, C: Array) -> None:
     terms[RW_BOUNCE] = -C[_C_WB] * min(dy * dy, C[_C_BCAP])   # (bounce_cap; inf without: dy², bit for bit)
     terms[RW_TORQUE] = -C[_C_WT] * row[R_ACT] * row[R_ACT]
     terms[RW_VALVE] = -C[_C_WV] * u * u
+    c = C[_C_RLOG]
+    if c > 0.0:   # reward_log_scale: the step pays c ln(1 + cost / c), each part in its share of the cost
+        cost = -(terms[RW_PITCH] + terms[RW_BOUNCE] + terms[RW_TORQUE] + terms[RW_VALVE])
+        if cost > 0.0:
+            f = c * math.log1p(cost / c) / cost
+            for j in (RW_PITCH, RW_BOUNCE, RW_TORQUE, RW_VALVE):
+                terms[j] *= f
     terms[RW_FAILURE] = 0.0
     row[R_STATUS] = FAILURE_NONE
     if abs(row[R_X + K.X_TH]) > C[_C_PLIM]:
@@ -346,8 +354,7 @@ def env_step_rows(B: Array, plans: Array, P: Array, D: Array, C: Array, lo: Arra
             g1, g1d, g2, g2d, push = 0.0, 0.0, 0.0, 0.0, 0.0
         else:
             g1, g1d, g2, g2d, push = K.ground_at(d, row[R_T], p)
-        # (kernel.ground_under's interpolation, the same bits)
-        row[R_GROUND] = 0.0 if still else (p[K.P_H2] * g1 + p[K.P_H1] * g2) / (p[K.P_H1] + p[K.P_H2])
+        row[R_GROUND] = 0.0 if still else K.between_supports(g1, g2, p)   # (kernel.ground_under's)
         if refresh:
             for j in range(NRW):
                 row[R_INFO + j] = 0.0

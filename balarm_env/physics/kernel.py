@@ -642,14 +642,21 @@ def ground_at(d: Array, t: float, p: Array) -> tuple[float, float, float, float,
     return g.g1, g.g1d, g.g2, g.g2d, g.push
 
 
+@_inlined
+def between_supports(g1: float, g2: float, p: Array) -> float:
+    """The ground's height [m] under the base COM from the heights g1, g2 under the front and the rear
+    support: (h2 g1 + h1 g2) / (h1 + h2) (compiled code only; inlined where it is called)."""
+    return (p[P_H2] * g1 + p[P_H1] * g2) / (p[P_H1] + p[P_H2])
+
+
 @njit(cache=True)
 def ground_under(d: Array, t: float, p: Array) -> float:
-    """The ground's height [m] under the base COM at time t, interpolated between the supports,
-    (h2 g1 + h1 g2) / (h1 + h2): what the env's bounce is measured from. 0.0 on a still, flat ground."""
+    """The ground's height [m] under the base COM at time t, interpolated between the supports
+    (:func:`between_supports`): what the env's bounce is measured from. 0.0 on a still, flat ground."""
     if d[D_SPEED] == 0.0 and d[D_OFF1] == 0.0 and d[D_OFF2] == 0.0:
         return 0.0
     g = _ground(d, t, p)
-    return (p[P_H2] * g.g1 + p[P_H1] * g.g2) / (p[P_H1] + p[P_H2])
+    return between_supports(g.g1, g.g2, p)
 
 
 @njit(cache=True)

@@ -320,7 +320,8 @@ def api_envs() -> str:
 ENV_UNITS: dict[str, str] = {
     "params": "–", "valve_mode": "–", "pitch_weight": "–", "bounce_weight": "–", "torque_weight": "–",
     "valve_weight": "–", "pitch_scale": "rad", "bounce_scale": "m", "bounce_cap": "m", "pitch_limit": "rad",
-    "failure_penalty": "reward", "failure_horizon": "control steps", "random_streams": "–", "split_bump_edges": "–",
+    "failure_penalty": "reward", "failure_horizon": "control steps", "reward_log_scale": "reward",
+    "random_streams": "–", "split_bump_edges": "–",
     "substep": "s",
     "observe_action": "–",
     "observe_commands": "commands", "observe_ground": "–",
