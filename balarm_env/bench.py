@@ -309,7 +309,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--json", default=None, type=file_arg,
                     help="write the numbers to this JSON file (checked before the benchmark runs)")
     ap.add_argument("--quick", action="store_true", help="fewer steps (a smoke run; noisier)")
+    ap.add_argument("--against", metavar="COMMIT", default=None,
+                    help="instead: this tree's BalArm-v0 (vector env and single env) timed against COMMIT's, taken "
+                         "from git, in one process, alternating (balarm_env.bench_ab)")
+    ap.add_argument("--pairs", type=int, default=7, help="with --against: alternating pairs (default 7)")
     a = ap.parse_args(argv)
+    if a.against:
+        from . import bench_ab
+        if a.pairs < 1:
+            ap.error(f"--pairs must be at least 1, got {a.pairs}")
+        try:
+            ab = bench_ab.run(a.against, a.pairs)
+        except ValueError as e:
+            ap.exit(2, f"balarm bench: error: {e}\n")
+        ab["commit"] = _commit()
+        print(f"commit {ab['commit'] or '(not a git checkout)'} against {a.against}, {time.strftime('%Y-%m-%d')}")
+        print(bench_ab.table(ab))
+        if a.json:
+            with open(a.json, "w") as fh:
+                json.dump(ab, fh, indent=2)
+            print(f"wrote {a.json}")
+        return 0
     res = run(quick=a.quick)
     print(f"commit {res['commit'] or '(not a git checkout)'}, {res['date']}")
     print(table(res))

@@ -181,3 +181,37 @@ def test_the_commands_leave_out_the_v0_notice_whatever_the_import_order():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert r.returncode == 0 and "made" in r.stdout, r.stderr[-3000:]
     assert "out of date" not in r.stderr, r.stderr[-3000:]
+
+
+def _git_checkout() -> bool:
+    return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _git_checkout(), reason="balarm bench --against reads commits from git")
+def test_bench_against_loads_another_commits_tree_beside_this_one(tmp_path):
+    """The other tree is HEAD's balarm_env under another name (no 'balarm_env' left in its sources), its ids
+    registered with the prefix and pointing into it; this tree's ids stay this tree's. (Import only: timing
+    it would compile a second kernel.)"""
+    import re
+
+    from balarm_env.bench_ab import materialise
+    name = materialise("HEAD", tmp_path / "a")
+    sources = list((tmp_path / "a" / name).rglob("*.py"))
+    assert len(sources) > 20 and not [p for p in sources if re.search(r"\bbalarm_env\b", p.read_text())]
+    code = ("import gymnasium as gym; from pathlib import Path; from balarm_env.bench_ab import load; "
+            f"n = load('HEAD', Path({str(tmp_path / 'b')!r})); import balarm_env; "
+            "print(n, gym.spec('ABBalArm-v0').entry_point, gym.spec('ABBalArm-v0').vector_entry_point, "
+            "gym.spec('BalArm-v0').entry_point)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    n, entry, vector, ours = out.stdout.split()[-4:]
+    assert n == "balarm_ab_HEAD" and entry.startswith(f"{n}.envs.") and vector.startswith(f"{n}.envs.")
+    assert ours.startswith("balarm_env.envs.")
+
+
+def test_bench_against_a_commit_git_cannot_give_is_one_line(capsys):
+    from balarm_env.bench import main
+    with pytest.raises(SystemExit) as e:
+        main(["--against", "no-such-commit-xyz"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and "no-such-commit-xyz" in err and "git log" in err

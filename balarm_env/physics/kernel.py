@@ -845,7 +845,8 @@ def _bump_edge_after(d: Array, p: Array, ta: float, tb: float) -> float:
     return out
 
 
-@_inlined
+@_internal   # (called, not inlined: only a substep with a bump's edge in it runs it, and one compiled copy of its
+             # RK4 loop serves every caller, which keeps the cold compile shorter)
 def _split_substep(xs: State, t0: float, t1: float, tau3: float, dtau0: float, lag: float, target: float,
                    plan: Array, p: Array, fr: Frame, d: Array, pp0: PlanPoint) -> State:
     """One RK4 substep from t0 to t1 that a bump's edge falls in, as RK4 steps between its edges (each piece
