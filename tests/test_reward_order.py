@@ -151,7 +151,7 @@ def test_reward_log_scale_pays_each_step_c_log1p_its_cost():
     o1, _ = soft.reset(seed=2)
     for k in range(1000):
         a = rng.uniform(-0.3, 0.1, 2).astype(np.float32) if k < 200 else np.array([1.0, 0.0], np.float32)
-        o0, r0, te0, _, i0 = plain.step(a)
+        o0, _, te0, _, i0 = plain.step(a)
         o1, r1, te1, _, i1 = soft.step(a)
         assert np.array_equal(o0, o1) and te0 == te1
         cost = -sum(i0[p] for p in parts)
