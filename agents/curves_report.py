@@ -254,7 +254,8 @@ def figure(curves: Sequence[dict[str, Any]], refs: dict[str, dict[str, dict[str,
             tint = colours(algos.index(algo) % 10)
             p = np.array(pts)
             n = len(group or [])
-            label = f"{algo.upper() if ' ' not in algo else algo} ({n} seed{'s' if n != 1 else ''})"
+            head, _, rest = algo.partition(" ")   # (the algorithm in capitals, what names the variant as it is)
+            label = f"{' '.join([head.upper(), rest]).strip()} ({n} seed{'s' if n != 1 else ''})"
             for ax, x in zip(row, (p[:, 0], p[:, 1] / (60 if minutes else 1))):
                 ax.plot(x, 1e3 * p[:, 2], "o-", ms=3, color=tint, label=label)
                 if len(group or []) > 1:

@@ -150,12 +150,20 @@ def _per_step_vector(venv: gym.vector.VectorEnv[Any, Any, Any], n_steps: int) ->
     return timed
 
 
-def interleaved_ratio(subject: Callable[[], float], reference: Callable[[], float], rounds: int) -> dict[str, float]:
+def interleaved_ratio(subject: Callable[[], float], reference: Callable[[], float], rounds: int,
+                      alternate: bool = False) -> dict[str, float]:
     """The median over ``rounds`` of subject's time over reference's, each round timing one right after the
-    other (a drift of the machine hits both alike); also each one's median time [s]."""
+    other (a drift of the machine hits both alike; with ``alternate`` the reference goes first in every second
+    round, so that neither is always the one timed after the other); also each one's median time [s]."""
     subject()
     reference()
-    pairs = [(subject(), reference()) for _ in range(rounds)]
+    pairs = []
+    for k in range(rounds):
+        if alternate and k % 2:
+            b = reference()
+            pairs.append((subject(), b))
+        else:
+            pairs.append((subject(), reference()))
     ratios = sorted(a / b for a, b in pairs)
     return {"ratio": float(np.median(ratios)), "low": ratios[0], "high": ratios[-1],
             "subject_s": float(np.median([a for a, _ in pairs])),
@@ -319,20 +327,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.pairs < 1:
             ap.error(f"--pairs must be at least 1, got {a.pairs}")
         try:
-            ab = bench_ab.run(a.against, a.pairs)
+            res = bench_ab.run(a.against, a.pairs)
         except ValueError as e:
             ap.exit(2, f"balarm bench: error: {e}\n")
-        ab["commit"] = _commit()
-        print(f"commit {ab['commit'] or '(not a git checkout)'} against {a.against}, {time.strftime('%Y-%m-%d')}")
-        print(bench_ab.table(ab))
-        if a.json:
-            with open(a.json, "w") as fh:
-                json.dump(ab, fh, indent=2)
-            print(f"wrote {a.json}")
-        return 0
-    res = run(quick=a.quick)
-    print(f"commit {res['commit'] or '(not a git checkout)'}, {res['date']}")
-    print(table(res))
+        res.update(commit=_commit(), date=time.strftime("%Y-%m-%d"))
+        print(f"commit {res['commit'] or '(not a git checkout)'} against {a.against}, {res['date']}")
+        print(bench_ab.table(res))
+    else:
+        res = run(quick=a.quick)
+        print(f"commit {res['commit'] or '(not a git checkout)'}, {res['date']}")
+        print(table(res))
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=2)

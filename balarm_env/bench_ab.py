@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import io
 import re
-import statistics
 import subprocess
 import sys
 import tarfile
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,43 +68,33 @@ def load(commit: str, dest: Path, repo: Path | None = None) -> str:
 
 
 def compare(pairs: int = 7, env_id: str = ENV_ID) -> dict[str, Any]:
-    """Time this tree's envs (``env_id``) against the loaded tree's (``PREFIX + env_id``), ``pairs`` pairs each;
-    returns each pair's ratios (this tree's time over the other's) and their medians."""
+    """Time this tree's envs (``env_id``) against the loaded tree's (``PREFIX + env_id``) by
+    :func:`~balarm_env.bench.interleaved_ratio` over ``pairs`` alternating pairs: the vector env's time per
+    env-step, the single env's step, and this tree's single env against ``Pendulum-v1``."""
     import gymnasium as gym
 
     import balarm_env  # noqa: F401
 
-    from .bench import time_single, time_vector
+    from .bench import interleaved_ratio, time_single, time_vector
 
     def vec(i: str) -> Any:
         return gym.make_vec(i, num_envs=1024, vectorization_mode="vector_entry_point", num_threads=1)
+
+    def per_env_step(v: Any) -> Callable[[], float]:
+        return lambda: 1.0 / max(time_vector(v, 200) for _ in range(3))
+
+    def per_step(e: Any) -> Callable[[], float]:
+        return lambda: min(time_single(e, 3000) for _ in range(3))
     new_v, old_v = vec(env_id), vec(PREFIX + env_id)
     new_s, old_s, pend = gym.make(env_id), gym.make(PREFIX + env_id), gym.make("Pendulum-v1")
-
-    def rate(v: Any) -> float:
-        return max(time_vector(v, 200) for _ in range(3))
-
-    def step(e: Any) -> float:
-        return min(time_single(e, 3000) for _ in range(3))
-    for f, e in ((rate, new_v), (rate, old_v), (step, new_s), (step, old_s), (step, pend)):
-        f(e)   # warm-up: each tree compiles (or loads its cache) before any timing
-    vector, single, over_pendulum = [], [], []
-    for k in range(pairs):
-        if k % 2 == 0:
-            a, b = rate(new_v), rate(old_v)
-            sn, so = step(new_s), step(old_s)
-        else:
-            b, a = rate(old_v), rate(new_v)
-            so, sn = step(old_s), step(new_s)
-        sp = step(pend)
-        vector.append(b / a)           # time per env-step: this tree's over the other's
-        single.append(sn / so)
-        over_pendulum.append(sn / sp)
-    for e in (new_v, old_v):
-        e.close()
-    return {"pairs": pairs, "env_id": env_id, "vector": vector, "single": single, "single_over_pendulum": over_pendulum,
-            "vector_median": statistics.median(vector), "single_median": statistics.median(single),
-            "single_over_pendulum_median": statistics.median(over_pendulum)}
+    try:
+        return {"pairs": pairs, "env_id": env_id,
+                "vector": interleaved_ratio(per_env_step(new_v), per_env_step(old_v), pairs, alternate=True),
+                "single": interleaved_ratio(per_step(new_s), per_step(old_s), pairs, alternate=True),
+                "single_over_pendulum": interleaved_ratio(per_step(new_s), per_step(pend), pairs, alternate=True)}
+    finally:
+        for e in (new_v, old_v):
+            e.close()
 
 
 def run(commit: str, pairs: int = 7) -> dict[str, Any]:
@@ -117,8 +107,8 @@ def run(commit: str, pairs: int = 7) -> dict[str, Any]:
 
 
 def table(res: dict[str, Any]) -> str:
-    def cell(xs: list[float]) -> str:
-        return f"**{statistics.median(xs):.3f}×** ({min(xs):.3f}–{max(xs):.3f})"
+    def cell(r: dict[str, float]) -> str:
+        return f"**{r['ratio']:.3f}×** ({r['low']:.3f}–{r['high']:.3f})"
     return "\n".join([
         f"| `{res['env_id']}`, this tree / {res['against']} ({res['pairs']} pairs, alternating) | median (range) |",
         "|---|---|",
